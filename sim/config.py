@@ -1,0 +1,140 @@
+"""Typed configuration of the twin; every field has a default that works out of the box."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+DENSITIES = {"low": 5, "medium": 15, "high": 30, "crowd": 70}
+MAX_RESOLUTION = 480
+
+
+class ConfigError(ValueError):
+    """A twin setting that cannot work; the message names the setting."""
+
+
+@dataclass(frozen=True)
+class MountPose:
+    """Sensor pose in the car's base frame (rear axle centre on the ground), metres/radians."""
+
+    x: float
+    y: float = 0.0
+    z: float = 0.3
+    pitch: float = 0.0  # positive looks down
+    yaw: float = 0.0
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    width: int = 96
+    height: int = 96
+    fov_deg: float = 90.0  # vertical field of view
+    mount: MountPose = field(default_factory=lambda: MountPose(x=0.38, z=0.30, pitch=0.12))
+    near_m: float = 0.05
+    far_m: float = 20.0
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or not 16 <= v <= MAX_RESOLUTION:
+                raise ConfigError(f"camera {name} must be an int in [16, {MAX_RESOLUTION}], "
+                                  f"got {v!r}")
+        if not 10 <= self.fov_deg <= 170:
+            raise ConfigError(f"camera fov_deg must be in [10, 170], got {self.fov_deg}")
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """A YDLIDAR X2-class 2-D scanner: 0.1-8 m, invalid returns reported as 0."""
+
+    beams: int = 360
+    range_min_m: float = 0.10
+    range_max_m: float = 8.0
+    noise_frac: float = 0.01  # range noise std as a fraction of the range
+    noise_floor_m: float = 0.005
+    dropout: float = 0.01  # probability that a valid return is reported invalid
+    mount: MountPose = field(default_factory=lambda: MountPose(x=0.265, z=0.325))
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.beams, int) or not 8 <= self.beams <= 4096:
+            raise ConfigError(f"lidar beams must be an int in [8, 4096], got {self.beams!r}")
+        if not 0 < self.range_min_m < self.range_max_m:
+            raise ConfigError("lidar needs 0 < range_min_m < range_max_m")
+
+
+@dataclass(frozen=True)
+class CarConfig:
+    """pybullet_data's racecar.urdf: a 1/10 RC car, wheelbase 0.325 m, wheel radius 0.05 m."""
+
+    max_speed_mps: float = 1.5
+    max_reverse_mps: float = 0.0
+    max_steering_rad: float = 0.45
+    steering_rate_rad_s: float = 5.0  # servo slew
+    accel_mps2: float = 3.0
+    decel_mps2: float = 6.0
+    wheelbase_m: float = 0.325
+    track_m: float = 0.2
+    wheel_radius_m: float = 0.05
+    # body footprint for collisions, in the base frame (rear axle at x = 0)
+    footprint_x: tuple[float, float] = (-0.08, 0.43)
+    footprint_half_width_m: float = 0.155
+    odom_speed_noise: float = 0.02  # fraction
+    odom_yaw_rate_noise: float = 0.01  # rad/s std
+
+    def __post_init__(self) -> None:
+        if not 0 < self.max_speed_mps <= 10:
+            raise ConfigError(f"max_speed_mps must be in (0, 10], got {self.max_speed_mps}")
+        if not 0 < self.max_steering_rad <= 1.0:
+            raise ConfigError(f"max_steering_rad must be in (0, 1], got {self.max_steering_rad}")
+
+
+@dataclass(frozen=True)
+class PedestrianConfig:
+    radius_m: float = 0.2
+    height_m: float = 1.6
+    speed_mps: tuple[float, float] = (0.5, 1.2)
+    mix: tuple[float, float, float] = (0.5, 0.3, 0.2)  # crossing, along, standing
+    avoid_stopped_car: bool = True  # people walk around a car that has stopped
+
+
+@dataclass(frozen=True)
+class TwinConfig:
+    control_hz: float = 20.0
+    physics_hz: float = 240.0
+    max_steps: int = 1500
+    deviation_limit_m: float = 3.0
+    goal_tolerance_m: float = 0.75
+    goal_lookahead_m: float = 2.0
+    render: bool = True
+    randomize: bool = True  # lighting, colours and textures per episode (the paper's weather)
+    car: CarConfig = field(default_factory=CarConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    pedestrians: PedestrianConfig = field(default_factory=PedestrianConfig)
+
+    def __post_init__(self) -> None:
+        if self.physics_hz % self.control_hz:
+            raise ConfigError("physics_hz must be a whole multiple of control_hz")
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.control_hz
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.physics_hz / self.control_hz))
+
+    def with_resolution(self, width: int, height: int) -> TwinConfig:
+        return replace(self, camera=replace(self.camera, width=width, height=height))
+
+
+def pedestrian_count(density: str | None, count: int | None) -> int:
+    """Resolve ``--density``/``--pedestrians``; an explicit count wins."""
+    if count is not None:
+        if not isinstance(count, int) or count < 0:
+            raise ConfigError(f"pedestrian count must be a non-negative int, got {count!r}")
+        return count
+    if density is None:
+        raise ConfigError("give a density (low, medium, high, crowd) or a pedestrian count")
+    if density not in DENSITIES:
+        raise ConfigError(f"unknown density {density!r}; choose one of {', '.join(DENSITIES)}")
+    return DENSITIES[density]

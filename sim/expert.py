@@ -1,0 +1,100 @@
+"""The privileged expert that drives the twin for data collection (PAPER.md, Scenarios).
+
+Pure pursuit along the route, with speed limited in tight curves, and a halt while a pedestrian
+is, or within the next 1.2 s will be, in the car's swept corridor; it resumes once the corridor
+has been clear for a few ticks. It reads ground truth (pose, pedestrians) and so exists only in
+the twin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.geometry import to_frame
+from sim.runner import Decision, NOMINAL_LOCAL_S
+from sim.types import Command, Observation
+from sim.world import TwinWorld
+
+HORIZONS_S = np.array([0.0, 0.4, 0.8, 1.2])
+
+
+@dataclass
+class ExpertParams:
+    lookahead_m: float = 0.9
+    lookahead_gain_s: float = 0.35
+    lateral_accel_mps2: float = 2.0
+    stop_distance_m: float = 1.6  # length of the corridor checked ahead of the front bumper
+    corridor_margin_m: float = 0.25
+    caution_distance_m: float = 4.0
+    caution_speed_mps: float = 0.8
+    clear_ticks: int = 4
+
+
+class Expert:
+    name = "expert"
+    payload_bytes = 0
+
+    def __init__(self, params: ExpertParams | None = None) -> None:
+        self.params = params or ExpertParams()
+        self.world: TwinWorld | None = None
+
+    def reset(self, world: TwinWorld) -> None:
+        self.world = world
+        self._clear_for = self.params.clear_ticks
+
+    def act(self, obs: Observation) -> Decision:
+        steer = self.steering(obs)
+        speed = self.speed(obs, steer)
+        return Decision(Command(steer, speed), decision_s=NOMINAL_LOCAL_S)
+
+    def steering(self, obs: Observation) -> float:
+        w, pr = self.world, self.params
+        pose = obs.truth.pose
+        ld = pr.lookahead_m + pr.lookahead_gain_s * max(obs.truth.speed_mps, 0.0)
+        s = w.line.project(np.array([pose.x, pose.y]), w._s_hint).s
+        target = to_frame(w.line.point_at(s + ld)[None], pose.x, pose.y, pose.yaw)[0]
+        alpha = np.arctan2(target[1], target[0])
+        lmax = w.cfg.car.max_steering_rad
+        return float(np.clip(np.arctan2(2 * w.cfg.car.wheelbase_m * np.sin(alpha), ld),
+                             -lmax, lmax))
+
+    def speed(self, obs: Observation, steer: float) -> float:
+        w, pr = self.world, self.params
+        vmax = w.cfg.car.max_speed_mps
+        kappa = abs(np.tan(steer)) / w.cfg.car.wheelbase_m
+        v = min(vmax, np.sqrt(pr.lateral_accel_mps2 / kappa)) if kappa > 1e-6 else vmax
+        blocked, near = self.pedestrian_threat(obs, steer)
+        self._clear_for = 0 if blocked else self._clear_for + 1
+        if self._clear_for < pr.clear_ticks:
+            return 0.0
+        return min(v, pr.caution_speed_mps) if near else v
+
+    def pedestrian_threat(self, obs: Observation, steer: float) -> tuple[bool, bool]:
+        """(someone is or will be in the stopping corridor, someone is close to the path)."""
+        w, pr = self.world, self.params
+        crowd = w.crowd
+        if crowd is None or crowd.n == 0:
+            return False, False
+        pose = obs.truth.pose
+        car = w.cfg.car
+        pos, vel = crowd.positions(), crowd.velocities()
+        future = pos[None] + HORIZONS_S[:, None, None] * vel[None]  # (H, n, 2)
+        local = to_frame(future.reshape(-1, 2), pose.x, pose.y, pose.yaw)
+        path = swept_path(steer, car.wheelbase_m, car.footprint_x[1] + pr.caution_distance_m)
+        d = np.hypot(local[:, None, 0] - path[None, :, 0], local[:, None, 1] - path[None, :, 1])
+        half = car.footprint_half_width_m + crowd.radius + pr.corridor_margin_m
+        reach = path[:, 2] <= car.footprint_x[1] + pr.stop_distance_m
+        blocked = bool((d[:, reach] < half).any())
+        near = bool((d[: crowd.n] < 2 * half).any())
+        return blocked, near
+
+
+def swept_path(steer: float, wheelbase: float, length: float, step: float = 0.15) -> np.ndarray:
+    """Points (x, y, arclength) of the rear-axle arc for a steering angle, in the car frame."""
+    s = np.arange(0.0, length + step, step)
+    kappa = np.tan(steer) / wheelbase
+    if abs(kappa) < 1e-6:
+        return np.stack([s, np.zeros_like(s), s], 1)
+    return np.stack([np.sin(kappa * s) / kappa, (1 - np.cos(kappa * s)) / kappa, s], 1)

@@ -1,0 +1,138 @@
+"""Pedestrians along the route: crossing it, walking along it, standing beside it.
+
+Each pedestrian walks back and forth between two points A and B (crossers across the route,
+walkers along it), pausing at the ends; standing ones have A == B. Motion is vectorised numpy on
+kinematic state, so a tick costs the same few array operations for 5 or 70 people. People walk
+around a car that has stopped (as people do), but not out of the way of a moving one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.config import PedestrianConfig
+from sim.geometry import Polyline
+
+CROSSING, ALONG, STANDING = 0, 1, 2
+STOPPED_CAR_MPS = 0.3
+AVOID_RADIUS_M = 1.1
+PASS_M = 0.8  # how wide of a stopped car's centre people pass
+
+
+@dataclass
+class Crowd:
+    """State of all pedestrians; arrays of length n."""
+
+    kind: np.ndarray  # int
+    a: np.ndarray  # (n, 2) path start
+    b: np.ndarray  # (n, 2) path end
+    speed: np.ndarray
+    wait: np.ndarray  # pause at each end, s
+    u: np.ndarray  # progress along A->B in metres
+    direction: np.ndarray  # +1 towards B, -1 towards A
+    timer: np.ndarray  # remaining pause (or initial delay), s
+    offset: np.ndarray  # (n, 2) side-step displacement from avoiding a stopped car
+    radius: float
+
+    @property
+    def n(self) -> int:
+        return len(self.kind)
+
+    @property
+    def path_len(self) -> np.ndarray:
+        return np.hypot(*(self.b - self.a).T)
+
+    @property
+    def unit(self) -> np.ndarray:
+        d = self.b - self.a
+        length = np.maximum(self.path_len, 1e-9)[:, None]
+        return np.where(length > 1e-6, d / length, 0.0)
+
+    def positions(self) -> np.ndarray:
+        return self.a + self.unit * self.u[:, None] + self.offset
+
+    def velocities(self) -> np.ndarray:
+        """Current walking velocity (zero while paused); used by the expert's prediction."""
+        moving = (self.timer <= 0) & (self.kind != STANDING)
+        return self.unit * (self.speed * self.direction * moving)[:, None]
+
+    def headings(self) -> np.ndarray:
+        u = self.unit * self.direction[:, None]
+        return np.arctan2(u[:, 1], u[:, 0])
+
+    def step(self, dt: float, car_xy: np.ndarray, car_speed: float) -> None:
+        if self.n == 0:
+            return
+        waiting = self.timer > 0
+        self.timer = np.where(waiting, self.timer - dt, self.timer)
+        moving = ~waiting & (self.kind != STANDING)
+        advance = self.speed * dt * moving
+        if abs(car_speed) < STOPPED_CAR_MPS:
+            advance = self._avoid_stopped_car(dt, car_xy, advance)
+        self.u = self.u + self.direction * advance
+        length = self.path_len
+        at_end = moving & (((self.direction > 0) & (self.u >= length))
+                           | ((self.direction < 0) & (self.u <= 0)))
+        self.u = np.clip(self.u, 0.0, length)
+        self.direction = np.where(at_end, -self.direction, self.direction)
+        self.timer = np.where(at_end, self.wait, self.timer)
+        far = np.hypot(*(self.positions() - car_xy).T) > 2 * AVOID_RADIUS_M
+        decay = np.where(far, np.exp(-dt / 3.0), 1.0)[:, None]
+        self.offset = self.offset * decay
+
+    def _avoid_stopped_car(self, dt: float, car_xy: np.ndarray, advance: np.ndarray
+                           ) -> np.ndarray:
+        """Walk around a stopped car: anyone whose line would pass within ``PASS_M`` of its
+        centre side-steps away from that line while still walking on."""
+        rel = car_xy - self.positions()  # from each pedestrian to the car
+        walk = self.unit * self.direction[:, None]
+        ahead = np.einsum("ij,ij->i", walk, rel)
+        miss = walk[:, 0] * rel[:, 1] - walk[:, 1] * rel[:, 0]  # signed distance of car to line
+        near = (np.hypot(*rel.T) < AVOID_RADIUS_M + PASS_M) & (ahead > 0) & (np.abs(miss) < PASS_M)
+        near &= advance > 0
+        if near.any():
+            away = -np.where(miss >= 0, 1.0, -1.0)  # step to the side the car is not on
+            perp = np.stack([-walk[:, 1], walk[:, 0]], 1)
+            self.offset = self.offset + (self.speed * dt * near * away)[:, None] * perp
+        return advance
+
+
+def spawn_crowd(line: Polyline, count: int, rng: np.random.Generator, cfg: PedestrianConfig
+                ) -> Crowd:
+    """Place ``count`` pedestrians along the route, deterministically from ``rng``."""
+    kind = rng.choice(3, size=count, p=np.asarray(cfg.mix) / np.sum(cfg.mix))
+    a = np.zeros((count, 2))
+    b = np.zeros((count, 2))
+    wait = np.zeros(count)
+    timer = np.zeros(count)
+    u = np.zeros(count)
+    direction = np.ones(count)
+    speed = rng.uniform(*cfg.speed_mps, size=count)
+    lo, hi = 4.0, max(line.length - 1.5, 4.5)
+    for i in range(count):
+        s = rng.uniform(lo if kind[i] != STANDING else 2.0, hi)
+        p, h = line.point_at(s), line.heading_at(s)
+        t = np.array([np.cos(h), np.sin(h)])
+        n = np.array([-t[1], t[0]])
+        if kind[i] == CROSSING:
+            ang = rng.uniform(-0.35, 0.35)
+            cross = np.cos(ang) * n + np.sin(ang) * t
+            a[i] = p + cross * rng.uniform(2.5, 4.5)
+            b[i] = p - cross * rng.uniform(2.5, 4.5)
+            wait[i] = rng.uniform(2.0, 8.0)
+            timer[i] = rng.uniform(0.0, 20.0)
+        elif kind[i] == ALONG:
+            off = rng.choice([-1, 1]) * rng.uniform(0.4, 1.8)
+            a[i] = p + n * off
+            b[i] = a[i] + t * rng.uniform(3.0, 8.0)
+            wait[i] = rng.uniform(0.5, 3.0)
+            timer[i] = rng.uniform(0.0, 5.0)
+        else:
+            a[i] = b[i] = p + n * rng.choice([-1, 1]) * rng.uniform(0.9, 2.5)
+        if kind[i] != STANDING and rng.random() < 0.5:  # start at the far end, walking back
+            u[i] = np.hypot(*(b[i] - a[i]))
+            direction[i] = -1.0
+    return Crowd(kind=kind, a=a, b=b, speed=speed, wait=wait, u=u, direction=direction,
+                 timer=timer, offset=np.zeros((count, 2)), radius=cfg.radius_m)

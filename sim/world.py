@@ -1,0 +1,329 @@
+"""The twin: a PyBullet world with the RC car, a route, obstacles, pedestrians and sensors.
+
+``TwinWorld.reset(seed, route, pedestrians)`` builds one episode from scratch (the physics server is
+reset, so an episode depends on its seed alone, bit for bit); ``step(command)`` advances one
+control period (1/20 s by default) with physics substeps and returns the observation and whether
+the episode ended (PAPER.md: collision, deviation > 3 m, goal reached, 1500 steps).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+from pybullet_utils.bullet_client import BulletClient
+
+from sim.config import TwinConfig
+from sim.geometry import Box2D, box_circle_distance, boxes_overlap, to_frame, wrap_angle
+from sim.pedestrians import Crowd, spawn_crowd
+from sim.routes import Route
+from sim.sensors import Camera, Lidar
+from sim.types import Command, Image, Observation, Odometry, Pose2D, VehicleState
+
+REAR_WHEELS, FRONT_WHEELS, STEER_HINGES = (2, 3), (5, 7), (4, 6)
+WHEEL_FORCE = 10.0
+PARK_Z = -50.0
+
+
+@dataclass(frozen=True)
+class StepResult:
+    obs: Observation
+    done: bool
+    reason: str | None  # "collision" | "deviation" | "goal" | "timeout" | None
+    collided_with: str | None  # "pedestrian" | "obstacle" | None
+
+
+@dataclass
+class EpisodeProgress:
+    """What the metrics need, accumulated by the world itself (privileged)."""
+
+    progress_m: float = 0.0
+    deviation_m: float = 0.0
+    max_deviation_m: float = 0.0
+    distance_m: float = 0.0
+    collisions: int = 0
+    steps: int = 0
+
+
+class TwinWorld:
+    """One PyBullet physics server (DIRECT) for one car; make several for parallel envs."""
+
+    def __init__(self, config: TwinConfig | None = None) -> None:
+        self.cfg = config or TwinConfig()
+        self._p = BulletClient(connection_mode=p.DIRECT)
+        self._p.setAdditionalSearchPath(pybullet_data.getDataPath())
+        self.camera = Camera(self._p, self.cfg.camera)
+        self.lidar = Lidar(self._p, self.cfg.lidar)
+        self.route: Route | None = None
+        self.crowd: Crowd | None = None
+        self.progress = EpisodeProgress()
+        self.timings: dict[str, float] = {}  # seconds spent per stage in the last step
+
+    # --- episode construction -----------------------------------------------------------------
+
+    def reset(self, seed: int, route: Route, pedestrians: int) -> Observation:
+        if pedestrians < 0:
+            raise ValueError(f"pedestrian count must be >= 0, got {pedestrians}")
+        self.rng = episode_rng(seed)
+        self.route, self.line = route, route.line
+        pc = self._p
+        pc.resetSimulation()
+        pc.setGravity(0, 0, -9.81)
+        pc.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.cfg.physics_hz, numSubSteps=1,
+                                     deterministicOverlappingPairs=1)
+        self.plane = pc.loadURDF("plane.urdf", useFixedBase=True)
+        self._build_car()
+        self.obstacle_ids = [self._build_obstacle(o) for o in route.obstacles]
+        self.crowd = spawn_crowd(self.line, pedestrians, self.rng, self.cfg.pedestrians)
+        self.ped_ids = self._build_pedestrians(self.crowd.n)
+        self.camera.randomize(self.rng if self.cfg.randomize else None)
+        if self.cfg.randomize:
+            self._randomize_appearance()
+        self._obstacle_boxes = [o.box() for o in route.obstacles if not o.is_round]
+        self._poles = np.array([(o.x, o.y, o.radius) for o in route.obstacles if o.is_round]
+                               ).reshape(-1, 3)
+        self.k = 0
+        self.speed_cmd = 0.0
+        self.steer_cmd = 0.0
+        self.progress = EpisodeProgress()
+        self._s_hint = 0.0
+        self._odom_speed = self._odom_yaw_rate = 0.0
+        self._sync_pedestrians()
+        state = self._vehicle_state()
+        self._odom_pose = np.array([state.pose.x, state.pose.y, state.pose.yaw])
+        self._last_xy = np.array([state.pose.x, state.pose.y])
+        self._update_progress(state)
+        return self._observe(state)
+
+    def _build_car(self) -> None:
+        x0, y0 = self.line.points[0]
+        yaw0 = self.line.heading_at(0.0)
+        orn = self._p.getQuaternionFromEuler([0, 0, yaw0])
+        self.car = self._p.loadURDF("racecar/racecar.urdf", [x0, y0, 0.0], orn)
+        for j in range(self._p.getNumJoints(self.car)):
+            self._p.setJointMotorControl2(self.car, j, p.VELOCITY_CONTROL, targetVelocity=0,
+                                          force=0)
+        for w in REAR_WHEELS + FRONT_WHEELS:
+            self._p.changeDynamics(self.car, w, lateralFriction=1.0)
+
+    def _build_obstacle(self, o) -> int:
+        pc = self._p
+        if o.is_round:
+            col = pc.createCollisionShape(p.GEOM_CYLINDER, radius=o.radius, height=o.height)
+            vis = pc.createVisualShape(p.GEOM_CYLINDER, radius=o.radius, length=o.height,
+                                       rgbaColor=[0.5, 0.5, 0.55, 1])
+            orn = [0, 0, 0, 1]
+        else:
+            half = [o.length / 2, o.width / 2, o.height / 2]
+            col = pc.createCollisionShape(p.GEOM_BOX, halfExtents=half)
+            colour = [0.55, 0.35, 0.2, 1] if o.kind == "bench" else [0.7, 0.7, 0.65, 1]
+            vis = pc.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=colour)
+            orn = pc.getQuaternionFromEuler([0, 0, o.yaw])
+        return pc.createMultiBody(0, col, vis, [o.x, o.y, o.height / 2], orn)
+
+    def _build_pedestrians(self, n: int) -> list[int]:
+        if n == 0:
+            return []
+        cfg = self.cfg.pedestrians
+        pc = self._p
+        col = pc.createCollisionShape(p.GEOM_CYLINDER, radius=cfg.radius_m, height=cfg.height_m)
+        vis = pc.createVisualShape(p.GEOM_BOX, halfExtents=[0.15, 0.2, cfg.height_m / 2],
+                                   rgbaColor=[0.8, 0.2, 0.2, 1])
+        ids = pc.createMultiBody(0, col, vis, batchPositions=[[0, 0, PARK_Z - i] for i in range(n)],
+                                 useMaximalCoordinates=True)
+        return list(ids) if isinstance(ids, (list, tuple)) else [ids]
+
+    def _randomize_appearance(self) -> None:
+        """The paper's 'weather': ground tint, textured patches and clothing colours."""
+        pc, rng = self._p, self.rng
+        tint = np.r_[rng.uniform(0.45, 1.0, 3), 1.0]
+        pc.changeVisualShape(self.plane, -1, rgbaColor=tint.tolist())
+        for _ in range(int(rng.integers(4, 9))):
+            s = rng.uniform(0, self.line.length)
+            c = self.line.point_at(s) + rng.normal(0, 2.5, 2)
+            half = [rng.uniform(0.5, 2.5), rng.uniform(0.5, 2.5), 0.002]
+            vis = pc.createVisualShape(p.GEOM_BOX, halfExtents=half,
+                                       rgbaColor=np.r_[rng.uniform(0.1, 0.9, 3), 1].tolist())
+            pc.createMultiBody(0, -1, vis, [c[0], c[1], 0.002],
+                               pc.getQuaternionFromEuler([0, 0, rng.uniform(0, np.pi)]))
+        for pid in self.ped_ids:
+            pc.changeVisualShape(pid, -1, rgbaColor=np.r_[rng.uniform(0.05, 0.95, 3), 1].tolist())
+        for oid in self.obstacle_ids:
+            shade = rng.uniform(0.3, 0.8)
+            pc.changeVisualShape(oid, -1, rgbaColor=[shade, shade * rng.uniform(0.7, 1.0),
+                                                     shade * rng.uniform(0.6, 1.0), 1])
+
+    # --- stepping ------------------------------------------------------------------------------
+
+    def step(self, command: Command) -> StepResult:
+        if self.route is None:
+            raise RuntimeError("call reset() before step()")
+        cfg, car = self.cfg, self.cfg.car
+        dt = cfg.dt
+        steer_target = float(np.clip(command.steering_rad, -car.max_steering_rad,
+                                     car.max_steering_rad))
+        speed_target = float(np.clip(command.speed_mps, -car.max_reverse_mps, car.max_speed_mps))
+        self.steer_cmd += float(np.clip(steer_target - self.steer_cmd,
+                                        -car.steering_rate_rad_s * dt,
+                                        car.steering_rate_rad_s * dt))
+        rate = car.accel_mps2 if abs(speed_target) > abs(self.speed_cmd) else car.decel_mps2
+        self.speed_cmd += float(np.clip(speed_target - self.speed_cmd, -rate * dt, rate * dt))
+        t0 = time.perf_counter()
+        self._apply_actuators()
+        for _ in range(cfg.substeps):
+            self._p.stepSimulation()
+        self.k += 1
+        state = self._vehicle_state()
+        t1 = time.perf_counter()
+        box = self.car_box(state.pose)
+        self.crowd.step(dt, np.array([box.x, box.y]), state.speed_mps)
+        self._sync_pedestrians()
+        self.timings["physics"] = t1 - t0
+        self.timings["pedestrians"] = time.perf_counter() - t1
+        self._update_odometry(state)
+        self._update_progress(state)
+        hit = self._collision(state.pose)
+        reason = self._termination(hit, state)
+        if hit:
+            self.progress.collisions += 1
+        return StepResult(self._observe(state), reason is not None, reason, hit)
+
+    def _apply_actuators(self) -> None:
+        car, pc = self.cfg.car, self._p
+        left, right = ackermann(self.steer_cmd, car.wheelbase_m, car.track_m)
+        pc.setJointMotorControl2(self.car, STEER_HINGES[0], p.POSITION_CONTROL,
+                                 targetPosition=left, force=WHEEL_FORCE)
+        pc.setJointMotorControl2(self.car, STEER_HINGES[1], p.POSITION_CONTROL,
+                                 targetPosition=right, force=WHEEL_FORCE)
+        omega = self.speed_cmd / car.wheel_radius_m
+        for w in REAR_WHEELS:
+            pc.setJointMotorControl2(self.car, w, p.VELOCITY_CONTROL, targetVelocity=omega,
+                                     force=WHEEL_FORCE)
+
+    def _sync_pedestrians(self) -> None:
+        if not self.ped_ids:
+            return
+        pos = self.crowd.positions()
+        yaw = self.crowd.headings()
+        z = self.cfg.pedestrians.height_m / 2
+        for pid, (x, y), h in zip(self.ped_ids, pos, yaw, strict=True):
+            self._p.resetBasePositionAndOrientation(pid, [x, y, z], [0, 0, np.sin(h / 2),
+                                                                     np.cos(h / 2)])
+
+    def _vehicle_state(self) -> VehicleState:
+        pos, orn = self._p.getBasePositionAndOrientation(self.car)
+        lin, ang = self._p.getBaseVelocity(self.car)
+        yaw = p.getEulerFromQuaternion(orn)[2]
+        speed = lin[0] * np.cos(yaw) + lin[1] * np.sin(yaw)
+        self._yaw_rate = ang[2]
+        return VehicleState(t=self.t, pose=Pose2D(self.t, pos[0], pos[1], yaw),
+                            speed_mps=float(speed), steering_rad=self.steer_cmd)
+
+    def _update_odometry(self, state: VehicleState) -> None:
+        car = self.cfg.car
+        wheel = np.mean([self._p.getJointState(self.car, w)[1] for w in REAR_WHEELS])
+        self._odom_speed = wheel * car.wheel_radius_m * (1 + self.rng.normal(0, car.odom_speed_noise))
+        self._odom_yaw_rate = self._yaw_rate + self.rng.normal(0, car.odom_yaw_rate_noise)
+        x, y, yaw = self._odom_pose
+        yaw_mid = yaw + 0.5 * self._odom_yaw_rate * self.cfg.dt
+        d = self._odom_speed * self.cfg.dt
+        self._odom_pose = np.array([x + d * np.cos(yaw_mid), y + d * np.sin(yaw_mid),
+                                    wrap_angle(yaw + self._odom_yaw_rate * self.cfg.dt)])
+
+    def _update_progress(self, state: VehicleState) -> None:
+        xy = np.array([state.pose.x, state.pose.y])
+        proj = self.line.project(xy, self._s_hint)
+        self._s_hint = proj.s
+        pr = self.progress
+        pr.deviation_m = proj.distance
+        pr.max_deviation_m = max(pr.max_deviation_m, proj.distance)
+        if proj.distance <= self.cfg.deviation_limit_m:
+            pr.progress_m = max(pr.progress_m, proj.s)
+        pr.distance_m += float(np.hypot(*(xy - self._last_xy)))
+        self._last_xy = xy
+        pr.steps = self.k
+
+    def car_box(self, pose: Pose2D) -> Box2D:
+        car = self.cfg.car
+        cx = 0.5 * (car.footprint_x[0] + car.footprint_x[1])
+        hx = 0.5 * (car.footprint_x[1] - car.footprint_x[0])
+        return Box2D(pose.x + cx * np.cos(pose.yaw), pose.y + cx * np.sin(pose.yaw), pose.yaw, hx,
+                     car.footprint_half_width_m)
+
+    def _collision(self, pose: Pose2D) -> str | None:
+        box = self.car_box(pose)
+        if self.crowd.n and box_circle_distance(box, self.crowd.positions(),
+                                                self.crowd.radius).min() <= 0:
+            return "pedestrian"
+        if len(self._poles) and (box_circle_distance(box, self._poles[:, :2], self._poles[:, 2])
+                                 <= 0).any():
+            return "obstacle"
+        if any(boxes_overlap(box, ob) for ob in self._obstacle_boxes):
+            return "obstacle"
+        return None
+
+    def _termination(self, hit: str | None, state: VehicleState) -> str | None:
+        pr, cfg = self.progress, self.cfg
+        if hit:
+            return "collision"
+        if pr.deviation_m > cfg.deviation_limit_m:
+            return "deviation"
+        end = self.line.points[-1]
+        if (pr.progress_m >= self.line.length - cfg.goal_tolerance_m
+                and np.hypot(state.pose.x - end[0], state.pose.y - end[1])
+                <= cfg.goal_tolerance_m + 0.5):
+            pr.progress_m = self.line.length
+            return "goal"
+        if self.k >= cfg.max_steps:
+            return "timeout"
+        return None
+
+    # --- observations ------------------------------------------------------------------------
+
+    @property
+    def t(self) -> float:
+        return self.k * self.cfg.dt
+
+    def goal_vector(self, pose: Pose2D) -> np.ndarray:
+        """The next route target (lookahead ahead of the progress point) in the car frame."""
+        target = self.line.point_at(self._s_hint + self.cfg.goal_lookahead_m)
+        return to_frame(target[None], pose.x, pose.y, pose.yaw)[0].astype(np.float32)
+
+    def _observe(self, state: VehicleState) -> Observation:
+        t = self.t
+        pos, orn = self._p.getBasePositionAndOrientation(self.car)
+        t0 = time.perf_counter()
+        image = Image(t, self.camera.render(pos, orn)) if self.cfg.render else None
+        t1 = time.perf_counter()
+        scan = self.lidar.scan(t, pos, orn, self.rng)
+        self.timings["render"] = t1 - t0
+        self.timings["lidar"] = time.perf_counter() - t1
+        x, y, yaw = self._odom_pose
+        odom = Odometry(t, float(self._odom_speed), float(self._odom_yaw_rate),
+                        Pose2D(t, x, y, yaw))
+        return Observation(t=t, image=image, scan=scan, odom=odom,
+                           goal=self.goal_vector(state.pose), truth=state)
+
+    def close(self) -> None:
+        try:
+            self._p.disconnect()
+        except p.error:
+            pass
+
+
+def episode_rng(seed: int) -> np.random.Generator:
+    """The one random stream of an episode; the crowd is drawn from it first."""
+    return np.random.default_rng([int(seed), 7])
+
+
+def ackermann(steer: float, wheelbase: float, track: float) -> tuple[float, float]:
+    """Left and right wheel angles for a bicycle-model steering angle (inner wheel turns more)."""
+    if abs(steer) < 1e-6:
+        return 0.0, 0.0
+    radius = wheelbase / np.tan(steer)
+    left = float(np.arctan(wheelbase / (radius - track / 2)))
+    right = float(np.arctan(wheelbase / (radius + track / 2)))
+    return left, right
