@@ -10,17 +10,17 @@ venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m sim demo
+	$(PY) -m sim run --policy expert --density high --routes eval --episodes 6 --trajectories runs/demo_trajectories.json
+	$(PY) -m sim plot --run runs/demo_trajectories.json --routes eval --out runs/demo.png
 
 test: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -p no:cacheprovider
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

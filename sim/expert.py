@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.geometry import to_frame
-from sim.runner import Decision, NOMINAL_LOCAL_S
+from sim.runner import NOMINAL_LOCAL_S, Decision
 from sim.types import Command, Observation
 from sim.world import TwinWorld
 

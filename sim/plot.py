@@ -22,7 +22,9 @@ def save_trajectories(path: str | Path, records: Sequence, routes: str, pedestri
     doc = {"routes": str(routes), "pedestrians": pedestrians, "episodes": [
         {"route": r.route, "seed": r.seed, "reason": r.reason,
          "trajectory": np.round(r.trajectory, 4).tolist()} for r in records]}
-    Path(path).write_text(json.dumps(doc))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc))
 
 
 def draw_episode(ax, route: Route, seed: int, pedestrians: int, trajectory: np.ndarray | None,

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-import pybullet as p
 
+from sim.bullet import p
 from sim.config import CameraConfig, LidarConfig, MountPose
 from sim.types import LaserScan
 

@@ -8,17 +8,16 @@ the episode ended (PAPER.md: collision, deviation > 3 m, goal reached, 1500 step
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
-import pybullet_data
-from pybullet_utils.bullet_client import BulletClient
 
+from sim.bullet import BulletClient, p, pybullet_data, quiet_fds
 from sim.config import TwinConfig
 from sim.geometry import Box2D, box_circle_distance, boxes_overlap, to_frame, wrap_angle
-from sim.pedestrians import Crowd, spawn_crowd
+from sim.pedestrians import CROSSING, STANDING, Crowd, spawn_crowd
 from sim.routes import Route
 from sim.sensors import Camera, Lidar
 from sim.types import Command, Image, Observation, Odometry, Pose2D, VehicleState
@@ -53,7 +52,8 @@ class TwinWorld:
 
     def __init__(self, config: TwinConfig | None = None) -> None:
         self.cfg = config or TwinConfig()
-        self._p = BulletClient(connection_mode=p.DIRECT)
+        with quiet_fds():
+            self._p = BulletClient(connection_mode=p.DIRECT)
         self._p.setAdditionalSearchPath(pybullet_data.getDataPath())
         self.camera = Camera(self._p, self.cfg.camera)
         self.lidar = Lidar(self._p, self.cfg.lidar)
@@ -135,6 +135,25 @@ class TwinWorld:
         ids = pc.createMultiBody(0, col, vis, batchPositions=[[0, 0, PARK_Z - i] for i in range(n)],
                                  useMaximalCoordinates=True)
         return list(ids) if isinstance(ids, (list, tuple)) else [ids]
+
+    def add_pedestrians(self, a: np.ndarray, b: np.ndarray | None = None, speed: float = 0.0,
+                        delay_s: float = 0.0) -> list[int]:
+        """Scenario hook: add people walking from a to b (standing if b is None) after reset."""
+        a = np.atleast_2d(np.asarray(a, dtype=np.float64))
+        b = a.copy() if b is None else np.atleast_2d(np.asarray(b, dtype=np.float64))
+        n = len(a)
+        kind = np.full(n, STANDING if speed == 0 else CROSSING)
+        c = self.crowd
+        self.crowd = Crowd(kind=np.r_[c.kind, kind], a=np.r_[c.a, a], b=np.r_[c.b, b],
+                           speed=np.r_[c.speed, np.full(n, float(speed))],
+                           wait=np.r_[c.wait, np.full(n, 1e9)], u=np.r_[c.u, np.zeros(n)],
+                           direction=np.r_[c.direction, np.ones(n)],
+                           timer=np.r_[c.timer, np.full(n, float(delay_s))],
+                           offset=np.r_[c.offset, np.zeros((n, 2))], radius=c.radius)
+        new = self._build_pedestrians(n)
+        self.ped_ids = self.ped_ids + new
+        self._sync_pedestrians()
+        return list(range(c.n, c.n + n))
 
     def _randomize_appearance(self) -> None:
         """The paper's 'weather': ground tint, textured patches and clothing colours."""
@@ -308,10 +327,8 @@ class TwinWorld:
                            goal=self.goal_vector(state.pose), truth=state)
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(p.error):
             self._p.disconnect()
-        except p.error:
-            pass
 
 
 def episode_rng(seed: int) -> np.random.Generator:

@@ -1,0 +1,56 @@
+"""The tiny interface between a mock device and the twin's loop (``sim.serve``).
+
+Each control tick the loop calls, with one clock (wall or simulated seconds):
+
+1. ``device.poll(now_s)``: read what arrived on the bus and update the firmware state;
+2. ``cmd = device.output(now_s)``: what the firmware drives now, after its own mode, arming,
+   timeouts and failsafes (neutral when disarmed, in HOLD or timed out);
+3. ``state = twin.step(cmd)``; ``device.publish(now_s, state)``: telemetry out at its own rates.
+
+Devices never sleep and never read the wall clock themselves, so the same code runs in real time
+(hardware in the loop) and in lockstep (training) and their timeouts follow whichever clock runs.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from sim.types import Command, VehicleState
+
+
+class Device(Protocol):
+    def poll(self, now_s: float) -> None:
+        """Process received bytes / frames (non-blocking)."""
+
+    def output(self, now_s: float) -> Command:
+        """The steering angle and target speed the firmware is driving now."""
+
+    def publish(self, now_s: float, state: VehicleState) -> None:
+        """Send whatever telemetry is due, computed from the twin's ground truth."""
+
+    def close(self) -> None:
+        """Release the socket or bus."""
+
+
+class Every:
+    """Drift-free periodic schedule: ``due(now)`` is true once per period, never in bursts."""
+
+    def __init__(self, rate_hz: float, start_s: float | None = None) -> None:
+        self.period = 0.0 if rate_hz <= 0 else 1.0 / rate_hz
+        self.next = start_s
+
+    def set_rate(self, rate_hz: float, now_s: float) -> None:
+        self.period = 0.0 if rate_hz <= 0 else 1.0 / rate_hz
+        self.next = now_s
+
+    def due(self, now_s: float) -> bool:
+        if self.period <= 0:
+            return False
+        if self.next is None:
+            self.next = now_s
+        if now_s + 1e-9 < self.next:
+            return False
+        self.next += self.period
+        if self.next <= now_s:  # fell behind by more than a period: skip, don't burst
+            self.next = now_s + self.period
+        return True

@@ -1,0 +1,169 @@
+"""Collision and termination rules, pedestrian counts, determinism, the expert's halt."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sim.config import DENSITIES, ConfigError, TwinConfig, pedestrian_count
+from sim.expert import Expert
+from sim.routes import Obstacle, load_routes
+from sim.types import Command
+from sim.world import TwinWorld
+from tests.sim.conftest import straight_route
+
+
+def drive(world, command, steps):
+    for _ in range(steps):
+        res = world.step(command)
+        if res.done:
+            return res
+    return res
+
+
+def test_car_reaches_commanded_speed_and_drives_straight(world):
+    obs = world.reset(0, straight_route(20.0), 0)
+    res = drive(world, Command(0.0, 1.0), 60)
+    assert not res.done
+    assert res.obs.truth.speed_mps == pytest.approx(1.0, abs=0.08)
+    assert abs(res.obs.truth.pose.y) < 0.1
+    assert res.obs.odom.speed_mps == pytest.approx(1.0, abs=0.1)
+    assert res.obs.t == pytest.approx(60 * 0.05)
+    assert obs.t == 0.0
+
+
+def test_steering_turns_the_car_the_right_way(world):
+    world.reset(0, straight_route(20.0), 0)
+    res = drive(world, Command(0.3, 1.0), 30)
+    assert res.obs.truth.pose.yaw > 0.3 and res.obs.truth.pose.y > 0  # left is positive
+
+
+def test_collision_with_a_pedestrian_ends_the_episode(world):
+    world.reset(0, straight_route(), 0)
+    world.add_pedestrians([[2.5, 0.0]])
+    res = drive(world, Command(0.0, 1.5), 100)
+    assert res.done and res.reason == "collision" and res.collided_with == "pedestrian"
+    assert world.progress.collisions == 1
+    assert 1.5 < res.obs.truth.pose.x < 2.5
+
+
+def test_collision_with_an_obstacle_ends_the_episode(world):
+    pole = Obstacle("pole", 3.0, 0.05, radius=0.1, height=2.0)
+    world.reset(0, straight_route(obstacles=(pole,)), 0)
+    res = drive(world, Command(0.0, 1.5), 100)
+    assert res.reason == "collision" and res.collided_with == "obstacle"
+
+
+def test_deviation_beyond_3_m_ends_the_episode(world):
+    world.reset(0, straight_route(30.0), 0)
+    res = drive(world, Command(0.12, 1.5), 400)
+    assert res.reason == "deviation"
+    assert world.progress.deviation_m > 3.0
+
+
+def test_goal_and_timeout(world):
+    world.reset(0, straight_route(4.0), 0)
+    res = drive(world, Command(0.0, 1.5), 200)
+    assert res.reason == "goal"
+    assert world.progress.progress_m == pytest.approx(world.line.length)
+    short = TwinWorld(replace(TwinConfig(render=False), max_steps=10))
+    short.reset(0, straight_route(), 0)
+    res = drive(short, Command(0.0, 0.0), 20)
+    assert res.reason == "timeout" and short.k == 10
+    short.close()
+
+
+def test_progress_counts_along_the_route_not_distance_driven(world):
+    world.reset(0, straight_route(20.0), 0)
+    drive(world, Command(0.25, 1.0), 60)  # a curve: drives further than it progresses
+    assert world.progress.distance_m > world.progress.progress_m + 0.2
+
+
+@pytest.mark.parametrize("density", list(DENSITIES))
+def test_pedestrian_counts_per_density(world, density):
+    route = load_routes("eval")[0]
+    world.reset(1, route, pedestrian_count(density, None))
+    assert world.crowd.n == len(world.ped_ids) == DENSITIES[density]
+    # all of them are along the route, within a few metres of it
+    d = [route.line.min_distance(p) for p in world.crowd.positions()]
+    assert max(d) < 5.0
+
+
+def test_pedestrian_count_errors():
+    assert pedestrian_count("high", 3) == 3
+    with pytest.raises(ConfigError, match="unknown density"):
+        pedestrian_count("dense", None)
+    with pytest.raises(ConfigError, match="non-negative"):
+        pedestrian_count(None, -1)
+
+
+def test_same_seed_same_episode_bit_for_bit():
+    route = load_routes("eval")[1]
+    runs = []
+    for _ in range(2):
+        w = TwinWorld()
+        obs = w.reset(5, route, 30)
+        frames = [obs.image.rgb.copy()]
+        scans = [obs.scan.ranges.copy()]
+        poses = []
+        for k in range(40):
+            res = w.step(Command(0.1 * np.sin(k / 5), 1.2))
+            frames.append(res.obs.image.rgb.copy())
+            scans.append(res.obs.scan.ranges.copy())
+            poses.append((res.obs.truth.pose.x, res.obs.truth.pose.y, res.obs.truth.pose.yaw))
+        runs.append((np.stack(frames), np.stack(scans), np.array(poses),
+                     w.crowd.positions().copy()))
+        w.close()
+    for a, b in zip(runs[0], runs[1], strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_different_seeds_give_different_crowds(world):
+    route = load_routes("eval")[0]
+    world.reset(1, route, 15)
+    a = world.crowd.positions().copy()
+    world.reset(2, route, 15)
+    assert not np.allclose(a, world.crowd.positions())
+
+
+def test_expert_stops_for_a_pedestrian_on_its_path_and_resumes_when_clear(world):
+    world.reset(0, straight_route(20.0), 0)
+    (idx,) = world.add_pedestrians([[4.0, 0.0]])
+    expert = Expert()
+    expert.reset(world)
+    obs = world.step(Command(0.0, 0.0)).obs
+    speeds = []
+    for _ in range(120):
+        res = world.step(expert.act(obs).command)
+        assert not res.done, res.reason
+        obs = res.obs
+        speeds.append(obs.truth.speed_mps)
+    assert max(speeds[:30]) > 0.6  # it drove off (slowly: someone is near its path)...
+    assert abs(speeds[-1]) < 0.05  # ...and stood still in front of the pedestrian
+    gap = 4.0 - world.crowd.radius - (obs.truth.pose.x + world.cfg.car.footprint_x[1])
+    assert 0.2 < gap < 2.5
+    world.crowd.a[idx] = world.crowd.b[idx] = (4.0, 5.0)  # the pedestrian steps aside
+    for _ in range(60):
+        res = world.step(expert.act(obs).command)
+        obs = res.obs
+    assert obs.truth.speed_mps > 1.0
+    assert obs.truth.pose.x > 4.0
+
+
+def test_expert_passes_a_crossing_pedestrian_without_collision(world):
+    world.reset(0, straight_route(14.0), 0)
+    world.add_pedestrians([[5.0, -3.0]], b=[[5.0, 3.0]], speed=0.8, delay_s=1.5)
+    expert = Expert()
+    expert.reset(world)
+    obs = world.step(Command(0.0, 0.0)).obs
+    for _ in range(600):
+        res = world.step(expert.act(obs).command)
+        obs = res.obs
+        if res.done:
+            break
+    assert res.reason == "goal"
+
+
+def test_bad_resolution_is_a_config_error():
+    with pytest.raises(ConfigError, match="camera width"):
+        TwinConfig().with_resolution(1000, 96)
