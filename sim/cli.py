@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from sim.config import DENSITIES, ConfigError, TwinConfig, pedestrian_count
 from sim.routes import ROUTE_SETS, RouteError
 
-POLICIES = ("expert", "local", "cloud", "cloud-raw")
+POLICIES = ("expert", "local", "cloud", "cloud-raw", "agent")
 
 
 class UsageError(Exception):
@@ -63,9 +63,15 @@ def make_policy(args: argparse.Namespace):
         return Expert()
     if not args.models:
         raise UsageError(f"--policy {args.policy} needs --models DIR (e.g. models/default)")
-    from sim.bundle_policies import make_bundle_policy
+    from sim.agent_policy import AgentPolicy, make_bundle_policy
 
-    return make_bundle_policy(args.policy, args.models, latency=args.latency, seed=args.seed)
+    if args.policy == "agent":
+        return AgentPolicy(args.models, router=args.router, latency=args.latency,
+                           mode=args.cloud_mode, deadline_s=args.deadline_ms / 1000,
+                           supervisor=not args.no_supervisor, seed=args.seed,
+                           period=args.period)
+    return make_bundle_policy(args.policy, args.models, latency=args.latency, seed=args.seed,
+                              mode=args.cloud_mode, deadline_s=args.deadline_ms / 1000)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -141,6 +147,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--latency", default="gaussian:0.5,0.1",
                      help="emulated cloud latency (gaussian:MEAN,VAR | pareto:... | trace:FILE | "
                           "none)")
+    run.add_argument("--router", default="periodic",
+                     choices=["local", "cloud", "periodic", "lidar", "onnx"],
+                     help="the router of --policy agent")
+    run.add_argument("--period", type=int, default=5, help="period of the periodic router")
+    run.add_argument("--cloud-mode", choices=["blocking", "deadline"], default="blocking",
+                     help="blocking: the paper's (hold the previous command until the reply); "
+                          "deadline: wait at most --deadline-ms, else act locally")
+    run.add_argument("--deadline-ms", type=float, default=30.0)
+    run.add_argument("--no-supervisor", action="store_true",
+                     help="--policy agent without the LiDAR safety supervisor")
     run.add_argument("--episodes", type=non_negative_int, default=6)
     run.add_argument("--json", action="store_true", help="print one JSON document")
     run.add_argument("--trajectories", default=None, metavar="FILE",

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.safety import swept_path
 from sim.geometry import to_frame
 from sim.runner import NOMINAL_LOCAL_S, Decision
 from sim.types import Command, Observation
@@ -53,7 +54,7 @@ class Expert:
         w, pr = self.world, self.params
         pose = obs.truth.pose
         ld = pr.lookahead_m + pr.lookahead_gain_s * max(obs.truth.speed_mps, 0.0)
-        s = w.line.project(np.array([pose.x, pose.y]), w._s_hint).s
+        s = w.line.project(np.array([pose.x, pose.y]), w.tracker.s).s
         target = to_frame(w.line.point_at(s + ld)[None], pose.x, pose.y, pose.yaw)[0]
         alpha = np.arctan2(target[1], target[0])
         lmax = w.cfg.car.max_steering_rad
@@ -90,11 +91,3 @@ class Expert:
         near = bool((d[: crowd.n] < 2 * half).any())
         return blocked, near
 
-
-def swept_path(steer: float, wheelbase: float, length: float, step: float = 0.15) -> np.ndarray:
-    """Points (x, y, arclength) of the rear-axle arc for a steering angle, in the car frame."""
-    s = np.arange(0.0, length + step, step)
-    kappa = np.tan(steer) / wheelbase
-    if abs(kappa) < 1e-6:
-        return np.stack([s, np.zeros_like(s), s], 1)
-    return np.stack([np.sin(kappa * s) / kappa, (1 - np.cos(kappa * s)) / kappa, s], 1)

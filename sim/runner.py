@@ -15,21 +15,26 @@ from typing import Protocol
 
 import numpy as np
 
+from onboard.agent import NOMINAL_LOCAL_S
 from onboard.energy import EnergyModel
 from sim.metrics import EpisodeStats, episode_metrics, summarize
 from sim.routes import Route
 from sim.types import Command, Observation
 from sim.world import StepResult, TwinWorld
 
-NOMINAL_LOCAL_S = 0.010  # modelled time of one local decision (a Jetson-class local head)
-
 
 @dataclass(frozen=True)
 class Decision:
+    """What a policy did this tick. ``new_decision`` is False on ticks that only hold the
+    previous command while a blocking cloud reply is on its way: the paper counts decisions
+    (N_local + N_cloud), not ticks, in energy and FPS."""
+
     command: Command
     cloud: bool = False
     bytes_sent: int = 0
     decision_s: float = NOMINAL_LOCAL_S
+    new_decision: bool = True
+    source: str = "local"
 
 
 class Policy(Protocol):
@@ -81,14 +86,16 @@ def run_episode(world: TwinWorld, policy: Policy, route: Route, seed: int, pedes
         t0 = time.perf_counter()
         decision = policy.act(obs)
         decision_s += time.perf_counter() - t0 if measure_time else decision.decision_s
-        n_cloud += decision.cloud
-        n_local += not decision.cloud
-        energy_J += energy.step_J(decision.cloud, decision.bytes_sent)
+        if decision.new_decision:
+            n_cloud += decision.cloud
+            n_local += not decision.cloud
+            energy_J += energy.step_J(decision.cloud, decision.bytes_sent)
         result = world.step(decision.command)
         if on_step is not None:
             on_step(obs, decision, result)
         obs = result.obs
-        traj.append((obs.t, obs.truth.pose.x, obs.truth.pose.y, float(decision.cloud)))
+        traj.append((obs.t, obs.truth.pose.x, obs.truth.pose.y,
+                     float(decision.source in ("cloud", "hold"))))
         if result.done:
             break
     pr = world.progress

@@ -14,9 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.route import RouteTracker
 from sim.bullet import BulletClient, p, pybullet_data, quiet_fds
 from sim.config import TwinConfig
-from sim.geometry import Box2D, box_circle_distance, boxes_overlap, to_frame, wrap_angle
+from sim.geometry import Box2D, box_circle_distance, boxes_overlap, wrap_angle
 from sim.pedestrians import CROSSING, STANDING, Crowd, spawn_crowd
 from sim.routes import Route
 from sim.sensors import Camera, Lidar
@@ -89,7 +90,7 @@ class TwinWorld:
         self.speed_cmd = 0.0
         self.steer_cmd = 0.0
         self.progress = EpisodeProgress()
-        self._s_hint = 0.0
+        self.tracker = RouteTracker(self.line, self.cfg.goal_lookahead_m)
         self._odom_speed = self._odom_yaw_rate = 0.0
         self._sync_pedestrians()
         state = self._vehicle_state()
@@ -254,8 +255,7 @@ class TwinWorld:
 
     def _update_progress(self, state: VehicleState) -> None:
         xy = np.array([state.pose.x, state.pose.y])
-        proj = self.line.project(xy, self._s_hint)
-        self._s_hint = proj.s
+        proj = self.tracker.update(*xy)
         pr = self.progress
         pr.deviation_m = proj.distance
         pr.max_deviation_m = max(pr.max_deviation_m, proj.distance)
@@ -308,8 +308,7 @@ class TwinWorld:
 
     def goal_vector(self, pose: Pose2D) -> np.ndarray:
         """The next route target (lookahead ahead of the progress point) in the car frame."""
-        target = self.line.point_at(self._s_hint + self.cfg.goal_lookahead_m)
-        return to_frame(target[None], pose.x, pose.y, pose.yaw)[0].astype(np.float32)
+        return self.tracker.goal(pose.x, pose.y, pose.yaw)
 
     def _observe(self, state: VehicleState) -> Observation:
         t = self.t

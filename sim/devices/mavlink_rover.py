@@ -465,8 +465,8 @@ class MavlinkRover:
         p, fs = self.params, self._fs
         on = (p["FS_GCS_ENABLE"] != 0 and self._gcs_hb_t is not None
               and now - self._gcs_hb_t >= p["FS_GCS_TIMEOUT"])
-        if on and not fs.on:
-            fs.on, fs.start = True, now
+        if on and not fs.on:  # started when the silence reached FS_GCS_TIMEOUT, not when seen
+            fs.on, fs.start = True, self._gcs_hb_t + p["FS_GCS_TIMEOUT"]
         elif not on and fs.on:
             if fs.triggered:
                 self._text(mavlink.MAV_SEVERITY_INFO, "GCS Failsafe Cleared")

@@ -1,0 +1,196 @@
+"""One UniLCD decision per control tick (ARCHITECTURE.md, "One control tick", steps 2-5).
+
+The agent is the part of the loop that does not touch hardware: local head -> router -> cloud
+(deadline-aware, with local fallback, or the paper's blocking mode) -> safety supervisor. The
+loop (onboard/drive.py) feeds it the newest sensor values and sends its command to the vehicle;
+the twin's evaluation (sim/agent_policy.py) feeds it the twin's observations in simulated time.
+Both therefore run exactly this code.
+
+Modes:
+- ``deadline`` (the car's default): send the embedding and wait at most ``deadline_s`` for the
+  reply within this tick; if it is late, act on the local action (a "fallback").
+- ``blocking`` (paper-faithful): send and keep executing the previous command on the following
+  ticks until the reply arrives (or ``blocking_timeout_s`` passes), then act on it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.bundle import Bundle, preprocess
+from onboard.cloud_link import CloudLink
+from onboard.inference import OnnxModel
+from onboard.routers import History, Router, RouterInput
+from onboard.safety import SafetySupervisor, Verdict
+from onboard.types import NEUTRAL, Command, LaserScan
+
+NOMINAL_LOCAL_S = 0.010  # modelled time of one local decision in simulated time
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    mode: str = "deadline"  # "deadline" | "blocking"
+    deadline_s: float = 0.030
+    blocking_timeout_s: float = 2.0
+    history: int = 4
+    measure_time: bool = False  # decision time from the wall clock instead of the model
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("deadline", "blocking"):
+            raise ValueError(f"cloud mode must be 'deadline' or 'blocking', got {self.mode!r}")
+        if self.deadline_s <= 0 or self.blocking_timeout_s <= 0:
+            raise ValueError("cloud deadline and blocking timeout must be > 0")
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    command: Command  # after the supervisor: what goes to the vehicle
+    policy_command: Command  # before the supervisor
+    source: str  # "local" | "cloud" | "fallback" (cloud was late) | "hold" (waiting, blocking)
+    new_decision: bool  # False while holding for a blocking cloud reply
+    cloud_request: bool  # a request was sent this tick (it costs energy and bytes)
+    bytes_sent: int
+    decision_s: float  # time this tick adds to the decision-time total (for FPS)
+    verdict: Verdict | None
+    local_action: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)  # wall seconds per stage
+
+
+@dataclass
+class AgentCounters:
+    ticks: int = 0
+    local: int = 0
+    cloud: int = 0
+    fallbacks: int = 0
+    holds: int = 0
+    interventions: int = 0
+
+
+class Agent:
+    def __init__(self, bundle: Bundle, router: Router, cloud: CloudLink | None = None,
+                 supervisor: SafetySupervisor | None = None, config: AgentConfig | None = None,
+                 providers=("cpu",), threads: int = 1, local: OnnxModel | None = None) -> None:
+        self.bundle = bundle
+        self.router = router
+        self.cloud = cloud
+        self.supervisor = supervisor
+        self.cfg = config or AgentConfig()
+        self.local = local or OnnxModel.load(bundle.model("local_head"), providers, threads)
+        self.history = History(self.cfg.history)
+        self.counters = AgentCounters()
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        self.router.reset()
+        self.history.reset()
+        if self.cloud is not None:
+            self.cloud.reset(seed)
+        self._waiting: tuple[int, float, np.ndarray] | None = None  # (seq, sent_t, local action)
+        self._previous = NEUTRAL
+        self.counters = AgentCounters()
+
+    def swap_router(self, router: Router) -> None:
+        """Hot-swap between ticks (e.g. a fine-tuned router); its history carries over."""
+        router.reset()
+        self.router = router
+
+    def to_command(self, action: np.ndarray) -> Command:
+        b = self.bundle
+        return Command(float(np.clip(action[0], -1, 1)) * b.steering_max_rad,
+                       float(np.clip(action[1], 0, 1)) * b.speed_max_mps)
+
+    def tick(self, t: float, rgb: np.ndarray, goal: np.ndarray, scan: LaserScan | None,
+             speed_mps: float) -> TickOutput:
+        self.counters.ticks += 1
+        timings: dict[str, float] = {}
+        if self._waiting is not None:
+            held = self._poll_blocking(t, scan, speed_mps, timings)
+            if held is not None:
+                return held
+        t0 = time.perf_counter()
+        x = preprocess(rgb, self.bundle.preprocessing)
+        g = np.asarray(goal, np.float32).reshape(1, 2)
+        t1 = time.perf_counter()
+        out = self.local.run({"image": x, "goal": g})
+        t2 = time.perf_counter()
+        a_local = out["action"][0]
+        use_cloud = self.cloud is not None and self.router.decide(RouterInput(
+            t, out["router_features"][0], self.history.array(), scan))
+        t3 = time.perf_counter()
+        timings.update(preprocess=t1 - t0, local=t2 - t1, router=t3 - t2)
+        local_s = t3 - t0 if self.cfg.measure_time else NOMINAL_LOCAL_S
+        if not use_cloud:
+            return self._finish(a_local, "local", a_local, scan, speed_mps, timings, local_s,
+                                request=False)
+        payload = out["embedding"] if self.cloud.payload == "embedding" else x
+        seq = self.cloud.request(t, payload, g, self.cfg.deadline_s)
+        if self.cfg.mode == "blocking":
+            self._waiting = (seq, t, a_local)
+            timings["cloud"] = time.perf_counter() - t3
+            return self._hold(t, scan, speed_mps, timings, local_s, request=True)
+        action = self.cloud.reply(seq, 0.0, self.cfg.deadline_s)
+        timings["cloud"] = time.perf_counter() - t3
+        if action is None:
+            self.counters.fallbacks += 1
+            wait = self.cfg.deadline_s if not self.cfg.measure_time else timings["cloud"]
+            return self._finish(a_local, "fallback", a_local, scan, speed_mps, timings,
+                                local_s + wait, request=True)
+        rtt = self.cloud.latency(seq) or 0.0
+        wait = timings["cloud"] if self.cfg.measure_time else rtt
+        return self._finish(action, "cloud", a_local, scan, speed_mps, timings, local_s + wait,
+                            request=True)
+
+    def _poll_blocking(self, t, scan, speed_mps, timings) -> TickOutput | None:
+        seq, sent_t, a_local = self._waiting
+        t0 = time.perf_counter()
+        action = self.cloud.reply(seq, t - sent_t, 0.0)
+        timings["cloud"] = time.perf_counter() - t0
+        if action is not None:
+            self._waiting = None
+            rtt = self.cloud.latency(seq) or (t - sent_t)
+            return self._finish(action, "cloud", a_local, scan, speed_mps, timings, rtt,
+                                request=False, new=False)
+        if t - sent_t >= self.cfg.blocking_timeout_s:
+            self._waiting = None
+            self.counters.fallbacks += 1
+            return None  # give up on it: decide afresh this tick
+        return self._hold(t, scan, speed_mps, timings, 0.0, request=False)
+
+    def _hold(self, t, scan, speed_mps, timings, decision_s, request) -> TickOutput:
+        """Keep executing the previous command while the blocking reply is on its way; the
+        supervisor still watches."""
+        self.counters.holds += 1
+        prev = self._previous
+        verdict = self._supervise(prev, scan, speed_mps, timings)
+        cmd = Command(verdict.steering_rad, verdict.speed_mps) if verdict else prev
+        return TickOutput(cmd, prev, "hold", request, request,
+                          self.cloud.bytes_per_request if request else 0, decision_s, verdict,
+                          np.zeros(2, np.float32), timings)
+
+    def _finish(self, action, source, a_local, scan, speed_mps, timings, decision_s, request,
+                new: bool = True) -> TickOutput:
+        cmd = self.to_command(action)
+        self._previous = cmd
+        from_cloud = source == "cloud"
+        self.history.push(float(action[0]), float(action[1]), from_cloud)
+        if from_cloud:
+            self.counters.cloud += 1
+        elif new:
+            self.counters.local += 1
+        verdict = self._supervise(cmd, scan, speed_mps, timings)
+        final = Command(verdict.steering_rad, verdict.speed_mps) if verdict else cmd
+        return TickOutput(final, cmd, source, new, request,
+                          self.cloud.bytes_per_request if request else 0, decision_s, verdict,
+                          a_local, timings)
+
+    def _supervise(self, cmd: Command, scan, speed_mps, timings) -> Verdict | None:
+        if self.supervisor is None:
+            return None
+        t0 = time.perf_counter()
+        v = self.supervisor.check(cmd.steering_rad, cmd.speed_mps, scan, speed_mps)
+        timings["safety"] = time.perf_counter() - t0
+        self.counters.interventions += v.intervened
+        return v

@@ -1,0 +1,109 @@
+"""The agent's cloud port: ask for an action, and learn whether the reply came in time.
+
+Two adapters behind one interface:
+- ``GrpcCloud``: the real thing, the v2 gRPC client (onboard.cloud_client), on the wall clock.
+- ``EmulatedCloud``: the cloud head run in-process, with the reply delayed by the network
+  emulator in the caller's (simulated) clock, for deterministic evaluation and RL in the twin.
+
+``request(t, x, goal, deadline_s)`` sends now and returns a sequence number. ``reply(seq,
+elapsed_s, wait_s)`` returns the action if the reply has arrived ``elapsed_s`` after the request
+(the caller's clock), waiting at most ``wait_s`` more for it, else None. ``latency(seq)`` is the
+request-to-reply time once known, so the caller can account what the decision cost.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Protocol
+
+import numpy as np
+
+from onboard.netem import NetworkEmulator
+
+GOAL_BYTES = 2 * 4
+
+
+class CloudLink(Protocol):
+    payload: str  # "embedding" | "image"
+    bytes_per_request: int
+
+    def request(self, t: float, x: np.ndarray, goal: np.ndarray, deadline_s: float) -> int: ...
+
+    def reply(self, seq: int, elapsed_s: float, wait_s: float) -> np.ndarray | None: ...
+
+    def latency(self, seq: int) -> float | None: ...
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+
+class EmulatedCloud:
+    """In-process cloud head + emulated network delay in simulated time (no real waiting)."""
+
+    def __init__(self, model, network: str = "none", payload: str = "embedding",
+                 wire_dtype: str = "float16", seed: int = 0) -> None:
+        self.model = model
+        self.payload = payload
+        self.wire_dtype = np.dtype(wire_dtype if payload == "embedding" else "uint8")
+        self.network_spec = network
+        self.net = NetworkEmulator(network, seed)
+        self._input = "embedding" if payload == "embedding" else "image"
+        shape = model.spec.input(self._input).shape[1:]
+        self.bytes_per_request = math.prod(shape) * self.wire_dtype.itemsize + GOAL_BYTES
+        self._pending: dict[int, tuple[float | None, np.ndarray]] = {}
+        self._seq = 0
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.net = NetworkEmulator(self.network_spec, seed)
+        self._pending.clear()
+
+    def request(self, t: float, x: np.ndarray, goal: np.ndarray, deadline_s: float) -> int:
+        self._seq += 1
+        wire = x.astype(self.wire_dtype).astype(np.float32) if self.payload == "embedding" else x
+        action = self.model.run({self._input: wire, "goal": goal.reshape(1, 2)})["action"][0]
+        self._pending = {self._seq: (self.net.delay(self.bytes_per_request), action)}
+        return self._seq
+
+    def reply(self, seq: int, elapsed_s: float, wait_s: float) -> np.ndarray | None:
+        delay, action = self._pending.get(seq, (None, None))
+        return action if delay is not None and delay <= elapsed_s + wait_s + 1e-9 else None
+
+    def latency(self, seq: int) -> float | None:
+        return self._pending.get(seq, (None, None))[0]
+
+
+class GrpcCloud:
+    """The v2 gRPC client as a cloud port; waits on the wall clock, at most until ``until_t``."""
+
+    POLL_S = 0.0002
+
+    def __init__(self, client, payload: str = "embedding", bytes_per_request: int = 0) -> None:
+        self.client = client
+        self.payload = payload
+        self.bytes_per_request = bytes_per_request
+        self._arrived: dict[int, tuple[float, np.ndarray]] = {}  # seq -> (rtt, action)
+
+    def reset(self, seed: int | None = None) -> None:
+        self._arrived.clear()
+
+    def request(self, t: float, x: np.ndarray, goal: np.ndarray, deadline_s: float) -> int:
+        seq = self.client.submit(x, goal, deadline_s)
+        self.bytes_per_request = self.client.last_request_bytes or self.bytes_per_request
+        return seq
+
+    def reply(self, seq: int, elapsed_s: float, wait_s: float) -> np.ndarray | None:
+        until = time.monotonic() + max(wait_s, 0.0)
+        while True:
+            got = self.client.poll()
+            if got is not None:
+                self._arrived = {got.seq: (got.rtt, got.action)}
+            if seq in self._arrived:
+                return self._arrived[seq][1]
+            if time.monotonic() >= until:
+                return None
+            time.sleep(self.POLL_S)
+
+    def latency(self, seq: int) -> float | None:
+        got = self._arrived.get(seq)
+        return got[0] if got else None

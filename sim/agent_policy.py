@@ -1,0 +1,75 @@
+"""The onboard agent as a twin policy: the car's decision code, run in simulated time.
+
+``python -m sim run --policy agent --router R`` and the bundle policies (``local``: router local,
+no supervisor; ``cloud``: router cloud on the embedding; ``cloud-raw``: router cloud on the raw
+image; the paper's blocking mode with the emulated network) all drive the twin through
+``onboard.agent.Agent`` with an in-process cloud head (``onboard.cloud_link.EmulatedCloud``), so
+evaluation measures exactly what the car runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from onboard.agent import Agent, AgentConfig
+from onboard.bundle import load_bundle
+from onboard.cloud_link import EmulatedCloud
+from onboard.inference import OnnxModel
+from onboard.routers import make_router
+from onboard.safety import SafetySupervisor, SupervisorConfig
+from sim.runner import Decision
+from sim.types import Observation
+
+BUNDLE_POLICIES = {  # --policy -> (router, payload, supervisor)
+    "local": ("local", "embedding", False),
+    "cloud": ("cloud", "embedding", False),
+    "cloud-raw": ("cloud", "image", False),
+}
+
+
+class AgentPolicy:
+    def __init__(self, bundle_dir: str | Path, router: str = "local", payload: str = "embedding",
+                 supervisor: bool = True, latency: str = "none", mode: str = "blocking",
+                 deadline_s: float = 0.03, seed: int = 0, period: int = 5,
+                 lidar_threshold_m: float = 2.0, history: int = 4, name: str | None = None,
+                 supervisor_config: SupervisorConfig | None = None) -> None:
+        self.bundle = load_bundle(bundle_dir)
+        kind = "cloud_head" if payload == "embedding" else "cloud_raw"
+        cloud = None
+        if router != "local":
+            cloud = EmulatedCloud(OnnxModel.load(self.bundle.model(kind)), network=latency,
+                                  payload=payload, seed=seed)
+        self.agent = Agent(
+            self.bundle,
+            make_router(router, period=period, lidar_threshold_m=lidar_threshold_m,
+                        bundle=self.bundle),
+            cloud,
+            SafetySupervisor(supervisor_config) if supervisor else None,
+            AgentConfig(mode=mode, deadline_s=deadline_s, history=history))
+        self.name = name or f"agent:{self.agent.router.name}"
+        self.payload_bytes = cloud.bytes_per_request if cloud else 0
+        self.seed = seed
+        self._episode = 0
+
+    def reset(self, world) -> None:
+        """Per episode; the network delays are seeded by (seed, episode number)."""
+        self.agent.reset(seed=self.seed * 100003 + self._episode)
+        self._episode += 1
+
+    def act(self, obs: Observation) -> Decision:
+        if obs.image is None:
+            raise ValueError("the agent needs camera frames (the twin was built with render=False)")
+        out = self.agent.tick(obs.t, obs.image.rgb, obs.goal, obs.scan, obs.odom.speed_mps)
+        return Decision(out.command, cloud=out.cloud_request, bytes_sent=out.bytes_sent,
+                        decision_s=out.decision_s, new_decision=out.new_decision,
+                        source=out.source)
+
+
+def make_bundle_policy(kind: str, bundle_dir: str | Path, latency: str = "none", seed: int = 0,
+                       **kw) -> AgentPolicy:
+    """``python -m sim run --policy {local,cloud,cloud-raw} --models DIR``."""
+    if kind not in BUNDLE_POLICIES:
+        raise ValueError(f"unknown bundle policy {kind!r}; choose {', '.join(BUNDLE_POLICIES)}")
+    router, payload, supervisor = BUNDLE_POLICIES[kind]
+    return AgentPolicy(bundle_dir, router=router, payload=payload, supervisor=supervisor,
+                       latency=latency, seed=seed, name=kind, **kw)
