@@ -9,8 +9,9 @@ Both therefore run exactly this code.
 Modes:
 - ``deadline`` (the car's default): send the embedding and wait at most ``deadline_s`` for the
   reply within this tick; if it is late, act on the local action (a "fallback").
-- ``blocking`` (paper-faithful): send and keep executing the previous command on the following
-  ticks until the reply arrives (or ``blocking_timeout_s`` passes), then act on it.
+- ``blocking`` (paper-faithful): the same wait within the tick; if the reply is not there yet,
+  keep executing the previous command on the following ticks until it arrives (or
+  ``blocking_timeout_s`` passes), then act on it.
 """
 
 from __future__ import annotations
@@ -127,12 +128,11 @@ class Agent:
                                 request=False)
         payload = out["embedding"] if self.cloud.payload == "embedding" else x
         seq = self.cloud.request(t, payload, g, self.cfg.deadline_s)
-        if self.cfg.mode == "blocking":
-            self._waiting = (seq, t, a_local)
-            timings["cloud"] = time.perf_counter() - t3
-            return self._hold(t, scan, speed_mps, timings, local_s, request=True)
         action = self.cloud.reply(seq, 0.0, self.cfg.deadline_s)
         timings["cloud"] = time.perf_counter() - t3
+        if action is None and self.cfg.mode == "blocking":
+            self._waiting = (seq, t, a_local)
+            return self._hold(t, scan, speed_mps, timings, local_s, request=True)
         if action is None:
             self.counters.fallbacks += 1
             wait = self.cfg.deadline_s if not self.cfg.measure_time else timings["cloud"]

@@ -144,9 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="drive episodes with a policy and print the paper's metrics")
     run.add_argument("--policy", choices=POLICIES, default="expert")
     run.add_argument("--models", default=None, help="model bundle folder for learned policies")
-    run.add_argument("--latency", default="gaussian:0.5,0.1",
-                     help="emulated cloud latency (gaussian:MEAN,VAR | pareto:... | trace:FILE | "
-                          "none)")
+    run.add_argument("--latency", default="none",
+                     help="emulated cloud latency in simulated time, e.g. gaussian:0.5,0.1 (the "
+                          "paper's), pareto, trace:FILE; default none (the policies' own quality)")
     run.add_argument("--router", default="periodic",
                      choices=["local", "cloud", "periodic", "lidar", "onnx"],
                      help="the router of --policy agent")

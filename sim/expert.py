@@ -45,6 +45,12 @@ class Expert:
         self.world = world
         self._clear_for = self.params.clear_ticks
 
+    @property
+    def blocked(self) -> bool:
+        """True while the expert is halted (or still waiting out its clear ticks) for a
+        pedestrian: the paper's pedestrian flag for the data."""
+        return self._clear_for < self.params.clear_ticks
+
     def act(self, obs: Observation) -> Decision:
         steer = self.steering(obs)
         speed = self.speed(obs, steer)

@@ -1,0 +1,106 @@
+"""The agent's tick: routing, deadline fallback, the paper's blocking mode, supervision."""
+
+import numpy as np
+import pytest
+
+from onboard.agent import NOMINAL_LOCAL_S, Agent, AgentConfig
+from onboard.bundle import load_bundle
+from onboard.cloud_link import EmulatedCloud
+from onboard.inference import OnnxModel
+from onboard.routers import CloudRouter, LocalRouter, PeriodicRouter
+from onboard.safety import SafetySupervisor
+from onboard.types import LaserScan
+
+RNG = np.random.default_rng(0)
+FRAME = RNG.integers(0, 255, (96, 96, 3), dtype=np.uint8)
+GOAL = np.array([2.0, 0.1], np.float32)
+
+
+@pytest.fixture(scope="module")
+def bundle(exported_bundle):
+    return load_bundle(exported_bundle)
+
+
+def make_agent(bundle, router, latency="none", mode="deadline", supervisor=None, deadline=0.03):
+    cloud = EmulatedCloud(OnnxModel.load(bundle.model("cloud_head")), network=latency)
+    return Agent(bundle, router, cloud, supervisor,
+                 AgentConfig(mode=mode, deadline_s=deadline, history=3))
+
+
+def empty_scan():
+    return LaserScan(0.0, -np.pi, 2 * np.pi / 360, 0.1, 8.0, np.zeros(360, np.float32))
+
+
+def test_local_router_acts_locally_within_limits(bundle):
+    agent = make_agent(bundle, LocalRouter())
+    out = agent.tick(0.0, FRAME, GOAL, None, 0.0)
+    assert out.source == "local" and not out.cloud_request and out.bytes_sent == 0
+    assert abs(out.command.steering_rad) <= bundle.steering_max_rad
+    assert 0 <= out.command.speed_mps <= bundle.speed_max_mps
+    assert out.decision_s == NOMINAL_LOCAL_S
+    assert set(out.timings) >= {"preprocess", "local", "router"}
+    assert agent.history.array()[-1, 2] == 0.0
+
+
+def test_cloud_reply_in_time_is_used(bundle):
+    agent = make_agent(bundle, CloudRouter())
+    out = agent.tick(0.0, FRAME, GOAL, None, 0.0)
+    assert out.source == "cloud" and out.cloud_request
+    assert out.bytes_sent == 24 * 24 * 2 + 8  # fp16 embedding + fp32 goal
+    assert agent.history.array()[-1, 2] == 1.0
+    assert agent.counters.cloud == 1
+
+
+def test_late_cloud_reply_falls_back_to_the_local_action(bundle):
+    agent = make_agent(bundle, CloudRouter(), latency="const:0.1", deadline=0.03)
+    out = agent.tick(0.0, FRAME, GOAL, None, 0.0)
+    assert out.source == "fallback" and out.cloud_request
+    local = agent.to_command(out.local_action)
+    assert out.command == local
+    assert out.decision_s == pytest.approx(NOMINAL_LOCAL_S + 0.03)
+    assert agent.counters.fallbacks == 1
+
+
+def test_blocking_mode_holds_the_previous_command_until_the_reply(bundle):
+    agent = make_agent(bundle, CloudRouter(), latency="const:0.12", mode="blocking")
+    first = agent.tick(0.0, FRAME, GOAL, None, 0.0)
+    assert first.source == "hold" and first.cloud_request and first.new_decision
+    holds = [agent.tick(t, FRAME, GOAL, None, 0.0) for t in (0.05, 0.10)]
+    assert all(h.source == "hold" and not h.new_decision and not h.cloud_request for h in holds)
+    done = agent.tick(0.15, FRAME, GOAL, None, 0.0)
+    assert done.source == "cloud" and not done.new_decision
+    assert done.decision_s == pytest.approx(0.12)
+    nxt = agent.tick(0.20, FRAME, GOAL, None, 0.0)
+    assert nxt.cloud_request and nxt.new_decision  # a fresh decision after the reply
+    assert agent.counters.holds == 4  # 3 while waiting + the new request's own tick
+
+
+def test_periodic_router_mixes_sources(bundle):
+    agent = make_agent(bundle, PeriodicRouter(2))
+    sources = [agent.tick(k * 0.05, FRAME, GOAL, None, 0.0).source for k in range(4)]
+    assert sources == ["cloud", "local", "cloud", "local"]
+
+
+def test_supervisor_can_only_slow_the_agent(bundle):
+    ranges = np.zeros(360, np.float32)
+    ranges[175:186] = 0.5  # something 0.5 m in front of the LiDAR
+    scan = LaserScan(0.0, -np.pi, 2 * np.pi / 360, 0.1, 8.0, ranges)
+    agent = make_agent(bundle, LocalRouter(), supervisor=SafetySupervisor())
+    out = agent.tick(0.0, FRAME, GOAL, scan, 1.0)
+    assert out.command.speed_mps == 0.0
+    assert out.command.steering_rad == out.policy_command.steering_rad
+    assert (out.verdict.intervened) == (out.policy_command.speed_mps > 0)
+    clear = agent.tick(0.05, FRAME, GOAL, empty_scan(), 1.0)
+    assert clear.command == clear.policy_command
+
+
+def test_router_hot_swap_between_ticks(bundle):
+    agent = make_agent(bundle, LocalRouter())
+    assert agent.tick(0.0, FRAME, GOAL, None, 0.0).source == "local"
+    agent.swap_router(CloudRouter())
+    assert agent.tick(0.05, FRAME, GOAL, None, 0.0).source == "cloud"
+
+
+def test_bad_mode_is_refused():
+    with pytest.raises(ValueError, match="cloud mode"):
+        AgentConfig(mode="sometimes")
