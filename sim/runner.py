@@ -49,6 +49,33 @@ class Policy(Protocol):
 
 
 @dataclass
+class DecisionBook:
+    """Counts decisions, energy and decision time the paper's way (decisions, not ticks)."""
+
+    energy: EnergyModel = field(default_factory=EnergyModel)
+    n_local: int = 0
+    n_cloud: int = 0
+    energy_J: float = 0.0
+    decision_s: float = 0.0
+
+    def add(self, d: Decision, wall_s: float | None = None) -> None:
+        self.decision_s += d.decision_s if wall_s is None else wall_s
+        if d.new_decision:
+            self.n_cloud += d.cloud
+            self.n_local += not d.cloud
+            self.energy_J += self.energy.step_J(d.cloud, d.bytes_sent)
+
+    def stats(self, *, route_length_m: float, progress_m: float, distance_m: float,
+              collisions: int, max_deviation_m: float, success: bool, payload_bytes: int
+              ) -> EpisodeStats:
+        return EpisodeStats(
+            route_length_m=route_length_m, progress_m=progress_m, distance_m=distance_m,
+            collisions=collisions, max_deviation_m=max_deviation_m, success=success,
+            n_local=self.n_local, n_cloud=self.n_cloud, energy_J=self.energy_J,
+            max_step_J=self.energy.max_step_J(payload_bytes), decision_s=self.decision_s)
+
+
+@dataclass
 class EpisodeRecord:
     route: str
     seed: int
@@ -76,20 +103,14 @@ def run_episode(world: TwinWorld, policy: Policy, route: Route, seed: int, pedes
                 energy: EnergyModel | None = None, measure_time: bool = False,
                 on_step: Callable[[Observation, Decision, StepResult], None] | None = None
                 ) -> EpisodeRecord:
-    energy = energy or EnergyModel()
+    book = DecisionBook(energy or EnergyModel())
     obs = world.reset(seed, route, pedestrians)
     policy.reset(world)
-    n_cloud = n_local = 0
-    energy_J = decision_s = 0.0
     traj = [(obs.t, obs.truth.pose.x, obs.truth.pose.y, 0.0)]
     while True:
         t0 = time.perf_counter()
         decision = policy.act(obs)
-        decision_s += time.perf_counter() - t0 if measure_time else decision.decision_s
-        if decision.new_decision:
-            n_cloud += decision.cloud
-            n_local += not decision.cloud
-            energy_J += energy.step_J(decision.cloud, decision.bytes_sent)
+        book.add(decision, time.perf_counter() - t0 if measure_time else None)
         result = world.step(decision.command)
         if on_step is not None:
             on_step(obs, decision, result)
@@ -99,11 +120,10 @@ def run_episode(world: TwinWorld, policy: Policy, route: Route, seed: int, pedes
         if result.done:
             break
     pr = world.progress
-    stats = EpisodeStats(
-        route_length_m=world.line.length, progress_m=pr.progress_m, distance_m=pr.distance_m,
-        collisions=pr.collisions, max_deviation_m=pr.max_deviation_m,
-        success=result.reason == "goal", n_local=n_local, n_cloud=n_cloud, energy_J=energy_J,
-        max_step_J=energy.max_step_J(policy.payload_bytes or 0), decision_s=decision_s)
+    stats = book.stats(route_length_m=world.line.length, progress_m=pr.progress_m,
+                       distance_m=pr.distance_m, collisions=pr.collisions,
+                       max_deviation_m=pr.max_deviation_m, success=result.reason == "goal",
+                       payload_bytes=policy.payload_bytes or 0)
     return EpisodeRecord(route.name, seed, pedestrians, result.reason, world.k, obs.t, stats,
                          np.asarray(traj))
 

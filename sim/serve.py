@@ -120,6 +120,7 @@ class Server:
         self.state = twin.state
         self.last_command: Command = NEUTRAL
         self.sim_t = 0.0
+        self.idle_s = 0.0  # wall time spent idle in lockstep (no agent stepping), see idle()
         self._t0: float | None = None  # wall-clock origin, kept across run() calls
         self.ticks = 0
         self.overruns = 0
@@ -136,9 +137,22 @@ class Server:
 
     def tick(self) -> VehicleState:
         """Lockstep: one control period of simulated time (device timeouts follow it)."""
-        state = self._control(self.sim_t)
+        state = self._control(self.device_t)
         self.sim_t += self.twin.period_s
         return state
+
+    @property
+    def device_t(self) -> float:
+        """The devices' clock in lockstep: simulated time, plus the time the agent was idle."""
+        return self.sim_t + self.idle_s
+
+    def idle(self, dt: float) -> None:
+        """Lockstep with no agent stepping: keep the device alive (heartbeats, acks) on the wall
+        clock without moving the world, so connecting and arming work and a hung agent still
+        trips the firmware's own timeouts."""
+        self.idle_s += dt
+        self.device.poll(self.device_t)
+        self.device.publish(self.device_t, self.state)
 
     def run(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
         """Real time until ``stop`` is set or ``duration_s`` has passed; the devices see seconds
@@ -203,7 +217,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "vesc: python-can URL INTERFACE:CHANNEL[?port=N] (default "
                         "udp_multicast:239.74.163.2)")
     p.add_argument("--realtime", action="store_true",
-                   help="pace on the wall clock (required for now; lockstep is Server.tick())")
+                   help="pace on the wall clock; default: lockstep, advanced by the agent over "
+                        "the sensor link (--link)")
+    p.add_argument("--link", default=None, metavar="HOST:PORT",
+                   help="serve camera, LiDAR and goal to the onboard agent on this TCP address "
+                        "(port 0 picks one; printed as 'twin-link: HOST:PORT'); required "
+                        "without --realtime")
     p.add_argument("--twin", choices=("world", "kinematic"), default="world",
                    help="the PyBullet TwinWorld (default) or a light kinematic bicycle model")
     p.add_argument("--route-index", type=int, default=0, help="which route of --routes")
@@ -240,29 +259,59 @@ def _make_twin(args: argparse.Namespace) -> TwinPort:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.realtime:
-        print("error: lockstep serving needs a driver that calls Server.tick(); run with "
-              "--realtime to pace the twin on the wall clock", file=sys.stderr)
+    if not args.realtime and args.link is None:
+        print("error: lockstep serving is driven by the agent over the sensor link: give "
+              "--link HOST:PORT, or --realtime to pace the twin on the wall clock",
+              file=sys.stderr)
         return 2
     address = args.address or ("127.0.0.1:14550" if args.vehicle == "mavlink"
                                else "udp_multicast:239.74.163.2")
     try:
-        twin = _make_twin(args)
+        twin = _make_linked_twin(args) if args.link else _make_twin(args)
         device, banner = make_device(args.vehicle, address, dict(args.param), args.vesc_id)
     except (OSError, ValueError, KeyError, IndexError, BridgeError) as e:
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
     stop = threading.Event()
+    server = Server(twin, device)
+    link = None
+    if args.link:
+        from sim.twin_link import TwinLinkServer
+
+        link = TwinLinkServer(twin, server, args.link, lockstep=not args.realtime)
+
+    def _stop(*_):
+        stop.set()
+        if link is not None:
+            link.stop()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, _stop)
     print(banner, flush=True)
+    if link is not None:
+        print(f"twin-link: {link.address}", flush=True)
     try:
-        Server(twin, device).run(stop, args.seconds)
+        if args.realtime:
+            if link is not None:
+                link.start()
+            server.run(stop, args.seconds)
+        else:
+            link.serve_forever()
     finally:
+        if link is not None:
+            link.stop()
         device.close()
         if hasattr(twin, "close"):
             twin.close()
     return 0
+
+
+def _make_linked_twin(args: argparse.Namespace):
+    from sim.cli import world_config
+    from sim.routes import load_routes
+    from sim.twin_link import LinkedWorld
+
+    return LinkedWorld(load_routes(args.routes), world_config(args))
 
 
 def main(argv: list[str] | None = None) -> int:
