@@ -173,7 +173,8 @@ class MockVesc:
             return
         if cmd.packet == P.SET_CURRENT and (self._motor is None
                                             or self._motor.packet != P.SET_CURRENT):
-            self._v_current = self.last_output.speed_mps
+            self._v_current = self.last_output.speed_mps  # torque acts from now on
+            self._last_out_t = now
         self._motor = cmd
         self._last_cmd_t = now  # timeout_reset()
         self.counters.commands += 1

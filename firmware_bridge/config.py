@@ -1,0 +1,171 @@
+"""Typed bridge configuration (pydantic v2), loaded from a TOML file or a plain dict.
+
+Every field has a default that drives the twin out of the box; a car profile overrides what its
+hardware needs. A value that cannot work is rejected at load time with the field's name.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from firmware_bridge.errors import BridgeError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+CommandStyle = Literal["attitude", "rc_override", "manual_control"]
+MotorMode = Literal["rpm", "duty", "current"]
+
+
+class ConfigError(BridgeError):
+    """A bridge setting that is missing, malformed or inconsistent; the message names it."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Limits(_Model):
+    """What the bridge lets through, whatever the agent asks: the last software line of safety."""
+
+    steering_max_rad: float = Field(0.45, gt=0, le=1.0)
+    speed_max_mps: float = Field(1.5, gt=0, le=20.0)
+    speed_min_mps: float = Field(0.0, le=0.0, description="most negative speed; 0 = no reverse")
+    steering_slew_rad_s: float = Field(3.2, gt=0, description="servo slew (F1TENTH uses 3.2)")
+    accel_mps2: float = Field(2.5, gt=0, description="speed magnitude increasing")
+    decel_mps2: float = Field(4.0, gt=0, description="speed magnitude decreasing (braking)")
+
+
+class RcChannel(_Model):
+    """An ArduPilot RCn_MIN/TRIM/MAX triple in microseconds; must match the autopilot's values."""
+
+    min: int = Field(1100, ge=800, le=2200)
+    trim: int = Field(1500, ge=800, le=2200)
+    max: int = Field(1900, ge=800, le=2200)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> RcChannel:
+        if not self.min < self.trim < self.max:
+            raise ValueError(f"need min < trim < max, got {self.min}/{self.trim}/{self.max}")
+        return self
+
+
+class MavlinkConfig(_Model):
+    """ArduPilot Rover over MAVLink: the bridge is a GCS (sysid 255 = Rover's SYSID_MYGCS)."""
+
+    url: str = "udpout:127.0.0.1:14550"
+    command_style: CommandStyle = "attitude"
+    source_system: int = Field(255, ge=1, le=255)
+    source_component: int = Field(190, ge=0, le=255)  # MAV_COMP_ID_MISSIONPLANNER
+    wheelbase_m: float = Field(0.325, gt=0)
+    wp_speed_mps: float = Field(2.0, gt=0, description="WP_SPEED; SET_ATTITUDE_TARGET thrust 1")
+    read_wp_speed: bool = Field(True, description="read WP_SPEED from the vehicle at connect")
+    steering_channel: int = Field(1, ge=1, le=8)  # RCMAP_ROLL
+    throttle_channel: int = Field(3, ge=1, le=8)  # RCMAP_THROTTLE
+    rc_steering: RcChannel = RcChannel()
+    rc_throttle: RcChannel = RcChannel()
+    rc_full_steering_rad: float = Field(0.45, gt=0, description="wheel angle at full stick")
+    rc_full_throttle_mps: float = Field(1.5, gt=0, description="speed at full throttle")
+    connect_timeout_s: float = Field(5.0, gt=0, description="wait for the first HEARTBEAT")
+    heartbeat_timeout_s: float = Field(
+        3.0, gt=0, description="silence (no HEARTBEAT or telemetry) that means link lost")
+    ack_timeout_s: float = Field(1.5, gt=0)
+    firmware_timeout_s: float | None = Field(
+        1.0, gt=0, description="pushed as GUID_TIMEOUT / RC_OVERRIDE_TIME; None leaves them")
+    telemetry_hz: float = Field(10.0, gt=0, le=50)
+    battery_hz: float = Field(2.0, gt=0, le=50)
+
+    @model_validator(mode="after")
+    def _channels(self) -> MavlinkConfig:
+        if self.steering_channel == self.throttle_channel:
+            raise ValueError("steering_channel and throttle_channel must differ")
+        return self
+
+
+class VescConfig(_Model):
+    """One VESC on a CAN bus driving the motor and the steering servo (servo output enabled)."""
+
+    url: str = "can:virtual:vesc0"
+    vesc_id: int = Field(0, ge=0, le=254)
+    sender_id: int = Field(254, ge=0, le=255, description="our id in PROCESS_SHORT_BUFFER")
+    motor_mode: MotorMode = "rpm"
+    erpm_per_mps: float = Field(4614.0, description="ERPM per m/s (pole pairs, gearing, wheel)")
+    speed_at_full_duty_mps: float = Field(1.5, gt=0, description="duty 1.0 ~ this speed")
+    servo_gain: float = Field(-0.75, description="servo position per radian of wheel angle")
+    servo_offset: float = Field(0.5, ge=0, le=1, description="servo position for straight")
+    servo_min: float = Field(0.15, ge=0, le=1)
+    servo_max: float = Field(0.85, ge=0, le=1)
+    current_kp_a_per_mps: float = Field(10.0, gt=0, description="current-mode speed loop gain")
+    current_max_a: float = Field(20.0, gt=0)
+    brake_current_a: float = Field(10.0, ge=0, description="neutral in current mode")
+    bitrate: int | None = Field(500000, description="passed to interfaces that take one")
+    connect_timeout_s: float = Field(2.0, gt=0, description="wait for the first STATUS frame")
+    status_timeout_s: float = Field(0.5, gt=0, description="STATUS silence that means link lost")
+    arm_min_battery_V: float | None = Field(None, gt=0)
+
+    @model_validator(mode="after")
+    def _servo(self) -> VescConfig:
+        if not self.servo_min < self.servo_max:
+            raise ValueError("need servo_min < servo_max")
+        if not self.servo_min <= self.servo_offset <= self.servo_max:
+            raise ValueError("servo_offset must lie within [servo_min, servo_max]")
+        if self.servo_gain == 0 or self.erpm_per_mps == 0:
+            raise ValueError("servo_gain and erpm_per_mps must be non-zero")
+        return self
+
+
+class BridgeConfig(_Model):
+    """The whole bridge: which link, the limits and watchdog shared by both backends."""
+
+    link: Literal["mavlink", "can"] = "mavlink"
+    limits: Limits = Limits()
+    watchdog_s: float = Field(0.25, gt=0, le=2.0, description="no fresh command -> neutral")
+    rate_hz: float = Field(50.0, ge=5, le=200, description="command send rate (VESC wants ~50)")
+    mavlink: MavlinkConfig = MavlinkConfig()
+    vesc: VescConfig = VescConfig()
+
+    @model_validator(mode="after")
+    def _layered(self) -> BridgeConfig:
+        fw = self.mavlink.firmware_timeout_s
+        if fw is not None and fw <= self.watchdog_s:
+            raise ValueError(f"mavlink.firmware_timeout_s ({fw}) must exceed watchdog_s "
+                             f"({self.watchdog_s}): the bridge must stop the car first")
+        return self
+
+    def with_url(self, link: str, url: str | None) -> BridgeConfig:
+        """A copy that uses ``link`` and, when given, ``url`` for it (the CLI's --link/--url)."""
+        data = self.model_dump()
+        data["link"] = link
+        if url is not None:
+            data["mavlink" if link == "mavlink" else "vesc"]["url"] = url
+        return BridgeConfig.model_validate(data)
+
+
+def config_from_dict(data: dict[str, Any]) -> BridgeConfig:
+    """Validate a plain dict; errors name the field, e.g. ``limits.speed_max_mps``."""
+    try:
+        return BridgeConfig.model_validate(data)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "config"
+        raise ConfigError(f"bridge config: {where}: {first['msg']}") from None
+
+
+def load_config(path: str | Path | None = None) -> BridgeConfig:
+    """Defaults, or a TOML file whose tables mirror the models ([limits], [mavlink], [vesc])."""
+    if path is None:
+        return BridgeConfig()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"bridge config {p} not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"bridge config {p} is not valid TOML: {e}") from None
+    return config_from_dict(data.get("bridge", data))

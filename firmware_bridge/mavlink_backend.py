@@ -1,0 +1,471 @@
+"""MAVLink backend: the bridge as a ground station (sysid 255) of an ArduPilot Rover autopilot.
+
+Protocol facts and their sources are in ``shared/notes/bridge.md`` and ``docs/bridge.md``:
+pymavlink sends no heartbeats for you (we send 1 Hz HEARTBEAT ourselves, or Rover's GCS failsafe
+fires); RC overrides count only from SYSID_MYGCS (255); mode changes are MAV_CMD_DO_SET_MODE with
+CUSTOM_MODE_ENABLED; arming is MAV_CMD_COMPONENT_ARM_DISARM (400, 21196 forces); results come back
+as COMMAND_ACK with pre-arm reasons as STATUSTEXT; telemetry rates are set per message with
+MAV_CMD_SET_MESSAGE_INTERVAL (511).
+
+Command styles (``MavlinkConfig.command_style``):
+- ``attitude``: SET_ATTITUDE_TARGET in GUIDED: thrust = speed / WP_SPEED, body yaw rate from the
+  bicycle model (yaw_rate = v tan(steer) / L). Needs GUIDED and armed; expires after GUID_TIMEOUT.
+- ``rc_override``: RC_CHANNELS_OVERRIDE in MANUAL: steering and throttle PWM from RCn_MIN/TRIM/MAX.
+  Needs MANUAL and armed; expires after RC_OVERRIDE_TIME.
+- ``manual_control``: MANUAL_CONTROL in MANUAL: y = steering, z = throttle, -1000..1000 across the
+  RC range (Rover ``handle_manual_control_axes``). Same needs and timeout as rc_override.
+ArduPilot steers positive to the right (NED); the bridge's steering is positive to the left.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import re
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+os.environ.setdefault("MAVLINK20", "1")  # speak MAVLink 2 (ArduPilot's default on USB/UDP)
+
+from pymavlink import mavutil  # noqa: E402
+
+from firmware_bridge.backend import LinkState  # noqa: E402
+from firmware_bridge.config import Limits, MavlinkConfig, RcChannel  # noqa: E402
+from firmware_bridge.errors import (  # noqa: E402
+    ArmRefusedError,
+    BridgeError,
+    CommandRefusedError,
+    SilentVehicleError,
+    UnsupportedVehicleError,
+    UrlError,
+)
+from firmware_bridge.vehicle import Pose, Setpoint  # noqa: E402
+
+mavlink = mavutil.mavlink
+MODE_NAMES: dict[int, str] = dict(mavutil.mode_mapping_rover)  # number -> name
+ROVER_MODES: dict[str, int] = {v: k for k, v in MODE_NAMES.items()}
+STYLE_MODE = {"attitude": "GUIDED", "rc_override": "MANUAL", "manual_control": "MANUAL"}
+STYLE_MESSAGE = {"attitude": "SET_ATTITUDE_TARGET", "rc_override": "RC_CHANNELS_OVERRIDE",
+                 "manual_control": "MANUAL_CONTROL"}
+STYLE_TIMEOUT_PARAM = {"attitude": "GUID_TIMEOUT", "rc_override": "RC_OVERRIDE_TIME",
+                       "manual_control": "RC_OVERRIDE_TIME"}
+ROVER_TYPES = {mavlink.MAV_TYPE_GROUND_ROVER: "rover", mavlink.MAV_TYPE_SURFACE_BOAT: "boat"}
+FORCE_MAGIC = 21196
+# roll rate, pitch rate and attitude ignored: body yaw rate and thrust are used (Rover reads
+# bits 4/64/128; the wiki's 163 also sets THRUST_BODY_SET, which Rover ignores)
+ATTITUDE_TYPE_MASK = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                      | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                      | mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+UINT16_MAX = 65535
+_URL = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):([^:\s]+):(\d{1,5})$")
+_SERIAL = re.compile(r"^(/dev/[^,\s]+|COM\d+)(,\d+)?$")
+
+
+def result_name(result: int) -> str:
+    e = mavlink.enums["MAV_RESULT"].get(result)
+    return e.name.replace("MAV_RESULT_", "") if e else str(result)
+
+
+def check_url(url: str) -> None:
+    """Reject what pymavlink would misread (it takes any unknown string for a serial port)."""
+    m = _URL.match(url)
+    if m:
+        scheme, host, port = m.groups()
+        if not 0 < int(port) < 65536:
+            raise UrlError(f"MAVLink URL {url!r}: port {port} is not 1..65535")
+        try:
+            socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)
+        except OSError as e:
+            raise UrlError(f"MAVLink URL {url!r}: cannot resolve host {host!r} ({e})") from None
+        return
+    if _SERIAL.match(url):
+        return
+    raise UrlError(f"MAVLink URL {url!r} not understood: use udpout:HOST:PORT (the vehicle "
+                   "listens), udpin:HOST:PORT (we listen), tcp:HOST:PORT, or a serial device "
+                   "like /dev/ttyACM0,115200")
+
+
+def rc_pwm(norm: float, ch: RcChannel) -> int:
+    """-1..1 to PWM around trim (ArduPilot's RC_Channel normalisation, inverted)."""
+    n = min(max(norm, -1.0), 1.0)
+    return int(round(ch.trim + n * ((ch.max - ch.trim) if n >= 0 else (ch.trim - ch.min))))
+
+
+def manual_control_value(pwm: int, ch: RcChannel) -> int:
+    """PWM to MANUAL_CONTROL's -1000..1000 (inverse of GCS_MAVLINK::manual_override)."""
+    v = (pwm - ch.min) * 2000.0 / (ch.max - ch.min) - 1000.0
+    return int(round(min(max(v, -1000.0), 1000.0)))
+
+
+def enu_yaw_from_ned(yaw_ned: float) -> float:
+    return math.atan2(math.cos(yaw_ned), math.sin(yaw_ned))  # pi/2 - yaw, wrapped
+
+
+class MavlinkLink:
+    """``backend.Link`` for ArduPilot Rover. Threads: a reader and a 1 Hz GCS heartbeat."""
+
+    vehicle_type = "rover"
+
+    def __init__(self, cfg: MavlinkConfig | None = None, limits: Limits | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.cfg = cfg or MavlinkConfig()
+        self.limits = limits or Limits()
+        self.url = self.cfg.url
+        self._clock = clock
+        self._conn = None
+        self._lock = threading.Lock()
+        self._send_lock = threading.Lock()
+        self._ack_cond = threading.Condition()
+        self._acks: dict[int, int] = {}
+        self._params: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._t0 = clock()
+        self.target_system = 0
+        self.target_component = 0
+        self.wp_speed = self.cfg.wp_speed_mps
+        self.warnings: list[str] = []
+        self.rx_bad = 0
+        self.outages = 0
+        self._hb_event = threading.Event()
+        self._hb_t: float | None = None
+        self._rx_t: float | None = None
+        self._hb_type: int | None = None
+        self._hb_autopilot: int | None = None
+        self._mode: int | None = None
+        self._armed = False
+        self._yaw_ned: float | None = None
+        self._speed: float | None = None
+        self._speed_t: float | None = None
+        self._lpn_speed_t: float | None = None
+        self._pose: Pose | None = None
+        self._battery: float | None = None
+        self._battery_t: float | None = None
+        self._texts: deque[tuple[float, str]] = deque(maxlen=64)
+
+    # --- connection ----------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        check_url(self.url)
+        try:
+            self._conn = mavutil.mavlink_connection(
+                self.url, source_system=self.cfg.source_system,
+                source_component=self.cfg.source_component, dialect="ardupilotmega")
+        except Exception as e:  # pymavlink raises socket/serial/ValueError variants
+            raise UrlError(f"cannot open MAVLink URL {self.url!r}: {type(e).__name__}: {e}") from None
+        self._conn.robust_parsing = True
+        self._conn.mav.robust_parsing = True
+        self._stop.clear()
+        for fn, name in ((self._reader, "mavlink-reader"), (self._heartbeats, "mavlink-heartbeat")):
+            t = threading.Thread(target=fn, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        if not self._hb_event.wait(self.cfg.connect_timeout_s):
+            self.close()
+            raise SilentVehicleError(
+                f"no HEARTBEAT from a vehicle on {self.url} within {self.cfg.connect_timeout_s:g} s:"
+                " is the autopilot (or `python -m sim serve`) running on that address, and is the"
+                " URL's direction right (udpout: to a vehicle that listens, udpin: to listen)?")
+        kind = ROVER_TYPES.get(self._hb_type)
+        if kind is None or self._hb_autopilot != mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            t = mavlink.enums["MAV_TYPE"].get(self._hb_type)
+            a = mavlink.enums["MAV_AUTOPILOT"].get(self._hb_autopilot)
+            self.close()
+            raise UnsupportedVehicleError(
+                f"sysid {self.target_system} on {self.url} is {t.name if t else self._hb_type} "
+                f"with {a.name if a else self._hb_autopilot}; this backend drives ArduPilot Rover")
+        self.vehicle_type = kind
+        self._request_streams()
+        if self.cfg.read_wp_speed and self.cfg.command_style == "attitude":
+            wp = self.get_param("WP_SPEED")
+            if wp is not None and wp > 0:
+                self.wp_speed = wp
+        if self.cfg.command_style == "attitude" and self.limits.speed_max_mps > self.wp_speed:
+            self.close()
+            raise BridgeError(
+                f"limits.speed_max_mps {self.limits.speed_max_mps} exceeds WP_SPEED "
+                f"{self.wp_speed}: SET_ATTITUDE_TARGET thrust is a fraction of WP_SPEED; raise "
+                "WP_SPEED on the autopilot or lower the limit")
+        fw = self.cfg.firmware_timeout_s
+        if fw is not None:
+            name = STYLE_TIMEOUT_PARAM[self.cfg.command_style]
+            got = self.set_param(name, fw)
+            if got is None or abs(got - fw) > 1e-3:
+                self.close()
+                raise CommandRefusedError(
+                    f"vehicle did not confirm {name}={fw:g} (got {got}); set it on the "
+                    "autopilot, or set mavlink.firmware_timeout_s = none to leave it")
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(timeout=1.0)
+        self._threads.clear()
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._conn.close()
+
+    # --- threads -------------------------------------------------------------------------------
+
+    def _heartbeats(self) -> None:
+        while not self._stop.is_set():
+            self._send(lambda mav: mav.heartbeat_send(
+                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE))
+            self._stop.wait(1.0)
+
+    def _reader(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._conn.recv_match(blocking=True, timeout=0.1)
+            except (OSError, ValueError):
+                if self._stop.is_set():
+                    return
+                time.sleep(0.05)
+                continue
+            except Exception:  # a parser bug must not kill the link: count and go on
+                self.rx_bad += 1
+                continue
+            if msg is not None:
+                self._handle(msg)
+
+    def _handle(self, msg) -> None:
+        now = self._clock()
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.rx_bad += 1
+            return
+        src = msg.get_srcSystem()
+        if kind == "HEARTBEAT":
+            if msg.type == mavlink.MAV_TYPE_GCS or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                return  # another ground station, not the vehicle
+            with self._lock:
+                if not self.target_system:
+                    self.target_system, self.target_component = src, msg.get_srcComponent()
+                if src != self.target_system:
+                    return
+                self._hb_t, self._hb_type, self._hb_autopilot = now, msg.type, msg.autopilot
+                self._mode = msg.custom_mode
+                self._armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            self._alive(now)
+            self._hb_event.set()
+            return
+        if self.target_system and src != self.target_system:
+            return
+        self._alive(now)
+        if kind == "COMMAND_ACK":
+            if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                return
+            with self._ack_cond:
+                self._acks[msg.command] = msg.result
+                self._ack_cond.notify_all()
+        elif kind == "STATUSTEXT":
+            with self._lock:
+                self._texts.append((now, str(msg.text).rstrip("\x00").strip()))
+        elif kind == "PARAM_VALUE":
+            with self._ack_cond:
+                self._params[str(msg.param_id).rstrip("\x00")] = float(msg.param_value)
+                self._ack_cond.notify_all()
+        elif kind == "ATTITUDE":
+            with self._lock:
+                self._yaw_ned = msg.yaw
+        elif kind == "LOCAL_POSITION_NED":
+            with self._lock:  # a pose needs a heading: wait for the first ATTITUDE
+                yaw = self._yaw_ned
+                if yaw is not None:
+                    self._pose = Pose(now, msg.y, msg.x, enu_yaw_from_ned(yaw))
+                    self._speed = msg.vx * math.cos(yaw) + msg.vy * math.sin(yaw)
+                    self._speed_t = self._lpn_speed_t = now
+        elif kind == "VFR_HUD":
+            with self._lock:  # groundspeed has no sign: used only without LOCAL_POSITION_NED
+                if self._lpn_speed_t is None or now - self._lpn_speed_t > 0.5:
+                    self._speed, self._speed_t = float(msg.groundspeed), now
+        elif kind == "SYS_STATUS":
+            if msg.voltage_battery not in (0, UINT16_MAX):
+                with self._lock:
+                    self._battery, self._battery_t = msg.voltage_battery / 1000.0, now
+        elif kind == "BATTERY_STATUS":
+            v = msg.voltages[0]
+            if v != UINT16_MAX:
+                total = v + (msg.voltages[1] if v == UINT16_MAX - 1 else 0)
+                with self._lock:
+                    self._battery, self._battery_t = total / 1000.0, now
+
+    def _alive(self, now: float) -> None:
+        """Any message from the vehicle shows the link is up; count the outage it ends."""
+        with self._lock:
+            if self._rx_t is not None and now - self._rx_t > self.cfg.heartbeat_timeout_s:
+                self.outages += 1
+            self._rx_t = now
+
+    # --- commands with acknowledgement ---------------------------------------------------------
+
+    def _send(self, fn) -> None:
+        if self._conn is None:
+            return
+        with self._send_lock:
+            fn(self._conn.mav)
+
+    def command_long(self, command: int, *params: float, timeout: float | None = None) -> int:
+        """Send COMMAND_LONG and return the MAV_RESULT of its COMMAND_ACK."""
+        p = list(params) + [0.0] * (7 - len(params))
+        with self._ack_cond:
+            self._acks.pop(command, None)
+        self._send(lambda mav: mav.command_long_send(
+            self.target_system, self.target_component, command, 0, *p))
+        deadline = self._clock() + (timeout or self.cfg.ack_timeout_s)
+        with self._ack_cond:
+            while command not in self._acks:
+                left = deadline - self._clock()
+                if left <= 0:
+                    name = mavlink.enums["MAV_CMD"][command].name
+                    raise CommandRefusedError(
+                        f"no COMMAND_ACK for {name} from sysid {self.target_system} within "
+                        f"{timeout or self.cfg.ack_timeout_s:g} s")
+                self._ack_cond.wait(left)
+            return self._acks.pop(command)
+
+    def texts_since(self, t: float) -> list[str]:
+        with self._lock:
+            return [s for ts, s in self._texts if ts >= t]
+
+    def set_mode(self, name: str) -> None:
+        number = ROVER_MODES[name]
+        with self._lock:
+            if self._mode == number:
+                return
+        t0 = self._clock()
+        result = self.command_long(mavlink.MAV_CMD_DO_SET_MODE,
+                                   mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, number)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            why = "; ".join(self.texts_since(t0)) or "no reason given"
+            raise CommandRefusedError(f"vehicle refused mode {name} ({result_name(result)}): {why}")
+        with self._lock:
+            self._mode = number
+
+    def get_param(self, name: str) -> float | None:
+        return self._param_exchange(name, lambda mav: mav.param_request_read_send(
+            self.target_system, self.target_component, name.encode(), -1))
+
+    def set_param(self, name: str, value: float) -> float | None:
+        """PARAM_SET and return the value the vehicle echoes (None: no PARAM_VALUE came)."""
+        return self._param_exchange(name, lambda mav: mav.param_set_send(
+            self.target_system, self.target_component, name.encode(), float(value),
+            mavlink.MAV_PARAM_TYPE_REAL32))
+
+    def _param_exchange(self, name: str, send) -> float | None:
+        with self._ack_cond:
+            self._params.pop(name, None)
+        self._send(send)
+        deadline = self._clock() + self.cfg.ack_timeout_s
+        with self._ack_cond:
+            while name not in self._params:
+                left = deadline - self._clock()
+                if left <= 0:
+                    return None
+                self._ack_cond.wait(left)
+            return self._params[name]
+
+    def _request_streams(self) -> None:
+        fast, slow = 1e6 / self.cfg.telemetry_hz, 1e6 / self.cfg.battery_hz
+        for msg_id, interval in ((mavlink.MAVLINK_MSG_ID_VFR_HUD, fast),
+                                 (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, fast),
+                                 (mavlink.MAVLINK_MSG_ID_ATTITUDE, fast),
+                                 (mavlink.MAVLINK_MSG_ID_SYS_STATUS, slow),
+                                 (mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, slow)):
+            try:
+                r = self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
+            except CommandRefusedError as e:
+                self.warnings.append(str(e))
+                continue
+            if r != mavlink.MAV_RESULT_ACCEPTED:
+                self.warnings.append(f"SET_MESSAGE_INTERVAL({msg_id}) {result_name(r)}")
+
+    # --- Link interface ------------------------------------------------------------------------
+
+    def arm(self) -> None:
+        mode = STYLE_MODE[self.cfg.command_style]
+        try:
+            self.set_mode(mode)
+        except CommandRefusedError as e:
+            raise ArmRefusedError(f"cannot select {mode} for the {self.cfg.command_style} "
+                                  f"style: {e}") from None
+        t0 = self._clock()
+        result = self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            why = "; ".join(self.texts_since(t0)) or "no STATUSTEXT reason given"
+            raise ArmRefusedError(f"vehicle refused to arm ({result_name(result)}): {why}")
+        with self._lock:
+            self._armed = True
+
+    def disarm(self, *, force: bool = False, wait: bool = True) -> None:
+        p2 = FORCE_MAGIC if force else 0
+        if not wait:
+            self._send(lambda mav: mav.command_long_send(
+                self.target_system, self.target_component,
+                mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, p2, 0, 0, 0, 0, 0))
+        else:
+            t0 = self._clock()
+            result = self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, p2)
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                why = "; ".join(self.texts_since(t0)) or "no reason given"
+                raise CommandRefusedError(f"vehicle refused to disarm ({result_name(result)}): "
+                                          f"{why}; estop() forces it")
+        with self._lock:
+            self._armed = False
+
+    def send(self, sp: Setpoint) -> None:
+        style = self.cfg.command_style
+        if style == "attitude":
+            thrust = min(max(sp.speed_mps / self.wp_speed, -1.0), 1.0)
+            speed = thrust * self.wp_speed
+            yaw_rate_ned = -speed * math.tan(sp.steering_rad) / self.cfg.wheelbase_m
+            ms = int(1e3 * (self._clock() - self._t0)) & 0xFFFFFFFF
+            self._send(lambda mav: mav.set_attitude_target_send(
+                ms, self.target_system, self.target_component, ATTITUDE_TYPE_MASK,
+                [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, yaw_rate_ned, thrust))
+            return
+        c = self.cfg
+        steer_pwm = rc_pwm(-sp.steering_rad / c.rc_full_steering_rad, c.rc_steering)
+        thr_pwm = rc_pwm(sp.speed_mps / c.rc_full_throttle_mps, c.rc_throttle)
+        if style == "rc_override":
+            chans = [UINT16_MAX] * 8
+            chans[c.steering_channel - 1] = steer_pwm
+            chans[c.throttle_channel - 1] = thr_pwm
+            self._send(lambda mav: mav.rc_channels_override_send(
+                self.target_system, self.target_component, *chans))
+        else:
+            y = manual_control_value(steer_pwm, c.rc_steering)
+            z = manual_control_value(thr_pwm, c.rc_throttle)
+            self._send(lambda mav: mav.manual_control_send(self.target_system, 0, y, z, 0, 0))
+
+    def ready(self) -> str | None:
+        st = self.state()
+        style, need = self.cfg.command_style, STYLE_MODE[self.cfg.command_style]
+        if not st.link_ok:
+            age = "never" if st.last_rx_age is None else f"{st.last_rx_age:.1f} s ago"
+            return f"link lost: last message from sysid {self.target_system} {age}"
+        if not st.armed or st.mode != need:
+            return (f"the {style} style ({STYLE_MESSAGE[style]}) needs {need} mode and armed; "
+                    f"the vehicle is {st.mode}, {'armed' if st.armed else 'disarmed'}: call arm()"
+                    f" (it selects {need}); a failsafe or the pilot may have changed it")
+        return None
+
+    def state(self) -> LinkState:
+        now = self._clock()
+        with self._lock:
+            age = None if self._rx_t is None or self._hb_t is None else now - self._rx_t
+            text = self._texts[-1] if self._texts else (None, None)
+            return LinkState(
+                vehicle_type=self.vehicle_type,
+                link_ok=age is not None and age <= self.cfg.heartbeat_timeout_s,
+                last_rx_age=age, armed=self._armed,
+                mode=MODE_NAMES.get(self._mode, str(self._mode)) if self._mode is not None
+                else "UNKNOWN",
+                speed_mps=self._speed, speed_t=self._speed_t, pose=self._pose,
+                battery_V=self._battery, battery_t=self._battery_t,
+                status_text=text[1], status_text_t=text[0], outages=self.outages)

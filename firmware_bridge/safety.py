@@ -1,0 +1,303 @@
+"""The safety layer shared by both backends: the last software line between an agent and a motor.
+
+Layered dead-man timers, each shorter than the one below it (docs/bridge.md):
+the bridge's command watchdog (``watchdog_s``, 0.25 s) stops the car when the agent hangs; the
+firmware's own timeout (GUID_TIMEOUT / RC_OVERRIDE_TIME / VESC app timeout) stops it when the
+bridge process dies. On top: clamps and slew limits, a latched e-stop, neutral-then-disarm on
+close / SIGTERM / exception / link loss, and no motion after any of those without an explicit
+``arm()`` followed by a fresh command.
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+
+from firmware_bridge.backend import Link
+from firmware_bridge.config import BridgeConfig, Limits
+from firmware_bridge.errors import ArmRefusedError, NotReadyError
+from firmware_bridge.vehicle import NEUTRAL, Setpoint, Telemetry
+
+log = logging.getLogger(__name__)
+
+
+def _toward(value: float, target: float, max_step: float) -> float:
+    return target if abs(target - value) <= max_step else value + math.copysign(max_step, target - value)
+
+
+class SlewLimiter:
+    """Clamp to the limits, then rate-limit steering and speed (asymmetric accel/decel).
+
+    A sign change of speed brakes to zero at ``decel_mps2`` before accelerating the other way.
+    """
+
+    def __init__(self, limits: Limits) -> None:
+        self.limits = limits
+        self.output = NEUTRAL
+
+    def clamp(self, sp: Setpoint) -> Setpoint:
+        lim = self.limits
+        steer = min(max(sp.steering_rad, -lim.steering_max_rad), lim.steering_max_rad)
+        speed = min(max(sp.speed_mps, lim.speed_min_mps), lim.speed_max_mps)
+        return Setpoint(steer, speed)
+
+    def reset(self, sp: Setpoint = NEUTRAL) -> None:
+        self.output = sp
+
+    def step(self, target: Setpoint, dt: float) -> Setpoint:
+        lim, out = self.limits, self.output
+        target = self.clamp(target)
+        dt = max(dt, 0.0)
+        steer = _toward(out.steering_rad, target.steering_rad, lim.steering_slew_rad_s * dt)
+        v, u = out.speed_mps, target.speed_mps
+        if v * u < 0:  # reversing direction: brake to zero first
+            speed = _toward(v, 0.0, lim.decel_mps2 * dt)
+        elif abs(u) > abs(v):
+            speed = _toward(v, u, lim.accel_mps2 * dt)
+        else:
+            speed = _toward(v, u, lim.decel_mps2 * dt)
+        self.output = Setpoint(steer, speed)
+        return self.output
+
+
+class SafeVehicle:
+    """``vehicle.Vehicle`` over any ``backend.Link``; owns a sender thread at ``rate_hz``.
+
+    The thread re-sends the limited command every period (firmware timeouts need a steady stream),
+    and switches to neutral the moment the newest command is older than ``watchdog_s``.
+    """
+
+    def __init__(self, link: Link, config: BridgeConfig | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.link = link
+        self.cfg = config or BridgeConfig()
+        self._clock = clock
+        self._limiter = SlewLimiter(self.cfg.limits)
+        self._lock = threading.RLock()
+        self._target: Setpoint | None = None
+        self._target_t: float | None = None
+        self._needs_arm = True
+        self._estop = False
+        self._watchdog_tripped = False
+        self._connected = False
+        self._closed = False
+        self._link_was_ok = False
+        self._outages_seen = 0
+        self._disarm_pending = False
+        self._disarm_sent_t = -1e9
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.watchdog_trips = 0
+        self.faults = 0
+        self.last_fault: str | None = None
+
+    # --- the Vehicle interface -----------------------------------------------------------------
+
+    def connect(self) -> None:
+        if self._closed:
+            raise NotReadyError("this bridge was closed; make a new one")
+        self.link.connect()
+        st = self.link.state()
+        if st.armed:  # never inherit an armed vehicle: neutral, disarm, wait for our own arm()
+            log.warning("vehicle was armed at connect: sending neutral and disarming")
+            self.link.send(NEUTRAL)
+            self.link.disarm(wait=True)
+        self._connected = True
+        self._link_was_ok = True
+        self._outages_seen = st.outages
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="bridge-sender", daemon=True)
+        self._thread.start()
+        atexit.register(self.close)
+
+    def arm(self) -> None:
+        with self._lock:
+            if self._estop:
+                raise ArmRefusedError("e-stop is latched: call clear_estop() before arm()")
+            if not self._connected or self._closed:
+                raise ArmRefusedError("not connected: call connect() before arm()")
+            if not self.link.state().link_ok:
+                raise ArmRefusedError(f"link to {self.link.url} is down: cannot arm")
+            self._target = self._target_t = None  # only commands sent after arming count
+            self._limiter.reset()
+        self.link.arm()  # raises ArmRefusedError with the vehicle's reason
+        with self._lock:
+            self._needs_arm = False
+            self._disarm_pending = False
+            self._watchdog_tripped = False
+
+    def disarm(self) -> None:
+        with self._lock:
+            self._needs_arm = True
+            self._target = self._target_t = None
+            self._limiter.reset()
+        self.link.send(NEUTRAL)
+        self.link.disarm(wait=True)
+
+    def command(self, steering_rad: float, speed_mps: float) -> None:
+        if not (math.isfinite(steering_rad) and math.isfinite(speed_mps)):
+            raise ValueError(f"command must be finite, got ({steering_rad}, {speed_mps})")
+        with self._lock:
+            self._target = Setpoint(float(steering_rad), float(speed_mps))
+            self._target_t = self._clock()
+            reason = self._not_ready()
+        if reason:
+            raise NotReadyError(reason)
+
+    def telemetry(self) -> Telemetry:
+        st = self.link.state()
+        with self._lock:
+            return Telemetry(
+                t=self._clock(), vehicle_type=st.vehicle_type, link_ok=st.link_ok,
+                last_heartbeat_age=st.last_rx_age, armed=st.armed, mode=st.mode,
+                speed_mps=st.speed_mps, speed_t=st.speed_t, pose=st.pose,
+                battery_V=st.battery_V, battery_t=st.battery_t, estop=self._estop,
+                watchdog_tripped=self._watchdog_tripped, needs_arm=self._needs_arm,
+                command=self._limiter.output, command_t=self._target_t,
+                status_text=st.status_text, status_text_t=st.status_text_t)
+
+    def estop(self) -> None:
+        """Never raises: latch first, then try to stop the car through whatever link is left."""
+        with self._lock:
+            self._estop = True
+            self._needs_arm = True
+            self._disarm_pending = True
+            self._disarm_sent_t = self._clock()
+            self._target = self._target_t = None
+            self._limiter.reset()
+        self._best_effort(lambda: self.link.send(NEUTRAL), "estop neutral")
+        self._best_effort(lambda: self.link.disarm(force=True, wait=False), "estop disarm")
+        log.warning("E-STOP latched")
+
+    def clear_estop(self) -> None:
+        with self._lock:
+            self._estop = False  # _needs_arm stays set: arm() and a fresh command are required
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._needs_arm = True
+            self._target = self._target_t = None
+            self._limiter.reset()
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+        if self._connected:
+            self._best_effort(lambda: self.link.send(NEUTRAL), "close neutral")
+            self._best_effort(lambda: self.link.disarm(wait=True), "close disarm")
+        self._best_effort(self.link.close, "close link")
+        atexit.unregister(self.close)
+
+    def __enter__(self) -> SafeVehicle:
+        if not self._connected:
+            self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- internals -----------------------------------------------------------------------------
+
+    def _not_ready(self) -> str | None:
+        if self._closed:
+            return "the bridge is closed"
+        if self._estop:
+            return "e-stop is latched: call clear_estop(), then arm()"
+        if self._needs_arm:
+            return ("not armed by the bridge: call arm() (required after connect, disarm, "
+                    "link loss, e-stop or the vehicle leaving the commanded state)")
+        return self.link.ready()
+
+    def _best_effort(self, fn: Callable[[], object], what: str) -> None:
+        try:
+            fn()
+        except Exception as e:  # the safety path must not raise; record and go on
+            self.faults += 1
+            self.last_fault = f"{what}: {type(e).__name__}: {e}"
+            log.warning("%s", self.last_fault)
+
+    def _run(self) -> None:
+        period = 1.0 / self.cfg.rate_hz
+        next_t = self._clock()
+        last = next_t
+        while not self._stop.is_set():
+            now = self._clock()
+            try:
+                self._tick(now, now - last)
+            except Exception as e:  # keep the neutral stream alive whatever happened
+                self.faults += 1
+                self.last_fault = f"sender: {type(e).__name__}: {e}"
+                log.exception("bridge sender tick failed; forcing neutral and re-arm")
+                with self._lock:
+                    self._needs_arm = True
+                    self._limiter.reset()
+                self._best_effort(lambda: self.link.send(NEUTRAL), "fault neutral")
+            last = now
+            next_t += period
+            if next_t < now:  # overran: skip the missed ticks instead of bursting
+                next_t = now + period
+            wake = next_t
+            with self._lock:  # wake exactly when the watchdog expires, not a tick later
+                if self._target_t is not None and not self._watchdog_tripped:
+                    wake = min(wake, self._target_t + self.cfg.watchdog_s + 1e-4)
+            self._stop.wait(max(0.0, wake - self._clock()))
+
+    def _tick(self, now: float, dt: float) -> None:
+        st = self.link.state()
+        disarm = False
+        with self._lock:
+            # an outage the sampling missed (silence longer than the timeout, then back between
+            # two ticks) is still an outage: the backend counts them as they end
+            outage = not st.link_ok or st.outages != self._outages_seen
+            self._outages_seen = st.outages
+            if outage and self._link_was_ok:
+                log.warning("link to %s lost: neutral, and re-arm required", self.link.url)
+                self._needs_arm = True
+                self._target = self._target_t = None
+                self._link_was_ok = False
+            if st.link_ok and not self._link_was_ok:
+                self._link_was_ok = True
+                if st.armed:
+                    log.warning("link regained with the vehicle armed: disarming")
+                    self._disarm_pending = True
+            if self._disarm_pending:
+                if not st.armed:
+                    self._disarm_pending = False
+                elif now - self._disarm_sent_t >= 0.5:  # fire and forget, retried until it took
+                    self._disarm_sent_t = now
+                    disarm = True
+            if not self._needs_arm and self.link.ready() is not None:
+                log.warning("vehicle left the commanded state (%s): re-arm required",
+                            self.link.ready())
+                self._needs_arm = True
+            stale = self._target_t is None or now - self._target_t > self.cfg.watchdog_s
+            if self._estop or self._needs_arm or self._target is None or stale:
+                if self._target is not None and stale and not self._watchdog_tripped:
+                    self.watchdog_trips += 1
+                    log.warning("watchdog: no command for %.0f ms, sending neutral",
+                                1e3 * self.cfg.watchdog_s)
+                self._watchdog_tripped = self._target is not None and stale
+                self._limiter.reset()
+                sp = NEUTRAL
+            else:
+                self._watchdog_tripped = False
+                sp = self._limiter.step(self._target, dt)
+        self.link.send(sp)
+        if disarm:
+            self.link.disarm(force=self._estop, wait=False)
+
+
+def sigterm_to_exit() -> None:
+    """Turn SIGTERM into SystemExit in the main thread, so ``finally``/``with`` run ``close()``."""
+
+    def _handler(signum: int, frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _handler)

@@ -1,0 +1,279 @@
+"""The MAVLink backend against the twin's mock ArduPilot Rover over real UDP loopback."""
+
+import json
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from firmware_bridge.cli import PROBE_KEYS
+from firmware_bridge.errors import (
+    ArmRefusedError,
+    NotReadyError,
+    SilentVehicleError,
+    UnsupportedVehicleError,
+    UrlError,
+)
+from sim.routes import load_routes
+from sim.serve import WorldTwin
+from tests.firmware_bridge.bridge_rig import rover_url, run_cli, start_cli, start_serve, wait_for
+
+
+def _pursuit(pose, line, lookahead=1.0, wheelbase=0.325):
+    proj = line.project(np.array([pose.x, pose.y]))
+    tx, ty = line.point_at(proj.s + lookahead)
+    alpha = math.atan2(ty - pose.y, tx - pose.x) - pose.yaw
+    alpha = math.atan2(math.sin(alpha), math.cos(alpha))
+    return math.atan(2 * wheelbase * math.sin(alpha) / lookahead), proj.distance
+
+
+def test_route_segment_telemetry_matches_twin_truth(rover, bridge):
+    route = load_routes("train")[0]
+    twin = WorldTwin(route, seed=0, pedestrians=0)
+    rig = rover(twin=twin)
+    v = bridge("mavlink", rover_url(rig))
+    v.arm()
+    assert rig.device.mode_name == "GUIDED" and rig.device.armed
+    start = np.array([twin.state.pose.x, twin.state.pose.y])
+    assert wait_for(lambda: v.telemetry().pose is not None, 1.0)  # first ATTITUDE + position
+    checked, max_dev = 0, 0.0
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end:
+        tel = v.telemetry()
+        assert tel.link_ok and tel.pose is not None and tel.t - tel.pose.t < 0.25  # fresh
+        steer, dev = _pursuit(tel.pose, route.line)
+        max_dev = max(max_dev, dev)
+        v.command(steer, 1.0)
+        # the telemetry is one of the states the twin produced (float32 on the wire)
+        truths = [s for _, _, s in list(rig.log)[-40:]]
+        best = min(truths, key=lambda s: math.hypot(s.pose.x - tel.pose.x, s.pose.y - tel.pose.y))
+        assert math.hypot(best.pose.x - tel.pose.x, best.pose.y - tel.pose.y) < 1e-3
+        # yaw comes from ATTITUDE, which may be one publish apart from LOCAL_POSITION_NED
+        assert abs(math.remainder(best.pose.yaw - tel.pose.yaw, math.tau)) < 0.02
+        assert tel.speed_mps == pytest.approx(best.speed_mps, abs=2e-3)
+        assert tel.battery_V == pytest.approx(best.battery_V, abs=1e-3)
+        checked += 1
+        time.sleep(0.05)
+    final = rig.truth
+    assert checked > 30
+    assert np.hypot(final.pose.x - start[0], final.pose.y - start[1]) > 2.0  # it drove
+    assert max_dev < 0.5 and final.speed_mps > 0.7  # along the route
+
+
+@pytest.mark.parametrize("style, param", [("attitude", "GUID_TIMEOUT"),
+                                          ("rc_override", "RC_OVERRIDE_TIME"),
+                                          ("manual_control", "RC_OVERRIDE_TIME")])
+def test_command_styles_reach_the_firmware(rover, bridge, style, param):
+    rig = rover()
+    v = bridge("mavlink", rover_url(rig), mavlink={"command_style": style})
+    assert rig.device.params[param] == 1.0  # the bridge pushed the firmware timeout
+    with pytest.raises(NotReadyError, match="arm"):
+        v.command(0.2, 1.0)
+    v.arm()
+    assert rig.device.mode_name == ("GUIDED" if style == "attitude" else "MANUAL")
+    end = time.monotonic() + 1.5
+    while time.monotonic() < end and not (rig.output and rig.output.speed_mps > 0.999):
+        v.command(0.2, 1.0)
+        time.sleep(0.02)
+    out = rig.output
+    tol = 1e-4 if style == "attitude" else 5e-3  # integer PWM steps
+    assert out.steering_rad == pytest.approx(0.2, abs=tol)
+    assert out.speed_mps == pytest.approx(1.0, abs=tol)
+
+
+def test_preconditions_are_explained(rover, bridge):
+    rig = rover()
+    v = bridge("mavlink", rover_url(rig))
+    v.arm()
+    rig.device.mode = 4  # a pilot (or failsafe) switches to HOLD behind the bridge's back
+    assert wait_for(lambda: v.telemetry().mode == "HOLD", 2.0)
+    with pytest.raises(NotReadyError, match="arm"):
+        v.command(0.0, 0.5)
+    assert "needs GUIDED" in v.link.ready()
+
+
+def test_refused_arm_surfaces_the_prearm_reason(rover, bridge):
+    rig = rover(params={"BATT_ARM_VOLT": 9.0})  # the twin's battery reads 8 V
+    v = bridge("mavlink", rover_url(rig))
+    with pytest.raises(ArmRefusedError, match=r"DENIED.*PreArm: Battery 1 below minimum"):
+        v.arm()
+    assert not rig.device.armed
+
+
+def test_silent_vehicle_and_wrong_urls(bridge):
+    silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent.bind(("127.0.0.1", 0))
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(SilentVehicleError, match="no HEARTBEAT"):
+            bridge("mavlink", f"udpout:127.0.0.1:{silent.getsockname()[1]}",
+                   mavlink={"connect_timeout_s": 0.3})
+        assert time.monotonic() - t0 < 1.5
+    finally:
+        silent.close()
+    for url in ("udpout:127.0.0.1", "bogus:thing", "udpout:127.0.0.1:99999",
+                "udpout:no-such-host.invalid:14550"):
+        with pytest.raises(UrlError):
+            bridge("mavlink", url)
+
+
+def test_not_a_rover_is_refused(bridge):
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.1)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    stop = threading.Event()
+
+    def copter():
+        while not stop.is_set():
+            try:
+                _, addr = sock.recvfrom(2048)
+            except OSError:
+                continue
+            hb = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR,
+                                      mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 3)
+            sock.sendto(hb.pack(mav), addr)
+
+    t = threading.Thread(target=copter, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(UnsupportedVehicleError, match="QUADROTOR"):
+            bridge("mavlink", f"udpout:127.0.0.1:{sock.getsockname()[1]}")
+    finally:
+        stop.set()
+        t.join()
+        sock.close()
+
+
+def test_hung_agent_watchdog_stops_within_300ms(rover, bridge):
+    rig = rover()
+    v = bridge("mavlink", rover_url(rig))
+    v.arm()
+    for _ in range(25):
+        v.command(0.1, 1.0)
+        time.sleep(0.02)
+    v.command(0.1, 1.0)
+    t_last = time.monotonic()  # the agent hangs here
+    assert rig.output.speed_mps > 0.9
+    dt = rig.stop_time_after(t_last, timeout=1.0)
+    assert dt is not None and dt < 0.3, dt
+    assert v.telemetry().watchdog_tripped
+    assert rig.device.armed  # the watchdog stops, it does not disarm
+
+
+def test_estop_forces_disarm(rover, bridge):
+    rig = rover()
+    v = bridge("mavlink", rover_url(rig))
+    v.arm()
+    v.command(0.0, 1.0)
+    assert rig.wait_until(lambda c: c.speed_mps > 0.5, 1.0)
+    v.estop()
+    assert wait_for(lambda: not rig.device.armed, 0.5)
+    with pytest.raises(NotReadyError, match="e-stop"):
+        v.command(0.0, 1.0)
+    with pytest.raises(ArmRefusedError):
+        v.arm()
+    v.clear_estop()
+    v.arm()
+    v.command(0.0, 1.0)
+    assert rig.wait_until(lambda c: c.speed_mps > 0.5, 1.0)
+
+
+def test_no_motion_after_reconnect_without_rearm(rover, bridge):
+    rig = rover()
+    v = bridge("mavlink", rover_url(rig), mavlink={"heartbeat_timeout_s": 0.4})
+    v.arm()
+    v.command(0.0, 1.0)
+    assert rig.wait_until(lambda c: c.speed_mps > 0.5, 1.0)
+    rig.stop()  # the radio link drops: the vehicle goes silent
+    assert wait_for(lambda: not v.telemetry().link_ok, 1.5)
+    rig.start()
+    assert wait_for(lambda: v.telemetry().link_ok, 1.5)
+    assert wait_for(lambda: not rig.device.armed, 1.0)  # the bridge disarmed it on return
+    t_back = time.monotonic()
+    for _ in range(10):  # the agent keeps commanding: refused, nothing moves
+        with pytest.raises(NotReadyError, match="arm"):
+            v.command(0.0, 1.0)
+        time.sleep(0.02)
+    assert rig.wait_until(lambda c: c.speed_mps != 0.0, 0.1, after=t_back) is None
+    v.arm()
+    v.command(0.0, 1.0)
+    assert rig.wait_until(lambda c: c.speed_mps > 0.5, 1.0)
+
+
+@pytest.mark.parametrize("style", ["attitude", "rc_override"])
+def test_sigkill_of_the_commanding_process_stops_the_car(rover, style):
+    rig = rover()
+    proc = start_cli("drive", "--link", "mavlink", "--url", rover_url(rig), "--style", style,
+                     "--speed", "1.0", "--seconds", "30", "--quiet")
+    try:
+        assert rig.wait_until(lambda c: c.speed_mps > 0.9, 15.0), proc.stderr.read1()
+        proc.kill()  # SIGKILL: no cleanup runs, only the firmware's own timeout can stop it
+        t_kill = time.monotonic()
+        dt = rig.stop_time_after(t_kill, timeout=3.0)
+        assert dt is not None and dt < 1.5, dt
+        assert dt > 0.5  # not instant: the firmware timeout (1.0 s, pushed by the bridge) fired
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_cli_errors_are_one_line(rover, tmp_path):
+    bad = run_cli("probe", "--url", "nonsense")
+    assert bad.returncode == 1 and bad.stderr.count("\n") == 1 and "UrlError" in bad.stderr
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[mavlink]\nconnect_timeout_s = 0.3\n")
+    silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent.bind(("127.0.0.1", 0))
+    try:
+        r = run_cli("probe", "--config", str(cfg), "--url",
+                    f"udpout:127.0.0.1:{silent.getsockname()[1]}")
+    finally:
+        silent.close()
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "SilentVehicleError" in r.stderr
+    rig = rover(params={"BATT_ARM_VOLT": 9.0})
+    r = run_cli("drive", "--url", rover_url(rig), "--speed", "0.5", "--seconds", "1")
+    assert r.returncode == 1 and r.stderr.count("\n") == 1
+    assert "ArmRefusedError" in r.stderr and "PreArm: Battery 1" in r.stderr
+    kb = run_cli("drive", "--keyboard", "--url", rover_url(rig))  # stdin is not a terminal
+    assert kb.returncode == 1 and "interactive terminal" in kb.stderr
+    for res in (bad, r, kb):
+        assert "Traceback" not in res.stderr + res.stdout
+        assert res.stderr.count("\n") == 1
+
+
+def test_probe_against_sim_serve_reports_rover_mode_arming_speed():
+    proc, banner = start_serve("--vehicle", "mavlink", "--address", "127.0.0.1:0", "--realtime",
+                               "--pedestrians", "0")
+    url = banner.rsplit(" ", 1)[-1]
+    drive = None
+    try:
+        r = run_cli("probe", "--url", url, "--json")
+        assert r.returncode == 0, r.stderr
+        rep = json.loads(r.stdout)
+        assert tuple(rep) == PROBE_KEYS
+        assert rep == {"vehicle_type": "rover", "mode": "MANUAL", "armed": False,
+                       "speed_mps": pytest.approx(0.0, abs=0.02), "battery_V": 8.0,
+                       "link_ok": True}
+        drive = start_cli("drive", "--url", url, "--speed", "1.0", "--seconds", "20", "--quiet")
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            rep = json.loads(run_cli("probe", "--url", url, "--json").stdout)
+            if rep["speed_mps"] > 0.8:
+                break
+        assert rep["mode"] == "GUIDED" and rep["armed"] is True
+        assert rep["speed_mps"] == pytest.approx(1.0, abs=0.2)  # the twin's physics speed
+        drive.terminate()  # SIGTERM: the bridge sends neutral, then disarms, on the way out
+        assert drive.wait(10) == 143
+        rep = json.loads(run_cli("probe", "--url", url, "--json").stdout)
+        assert rep["armed"] is False and rep["mode"] == "GUIDED"
+    finally:
+        if drive is not None:
+            drive.kill()
+            drive.wait(10)
+        proc.terminate()
+        proc.wait(10)

@@ -1,0 +1,81 @@
+"""``sim.serve``: the device/twin loop in lockstep and real time, the kinematic stand-in, the CLI."""
+
+import math
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from sim.devices.device import Every
+from sim.devices.mavlink_rover import MavlinkRover, _Guided
+from sim.serve import KinematicTwin, Server
+from sim.types import Command
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_every_is_drift_free_and_never_bursts():
+    e = Every(10.0)
+    hits = [k for k in range(1000) if e.due(k * 0.001)]  # 1 s at 1 kHz
+    assert hits == list(range(0, 1000, 100))
+    e = Every(10.0)
+    assert e.due(0.0) and not e.due(0.05) and e.due(0.1)
+    assert e.due(1.0) and not e.due(1.01)  # a long stall gives one tick, not ten
+    assert not Every(0.0).due(5.0)
+
+
+def test_kinematic_twin_follows_the_bicycle_model():
+    twin = KinematicTwin(period_s=0.01, steering_rate_rad_s=100.0, accel_mps2=100.0)
+    for _ in range(300):
+        s = twin.step(Command(0.3, 1.0))
+    assert s.speed_mps == pytest.approx(1.0) and s.steering_rad == pytest.approx(0.3)
+    before = s.pose.yaw
+    s = twin.step(Command(0.3, 1.0))
+    assert s.pose.yaw - before == pytest.approx(1.0 * math.tan(0.3) / 0.325 * 0.01, rel=1e-6)
+    assert s.t == pytest.approx(3.01)
+
+
+def test_lockstep_tick_drives_device_timeouts_in_simulated_time():
+    dev = MavlinkRover(("127.0.0.1", 0))
+    try:
+        server = Server(KinematicTwin(), dev)
+        dev.armed, dev.mode = True, 15  # GUIDED
+        dev._guided = _Guided(speed=1.0, t=0.0, yaw_rate=0.0)
+        speeds = [server.tick().speed_mps for _ in range(80)]  # 4 s of simulated time
+        assert server.sim_t == pytest.approx(4.0)
+        assert max(speeds) > 0.9 and server.last_command == Command(0.0, 0.0)  # GUID_TIMEOUT
+        assert any("target not received" in t for _, t in dev.texts)
+    finally:
+        dev.close()
+
+
+def test_realtime_run_keeps_the_control_rate():
+    dev = MavlinkRover(("127.0.0.1", 0))
+    try:
+        ticks = []
+        server = Server(KinematicTwin(period_s=0.05), dev,
+                        on_tick=lambda now, cmd, state: ticks.append(now))
+        stop = threading.Event()
+        t0 = time.monotonic()
+        server.run(stop, duration_s=0.5)
+        assert time.monotonic() - t0 == pytest.approx(0.5, abs=0.1)
+        assert 8 <= len(ticks) <= 11  # 20 Hz
+        gaps = [b - a for a, b in zip(ticks, ticks[1:], strict=False)]
+        assert min(gaps) > 0.02  # a late tick is skipped, never followed by a burst
+        assert ticks[-1] - ticks[0] == pytest.approx(0.05 * (len(ticks) - 1), abs=0.03)
+    finally:
+        dev.close()
+
+
+def test_cli_needs_realtime_and_reports_bad_params():
+    r = subprocess.run([sys.executable, "-m", "sim", "serve", "--twin", "kinematic"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and "--realtime" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "sim", "serve", "--realtime", "--twin", "kinematic",
+                        "--address", "127.0.0.1:0", "--param", "NOPE=1"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 1 and "unknown twin parameter 'NOPE'" in r.stderr
+    assert "Traceback" not in r.stderr
