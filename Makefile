@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint models bench clean venv
+.PHONY: demo demo-expert test lint models bench clean venv
 
 venv: $(STAMP)
 
@@ -15,8 +15,11 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m sim run --policy expert --density high --routes eval --episodes 6 --trajectories runs/demo_trajectories.json
-	$(PY) -m sim plot --run runs/demo_trajectories.json --routes eval --out runs/demo.png
+	$(PY) -m onboard demo --models models/default --density high --routes eval
+
+demo-expert: $(STAMP)
+	$(PY) -m sim run --policy expert --density high --routes eval --episodes 6 --trajectories runs/expert/trajectories.json
+	$(PY) -m sim plot --run runs/expert/trajectories.json --routes eval --out runs/expert/trajectories.png
 
 test: $(STAMP)
 	$(PY) -m ruff check .

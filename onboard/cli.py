@@ -17,6 +17,7 @@ COMMAND_MODULES = {
     "init": "onboard.profile",
     "drive": "onboard.drive",
     "bench": "onboard.bench",
+    "demo": "onboard.demo",
 }
 
 
