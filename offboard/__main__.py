@@ -1,0 +1,3 @@
+from offboard.cli import main
+
+raise SystemExit(main())

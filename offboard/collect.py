@@ -1,0 +1,290 @@
+"""``python -m offboard collect``: record expert runs in the twin as an imitation-learning dataset.
+
+    python -m offboard collect --episodes 48 --densities low,medium,high,crowd --routes train \\
+        --out data/expert
+
+Episode ``i`` of the plan drives density ``densities[i % D]`` on route ``routes[(i // D) % R]`` with
+seed ``seed + i``, so a plan is reproducible and densities are balanced. Each episode is written as
+it finishes (offboard.dataset: ``episodes/ep_00000.npz`` + ``manifest.json``); re-running the same
+command skips the episodes already on disk (resume), and a larger ``--episodes`` extends the
+dataset. ``--workers`` runs episodes in parallel processes (one twin each).
+
+``--steer-noise`` perturbs the *executed* steering with temporally correlated noise (DART-style)
+while the dataset keeps the expert's clean label, so the policies also learn to recover from
+off-route states they would otherwise never see.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from offboard.dataset import (
+    FORMAT,
+    DatasetError,
+    new_manifest,
+    read_manifest,
+    write_episode,
+    write_manifest,
+)
+
+
+@dataclass(frozen=True)
+class CollectPlan:
+    episodes: int
+    densities: tuple[str, ...]
+    routes: str
+    seed: int = 0
+    steer_noise_rad: float = 0.0
+    noise_tau_s: float = 0.5
+    every: int = 1  # record every k-th control tick
+
+    def episode(self, i: int, route_names: list[str]) -> dict[str, Any]:
+        d = len(self.densities)
+        return {"index": i, "density": self.densities[i % d],
+                "route": route_names[(i // d) % len(route_names)], "seed": self.seed + i}
+
+
+class _NoisyExpert:
+    """The expert, with its executed steering perturbed; ``label`` keeps the clean command."""
+
+    def __init__(self, expert: Any, std: float, tau_s: float, dt: float, seed: int) -> None:
+        self.expert, self.std = expert, std
+        self.name, self.payload_bytes = expert.name, expert.payload_bytes
+        self.alpha = float(np.exp(-dt / tau_s)) if tau_s > 0 else 0.0
+        self.rng = np.random.default_rng([seed, 11])
+        self.noise = 0.0
+        self.label = None
+
+    def reset(self, world: Any) -> None:
+        self.expert.reset(world)
+        self.noise = 0.0
+
+    def act(self, obs: Any) -> Any:
+        from dataclasses import replace
+
+        decision = self.expert.act(obs)
+        self.label = decision.command
+        if self.std <= 0:
+            return decision
+        self.noise = (self.alpha * self.noise
+                      + np.sqrt(1 - self.alpha**2) * self.rng.normal(0.0, self.std))
+        cmd = replace(decision.command, steering_rad=decision.command.steering_rad + self.noise)
+        return replace(decision, command=cmd)
+
+
+def expert_blocked(expert: Any) -> bool:
+    """Whether the expert is halting for a pedestrian at this tick (``Expert.blocked``)."""
+    return bool(expert.blocked)
+
+
+def record_episode(world: Any, plan: CollectPlan, job: dict[str, Any], routes: dict[str, Any]
+                   ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Drive one expert episode; returns the arrays and the episode's manifest entry."""
+    from sim.config import pedestrian_count
+    from sim.expert import Expert
+    from sim.runner import run_episode
+
+    car = world.cfg.car
+    expert = Expert()
+    policy = _NoisyExpert(expert, plan.steer_noise_rad, plan.noise_tau_s, world.cfg.dt,
+                          job["seed"])
+    rows: dict[str, list] = {k: [] for k in ("images", "goals", "actions", "ranges", "poses",
+                                             "speeds", "t", "blocked")}
+    tick = [0]
+
+    def on_step(obs: Any, decision: Any, result: Any) -> None:
+        k = tick[0]
+        tick[0] += 1
+        if k % plan.every:
+            return
+        label = policy.label
+        rows["images"].append(obs.image.rgb)
+        rows["goals"].append(obs.goal)
+        rows["actions"].append((np.clip(label.steering_rad / car.max_steering_rad, -1, 1),
+                                np.clip(label.speed_mps / car.max_speed_mps, 0, 1)))
+        rows["ranges"].append(obs.scan.ranges)
+        p = obs.truth.pose
+        rows["poses"].append((p.x, p.y, p.yaw))
+        rows["speeds"].append(obs.truth.speed_mps)
+        rows["t"].append(obs.t)
+        rows["blocked"].append(expert_blocked(expert))
+
+    peds = pedestrian_count(job["density"], None)
+    rec = run_episode(world, policy, routes[job["route"]], job["seed"], peds, on_step=on_step)
+    arrays = {k: np.asarray(v) for k, v in rows.items()}
+    m = rec.to_json()
+    entry = {**job, "pedestrians": peds, "steps": len(arrays["images"]), "ticks": rec.steps,
+             "reason": rec.reason, "RC": m.get("RC"), "SR": m.get("SR"),
+             "collisions": m.get("collisions"), "NS": m.get("NS"),
+             "blocked_frac": round(float(arrays["blocked"].mean()), 4) if len(arrays["blocked"])
+             else 0.0}
+    return arrays, entry
+
+
+# -- parallel workers ------------------------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(plan: CollectPlan, out: str, twin_config: Any) -> None:
+    from sim.routes import load_routes
+    from sim.world import TwinWorld
+
+    _WORKER.update(plan=plan, out=out, world=TwinWorld(twin_config),
+                   routes={r.name: r for r in load_routes(plan.routes)})
+
+
+def _worker_run(job: dict[str, Any]) -> dict[str, Any]:
+    arrays, entry = record_episode(_WORKER["world"], _WORKER["plan"], job, _WORKER["routes"])
+    if entry["steps"] == 0:
+        raise RuntimeError(f"episode {job['index']} recorded no frames")
+    entry["file"] = write_episode(_WORKER["out"], job["index"], arrays)
+    return entry
+
+
+def collect(plan: CollectPlan, out: str | Path, workers: int = 1, progress: bool = True,
+            twin_config: Any = None) -> dict[str, Any]:
+    """Record the plan's missing episodes into ``out``; returns the manifest."""
+    from sim.config import DENSITIES, TwinConfig
+    from sim.expert import ExpertParams
+    from sim.routes import load_routes
+
+    out = Path(out)
+    for d in plan.densities:
+        if d not in DENSITIES:
+            raise ValueError(f"unknown density {d!r}; choose from {', '.join(DENSITIES)}")
+    twin_config = twin_config or TwinConfig()
+    if not twin_config.render:
+        raise ValueError("collect needs camera frames: the twin config has render=False")
+    route_names = [r.name for r in load_routes(plan.routes)]
+    if (out / "manifest.json").is_file():
+        manifest = read_manifest(out)
+        old = manifest.get("plan", {})
+        for key in ("densities", "routes", "seed", "steer_noise_rad", "every"):
+            if key in old and old[key] != _jsonable(getattr(plan, key)):
+                raise DatasetError(f"{out} was collected with {key}={old[key]!r}, not "
+                                   f"{getattr(plan, key)!r}: use another --out, or the same "
+                                   "settings to resume")
+    else:
+        manifest = new_manifest()
+    cam = twin_config.camera
+    manifest.update({
+        "format": FORMAT,
+        "plan": _jsonable(asdict(plan)),
+        "routes": plan.routes, "route_names": route_names,
+        "densities": {d: DENSITIES[d] for d in plan.densities},
+        "image_size": [cam.height, cam.width],
+        "action": {"steering_max_rad": twin_config.car.max_steering_rad,
+                   "speed_max_mps": twin_config.car.max_speed_mps},
+        "control_hz": twin_config.control_hz,
+        "lidar": {"beams": twin_config.lidar.beams, "range_min_m": twin_config.lidar.range_min_m,
+                  "range_max_m": twin_config.lidar.range_max_m},
+        "twin": {"camera": {"width": cam.width, "height": cam.height, "fov_deg": cam.fov_deg},
+                 "randomize": twin_config.randomize,
+                 "goal_lookahead_m": twin_config.goal_lookahead_m,
+                 "max_steps": twin_config.max_steps},
+        "expert": asdict(ExpertParams()),
+        "versions": _versions(),
+    })
+    manifest.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    done = {int(e["index"]) for e in manifest["episodes"] if (out / e["file"]).is_file()}
+    manifest["episodes"] = [e for e in manifest["episodes"] if int(e["index"]) in done]
+    jobs = [plan.episode(i, route_names) for i in range(plan.episodes) if i not in done]
+    write_manifest(out, manifest)
+    if not jobs:
+        return manifest
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc="collect", unit="ep", disable=not progress, file=sys.stderr)
+
+    def finished(entry: dict[str, Any]) -> None:
+        manifest["episodes"].append(entry)
+        write_manifest(out, manifest)
+        bar.update(1)
+        bar.set_postfix(frames=manifest["frames"])
+
+    if workers <= 1:
+        _worker_init(plan, str(out), twin_config)
+        try:
+            for job in jobs:
+                finished(_worker_run(job))
+        finally:
+            _WORKER["world"].close()
+            _WORKER.clear()
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_worker_init,
+                      initargs=(plan, str(out), twin_config)) as pool:
+            for entry in pool.imap_unordered(_worker_run, jobs):
+                finished(entry)
+    bar.close()
+    return manifest
+
+
+def _jsonable(v: Any) -> Any:
+    return json.loads(json.dumps(v, default=list))
+
+
+def _versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version(), "numpy": np.__version__}
+    for pkg in ("unilcd-rc", "pybullet"):
+        with contextlib.suppress(md.PackageNotFoundError):
+            out[pkg] = md.version(pkg)
+    return out
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("collect", help="record expert runs in the twin (IL dataset)",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, required=True, help="episodes in the plan")
+    p.add_argument("--densities", default="low,medium,high,crowd",
+                   help="comma-separated: low, medium, high, crowd (cycled per episode)")
+    p.add_argument("--routes", default="train", help="route set (train, eval) or a route file")
+    p.add_argument("--out", required=True, help="dataset folder (created, or resumed)")
+    p.add_argument("--seed", type=int, default=0, help="episode i uses seed + i")
+    p.add_argument("--steer-noise", type=float, default=0.0,
+                   help="std (rad) of the correlated noise on the executed steering (default 0)")
+    p.add_argument("--every", type=int, default=1, help="record every k-th tick (default 1)")
+    p.add_argument("--workers", type=int, default=1, help="parallel twin processes")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true", help="print a summary as JSON")
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    plan = CollectPlan(episodes=args.episodes,
+                       densities=tuple(d.strip() for d in args.densities.split(",") if d.strip()),
+                       routes=args.routes, seed=args.seed, steer_noise_rad=args.steer_noise,
+                       every=max(1, args.every))
+    t0 = time.monotonic()
+    try:
+        manifest = collect(plan, args.out, workers=args.workers, progress=not args.no_progress)
+    except (ValueError, OSError) as e:
+        print(f"collect failed: {e}", file=sys.stderr)
+        return 1
+    eps = manifest["episodes"]
+    summary = {"out": args.out, "episodes": len(eps), "frames": manifest["frames"],
+               "seconds": round(time.monotonic() - t0, 1),
+               "reasons": {r: sum(e["reason"] == r for e in eps)
+                           for r in sorted({e["reason"] for e in eps})}}
+    print(json.dumps(summary) if args.json else
+          f"{summary['episodes']} episodes, {summary['frames']} frames in {args.out} "
+          f"({summary['reasons']}); next: python -m offboard train-policies --data {args.out} "
+          "--out models/NAME")
+    return 0
