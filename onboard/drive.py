@@ -69,10 +69,12 @@ def grpc_cloud(address: str, token_file: str | None, fp16: bool = True):
 def spawn_twin(vehicle: str, routes: str, density: str, extra: list[str]) -> tuple[
         subprocess.Popen, str, str]:
     """Start ``sim serve`` in lockstep on free ports; returns (process, link address, bus URL)."""
-    cmd = [sys.executable, "-m", "sim", "serve", "--vehicle", vehicle, "--link", "127.0.0.1:0",
-           "--routes", routes, "--density", density, *extra]
     if vehicle == "mavlink":
-        cmd += ["--address", "127.0.0.1:0"]
+        device, address = "mavlink", "127.0.0.1:0"
+    else:  # a VESC on a CAN bus that crosses processes on loopback, on a port of its own
+        device, address = "vesc", f"udp_multicast:239.74.163.2?port={_free_udp_port()}"
+    cmd = [sys.executable, "-m", "sim", "serve", "--vehicle", device, "--address", address,
+           "--link", "127.0.0.1:0", "--routes", routes, "--density", density, *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     link = bus = None
     deadline = time.monotonic() + 60
@@ -90,6 +92,14 @@ def spawn_twin(vehicle: str, routes: str, density: str, extra: list[str]) -> tup
                          "see why")
     threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
     return proc, link, bus
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def drive_twin_episodes(agent: Agent, vehicle, link, plan, pedestrians: int, recorder=None,

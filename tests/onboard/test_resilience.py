@@ -1,0 +1,149 @@
+"""The loop under failure: a dead cloud server, a pedestrian dead ahead, stale sensors."""
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from offboard.serving.server import InferenceServer, ServerConfig
+from onboard.agent import Agent, AgentConfig
+from onboard.bundle import load_bundle
+from onboard.car import ControlLoop, Snapshot, Staleness, run_loop
+from onboard.drive import grpc_cloud
+from onboard.routers import CloudRouter, LocalRouter
+from onboard.safety import SafetySupervisor
+from onboard.types import Image, LaserScan
+from sim.config import TwinConfig
+from sim.world import TwinWorld
+from tests.sim.conftest import straight_route
+
+FRAME = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
+
+
+class FreshPorts:
+    """Sensors that are always fresh: the test is about the cloud, not the sensors."""
+
+    def read(self, now):
+        scan = LaserScan(now, -np.pi, 2 * np.pi / 360, 0.1, 8.0, np.zeros(360, np.float32))
+        return Snapshot(Image(now, FRAME), scan, 0.0, now, np.array([2.0, 0.0], np.float32))
+
+
+class NullVehicle:
+    def __init__(self):
+        self.commands = []
+
+    def command(self, steering, speed):
+        self.commands.append((steering, speed))
+
+
+def test_agent_survives_a_dead_cloud_server_and_comes_back(exported_bundle):
+    bundle = load_bundle(exported_bundle)
+    server = InferenceServer.from_bundle(exported_bundle, ServerConfig(port=0, log_every_s=0))
+    server.start()
+    port = server.port
+    cloud = grpc_cloud(f"127.0.0.1:{port}", None)
+    agent = Agent(bundle, CloudRouter(), cloud, None, AgentConfig(deadline_s=0.02))
+    loop = ControlLoop(agent, FreshPorts(), NullVehicle(), Staleness())
+    sched = run_loop(loop, 20, seconds=1.0)
+    assert loop.sources[-5:] == ["cloud"] * 5  # the cloud answers in time on loopback
+
+    server.stop(grace=0)
+    n = len(loop.sources)
+    sched = run_loop(loop, 20, seconds=2.0)
+    outage = loop.sources[n:]
+    assert outage and set(outage) <= {"fallback"}  # carries on with the local action
+    assert sched.stats.longest_tick_s < sched.period  # no tick overran the 50 ms period
+
+    restarted = InferenceServer.from_bundle(exported_bundle,
+                                            ServerConfig(port=port, log_every_s=0))
+    restarted.start()
+    back_at = time.monotonic()
+    n = len(loop.sources)
+    run_loop(loop, 20, seconds=2.5)
+    after = loop.sources[n:]
+    assert "cloud" in after
+    first_cloud_s = after.index("cloud") / 20
+    assert first_cloud_s <= 2.0, f"cloud used again only after {first_cloud_s:.2f} s"
+    assert time.monotonic() - back_at >= 2.0
+    restarted.stop(grace=0)
+    cloud.client.close()
+
+
+class FullSpeedAhead:
+    """A local head that always says: straight on, full speed (whatever it sees)."""
+
+    def __init__(self, spec):
+        self.spec = spec
+
+    def run(self, feeds):
+        n = feeds["image"].shape[0]
+        return {"embedding": np.zeros((n, 1, 24, 24), np.float32),
+                "router_features": np.zeros((n, 38), np.float32),
+                "action": np.tile(np.array([[0.0, 1.0]], np.float32), (n, 1))}
+
+
+def charge_at_pedestrian(world, agent, distance_m: float) -> str | None:
+    world.reset(0, straight_route(14.0), 0)
+    world.add_pedestrians([[distance_m, 0.0]])
+    agent.reset()
+    obs = world.step(replace_cmd()).obs
+    for _ in range(200):
+        out = agent.tick(obs.t, FRAME, obs.goal, obs.scan, obs.odom.speed_mps)
+        res = world.step(out.command)
+        obs = res.obs
+        if res.done:
+            return res.reason
+    return None
+
+
+def replace_cmd():
+    from onboard.types import Command
+
+    return Command(0.0, 0.0)
+
+
+@pytest.mark.parametrize("supervised", [True, False])
+def test_forced_full_speed_at_a_pedestrian(exported_bundle, supervised):
+    bundle = load_bundle(exported_bundle)
+    world = TwinWorld(replace(TwinConfig(render=False), max_steps=400))  # LiDAR only
+    agent = Agent(bundle, LocalRouter(), None, SafetySupervisor() if supervised else None,
+                  local=FullSpeedAhead(bundle.model("local_head")))
+    rng = np.random.default_rng(1)
+    outcomes = [charge_at_pedestrian(world, agent, float(d)) for d in rng.uniform(2.0, 9.0, 20)]
+    world.close()
+    collisions = outcomes.count("collision")
+    if supervised:
+        assert collisions == 0, outcomes
+        assert agent.counters.interventions > 0
+    else:
+        assert collisions == 20, outcomes
+
+
+def test_stale_sensor_stops_the_car(exported_bundle):
+    bundle = load_bundle(exported_bundle)
+
+    class FrozenCamera(FreshPorts):
+        def read(self, now):
+            snap = super().read(now)
+            return Snapshot(Image(now - 1.0, FRAME), snap.scan, 1.0, now, snap.goal)
+
+    vehicle = NullVehicle()
+    agent = Agent(bundle, LocalRouter())
+    loop = ControlLoop(agent, FrozenCamera(), vehicle, Staleness(camera_s=0.25))
+    for k in range(3):
+        loop.tick(k, time.monotonic())
+    assert vehicle.commands == [(0.0, 0.0)] * 3 and loop.counts["stale"] == 3
+    assert agent.counters.ticks == 0  # the agent never acted on a stale frame
+
+
+def test_a_stage_that_throws_stops_the_car_for_that_tick(exported_bundle):
+    class Broken(FreshPorts):
+        def read(self, now):
+            raise RuntimeError("camera driver fell over")
+
+    vehicle = NullVehicle()
+    loop = ControlLoop(Agent(load_bundle(exported_bundle), LocalRouter()), Broken(), vehicle)
+    loop.tick(0, time.monotonic())
+    assert vehicle.commands == [(0.0, 0.0)] and loop.counts["errors"] == 1
+    assert "camera driver" in loop.last_error
