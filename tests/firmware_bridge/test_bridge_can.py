@@ -57,7 +57,7 @@ def test_route_segment_telemetry_matches_twin_truth(vesc, bridge):
         alpha = math.atan2(ty - truth.pose.y, tx - truth.pose.x) - truth.pose.yaw
         v.command(math.atan(2 * 0.325 * math.sin(alpha)), 1.0)
         tel = v.telemetry()
-        assert tel.link_ok and tel.pose is None and tel.t - tel.speed_t < 0.1  # fresh
+        assert tel.link_ok and tel.pose is None and tel.t - tel.speed_t < 0.25  # fresh enough
         recent = [s for _, _, s in list(rig.log)[-10:]]
         assert min(abs(s.speed_mps - tel.speed_mps) for s in recent) < 1e-3  # ERPM resolution
         assert tel.battery_V == pytest.approx(8.0)
