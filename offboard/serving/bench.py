@@ -1,0 +1,282 @@
+"""Load generator for the cloud server: N cars at a rate, each with its own connection.
+
+Each car is a thread with its own ``onboard.cloud_client.CloudClient`` (its own TCP connection, as
+real cars have), calling the blocking ``infer`` at ``rate_hz`` (0: back-to-back, closed loop) with
+a random phase. Round trips are measured by the client; ``mean_batch`` comes from the server's
+metrics service (None when the server has none, e.g. Triton). Without an address, a server is
+started in a subprocess (its own interpreter, so server and cars do not share a GIL).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import grpc
+import numpy as np
+
+from offboard.serving.proto import open_inference_grpc_pb2 as pb
+from offboard.serving.proto import serving_metrics_pb2 as mpb
+from offboard.serving.proto import serving_metrics_pb2_grpc as mpb_grpc
+from onboard.cloud_client import CloudClient
+
+RESULT_KEYS = ("p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch")
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+class BenchError(RuntimeError):
+    pass
+
+
+@dataclass
+class BenchConfig:
+    cars: int = 1
+    rate_hz: float = 20.0  # per car; 0 = closed loop
+    seconds: float = 10.0
+    address: str | None = None  # None: start a local server
+    token: str | None = None
+    tls_ca: str | None = None
+    tls_server_name: str | None = None
+    model: str = "cloud_head"
+    fp16: bool = True
+    timeout_s: float = 1.0
+    warmup_s: float = 1.0
+    # for the local server only
+    models_dir: str | None = None
+    synthetic_head: str = "small"
+    server_args: list[str] = field(default_factory=list)
+
+
+def default_models_dir() -> Path:
+    here = Path("models/default")
+    return here if here.is_dir() else REPO_ROOT / "models" / "default"
+
+
+class LocalServer:
+    """``python -m offboard serve --port 0 ...`` in a subprocess; ``address`` once it is ready."""
+
+    def __init__(self, models_dir: str | Path, extra: list[str], token_file: str | None = None,
+                 start_timeout_s: float = 120.0) -> None:
+        cmd = [sys.executable, "-m", "offboard", "serve", "--models", str(models_dir),
+               "--host", "127.0.0.1", "--port", "0", "--log-every", "0", *extra]
+        if token_file:
+            cmd += ["--token-file", token_file]
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+            [str(REPO_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+        self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 (lives as long as the server)
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
+                                     env=env)
+        self.address = self._wait_ready(start_timeout_s)
+
+    def _wait_ready(self, timeout_s: float) -> str:
+        result: dict = {}
+
+        def read() -> None:
+            assert self.proc.stdout is not None
+            for line in self.proc.stdout:
+                try:
+                    event = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if isinstance(event, dict) and event.get("event") == "serving":
+                    result["address"] = event["address"]
+                    return
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        reader.join(timeout_s)
+        if "address" not in result:
+            self.stop()
+            self._stderr.seek(0)
+            tail = self._stderr.read().decode(errors="replace").strip().splitlines()[-3:]
+            raise BenchError("the local server did not start: " + (" | ".join(tail) or "timeout"))
+        return result["address"]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._stderr.close()
+
+    def __enter__(self) -> LocalServer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def fetch_metrics(client: CloudClient, timeout_s: float = 5.0) -> dict:
+    """The server's counters (raises grpc.RpcError if it has no metrics service)."""
+    stub = mpb_grpc.ServingMetricsStub(client.channel)
+    reply = stub.GetMetrics(mpb.MetricsRequest(), timeout=timeout_s, metadata=client.metadata)
+    return json.loads(reply.json)
+
+
+def _input_shape(client: CloudClient, model: str, input_name: str) -> tuple[int, ...]:
+    from offboard.serving.proto import open_inference_grpc_pb2_grpc as pb_grpc
+
+    stub = pb_grpc.GRPCInferenceServiceStub(client.channel)
+    meta = stub.ModelMetadata(pb.ModelMetadataRequest(name=model), timeout=10,
+                              metadata=client.metadata)
+    for t in meta.inputs:
+        if t.name == input_name:
+            return tuple(int(d) for d in t.shape[1:])
+    raise BenchError(f"model '{model}' has no input '{input_name}'")
+
+
+@dataclass
+class _CarResult:
+    rtts: list[float] = field(default_factory=list)
+    errors: int = 0
+    rejected: int = 0
+    last_error: str | None = None
+
+
+def run_bench(cfg: BenchConfig, progress: Callable[[float, int], None] | None = None) -> dict:
+    """Run the benchmark; returns the RESULT_KEYS plus an 'info' dict."""
+    if cfg.cars < 1 or cfg.seconds <= 0 or cfg.rate_hz < 0:
+        raise BenchError("need --cars >= 1, --seconds > 0 and --rate >= 0")
+    if cfg.address is None:
+        with _local_server(cfg) as server:
+            return _run(cfg, server.address, progress)
+    return _run(cfg, cfg.address, progress)
+
+
+@contextlib.contextmanager
+def _local_server(cfg: BenchConfig) -> Iterator[LocalServer]:
+    """A LocalServer on the configured bundle (or a synthetic one); cleaned up after."""
+    models = Path(cfg.models_dir) if cfg.models_dir else default_models_dir()
+    with tempfile.TemporaryDirectory(prefix="unilcd-bench-") as tmp:
+        if not (models / "manifest.json").is_file():
+            if cfg.models_dir:
+                raise BenchError(f"{models} is not a model bundle (no manifest.json)")
+            from offboard.serving.synthetic import make_synthetic_bundle
+
+            print(f"bench: {models} not found; using a synthetic bundle "
+                  f"('{cfg.synthetic_head}' cloud head, random weights)", file=sys.stderr)
+            models = make_synthetic_bundle(Path(tmp) / "bundle", cloud_head=cfg.synthetic_head)
+        token_file = None
+        if cfg.token:
+            token_file = str(Path(tmp) / "token")
+            Path(token_file).write_text(cfg.token + "\n")
+        server = LocalServer(models, cfg.server_args, token_file)
+        try:
+            yield server
+        finally:
+            server.stop()
+
+
+def _run(cfg: BenchConfig, address: str, progress) -> dict:
+    def client() -> CloudClient:
+        return CloudClient(address, model=cfg.model, fp16=cfg.fp16, token=cfg.token,
+                           tls_ca=cfg.tls_ca, tls=cfg.tls_ca is not None,
+                           tls_server_name=cfg.tls_server_name, default_deadline_s=cfg.timeout_s,
+                           breaker_failures=0, max_in_flight=1, cancel_superseded=False)
+
+    probe = client()
+    if not probe.wait_ready(10):
+        probe.close()
+        raise BenchError(f"cannot connect to {address}")
+    try:
+        shape = _input_shape(probe, cfg.model, probe.input_name)
+    except grpc.RpcError as e:
+        probe.close()
+        raise BenchError(f"{address}: ModelMetadata failed: {e.code().name}: {e.details()}"
+                         ) from None
+
+    clients = [client() for _ in range(cfg.cars)]
+    results = [_CarResult() for _ in clients]
+    t_start = time.monotonic() + 0.2
+    t_measure = t_start + cfg.warmup_s
+    t_end = t_measure + cfg.seconds
+    metrics_at: dict[str, dict | None] = {}
+
+    def car(i: int) -> None:
+        c, res = clients[i], results[i]
+        rng = np.random.default_rng(i)
+        x = rng.random(shape, dtype=np.float32)
+        goal = rng.uniform(-1, 1, 2).astype(np.float32)
+        period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
+        next_t = t_start + rng.uniform(0, period)
+        base = None
+        while True:
+            now = time.monotonic()
+            if now >= t_end:
+                break
+            if period:
+                if now < next_t:
+                    time.sleep(next_t - now)
+                next_t = max(next_t + period, time.monotonic())
+            measuring = time.monotonic() >= t_measure
+            if measuring and base is None:
+                base = (c.stats.timeouts + c.stats.failed + c.stats.invalid, c.stats.rejected)
+            reply = c.infer(x, goal, cfg.timeout_s)
+            if measuring and reply is not None:
+                res.rtts.append(reply.rtt)
+        if base is not None:
+            res.errors = c.stats.timeouts + c.stats.failed + c.stats.invalid - base[0]
+            res.rejected = c.stats.rejected - base[1]
+        res.last_error = c.stats.last_error
+
+    def sample_metrics(key: str, at: float) -> None:
+        time.sleep(max(0.0, at - time.monotonic()))
+        try:
+            metrics_at[key] = fetch_metrics(probe)
+        except grpc.RpcError:
+            metrics_at[key] = None
+
+    threads = [threading.Thread(target=car, args=(i,), daemon=True) for i in range(cfg.cars)]
+    threads += [threading.Thread(target=sample_metrics, args=(k, t), daemon=True)
+                for k, t in (("start", t_measure), ("end", t_end))]
+    for t in threads:
+        t.start()
+    while any(t.is_alive() for t in threads):
+        if progress is not None:
+            done = (time.monotonic() - t_start) / (t_end - t_start)
+            progress(min(1.0, max(0.0, done)), sum(len(r.rtts) for r in results))
+        time.sleep(0.25)
+    for c in clients:
+        c.close()
+    probe.close()
+
+    rtts = np.sort(np.concatenate([np.asarray(r.rtts) for r in results])) * 1e3
+    errors = sum(r.errors for r in results)
+    mean_batch = _mean_batch(metrics_at.get("start"), metrics_at.get("end"), cfg.model)
+    out = {
+        "p50_ms": round(float(np.percentile(rtts, 50)), 3) if rtts.size else None,
+        "p99_ms": round(float(np.percentile(rtts, 99)), 3) if rtts.size else None,
+        "throughput_rps": round(rtts.size / cfg.seconds, 1),
+        "errors": int(errors),
+        "rejected": int(sum(r.rejected for r in results)),
+        "mean_batch": mean_batch,
+    }
+    last = next((r.last_error for r in results if r.last_error), None)
+    out["info"] = {"address": address, "cars": cfg.cars, "rate_hz": cfg.rate_hz,
+                   "seconds": cfg.seconds, "model": cfg.model,
+                   "datatype": "FP16" if cfg.fp16 else "FP32", "input_shape": [1, *shape],
+                   "replies": int(rtts.size), "last_error": last,
+                   "server": (metrics_at.get("end") or {}).get("server")}
+    return out
+
+
+def _mean_batch(start: dict | None, end: dict | None, model: str) -> float | None:
+    if not start or not end:
+        return None
+    a = start.get("models", {}).get(model, {})
+    b = end.get("models", {}).get(model, {})
+    batches = b.get("batches", 0) - a.get("batches", 0)
+    rows = b.get("rows", 0) - a.get("rows", 0)
+    return round(rows / batches, 3) if batches > 0 else None

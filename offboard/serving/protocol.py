@@ -1,0 +1,163 @@
+"""Open Inference Protocol v2 tensors <-> numpy: decoding and validating what comes off the wire.
+
+Everything a client sends is untrusted: a request is checked against the model's signature (names,
+datatypes, shapes, byte counts, finite values) before any array is built, and nothing beyond
+``numpy.frombuffer`` of the exact expected byte count is ever done with the payload.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import grpc
+import numpy as np
+
+from offboard.serving.proto import open_inference_grpc_pb2 as pb
+from onboard.bundle import ModelSpec, TensorSpec
+
+# wire datatype -> little-endian numpy dtype
+WIRE_DTYPES: dict[str, np.dtype] = {
+    "FP32": np.dtype("<f4"), "FP16": np.dtype("<f2"), "INT64": np.dtype("<i8"),
+}
+MANIFEST_TO_WIRE = {"float32": "FP32", "float16": "FP16", "int64": "INT64"}
+# Float graph inputs accept either float width on the wire and are cast; FP16 is the car's default.
+ACCEPTED_WIRE = {"float32": ("FP32", "FP16"), "float16": ("FP16", "FP32"), "int64": ("INT64",)}
+_GRAPH_DTYPES = {"float32": np.float32, "float16": np.float16, "int64": np.int64}
+MODEL_VERSION = "1"
+
+
+class InferError(Exception):
+    """A request the server refuses; ``reason`` labels the metrics counter."""
+
+    def __init__(self, code: grpc.StatusCode, message: str, reason: str = "invalid_argument"):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.reason = reason
+
+
+def invalid(message: str) -> InferError:
+    return InferError(grpc.StatusCode.INVALID_ARGUMENT, message)
+
+
+@dataclass(frozen=True)
+class Signature:
+    """What one served model accepts and returns, derived from its bundle ModelSpec."""
+
+    name: str
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+    @classmethod
+    def from_spec(cls, name: str, spec: ModelSpec) -> Signature:
+        for t in spec.inputs + spec.outputs:
+            if t.shape[:1] != (-1,) or -1 in t.shape[1:]:
+                raise ValueError(f"{name}: tensor '{t.name}' shape {list(t.shape)} must have a "
+                                 "dynamic batch dimension first and fixed dimensions after it")
+        return cls(name, spec.inputs, spec.outputs)
+
+    @property
+    def input_names(self) -> list[str]:
+        return [t.name for t in self.inputs]
+
+    @property
+    def output_names(self) -> list[str]:
+        return [t.name for t in self.outputs]
+
+    def row_bytes(self, wire: str = "FP32") -> int:
+        """Bytes of one batch row of all inputs on the wire."""
+        return sum(math.prod(t.shape[1:]) * WIRE_DTYPES[wire].itemsize for t in self.inputs)
+
+
+def decode_inputs(request: pb.ModelInferRequest, sig: Signature, max_batch: int
+                  ) -> tuple[dict[str, np.ndarray], int]:
+    """Validate the request's tensors against ``sig``; returns (feeds in graph dtypes, rows)."""
+    got = [t.name for t in request.inputs]
+    if sorted(got) != sorted(sig.input_names):
+        raise invalid(f"model '{sig.name}' takes inputs {sig.input_names}, got {got}")
+    raw = request.raw_input_contents
+    if raw and len(raw) != len(request.inputs):
+        raise invalid(f"raw_input_contents has {len(raw)} entries for {len(request.inputs)} "
+                      "inputs: send one blob per input, in the order of 'inputs'")
+    specs = {t.name: t for t in sig.inputs}
+    feeds: dict[str, np.ndarray] = {}
+    rows = -1
+    for i, tensor in enumerate(request.inputs):
+        spec = specs[tensor.name]
+        where = f"input '{tensor.name}'"
+        accepted = ACCEPTED_WIRE[spec.dtype]
+        if tensor.datatype not in accepted:
+            raise invalid(f"{where}: datatype {tensor.datatype!r} not accepted; "
+                          f"send one of {list(accepted)}")
+        shape = tuple(tensor.shape)
+        if len(shape) != len(spec.shape) or shape[1:] != spec.shape[1:]:
+            raise invalid(f"{where}: shape {list(shape)} does not match {list(spec.shape)} "
+                          "(-1 is the batch)")
+        if not 1 <= shape[0] <= max_batch:
+            raise invalid(f"{where}: batch {shape[0]} outside 1..{max_batch} "
+                          "(the server's max batch)")
+        if rows not in (-1, shape[0]):
+            raise invalid(f"{where}: batch {shape[0]} differs from the other inputs' {rows}")
+        rows = shape[0]
+        wire = WIRE_DTYPES[tensor.datatype]
+        count = math.prod(shape)
+        if raw:
+            if tensor.HasField("contents"):
+                raise invalid(f"{where}: both raw_input_contents and contents are set; use one")
+            blob = raw[i]
+            if len(blob) != count * wire.itemsize:
+                raise invalid(f"{where}: {len(blob)} bytes of raw content, expected "
+                              f"{count * wire.itemsize} ({list(shape)} x {tensor.datatype})")
+            array = np.frombuffer(blob, dtype=wire, count=count)
+        else:
+            array = _typed_contents(tensor, wire, count, where)
+        array = array.reshape(shape).astype(_GRAPH_DTYPES[spec.dtype])  # a fresh, owned copy
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            raise invalid(f"{where}: contains NaN or infinite values")
+        feeds[tensor.name] = array
+    return feeds, rows
+
+
+def _typed_contents(tensor, wire: np.dtype, count: int, where: str) -> np.ndarray:
+    if tensor.datatype == "FP32":
+        values = tensor.contents.fp32_contents
+    elif tensor.datatype == "INT64":
+        values = tensor.contents.int64_contents
+    else:
+        raise invalid(f"{where}: {tensor.datatype} must be sent in raw_input_contents")
+    if len(values) != count:
+        raise invalid(f"{where}: {len(values)} values in contents, expected {count}")
+    return np.asarray(values, dtype=wire)
+
+
+def requested_outputs(request: pb.ModelInferRequest, sig: Signature) -> list[str]:
+    if not request.outputs:
+        return sig.output_names
+    names = [o.name for o in request.outputs]
+    unknown = [n for n in names if n not in sig.output_names]
+    if unknown or len(set(names)) != len(names):
+        raise invalid(f"requested outputs {names}: model '{sig.name}' has "
+                      f"{sig.output_names} (each at most once)")
+    return names
+
+
+def encode_response(request: pb.ModelInferRequest, sig: Signature, names: list[str],
+                    outputs: dict[str, np.ndarray]) -> pb.ModelInferResponse:
+    response = pb.ModelInferResponse(model_name=sig.name, model_version=MODEL_VERSION,
+                                     id=request.id)
+    for name in names:
+        array = outputs[name]
+        wire = MANIFEST_TO_WIRE[array.dtype.name]
+        out = response.outputs.add()
+        out.name = name
+        out.datatype = wire
+        out.shape.extend(array.shape)
+        response.raw_output_contents.append(
+            np.ascontiguousarray(array, dtype=WIRE_DTYPES[wire]).tobytes())
+    return response
+
+
+def tensor_metadata(specs: tuple[TensorSpec, ...]) -> list[pb.ModelMetadataResponse.TensorMetadata]:
+    return [pb.ModelMetadataResponse.TensorMetadata(
+        name=t.name, datatype=MANIFEST_TO_WIRE[t.dtype], shape=list(t.shape)) for t in specs]

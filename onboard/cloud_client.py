@@ -1,0 +1,471 @@
+"""The car's cloud link: an Open Inference Protocol (KServe v2) gRPC client for the cloud head.
+
+Two ways to use it:
+
+- Non-blocking, for the 20 Hz control loop: ``seq = client.submit(embedding, goal, deadline_s)``
+  returns at once; each tick ``client.poll()`` returns the reply to the *newest* request if it has
+  arrived, else None. A reply to an older request is dropped (``stats.stale``); submitting cancels
+  the older requests still in flight (``cancel_superseded``). Nothing here blocks or raises into
+  the loop: every failure (bad input, timeout, server down, load shed, circuit open) becomes a
+  counted event in ``stats`` and ``last_error``.
+- Blocking, the paper's model: ``client.infer(embedding, goal, timeout_s)`` waits for the reply up
+  to the timeout and returns it, or None (never raises either).
+
+Resilience: every RPC carries a gRPC deadline; the channel reconnects by itself with exponential
+backoff (100 ms growing to ``max_backoff_s``); a circuit breaker stops sending after
+``breaker_failures`` consecutive failures for ``breaker_open_s`` (doubling on every failed probe up
+to ``max_backoff_s``), then lets one probe through (half-open) and closes on its success.
+
+Energy accounting: ``stats.bytes_sent`` counts gRPC message bytes (the serialized request plus the
+5-byte gRPC length prefix; HTTP/2 headers and TLS records are not counted), ``Reply.bytes_sent``
+and ``last_request_bytes`` the same per request; ``stats.payload_bytes_sent`` only the tensors.
+A 1x24x24 FP16 embedding is 1152 payload bytes.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+
+from offboard.serving.proto import open_inference_grpc_pb2 as pb
+from offboard.serving.proto import open_inference_grpc_pb2_grpc as pb_grpc
+
+_GRPC_PREFIX = 5  # compressed flag + 4-byte length in front of every gRPC message
+_WIRE = {"FP16": np.dtype("<f2"), "FP32": np.dtype("<f4")}
+_INPUT_FOR_MODEL = {"cloud_head": "embedding", "cloud_raw": "image"}
+# Every failed RPC counts for the breaker, whatever its code: its job is to stop spending bytes
+# and waiting on a link that keeps not delivering. Requests we cancel ourselves do not count.
+
+
+def read_tokens(path: str | Path) -> list[str]:
+    """Tokens from a file: one per line, blank lines and '#' comments ignored."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"cannot read token file {path}: {getattr(e, 'strerror', None) or e}"
+                         ) from None
+    tokens = [line.strip() for line in text.splitlines()
+              if line.strip() and not line.lstrip().startswith("#")]
+    if not tokens:
+        raise ValueError(f"token file {path} holds no token (one per line)")
+    bad = [t for t in tokens if any(c.isspace() for c in t) or not t.isascii()]
+    if bad:
+        raise ValueError(f"token file {path}: tokens must be printable ASCII without spaces")
+    return tokens
+
+
+@dataclass(frozen=True)
+class Reply:
+    seq: int
+    action: np.ndarray  # (2,) float32: steering in [-1, 1], speed in [0, 1] (normalised)
+    sent_t: float  # time.monotonic() when submitted
+    recv_t: float  # time.monotonic() when the reply arrived
+    bytes_sent: int  # gRPC message bytes of this request
+
+    @property
+    def rtt(self) -> float:
+        return self.recv_t - self.sent_t
+
+
+@dataclass
+class ClientStats:
+    submitted: int = 0  # submit() and infer() calls
+    sent: int = 0  # RPCs actually sent
+    replies: int = 0  # successful replies received
+    delivered: int = 0  # replies handed to the caller
+    stale: int = 0  # replies dropped because a newer request had been made
+    superseded: int = 0  # in-flight requests cancelled by a newer one
+    timeouts: int = 0  # DEADLINE_EXCEEDED
+    rejected: int = 0  # RESOURCE_EXHAUSTED: the server shed load
+    failed: int = 0  # every other RPC failure (UNAVAILABLE, UNAUTHENTICATED, ...)
+    invalid: int = 0  # inputs refused before sending (shape, NaN, fp16 overflow)
+    short_circuited: int = 0  # not sent: circuit breaker open
+    throttled: int = 0  # not sent: max_in_flight reached
+    breaker_opens: int = 0
+    bytes_sent: int = 0
+    payload_bytes_sent: int = 0
+    last_error: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class CircuitBreaker:
+    """closed -> (``failures`` in a row) -> open for ``open_s`` -> half-open: one probe ->
+    closed on success, or open again for twice as long (up to ``max_open_s``)."""
+
+    CLOSED, OPEN, HALF_OPEN = "closed", "open", "half_open"
+
+    def __init__(self, failures: int = 5, open_s: float = 0.5, max_open_s: float = 10.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.failures = failures  # 0 disables the breaker
+        self.base_open_s = open_s
+        self.max_open_s = max_open_s
+        self._clock = clock
+        self.state = self.CLOSED
+        self.consecutive = 0
+        self.open_s = open_s
+        self.open_until = 0.0
+        self.opens = 0
+        self._probe_out = False
+
+    def allow(self) -> bool:
+        """May a request be sent now? (A True in half-open state is the probe.)"""
+        if self.failures <= 0 or self.state == self.CLOSED:
+            return True
+        if self.state == self.OPEN:
+            if self._clock() < self.open_until:
+                return False
+            self.state = self.HALF_OPEN
+        if self._probe_out:
+            return False
+        self._probe_out = True
+        return True
+
+    def success(self) -> None:
+        self.state = self.CLOSED
+        self.consecutive = 0
+        self.open_s = self.base_open_s
+        self._probe_out = False
+
+    def failure(self) -> None:
+        if self.failures <= 0:
+            return
+        self.consecutive += 1
+        if self.state == self.HALF_OPEN:
+            self.open_s = min(2 * self.open_s, self.max_open_s)
+            self._open()
+        elif self.state == self.CLOSED and self.consecutive >= self.failures:
+            self._open()
+
+    def abandon_probe(self) -> None:
+        """The probe ended without an answer either way (we cancelled it)."""
+        self._probe_out = False
+
+    def _open(self) -> None:
+        self.state = self.OPEN
+        self.open_until = self._clock() + self.open_s
+        self.opens += 1
+        self._probe_out = False
+
+
+@dataclass
+class _InFlight:
+    call: Any
+    sent_t: float
+    nbytes: int
+    probe: bool
+
+
+class CloudClient:
+    def __init__(self, address: str = "127.0.0.1:8001", *, model: str = "cloud_head",
+                 input_name: str | None = None, fp16: bool = True,
+                 token: str | None = None, token_file: str | Path | None = None,
+                 tls: bool = False, tls_ca: str | Path | None = None,
+                 tls_server_name: str | None = None, default_deadline_s: float = 0.1,
+                 breaker_failures: int = 5, breaker_open_s: float = 0.5,
+                 max_backoff_s: float = 5.0, max_in_flight: int = 4,
+                 cancel_superseded: bool = True,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """Raises ValueError for unusable options (unreadable token or CA file); after that,
+        nothing raises."""
+        self.address = address
+        self.model = model
+        self.input_name = input_name or _INPUT_FOR_MODEL.get(model, "embedding")
+        self.datatype = "FP16" if fp16 else "FP32"
+        self.default_deadline_s = default_deadline_s
+        self.max_in_flight = max_in_flight
+        self.cancel_superseded = cancel_superseded
+        self._clock = clock
+        if token_file is not None:
+            token = read_tokens(token_file)[0]
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else None
+        self.stats = ClientStats()
+        self.breaker = CircuitBreaker(breaker_failures, breaker_open_s, max_backoff_s, clock)
+        self.last_request_bytes = 0
+        self.connectivity: str = "idle"
+        self._lock = threading.RLock()
+        self._seq = 0
+        self._newest = 0
+        self._in_flight: dict[int, _InFlight] = {}
+        self._replies: deque[Reply] = deque()
+        self._channel = self._make_channel(max_backoff_s, tls or tls_ca is not None, tls_ca,
+                                           tls_server_name)
+        self._channel.subscribe(self._on_connectivity, try_to_connect=True)
+        self._stub = pb_grpc.GRPCInferenceServiceStub(self._channel)
+
+    # -- the control-loop API ------------------------------------------------------------------
+
+    def submit(self, x: np.ndarray, goal: Sequence[float] | np.ndarray,
+               deadline_s: float | None = None) -> int:
+        """Send one request without waiting; returns its sequence number (always)."""
+        with self._lock:
+            seq = self._next_seq()
+            try:
+                if self.cancel_superseded:
+                    self._cancel_older(seq)
+                if len(self._in_flight) >= self.max_in_flight:
+                    self.stats.throttled += 1
+                    return seq
+                request = self._request(seq, x, goal)
+                if request is None:
+                    return seq
+                if not self.breaker.allow():
+                    self.stats.short_circuited += 1
+                    return seq
+                probe = self.breaker.state == CircuitBreaker.HALF_OPEN
+                nbytes = self._count_sent(request)
+                sent_t = self._clock()
+                call = self._stub.ModelInfer.future(
+                    request, timeout=deadline_s or self.default_deadline_s,
+                    metadata=self._metadata, wait_for_ready=False)
+                self._in_flight[seq] = _InFlight(call, sent_t, nbytes, probe)
+            except Exception as e:  # never raise into the control loop
+                self._fail(f"submit failed: {e!r}")
+                return seq
+        call.add_done_callback(lambda c, seq=seq: self._on_done(seq, c))
+        return seq
+
+    def poll(self) -> Reply | None:
+        """The reply to the newest request, once, if it has arrived; else None."""
+        best = None
+        for reply in self.take_replies():
+            if reply.seq < self._newest:
+                self.stats.stale += 1
+            else:
+                best = reply
+        if best is not None:
+            self.stats.delivered += 1
+        return best
+
+    def take_replies(self) -> list[Reply]:
+        """Every reply received since the last call, oldest first, without the staleness filter
+        (for wrappers such as onboard.netem.DelayedCloudClient; the control loop uses poll)."""
+        out = []
+        while self._replies:
+            out.append(self._replies.popleft())
+        return out
+
+    @property
+    def newest_seq(self) -> int:
+        return self._newest
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._in_flight)
+
+    @property
+    def channel(self) -> grpc.Channel:
+        """The gRPC channel (with this client's TLS settings), e.g. for the metrics service."""
+        return self._channel
+
+    @property
+    def metadata(self) -> tuple[tuple[str, str], ...] | None:
+        """The call metadata (the bearer token) this client sends."""
+        return self._metadata
+
+    # -- the blocking API ----------------------------------------------------------------------
+
+    def infer(self, x: np.ndarray, goal: Sequence[float] | np.ndarray,
+              timeout_s: float | None = None) -> Reply | None:
+        """Paper-faithful mode: wait up to ``timeout_s`` for the action; None on any failure."""
+        with self._lock:
+            seq = self._next_seq()
+            if self.cancel_superseded:
+                self._cancel_older(seq)
+            request = self._request(seq, x, goal)
+            if request is None:
+                return None
+            if not self.breaker.allow():
+                self.stats.short_circuited += 1
+                return None
+            nbytes = self._count_sent(request)
+        sent_t = self._clock()
+        try:
+            response = self._stub.ModelInfer(request, timeout=timeout_s or self.default_deadline_s,
+                                             metadata=self._metadata, wait_for_ready=False)
+        except grpc.RpcError as e:
+            with self._lock:
+                self._record_rpc_error(e)
+            return None
+        except Exception as e:
+            with self._lock:
+                self._fail(f"infer failed: {e!r}")
+                self._breaker_failure()
+            return None
+        with self._lock:
+            return self._record_response(seq, response, sent_t, nbytes, queue=False)
+
+    # -- connection ----------------------------------------------------------------------------
+
+    def wait_ready(self, timeout_s: float = 5.0) -> bool:
+        """Block until the channel is connected (for start-up and tests, not the loop)."""
+        try:
+            grpc.channel_ready_future(self._channel).result(timeout=timeout_s)
+            return True
+        except grpc.FutureTimeoutError:
+            return False
+
+    def close(self) -> None:
+        with self._lock:
+            for entry in self._in_flight.values():
+                entry.call.cancel()
+        self._channel.close()
+
+    def __enter__(self) -> CloudClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _make_channel(self, max_backoff_s: float, tls: bool, tls_ca, server_name):
+        options = [
+            ("grpc.use_local_subchannel_pool", 1),  # one connection per client, as per car
+            ("grpc.enable_retries", 0),  # a retried action would be stale: never retry
+            ("grpc.initial_reconnect_backoff_ms", 100),
+            ("grpc.min_reconnect_backoff_ms", 100),
+            ("grpc.max_reconnect_backoff_ms", int(max_backoff_s * 1000)),
+            ("grpc.keepalive_time_ms", 10_000),
+            ("grpc.keepalive_timeout_ms", 3_000),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.max_receive_message_length", 1 << 20),
+        ]
+        if server_name:
+            options.append(("grpc.ssl_target_name_override", server_name))
+        if not tls:
+            return grpc.insecure_channel(self.address, options=options)
+        root = None
+        if tls_ca is not None:
+            try:
+                root = Path(tls_ca).read_bytes()
+            except OSError as e:
+                raise ValueError(f"cannot read TLS CA file {tls_ca}: {e.strerror or e}") from None
+        return grpc.secure_channel(self.address, grpc.ssl_channel_credentials(root),
+                                   options=options)
+
+    def _on_connectivity(self, state: grpc.ChannelConnectivity) -> None:
+        self.connectivity = state.name.lower()
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        self._newest = self._seq
+        self.stats.submitted += 1
+        return self._seq
+
+    def _cancel_older(self, seq: int) -> None:
+        for old, entry in list(self._in_flight.items()):
+            if old < seq and entry.call.cancel():
+                self.stats.superseded += 1
+
+    def _request(self, seq: int, x, goal) -> pb.ModelInferRequest | None:
+        wire = _WIRE[self.datatype]
+        try:
+            x = np.asarray(x)
+            with np.errstate(over="ignore", invalid="ignore"):  # overflow -> inf -> refused below
+                x = (x if x.ndim == 4 else x[None]).astype(wire, copy=False)
+                g = np.asarray(goal, dtype=wire).reshape(1, 2)
+        except (ValueError, TypeError) as e:
+            self.stats.invalid += 1
+            self.stats.last_error = f"invalid input: {e}"
+            return None
+        if x.ndim != 4 or x.shape[0] != 1 or not (np.isfinite(x).all() and np.isfinite(g).all()):
+            self.stats.invalid += 1
+            self.stats.last_error = (f"invalid input: {self.input_name} shape {list(x.shape)} "
+                                     "(want [C,H,W] or [1,C,H,W]) or non-finite values "
+                                     f"({self.datatype})")
+            return None
+        request = pb.ModelInferRequest(model_name=self.model, id=str(seq))
+        for name, array in ((self.input_name, x), ("goal", g)):
+            tensor = request.inputs.add()
+            tensor.name = name
+            tensor.datatype = self.datatype
+            tensor.shape.extend(array.shape)
+            request.raw_input_contents.append(array.tobytes())
+        request.outputs.add().name = "action"
+        return request
+
+    def _count_sent(self, request: pb.ModelInferRequest) -> int:
+        nbytes = request.ByteSize() + _GRPC_PREFIX
+        self.stats.sent += 1
+        self.stats.bytes_sent += nbytes
+        self.stats.payload_bytes_sent += sum(len(b) for b in request.raw_input_contents)
+        self.last_request_bytes = nbytes
+        return nbytes
+
+    def _on_done(self, seq: int, call) -> None:
+        with self._lock:
+            entry = self._in_flight.pop(seq, None)
+            if entry is None:
+                return
+            if call.cancelled():
+                if entry.probe:
+                    self.breaker.abandon_probe()
+                return
+            error = call.exception()
+            if error is not None:
+                self._record_rpc_error(error)
+                return
+            self._record_response(seq, call.result(), entry.sent_t, entry.nbytes, queue=True)
+
+    def _record_response(self, seq, response, sent_t, nbytes, queue: bool) -> Reply | None:
+        recv_t = self._clock()
+        action = _decode_action(response)
+        if action is None:
+            self._fail(f"bad reply from {self.address}: no finite 'action' [1,2] output")
+            self._breaker_failure()
+            return None
+        self.breaker.success()
+        self.stats.replies += 1
+        reply = Reply(seq, action, sent_t, recv_t, nbytes)
+        if queue:
+            self._replies.append(reply)
+        else:
+            self.stats.delivered += 1
+        return reply
+
+    def _record_rpc_error(self, error) -> None:
+        code = error.code() if hasattr(error, "code") else grpc.StatusCode.UNKNOWN
+        if code == grpc.StatusCode.DEADLINE_EXCEEDED:
+            self.stats.timeouts += 1
+        elif code == grpc.StatusCode.RESOURCE_EXHAUSTED:
+            self.stats.rejected += 1
+        else:
+            self.stats.failed += 1
+        details = error.details() if hasattr(error, "details") else str(error)
+        self.stats.last_error = f"{code.name}: {details}"
+        self._breaker_failure()
+
+    def _breaker_failure(self) -> None:
+        before = self.breaker.opens
+        self.breaker.failure()
+        self.stats.breaker_opens += self.breaker.opens - before
+
+    def _fail(self, message: str) -> None:
+        self.stats.failed += 1
+        self.stats.last_error = message
+
+
+def _decode_action(response) -> np.ndarray | None:
+    for i, out in enumerate(response.outputs):
+        if out.name != "action" or out.datatype not in _WIRE:
+            continue
+        if i >= len(response.raw_output_contents) or list(out.shape) != [1, 2]:
+            return None
+        blob = response.raw_output_contents[i]
+        wire = _WIRE[out.datatype]
+        if len(blob) != 2 * wire.itemsize:
+            return None
+        action = np.frombuffer(blob, dtype=wire).astype(np.float32)
+        return action if np.isfinite(action).all() else None
+    return None

@@ -1,0 +1,517 @@
+"""Network emulation for the twin: latency profiles, packet loss and bandwidth.
+
+A profile is written as one string (a ``--latency`` flag, or the car profile's network entry)::
+
+    KIND[:ARG,ARG,...]      positional numbers first, then key=value options
+
+    none                         no delay
+    const:0.05                   always 50 ms            (const:50ms is the same)
+    uniform:0,0.2                uniform in [0, 0.2] s   (the official UniLCD code's U(0, 0.2))
+    gaussian:0.5,0.1             the paper: mean 0.5 s, VARIANCE 0.1 s^2 (std 0.316 s)
+    gaussian:mean=0.5,std=0.1    the same family by standard deviation instead
+    pareto                       Pareto with the paper Gaussian's mean and variance (0.5 s, 0.1 s^2):
+                                 shape 2.871, scale 0.326 s
+    pareto:3,0.25                Pareto by shape and scale (scale = the minimum delay, in s)
+    pareto:mean=0.5,shape=3      Pareto by mean and shape (also: mean=..,var=..)
+    trace:rtt.txt                replay measured round-trip times, in order, wrapping around
+
+Options valid for every kind: ``loss=P`` (probability 0 <= P < 1 that the reply never comes),
+``bw=RATE`` (bytes per second, suffix k/M/G for 1e3/1e6/1e9, or kbit/Mbit/Gbit for bits: a
+request of B bytes takes an extra B / RATE seconds, so a raw image is slower than an embedding).
+Example: ``gaussian:0.5,0.1,loss=0.02,bw=2M``.
+
+Decisions, documented:
+- The paper says "Gaussian with an average time of 0.5 s and variance of 0.1 s". Its second number
+  is taken at its word, as a variance (s^2): ``gaussian:0.5,0.1`` has a standard deviation of
+  sqrt(0.1) = 0.316 s. Use ``std=`` to give a standard deviation instead.
+- A delay cannot be negative: Gaussian samples below ``min`` (default 0) are redrawn, i.e. the
+  distribution is truncated, not clipped (no point mass at 0). For the paper's profile this makes
+  the realised mean 0.538 s, not 0.5 s (``LatencyProfile.mean()`` gives it).
+- The paper's Pareto variant gives no parameters; the default has the same mean and variance as
+  its Gaussian, and a heavy tail (P(delay > x) = (scale / x) ** shape).
+- Time values take an optional unit suffix, ``s`` or ``ms`` (``const:50ms``); a variance is
+  always in s^2. A trace file holds one round-trip time per line: seconds by default, or with an
+  ``ms``/``s`` suffix per line, or all lines in ms with ``trace:FILE,unit=ms``; a line reading
+  ``lost`` is a lost reply; blank lines and ``#`` comments are skipped.
+
+Two uses:
+- Simulated time (the twin's lockstep clock): ``profile.sample(rng, payload_bytes)`` returns the
+  delay in seconds, or None if the reply is lost; the twin delays the reply in its own clock.
+  Given the same numpy Generator state it returns the same value (trace profiles also advance
+  their own cursor). ``NetworkEmulator`` bundles a profile with a seeded Generator.
+- Real time: ``DelayedCloudClient`` wraps an ``onboard.cloud_client.CloudClient`` and holds each
+  real reply back by a sampled delay (or drops it), on the wall clock.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+PAPER_MEAN_S = 0.5
+PAPER_VARIANCE_S2 = 0.1
+
+
+class LatencySpecError(ValueError):
+    """A latency profile string that cannot be used; the message shows the accepted syntax."""
+
+
+# -- distributions --------------------------------------------------------------------------
+
+class Distribution(Protocol):
+    def draw(self, rng: np.random.Generator) -> float | None: ...
+    def mean(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class Constant:
+    value: float
+
+    def draw(self, rng: np.random.Generator) -> float:
+        return self.value
+
+    def mean(self) -> float:
+        return self.value
+
+
+@dataclass(frozen=True)
+class Uniform:
+    low: float
+    high: float
+
+    def draw(self, rng: np.random.Generator) -> float:
+        return float(rng.uniform(self.low, self.high))
+
+    def mean(self) -> float:
+        return (self.low + self.high) / 2
+
+
+@dataclass(frozen=True)
+class Gaussian:
+    """Normal(mean, std) truncated below at ``minimum`` by redrawing."""
+
+    mu: float
+    std: float
+    minimum: float = 0.0
+
+    def draw(self, rng: np.random.Generator) -> float:
+        while True:
+            x = float(rng.normal(self.mu, self.std))
+            if x >= self.minimum:
+                return x
+
+    def mean(self) -> float:
+        """Mean of the truncated distribution."""
+        if self.std == 0:
+            return max(self.mu, self.minimum)
+        a = (self.minimum - self.mu) / self.std
+        pdf = math.exp(-a * a / 2) / math.sqrt(2 * math.pi)
+        tail = 0.5 * math.erfc(a / math.sqrt(2))  # P(Z >= a)
+        return self.mu + self.std * pdf / tail
+
+
+@dataclass(frozen=True)
+class Pareto:
+    """Pareto type I: x >= scale, P(X > x) = (scale / x) ** shape."""
+
+    shape: float
+    scale: float
+
+    def draw(self, rng: np.random.Generator) -> float:
+        return float(self.scale * (1.0 + rng.pareto(self.shape)))  # numpy's pareto is Lomax
+
+    def mean(self) -> float:
+        return self.shape * self.scale / (self.shape - 1)
+
+    def variance(self) -> float:
+        if self.shape <= 2:
+            return math.inf
+        return self.scale ** 2 * self.shape / ((self.shape - 1) ** 2 * (self.shape - 2))
+
+    @classmethod
+    def from_mean_variance(cls, mean: float, variance: float) -> Pareto:
+        shape = 1.0 + math.sqrt(1.0 + mean * mean / variance)
+        return cls(shape, mean * (shape - 1) / shape)
+
+
+@dataclass
+class Trace:
+    """Replays samples in order (None = a lost reply), wrapping around; ignores the rng."""
+
+    samples: tuple[float | None, ...]
+    source: str = ""
+    cursor: int = 0
+
+    def draw(self, rng: np.random.Generator) -> float | None:
+        x = self.samples[self.cursor]
+        self.cursor = (self.cursor + 1) % len(self.samples)
+        return x
+
+    def mean(self) -> float:
+        kept = [s for s in self.samples if s is not None]
+        return sum(kept) / len(kept) if kept else math.inf
+
+    def reset(self) -> None:
+        self.cursor = 0
+
+
+# -- the profile ----------------------------------------------------------------------------
+
+@dataclass
+class LatencyProfile:
+    base: Any  # a Distribution
+    loss: float = 0.0
+    bandwidth: float | None = None  # bytes per second; None: unlimited
+    spec: str = ""
+
+    def sample(self, rng: np.random.Generator, payload_bytes: int = 0) -> float | None:
+        """Round-trip delay in seconds for a request of ``payload_bytes``, or None if lost."""
+        if self.loss > 0 and rng.random() < self.loss:
+            return None
+        delay = self.base.draw(rng)
+        if delay is None:
+            return None
+        if self.bandwidth:
+            delay += payload_bytes / self.bandwidth
+        return delay
+
+    def mean(self, payload_bytes: int = 0) -> float:
+        """Expected delay of a reply that is not lost."""
+        return self.base.mean() + (payload_bytes / self.bandwidth if self.bandwidth else 0.0)
+
+    def __str__(self) -> str:
+        return self.spec
+
+
+class NetworkEmulator:
+    """A profile plus its own seeded Generator: ``delay(payload_bytes) -> seconds | None``."""
+
+    def __init__(self, profile: LatencyProfile | str, seed: int | None = 0) -> None:
+        self.profile = parse_latency(profile) if isinstance(profile, str) else profile
+        self.rng = np.random.default_rng(seed)
+
+    def delay(self, payload_bytes: int = 0) -> float | None:
+        return self.profile.sample(self.rng, payload_bytes)
+
+
+# -- parsing --------------------------------------------------------------------------------
+
+SYNTAX = ("latency profile syntax: none | const:S | uniform:LOW,HIGH | gaussian:MEAN,VARIANCE | "
+          "gaussian:mean=S,std=S | pareto[:SHAPE,SCALE] | pareto:mean=S,shape=A | trace:FILE; "
+          "options: ,loss=P ,bw=BYTES_PER_S (e.g. gaussian:0.5,0.1,loss=0.01,bw=2M)")
+_KEYS = {
+    "none": set(), "const": {"value"}, "uniform": {"low", "high"},
+    "gaussian": {"mean", "var", "std", "min"}, "pareto": {"shape", "scale", "mean", "var"},
+    "trace": {"unit"},
+}
+_POSITIONAL = {"none": (), "const": ("value",), "uniform": ("low", "high"),
+               "gaussian": ("mean", "var"), "pareto": ("shape", "scale"), "trace": ()}
+_ALIASES = {"constant": "const", "normal": "gaussian", "fixed": "const"}
+_RATE = re.compile(r"^([0-9.eE+-]+)\s*(k|m|g)?(bit|bps|b/s|b)?$", re.IGNORECASE)
+
+
+def parse_latency(spec: str | LatencyProfile, *, base_dir: str | Path | None = None
+                  ) -> LatencyProfile:
+    """Parse a profile string (see the module docstring); raises LatencySpecError."""
+    if isinstance(spec, LatencyProfile):
+        return spec
+    if not isinstance(spec, str) or not spec.strip():
+        raise LatencySpecError(f"empty latency profile; {SYNTAX}")
+    text = spec.strip()
+    kind, rest = re.match(r"([^:,]*)[:,]?(.*)", text, re.DOTALL).groups()  # "KIND:" or "KIND,"
+    kind = _ALIASES.get(kind.strip().lower(), kind.strip().lower())
+    if kind not in _KEYS:
+        raise LatencySpecError(f"unknown latency profile kind {kind!r} in {spec!r}; {SYNTAX}")
+    parts = [p.strip() for p in rest.split(",")] if rest.strip() else []
+    if kind == "trace":
+        if not parts or "=" in parts[0]:
+            raise LatencySpecError(f"{spec!r}: trace needs a file, as trace:FILE")
+        path, parts = parts[0], parts[1:]
+    positional: list[str] = []
+    options: dict[str, str] = {}
+    for p in parts:
+        if "=" in p:
+            key, _, value = p.partition("=")
+            key = key.strip().lower()
+            key = {"bandwidth": "bw", "variance": "var", "minimum": "min"}.get(key, key)
+            if key not in _KEYS[kind] | {"loss", "bw"}:
+                raise LatencySpecError(f"{spec!r}: unknown option {key!r} for {kind}; allowed: "
+                                       f"{sorted(_KEYS[kind] | {'loss', 'bw'})}")
+            if key in options:
+                raise LatencySpecError(f"{spec!r}: option {key!r} given twice")
+            options[key] = value.strip()
+        elif options:
+            raise LatencySpecError(f"{spec!r}: positional value {p!r} after key=value options")
+        else:
+            positional.append(p)
+    try:
+        if kind == "trace":
+            unit = options.pop("unit", "s")
+            base = load_trace(path, unit=unit, base_dir=base_dir)
+        else:
+            base = _BUILDERS[kind](spec, _values(spec, kind, positional, options))
+        loss = _number(options.pop("loss", "0"), "loss", spec)
+        bandwidth = _rate(options.pop("bw"), spec) if "bw" in options else None
+    except LatencySpecError:
+        raise
+    except (ValueError, OSError) as e:
+        raise LatencySpecError(f"{spec!r}: {e}") from None
+    if not 0 <= loss < 1:
+        raise LatencySpecError(f"{spec!r}: loss must be a probability in [0, 1), got {loss}")
+    return LatencyProfile(base, loss, bandwidth, text)
+
+
+def _values(spec: str, kind: str, positional: list[str], options: dict[str, str]) -> dict:
+    """Name the positional values and move the kind's own key=value options in with them."""
+    names = _POSITIONAL[kind]
+    if len(positional) > len(names):
+        raise LatencySpecError(f"{spec!r}: too many values; {kind} takes at most {list(names)}")
+    out = dict(zip(names, positional, strict=False))
+    for key in _KEYS[kind] & set(options):
+        if key in out:
+            raise LatencySpecError(f"{spec!r}: {key} given both by position and as {key}=")
+        out[key] = options.pop(key)
+    return out
+
+
+def _build_none(spec, v):
+    return Constant(0.0)
+
+
+def _build_const(spec, v):
+    if "value" not in v:
+        raise LatencySpecError(f"{spec!r}: const needs a delay, as const:0.05 or const:50ms")
+    value = _seconds(v["value"], "delay", spec)
+    return Constant(_nonneg(value, "delay", spec))
+
+
+def _build_uniform(spec, v):
+    if set(v) != {"low", "high"}:
+        raise LatencySpecError(f"{spec!r}: uniform needs two bounds, as uniform:0,0.2")
+    low, high = _seconds(v["low"], "low", spec), _seconds(v["high"], "high", spec)
+    if not 0 <= low <= high:
+        raise LatencySpecError(f"{spec!r}: need 0 <= low <= high")
+    return Uniform(low, high)
+
+
+def _build_gaussian(spec, v):
+    mean = _seconds(v.get("mean", str(PAPER_MEAN_S)), "mean", spec)
+    if "std" in v and "var" in v:
+        raise LatencySpecError(f"{spec!r}: give either a variance or std=, not both")
+    if "std" in v:
+        std = _seconds(v["std"], "std", spec)
+    else:
+        std = math.sqrt(_nonneg(_number(v.get("var", str(PAPER_VARIANCE_S2)), "variance", spec),
+                                "variance", spec))
+    minimum = _seconds(v.get("min", "0"), "min", spec)
+    _nonneg(std, "std", spec)
+    _nonneg(minimum, "min", spec)
+    if mean < minimum:
+        raise LatencySpecError(f"{spec!r}: mean {mean} s is below the minimum delay {minimum} s")
+    return Gaussian(mean, std, minimum)
+
+
+def _build_pareto(spec, v):
+    shape = _number(v["shape"], "shape", spec) if "shape" in v else None
+    scale = _seconds(v["scale"], "scale", spec) if "scale" in v else None
+    mean = _seconds(v["mean"], "mean", spec) if "mean" in v else None
+    var = _number(v["var"], "variance", spec) if "var" in v else None
+    given = sum(x is not None for x in (shape, scale, mean, var))
+    if given == 0:
+        mean, var = PAPER_MEAN_S, PAPER_VARIANCE_S2
+    if given > 2 or (given == 1 and shape is None):
+        raise LatencySpecError(f"{spec!r}: give two of shape, scale, mean, var (or a shape only, "
+                               "or nothing for the paper-matched default)")
+    if shape is not None and shape <= 1:
+        raise LatencySpecError(f"{spec!r}: shape must be > 1 for a finite mean, got {shape}")
+    if mean is not None and var is not None:
+        if mean <= 0 or var <= 0:
+            raise LatencySpecError(f"{spec!r}: mean and variance must be > 0")
+        return Pareto.from_mean_variance(mean, var)
+    if shape is None:
+        raise LatencySpecError(f"{spec!r}: give shape with scale or mean")
+    if scale is None:
+        if var is not None:
+            raise LatencySpecError(f"{spec!r}: give shape with scale or mean, not variance")
+        mean = PAPER_MEAN_S if mean is None else mean
+        scale = mean * (shape - 1) / shape
+    if scale <= 0:
+        raise LatencySpecError(f"{spec!r}: scale (the minimum delay) must be > 0")
+    return Pareto(shape, scale)
+
+
+_BUILDERS: dict[str, Callable[..., Any]] = {
+    "none": _build_none, "const": _build_const, "uniform": _build_uniform,
+    "gaussian": _build_gaussian, "pareto": _build_pareto,
+}
+
+
+def load_trace(path: str | Path, *, unit: str = "s", base_dir: str | Path | None = None) -> Trace:
+    """Read a trace file (see the module docstring); raises LatencySpecError naming the line."""
+    if unit not in ("s", "ms"):
+        raise LatencySpecError(f"trace unit must be 's' or 'ms', got {unit!r}")
+    p = Path(path)
+    if base_dir is not None and not p.is_absolute():
+        p = Path(base_dir) / p
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise LatencySpecError(f"cannot read latency trace {p}: "
+                               f"{getattr(e, 'strerror', None) or e}") from None
+    samples: list[float | None] = []
+    for n, line in enumerate(lines, 1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        if text.lower() in ("lost", "loss", "timeout", "-"):
+            samples.append(None)
+            continue
+        try:
+            value = _seconds(text, "sample", str(p), default_unit=unit)
+        except LatencySpecError:
+            raise LatencySpecError(f"{p}:{n}: {line.strip()!r} is not a time (seconds, or with "
+                                   "an ms/s suffix, or 'lost')") from None
+        if value < 0:
+            raise LatencySpecError(f"{p}:{n}: negative round-trip time {value}")
+        samples.append(value)
+    if not samples:
+        raise LatencySpecError(f"latency trace {p} holds no samples (one RTT per line)")
+    return Trace(tuple(samples), str(p))
+
+
+def _number(text: str, what: str, spec: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise LatencySpecError(f"{spec!r}: {what} {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise LatencySpecError(f"{spec!r}: {what} must be finite")
+    return value
+
+
+def _seconds(text: str, what: str, spec: str, default_unit: str = "s") -> float:
+    t = text.strip().lower()
+    scale = 1e-3 if default_unit == "ms" else 1.0
+    if t.endswith("ms"):
+        t, scale = t[:-2], 1e-3
+    elif t.endswith("s"):
+        t, scale = t[:-1], 1.0
+    return _number(t, what, spec) * scale
+
+
+def _nonneg(value: float, what: str, spec: str) -> float:
+    if value < 0:
+        raise LatencySpecError(f"{spec!r}: {what} must be >= 0, got {value}")
+    return value
+
+
+def _rate(text: str, spec: str) -> float:
+    m = _RATE.match(text.strip())
+    if not m:
+        raise LatencySpecError(f"{spec!r}: bandwidth {text!r}: use bytes/s like 250000, 250k, "
+                               "2M, or bits like 20Mbit")
+    value = _number(m.group(1), "bandwidth", spec)
+    value *= {None: 1, "k": 1e3, "m": 1e6, "g": 1e9}[(m.group(2) or "").lower() or None]
+    if (m.group(3) or "").lower() in ("bit", "bps"):
+        value /= 8
+    if value <= 0:
+        raise LatencySpecError(f"{spec!r}: bandwidth must be > 0")
+    return value
+
+
+# -- real-time wrapper ----------------------------------------------------------------------
+
+@dataclass
+class EmulationStats:
+    lost: int = 0  # replies the profile dropped
+    late: int = 0  # replies whose emulated arrival came after the request's deadline
+    delayed: int = 0  # replies delivered after an emulated delay
+    stale: int = 0  # delayed replies dropped because a newer request had been made
+
+
+@dataclass(order=True)
+class _Pending:
+    ready_t: float
+    seq: int
+    reply: Any = field(compare=False)
+
+
+class DelayedCloudClient:
+    """Real-time network emulation around a CloudClient (same submit / poll / infer API).
+
+    Each real reply is held back by ``profile.sample(rng, request bytes)`` on top of its real
+    round trip, or dropped if the profile loses it or it would arrive after the request's deadline.
+    """
+
+    def __init__(self, inner, profile: LatencyProfile | str, seed: int | None = 0,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.inner = inner
+        self.profile = parse_latency(profile) if isinstance(profile, str) else profile
+        self.rng = np.random.default_rng(seed)
+        self.emulation = EmulationStats()
+        self._clock = clock
+        self._sleep = sleep
+        self._delays: dict[int, tuple[float | None, float]] = {}  # seq -> (delay, deadline_s)
+        self._pending: list[_Pending] = []
+
+    @property
+    def stats(self):
+        return self.inner.stats
+
+    def submit(self, x, goal, deadline_s: float | None = None) -> int:
+        seq = self.inner.submit(x, goal, deadline_s)
+        delay = self.profile.sample(self.rng, self.inner.last_request_bytes)
+        self._delays[seq] = (delay, deadline_s or self.inner.default_deadline_s)
+        return seq
+
+    def poll(self):
+        for reply in self.inner.take_replies():
+            delay, deadline = self._delays.pop(reply.seq, (0.0, math.inf))
+            if delay is None:
+                self.emulation.lost += 1
+            elif reply.rtt + delay > deadline:
+                self.emulation.late += 1
+            else:
+                heapq.heappush(self._pending, _Pending(reply.recv_t + delay, reply.seq, reply))
+        for seq in [s for s in self._delays if s < self.inner.newest_seq - 64]:
+            del self._delays[seq]  # requests that never got a real reply
+        now = self._clock()
+        best = None
+        while self._pending and self._pending[0].ready_t <= now:
+            p = heapq.heappop(self._pending)
+            self.emulation.delayed += 1
+            if p.seq < self.inner.newest_seq:
+                self.emulation.stale += 1
+            else:
+                best = replace(p.reply, recv_t=p.ready_t)
+        return best
+
+    def infer(self, x, goal, timeout_s: float | None = None):
+        timeout = timeout_s or self.inner.default_deadline_s
+        t0 = self._clock()
+        reply = self.inner.infer(x, goal, timeout)
+        delay = self.profile.sample(self.rng, self.inner.last_request_bytes)
+        if reply is None:
+            return None
+        if delay is None or reply.rtt + delay > timeout:
+            if delay is None:
+                self.emulation.lost += 1
+            else:
+                self.emulation.late += 1
+            self._sleep(max(0.0, t0 + timeout - self._clock()))
+            return None
+        self._sleep(max(0.0, reply.recv_t + delay - self._clock()))
+        self.emulation.delayed += 1
+        return replace(reply, recv_t=reply.recv_t + delay)
+
+    def close(self) -> None:
+        self.inner.close()

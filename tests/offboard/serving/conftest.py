@@ -1,0 +1,36 @@
+"""Fixtures for the serving tests: a synthetic bundle, its loaded models, started servers."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import pytest
+
+from offboard.serving.server import InferenceServer, ServedModel, load_models
+from offboard.serving.synthetic import make_synthetic_bundle
+from tests.offboard.serving.helpers import start_server
+
+
+@pytest.fixture(scope="session")
+def bundle_dir(tmp_path_factory):
+    return make_synthetic_bundle(tmp_path_factory.mktemp("bundle"))
+
+
+@pytest.fixture(scope="session")
+def models(bundle_dir) -> dict[str, ServedModel]:
+    return load_models(bundle_dir)
+
+
+@pytest.fixture
+def serve(models) -> Iterator[Callable[..., InferenceServer]]:
+    """serve(slow_s=0, **ServerConfig fields) -> a started server on a free port, stopped after."""
+    started: list[InferenceServer] = []
+
+    def start(slow_s: float = 0.0, **config) -> InferenceServer:
+        server = start_server(models, slow_s, **config)
+        started.append(server)
+        return server
+
+    yield start
+    for s in started:
+        s.stop(grace=0)

@@ -1,0 +1,81 @@
+"""python -m offboard serve / bench / metrics: help, clear one-line errors, JSON results."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from offboard.cli import main
+from offboard.serving.bench import RESULT_KEYS
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["serve", "--help"], ["bench", "--help"],
+                                  ["metrics", "--help"]])
+def test_every_command_has_help(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 0
+    assert "usage:" in capsys.readouterr().out
+
+
+def one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["serve", "--models", "/nonexistent/bundle"], "does not exist"),
+    (["serve", "--token-file", "/nonexistent/token"], "token file"),
+    (["serve", "--tls-cert", "/x.crt"], "both --tls-cert and --tls-key"),
+    (["bench", "--address", "127.0.0.1:1", "--max-batch", "4"], "cannot be used with --address"),
+    (["metrics", "--address", "127.0.0.1:1", "--timeout", "0.3"], "127.0.0.1:1"),
+])
+def test_user_errors_are_one_clear_line(argv, words, capsys, bundle_dir):
+    if argv[0] == "serve" and "--models" not in argv:
+        argv = [*argv, "--models", str(bundle_dir)]
+    assert main(argv) == 2
+    line = one_line_error(capsys)
+    assert line.startswith("error: ") and words in line
+
+
+def test_bad_arguments_are_refused_by_argparse(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["serve", "--port", "99999"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "port 99999 is not in 0..65535" in err and "Traceback" not in err
+
+
+def test_unreadable_tls_files(capsys, bundle_dir, tmp_path):
+    cert = tmp_path / "server.crt"
+    cert.write_text("not a certificate")
+    assert main(["serve", "--models", str(bundle_dir), "--port", "0", "--tls-cert", str(cert),
+                 "--tls-key", str(tmp_path / "missing.key")]) == 2
+    assert "cannot read TLS key" in one_line_error(capsys)
+
+
+def test_metrics_and_bench_against_a_running_server(serve, capsys):
+    server = serve()
+    assert main(["bench", "--cars", "2", "--rate", "50", "--seconds", "1", "--warmup", "0.2",
+                 "--address", server.address, "--json", "--no-progress"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert tuple(result) == RESULT_KEYS
+    assert result["errors"] == 0 and result["rejected"] == 0
+    assert 60 <= result["throughput_rps"] <= 140  # 2 cars x 50 Hz
+    assert result["p50_ms"] > 0 and result["p99_ms"] >= result["p50_ms"]
+    assert result["mean_batch"] >= 1
+    assert main(["metrics", "--address", server.address, "--json"]) == 0
+    snap = json.loads(capsys.readouterr().out)
+    assert snap["ok"] >= 60 and snap["server"]["address"] == server.address
+    assert main(["metrics", "--address", server.address]) == 0
+    assert "mean batch" in capsys.readouterr().out
+
+
+def test_bench_starts_its_own_server(bundle_dir, capsys):
+    assert main(["bench", "--cars", "1", "--rate", "40", "--seconds", "1", "--warmup", "0.2",
+                 "--models", str(bundle_dir), "--max-batch", "4", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "1 car(s) at 40.0 Hz" in out and "errors 0" in out
