@@ -50,8 +50,8 @@ def serve_floor() -> int:
     import grpc
     import numpy as np
 
-    from offboard.serving.proto import open_inference_grpc_pb2 as pb
-    from offboard.serving.proto import open_inference_grpc_pb2_grpc as pb_grpc
+    from onboard.oip import open_inference_grpc_pb2 as pb
+    from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
 
     action = np.zeros((1, 2), "<f4").tobytes()
 

@@ -103,10 +103,12 @@ def load_models(folder: str | Path, kinds: tuple[str, ...] = ("cloud", "local", 
         p = preprocessing_from_json(blob["preprocessing"])
         if cfg is None:
             cfg, pre = c, p
-        elif c != cfg or p != pre:
+        elif c.shared_part() != cfg.shared_part() or p != pre:
             raise CheckpointError(f"{folder / FILES[kind]} was trained with another model "
                                   "config or preprocessing than the other checkpoints")
     assert cfg is not None and pre is not None
+    if "local" in blobs:  # the local head's own sizes come from its checkpoint
+        cfg = cfg.with_local_of(ModelConfig.from_json(blobs["local"]["model_config"]))
     cloud = local = raw = None
     try:
         if "cloud" in blobs:

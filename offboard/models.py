@@ -25,13 +25,15 @@ metres. Actions are normalised: steering in [-1, 1] (tanh), speed in [0, 1] (sig
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import torch
 from torch import nn
 
 # -- configuration ---------------------------------------------------------------------------------
+
+LOCAL_FIELDS = ("local_pool", "local_goal_hidden", "local_hidden", "router_pool")
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,15 @@ class ModelConfig:
         for w in self.stage_widths:
             if w % self.group_width:
                 raise ValueError(f"stage width {w} is not a multiple of group_width")
+
+    def shared_part(self) -> ModelConfig:
+        """The config with the local head's own fields at their defaults: two configs with the
+        same shared part have interchangeable extractors and cloud heads, so a local head can be
+        retrained with another local config on an existing cloud checkpoint."""
+        return replace(self, **{f: getattr(ModelConfig, f) for f in LOCAL_FIELDS})
+
+    def with_local_of(self, other: ModelConfig) -> ModelConfig:
+        return replace(self, **{f: getattr(other, f) for f in LOCAL_FIELDS})
 
     @property
     def embedding_shape(self) -> tuple[int, int, int]:

@@ -253,7 +253,8 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
             model: nn.Module = CloudPolicy(cfg.model)
         elif kind == "local":
             cloud = load_checkpoint(out / "checkpoints" / FILES["cloud"])
-            if ModelConfig.from_json(cloud["model_config"]) != cfg.model:
+            if ModelConfig.from_json(cloud["model_config"]).shared_part() != \
+                    cfg.model.shared_part():
                 raise ValueError(f"{out}/checkpoints/cloud.pt has another model config; "
                                  "retrain the cloud phase first")
             ref = CloudPolicy(cfg.model)

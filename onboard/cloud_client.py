@@ -35,8 +35,8 @@ from typing import Any
 import grpc
 import numpy as np
 
-from offboard.serving.proto import open_inference_grpc_pb2 as pb
-from offboard.serving.proto import open_inference_grpc_pb2_grpc as pb_grpc
+from onboard.oip import open_inference_grpc_pb2 as pb
+from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
 
 _GRPC_PREFIX = 5  # compressed flag + 4-byte length in front of every gRPC message
 _WIRE = {"FP16": np.dtype("<f2"), "FP32": np.dtype("<f4")}

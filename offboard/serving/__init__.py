@@ -1,5 +1,5 @@
 """The cloud inference server (Open Inference Protocol v2 over gRPC), its CLI and benchmark.
 
-Kept free of imports so that the car can import ``offboard.serving.proto`` (the wire stubs)
-without pulling in the server.
+The wire stubs live in ``onboard.oip`` (the protocol the car speaks); this package holds the
+server side only.
 """

@@ -24,10 +24,10 @@ from pathlib import Path
 import grpc
 import numpy as np
 
-from offboard.serving.proto import open_inference_grpc_pb2 as pb
-from offboard.serving.proto import serving_metrics_pb2 as mpb
-from offboard.serving.proto import serving_metrics_pb2_grpc as mpb_grpc
 from onboard.cloud_client import CloudClient
+from onboard.oip import open_inference_grpc_pb2 as pb
+from onboard.oip import serving_metrics_pb2 as mpb
+from onboard.oip import serving_metrics_pb2_grpc as mpb_grpc
 
 RESULT_KEYS = ("p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch")
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -126,7 +126,7 @@ def fetch_metrics(client: CloudClient, timeout_s: float = 5.0) -> dict:
 
 
 def _input_shape(client: CloudClient, model: str, input_name: str) -> tuple[int, ...]:
-    from offboard.serving.proto import open_inference_grpc_pb2_grpc as pb_grpc
+    from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
 
     stub = pb_grpc.GRPCInferenceServiceStub(client.channel)
     meta = stub.ModelMetadata(pb.ModelMetadataRequest(name=model), timeout=10,

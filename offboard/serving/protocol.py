@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import grpc
 import numpy as np
 
-from offboard.serving.proto import open_inference_grpc_pb2 as pb
 from onboard.bundle import ModelSpec, TensorSpec
+from onboard.oip import open_inference_grpc_pb2 as pb
 
 # wire datatype -> little-endian numpy dtype
 WIRE_DTYPES: dict[str, np.dtype] = {

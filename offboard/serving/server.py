@@ -27,10 +27,6 @@ import numpy as np
 from offboard.serving import batching
 from offboard.serving.auth import TokenAuthInterceptor
 from offboard.serving.metrics import Metrics
-from offboard.serving.proto import open_inference_grpc_pb2 as pb
-from offboard.serving.proto import open_inference_grpc_pb2_grpc as pb_grpc
-from offboard.serving.proto import serving_metrics_pb2 as mpb
-from offboard.serving.proto import serving_metrics_pb2_grpc as mpb_grpc
 from offboard.serving.protocol import (
     MODEL_VERSION,
     InferError,
@@ -44,6 +40,10 @@ from offboard.serving.protocol import (
 from offboard.serving.tls import read_pem
 from onboard.bundle import BundleError, ModelSpec, load_bundle
 from onboard.inference import OnnxModel
+from onboard.oip import open_inference_grpc_pb2 as pb
+from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
+from onboard.oip import serving_metrics_pb2 as mpb
+from onboard.oip import serving_metrics_pb2_grpc as mpb_grpc
 
 log = logging.getLogger("offboard.serving")
 

@@ -169,3 +169,23 @@ def test_pickled_model_is_refused(bundle_copy: Path) -> None:
     (bundle_copy / "checkpoints" / "cloud.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="unreadable"):
         load_models(bundle_copy / "checkpoints")
+
+
+def test_local_head_with_its_own_sizes_on_the_cloud_extractor(bundle_copy: Path, tiny_cfg,
+                                                              pre) -> None:
+    # a local head retrained with other local sizes (train-policies --phases local --model ...)
+    # on the same extractor: the bundle takes the local sizes from local.pt
+    from dataclasses import replace
+
+    models = load_models(bundle_copy / "checkpoints")
+    cfg = replace(tiny_cfg, local_pool=3, local_hidden=(8,))
+    assert cfg.shared_part() == tiny_cfg.shared_part() and cfg != tiny_cfg
+    save_checkpoint(bundle_copy / "checkpoints" / "local.pt", "local",
+                    LocalPolicy(cfg, models.cloud.extractor), cfg, pre)
+    again = load_models(bundle_copy / "checkpoints")
+    assert again.cfg == cfg and again.local.head.pool.output_size == 3
+    other = replace(tiny_cfg, stem_width=16)
+    save_checkpoint(bundle_copy / "checkpoints" / "local.pt", "local", LocalPolicy(other),
+                    other, pre)
+    with pytest.raises(CheckpointError, match="another model config"):
+        load_models(bundle_copy / "checkpoints")
