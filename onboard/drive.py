@@ -52,6 +52,10 @@ def build_agent(models: str, router: str, cloud_address: str | None, *, supervis
             raise DriveError(f"router {router!r} needs a cloud server: pass --cloud HOST:PORT "
                              "(start one with `python -m offboard serve --models DIR`)")
         cloud = grpc_cloud(cloud_address, token_file, fp16)
+        if not cloud.client.wait_ready(timeout_s=2.0):
+            print(f"warning: cloud server {cloud_address} is not answering; driving on the local "
+                  "policy until it does (start it with `python -m offboard serve`)",
+                  file=sys.stderr, flush=True)
     return Agent(bundle, make_router(router, period=period, lidar_threshold_m=lidar_threshold_m,
                                      bundle=bundle, providers=providers, threads=threads),
                  cloud, SafetySupervisor() if supervisor else None,
@@ -306,5 +310,7 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=int, default=6)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="run folder (default runs/<stamp>)")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="on a car: stop after this long (default: until Ctrl-C / SIGTERM)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_drive)

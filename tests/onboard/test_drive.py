@@ -87,3 +87,47 @@ def test_every_onboard_command_has_help():
         out = subprocess.run([PY, "-m", "onboard", cmd, "--help"], capture_output=True,
                              text=True, timeout=60)
         assert out.returncode == 0 and "usage:" in out.stdout, cmd
+
+
+def test_unreachable_cloud_server_is_one_warning_and_the_car_drives_locally(exported_bundle,
+                                                                            tmp_path):
+    got = drive(exported_bundle, tmp_path, "mavlink", "--cloud", "127.0.0.1:1")
+    assert got["summary"]["episodes"] == 1  # it drove (router "local" needs no cloud at all)
+    out = subprocess.run([PY, "-m", "onboard", "drive", "--twin", "--models",
+                          str(exported_bundle), "--router", "cloud", "--cloud", "127.0.0.1:1",
+                          "--density", "low", "--episodes", "1", "--out", str(tmp_path / "c"),
+                          "--json"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stderr.count("is not answering") == 1 and "Traceback" not in out.stderr
+    assert json.loads(out.stdout.strip().splitlines()[-1])["summary"]["episodes"] == 1
+
+
+def test_a_car_profile_with_absent_devices_gives_one_clear_message(exported_bundle, tmp_path):
+    car = tmp_path / "car"
+    subprocess.run([PY, "-m", "onboard", "init", str(car)], check=True, capture_output=True,
+                   timeout=60)
+    toml = (car / "car.toml").read_text()
+    lines = [f'bundle = "{exported_bundle}"' if ln.strip().startswith("bundle =") else ln
+             for ln in toml.splitlines()]
+    lines = [ln.replace('source = "0"', 'source = "7"') for ln in lines]  # no /dev/video7 here
+    (car / "car.toml").write_text("\n".join(lines) + "\n")
+    route = tmp_path / "route.json"
+    route.write_text(json.dumps({"format": "unilcd-routes/1", "routes": [
+        {"name": "yard", "waypoints": [[0, 0], [5, 0]], "obstacles": []}]}))
+    text = (car / "car.toml").read_text()
+    text = text.replace('route = "eval"', f'route = "{route}"')
+    (car / "car.toml").write_text(text)
+    out = subprocess.run([PY, "-m", "onboard", "drive", "--profile", str(car / "car.toml")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "camera" in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_a_bad_profile_names_the_field(tmp_path):
+    bad = tmp_path / "car.toml"
+    bad.write_text('[control]\nrate_hz = -5\n')
+    out = subprocess.run([PY, "-m", "onboard", "drive", "--profile", str(bad)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "control.rate_hz" in out.stderr
+    assert "Traceback" not in out.stderr
