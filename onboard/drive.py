@@ -185,8 +185,6 @@ def run_twin(args: argparse.Namespace) -> int:
     from sim.routes import load_routes
     from sim.runner import episode_plan
 
-    out_dir = Path(args.out or Path("runs") / time.strftime(STAMP_FORMAT))
-    out_dir.mkdir(parents=True, exist_ok=True)
     agent = build_agent(args.models, args.router, args.cloud, supervisor=not args.no_supervisor,
                         mode=args.cloud_mode, deadline_s=args.deadline_ms / 1000,
                         token_file=args.token_file, period=args.period)
@@ -210,6 +208,8 @@ def run_twin(args: argparse.Namespace) -> int:
         link = TwinLinkClient(link_address)
         vehicle.connect()
         vehicle.arm()
+        out_dir = Path(args.out or Path("runs") / time.strftime(STAMP_FORMAT))
+        out_dir.mkdir(parents=True, exist_ok=True)
         recorder = open_recorder(out_dir / "run.mcap")
         routes = [r.name for r in load_routes(args.routes)]
         n_peds = pedestrian_count(None if args.pedestrians is not None else args.density,
