@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from onboard.latest import Latest
 from onboard.types import Image
 
 if TYPE_CHECKING:
@@ -181,8 +182,7 @@ class Camera:
         file_fps = self._cap.get(cv2.CAP_PROP_FPS) if self.kind == "file" else 0.0
         self._period = 1.0 / (fps or file_fps or 30.0) if self.kind == "file" else 0.0
         self._clock = clock
-        self._latest: Image | None = None
-        self._cond = threading.Condition()
+        self._latest: Latest[Image] = Latest()
         self._stop = threading.Event()
         self.frames = 0  # frames captured and processed
         self.failures = 0  # grabs that returned nothing (devices retry)
@@ -194,20 +194,11 @@ class Camera:
 
     def read(self) -> Image | None:
         """The newest frame (None before the first); check its ``t`` for staleness."""
-        return self._latest
+        return self._latest.get()
 
     def wait(self, timeout: float, after: float | None = None) -> Image | None:
         """Block up to ``timeout`` s for a frame stamped later than ``after`` (for start-up)."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while True:
-                img = self._latest
-                if img is not None and (after is None or img.t > after):
-                    return img
-                left = deadline - time.monotonic()
-                if left <= 0 or not self._thread.is_alive():
-                    return None
-                self._cond.wait(left)
+        return self._latest.wait(timeout, after, self._thread.is_alive)
 
     @property
     def alive(self) -> bool:
@@ -243,12 +234,9 @@ class Camera:
                 self.failures += 1
                 self.error = f"camera {self.source}: cannot process a frame: {e}"
                 continue
-            with self._cond:
-                self._latest = image
-                self.frames += 1
-                self._cond.notify_all()
-        with self._cond:
-            self._cond.notify_all()
+            self.frames += 1
+            self._latest.put(image)
+        self._latest.wake()
 
     def close(self) -> None:
         """Stop capturing and release the device (idempotent)."""

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from onboard.latest import Latest
 from onboard.types import LaserScan
 
 if TYPE_CHECKING:
@@ -325,8 +326,7 @@ class X2Lidar:
         self.parser = X2Parser()
         self.assembler = ScanAssembler(beams, range_min_m, range_max_m)
         self._clock = clock
-        self._latest: LaserScan | None = None
-        self._cond = threading.Condition()
+        self._latest: Latest[LaserScan] = Latest()
         self._stop = threading.Event()
         self.error: str | None = None
         self._thread = threading.Thread(target=self._run, name=f"x2-{port}", daemon=True)
@@ -334,20 +334,11 @@ class X2Lidar:
 
     def read(self) -> LaserScan | None:
         """The newest complete revolution (None before the first); check its ``t``."""
-        return self._latest
+        return self._latest.get()
 
     def wait(self, timeout: float, after: float | None = None) -> LaserScan | None:
         """Block up to ``timeout`` s for a scan stamped later than ``after`` (for start-up)."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while True:
-                scan = self._latest
-                if scan is not None and (after is None or scan.t > after):
-                    return scan
-                left = deadline - time.monotonic()
-                if left <= 0 or not self._thread.is_alive():
-                    return None
-                self._cond.wait(left)
+        return self._latest.wait(timeout, after, self._thread.is_alive)
 
     @property
     def alive(self) -> bool:
@@ -374,11 +365,8 @@ class X2Lidar:
             for packet in self.parser.feed(data):
                 scan = self.assembler.add(packet, t)
                 if scan is not None:
-                    with self._cond:
-                        self._latest = scan
-                        self._cond.notify_all()
-        with self._cond:
-            self._cond.notify_all()
+                    self._latest.put(scan)
+        self._latest.wake()
 
     def close(self) -> None:
         """Stop the reader and close the port (idempotent)."""
