@@ -222,7 +222,7 @@ def run_car(args) -> int:
 
     from firmware_bridge.connect import open_vehicle
     from onboard.camera import open_camera
-    from onboard.drive import build_agent
+    from onboard.drive import agent_from_profile
     from onboard.lidar_x2 import X2Lidar
     from onboard.profile import load_profile
     from onboard.telemetry import Recorder
@@ -231,14 +231,7 @@ def run_car(args) -> int:
     if prof.is_twin:
         raise ValueError(f"{args.profile} takes its sensors from the twin: use "
                          "`onboard drive --twin --profile ...`")
-    agent = build_agent(str(prof.models.bundle), prof.router.kind, prof.cloud.address,
-                        supervisor=prof.safety.enabled, mode="blocking" if
-                        prof.cloud.mode == "blocking" else "deadline",
-                        deadline_s=prof.cloud.deadline_s,
-                        token_file=str(prof.cloud.token_file) if prof.cloud.token_file else None,
-                        period=prof.router.period, lidar_threshold_m=prof.router.lidar_threshold_m,
-                        providers=prof.models.providers, threads=prof.models.threads,
-                        fp16=prof.cloud.payload == "fp16")
+    agent = agent_from_profile(prof)
     tracker = RouteTracker(load_route_line(prof.control.route))
     camera = open_camera(prof.camera)
     lidar = X2Lidar(prof.lidar.source, prof.lidar.baudrate, beams=prof.lidar.beams,

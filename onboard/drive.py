@@ -40,7 +40,8 @@ class EpisodeOutcome:
 def build_agent(models: str, router: str, cloud_address: str | None, *, supervisor: bool,
                 mode: str = "deadline", deadline_s: float = 0.03, token_file: str | None = None,
                 period: int = 5, lidar_threshold_m: float = 2.0, providers=("cpu",),
-                threads: int = 1, fp16: bool = True) -> Agent:
+                threads: int = 1, fp16: bool = True, history: int = 4,
+                supervisor_config=None) -> Agent:
     from onboard.bundle import load_bundle
     from onboard.routers import make_router
     from onboard.safety import SafetySupervisor
@@ -58,8 +59,28 @@ def build_agent(models: str, router: str, cloud_address: str | None, *, supervis
                   file=sys.stderr, flush=True)
     return Agent(bundle, make_router(router, period=period, lidar_threshold_m=lidar_threshold_m,
                                      bundle=bundle, providers=providers, threads=threads),
-                 cloud, SafetySupervisor() if supervisor else None,
-                 AgentConfig(mode=mode, deadline_s=deadline_s), providers, threads)
+                 cloud, SafetySupervisor(supervisor_config) if supervisor else None,
+                 AgentConfig(mode=mode, deadline_s=deadline_s, history=history), providers,
+                 threads)
+
+
+def agent_from_profile(prof) -> Agent:
+    """The agent a car profile describes (models, router, cloud, safety)."""
+    from onboard.safety import SupervisorConfig
+
+    sc = prof.safety
+    return build_agent(
+        str(prof.models.bundle), prof.router.kind, prof.cloud.address, supervisor=sc.enabled,
+        mode="blocking" if prof.cloud.mode == "blocking" else "deadline",
+        deadline_s=prof.cloud.deadline_s,
+        token_file=str(prof.cloud.token_file) if prof.cloud.token_file else None,
+        period=prof.router.period, lidar_threshold_m=prof.router.lidar_threshold_m,
+        providers=prof.models.providers, threads=prof.models.threads,
+        fp16=prof.cloud.payload == "fp16", history=prof.router.history,
+        supervisor_config=SupervisorConfig(
+            enabled=sc.enabled, ttc_brake_s=sc.ttc_brake_s, ttc_slow_s=sc.ttc_slow_s,
+            min_clearance_m=sc.min_clearance_m, corridor_half_width_m=sc.corridor_half_width_m,
+            slow_speed_mps=sc.slow_speed_mps))
 
 
 def grpc_cloud(address: str, token_file: str | None, fp16: bool = True):
@@ -185,9 +206,17 @@ def run_twin(args: argparse.Namespace) -> int:
     from sim.routes import load_routes
     from sim.runner import episode_plan
 
-    agent = build_agent(args.models, args.router, args.cloud, supervisor=not args.no_supervisor,
-                        mode=args.cloud_mode, deadline_s=args.deadline_ms / 1000,
-                        token_file=args.token_file, period=args.period)
+    if args.profile:  # the profile alone picks the bus, the router, the models, the cloud
+        from onboard.profile import load_profile
+
+        prof = load_profile(args.profile)
+        args.vehicle, args.router = prof.vehicle.backend, prof.router.kind
+        agent = agent_from_profile(prof)
+    else:
+        agent = build_agent(args.models, args.router, args.cloud,
+                            supervisor=not args.no_supervisor, mode=args.cloud_mode,
+                            deadline_s=args.deadline_ms / 1000, token_file=args.token_file,
+                            period=args.period)
     proc = None
     link_address, bus = args.twin_address, args.vehicle_url
     if link_address is None:

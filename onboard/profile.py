@@ -373,11 +373,12 @@ class ModelsConfig(_Model):
 
 class RouterConfig(_Model):
     kind: Literal["local", "cloud", "periodic", "lidar", "onnx"] = Field(
-        "local", description='"local", "cloud", "periodic", "lidar" (local near obstacles) or '
+        "local", description='"local", "cloud", "periodic", "lidar" (cloud near obstacles) or '
                              '"onnx" (learned)')
     period: int = Field(5, ge=1, description="periodic router: one cloud step every period steps")
-    lidar_threshold_m: float = Field(2.0, gt=0, description="lidar router: local when the nearest "
-                                                            "return is closer than this, m")
+    lidar_threshold_m: float = Field(2.0, gt=0, description="lidar router: cloud while the nearest "
+                                                            "return in front is closer than "
+                                                            "this, m")
     history: int = Field(4, ge=0, le=64, description="k: (action, source) pairs the router sees")
     onnx: ProfilePath | None = Field(None, description="router ONNX file (unset: the bundle's)")
 

@@ -131,3 +131,24 @@ def test_a_bad_profile_names_the_field(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "control.rate_hz" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_the_profile_alone_selects_mavlink_or_can(exported_bundle, tmp_path):
+    from onboard.profile import profile_from_dict, render_profile_toml, twin_profile
+
+    results = {}
+    for backend in ("mavlink", "can"):
+        data = twin_profile(backend).to_dict()
+        data["models"]["bundle"] = str(exported_bundle)
+        data["router"]["kind"] = "local"
+        path = tmp_path / f"{backend}.toml"
+        path.write_text(render_profile_toml(profile_from_dict(data)))
+        out = subprocess.run([PY, "-m", "onboard", "drive", "--twin", "--profile", str(path),
+                              "--density", "low", "--episodes", "1", "--out",
+                              str(tmp_path / backend), "--json"],
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        doc = json.loads(out.stdout.strip().splitlines()[-1])
+        assert doc["config"]["vehicle"] == backend
+        results[backend] = doc["summary"]
+    assert results["mavlink"]["RC"] == pytest.approx(results["can"]["RC"], abs=1.0)
