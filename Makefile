@@ -25,6 +25,15 @@ test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q -p no:cacheprovider
 
+# Reproduce models/default from scratch: expert data from the twin, imitation learning, export,
+# verification, evaluation on the held-out routes (figures go into the bundle's manifest).
+models: $(STAMP)
+	$(PY) -m offboard collect --episodes 96 --densities low,medium,high,crowd --routes train --out data/expert --every 2 --steer-noise 0.05 --workers 2
+	$(PY) -m offboard train-policies --data data/expert --out models/default --epochs-cloud 7 --epochs-local 8 --epochs-cloud-raw 4 --augment flip=0.5
+	$(PY) -m offboard export --checkpoints models/default --out models/default
+	$(PY) -m offboard verify-models models/default --json
+	$(PY) -m offboard evaluate-models models/default --episodes 20 --workers 2
+
 lint: $(STAMP)
 	$(PY) -m ruff check .
 
