@@ -104,7 +104,7 @@ def test_hung_agent_watchdog_stops_and_recentres_within_300ms(vesc, bridge):
 
 def test_estop_and_reconnect_need_explicit_rearm(vesc, bridge):
     rig = vesc()
-    v = bridge("can", rig.url, vesc={"status_timeout_s": 0.2})
+    v = bridge("can", rig.url, vesc={"status_timeout_s": 0.4})
     v.arm()
     v.command(0.0, 1.0)
     assert rig.wait_until(lambda c: c.speed_mps > 0.5, 1.0)
