@@ -10,8 +10,9 @@ Each control tick (20 Hz, the twin's period): ``device.poll(now)``, ``cmd = devi
 on the wall clock with drift-free deadlines (a late tick is counted in ``overruns`` and the
 schedule skips ahead rather than bursting), and between ticks the device is polled and publishes
 at ``io_rate_hz`` (100 Hz) so that its telemetry keeps its own rates (VESC STATUS at 50 Hz).
-Without ``--realtime``, ``Server.tick()`` advances one period of simulated time per call, for a
-lockstep driver (the onboard agent's runner); the CLI needs ``--realtime`` until that exists.
+Without ``--realtime`` the twin runs in lockstep: ``Server.tick()`` advances one period of
+simulated time per call, driven by the onboard agent over the sensor link (``--link``, see
+sim/twin_link.py); between the agent's steps the device keeps talking on the wall clock.
 """
 
 from __future__ import annotations
