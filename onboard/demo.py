@@ -77,26 +77,28 @@ def run_demo(args: argparse.Namespace) -> int:
               flush=True)
         for router in args.routers:
             t0 = time.monotonic()
-            agent = subprocess.run(
+            agent = subprocess.Popen(
                 [py, "-m", "onboard", "drive", "--twin", "--twin-address", link,
                  "--vehicle-url", bus, "--models", args.models, "--router", router,
                  "--cloud", f"127.0.0.1:{port}", "--routes", args.routes, "--density",
                  args.density, "--episodes", str(args.episodes), "--seed", str(args.seed),
                  "--out", str(out / router), "--json"],
-                stdout=subprocess.PIPE, text=True)
+                stdout=subprocess.PIPE, text=True, start_new_session=True)
+            procs.insert(0, agent)  # stopped first on Ctrl-C, so it closes its recording
+            stdout, _ = agent.communicate()
+            procs.remove(agent)
             if agent.returncode != 0:
                 print(f"demo: the agent failed with router {router} (exit {agent.returncode})",
                       file=sys.stderr)
                 return agent.returncode
-            results[router] = json.loads(agent.stdout.strip().splitlines()[-1])
+            results[router] = json.loads(stdout.strip().splitlines()[-1])
             print(f"demo: router {router} done in {time.monotonic() - t0:.0f} s", flush=True)
     except KeyboardInterrupt:
         print("demo: interrupted, shutting down", file=sys.stderr)
     finally:
-        for p in reversed(procs):
+        for p in procs:  # the agent first (it stops the car and closes its MCAP), then the rest
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-        for p in procs:
             try:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:

@@ -142,12 +142,13 @@ def drive_twin_episodes(agent: Agent, vehicle, link, plan, pedestrians: int, rec
         while not (stop and stop.is_set()):
             out = agent.tick(sensors.t, sensors.image.rgb, sensors.goal, sensors.scan,
                              sensors.odom_speed_mps)
+            energy_before = book.energy_J
             book.add(Decision(out.command, out.cloud_request, out.bytes_sent, out.decision_s,
                               out.new_decision, out.source))
             cmd = out.command
             vehicle.command(cmd.steering_rad, cmd.speed_mps)
             if recorder is not None:
-                record_tick(recorder, sensors, out)
+                record_tick(recorder, sensors, out, book.energy_J - energy_before)
             sensors = link.step([cmd.steering_rad, cmd.speed_mps])
             traj.append((sensors.t, sensors.truth["x"], sensors.truth["y"],
                          float(out.source in ("cloud", "hold"))))
@@ -168,7 +169,7 @@ def drive_twin_episodes(agent: Agent, vehicle, link, plan, pedestrians: int, rec
     return outcomes
 
 
-def record_tick(recorder, sensors, out: TickOutput) -> None:
+def record_tick(recorder, sensors, out: TickOutput, energy_J: float) -> None:
     t = sensors.t
     recorder.image(t, sensors.image.rgb)
     recorder.scan(t, sensors.scan)
@@ -177,7 +178,7 @@ def record_tick(recorder, sensors, out: TickOutput) -> None:
         "steering_rad": out.command.steering_rad, "speed_mps": out.command.speed_mps,
         "policy_speed_mps": out.policy_command.speed_mps,
         "local_steering": float(out.local_action[0]), "local_speed": float(out.local_action[1]),
-        "decision_s": out.decision_s})
+        "decision_s": out.decision_s, "energy_J": energy_J})
     recorder.scalars("/agent/timing_ms", t, {k: v * 1e3 for k, v in out.timings.items()})
     if out.verdict is not None and out.verdict.intervened:
         recorder.scalars("/safety/intervention", t, {
