@@ -12,9 +12,9 @@ main prints them as one line and exits with status 2, never with a traceback.
 from __future__ import annotations
 
 import argparse
-import importlib
-import sys
 from collections.abc import Sequence
+
+from onboard.cli import lazy_parser, run_command
 
 COMMAND_MODULES = {
     "serve": "offboard.serving.cli",
@@ -34,32 +34,14 @@ class CommandError(Exception):
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; with ``command``, only that command's module is imported and registered."""
-    parser = argparse.ArgumentParser(
-        prog="python -m offboard",
-        description="unilcd-rc offboard tools: the cloud inference server, data collection, "
-                    "training and export of model bundles.")
-    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    if command in COMMAND_MODULES:
-        modules = [COMMAND_MODULES[command]]
-    else:
-        modules = list(dict.fromkeys(COMMAND_MODULES.values()))
-    for name in modules:
-        importlib.import_module(name).register(subparsers)
-    return parser
+    return lazy_parser(
+        "python -m offboard",
+        "unilcd-rc offboard tools: the cloud inference server, data collection, training and "
+        "export of model bundles.", COMMAND_MODULES, command)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    command = next((a for a in argv if not a.startswith("-")), None)
-    args = build_parser(command).parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except (CommandError, ValueError, OSError) as e:  # BundleError is a ValueError
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return run_command(build_parser, argv, (CommandError, ValueError, OSError))
 
 
 if __name__ == "__main__":

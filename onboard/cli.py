@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 COMMAND_MODULES = {
     "init": "onboard.profile",
@@ -21,34 +21,40 @@ COMMAND_MODULES = {
 }
 
 
-def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m onboard",
-        description="The UniLCD agent that runs on the car (or against the twin): sensors, "
-                    "local head, router, cloud client, safety supervisor, vehicle link.")
+def lazy_parser(prog: str, description: str, modules: dict[str, str], command: str | None
+                ) -> argparse.ArgumentParser:
+    """A parser whose subcommands come from ``modules`` (name -> module with ``register``);
+    with ``command``, only that command's module is imported (``--help`` imports them all)."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    names = [COMMAND_MODULES[command]] if command in COMMAND_MODULES else list(
-        dict.fromkeys(COMMAND_MODULES.values()))
+    names = [modules[command]] if command in modules else list(dict.fromkeys(modules.values()))
     for name in names:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name != name:
-                raise
-            continue  # a command still being written
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def run_command(build: Callable[[str | None], argparse.ArgumentParser],
+                argv: Sequence[str] | None, user_errors: tuple[type[BaseException], ...]) -> int:
+    """Parse, run ``args.func``, and turn a user's mistake into one ``error:`` line (exit 2)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
-    args = build_parser(command).parse_args(argv)
+    args = build(command).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError) as e:
+    except user_errors as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    return lazy_parser(
+        "python -m onboard",
+        "The UniLCD agent that runs on the car (or against the twin): sensors, local head, "
+        "router, cloud client, safety supervisor, vehicle link.", COMMAND_MODULES, command)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_command(build_parser, argv, (ValueError, OSError))
