@@ -218,20 +218,26 @@ class Trunk(nn.Module):
 # -- the models ------------------------------------------------------------------------------------
 
 
+def early_layers(cfg: ModelConfig) -> tuple[nn.Module, nn.Sequential, int]:
+    """Stem + the first ``shared_stages`` stages, and their output width: the part the shared
+    extractor and the raw-image cloud CNN have in common (same parameter names in both)."""
+    stem = conv_bn(3, cfg.stem_width, 3, stride=2)
+    stages = []
+    c = cfg.stem_width
+    for width, depth in zip(cfg.stage_widths[:cfg.shared_stages],
+                            cfg.stage_depths[:cfg.shared_stages], strict=True):
+        stages.append(make_stage(c, width, depth, cfg))
+        c = width
+    return stem, nn.Sequential(*stages), c
+
+
 class SharedExtractor(nn.Module):
     """Stem + the first stage(s) + a 1x1 bottleneck: image -> embedding [N, C, h, w]."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.stem = conv_bn(3, cfg.stem_width, 3, stride=2)
-        stages = []
-        c = cfg.stem_width
-        for width, depth in zip(cfg.stage_widths[:cfg.shared_stages],
-                                cfg.stage_depths[:cfg.shared_stages], strict=True):
-            stages.append(make_stage(c, width, depth, cfg))
-            c = width
-        self.stages = nn.Sequential(*stages)
+        self.stem, self.stages, c = early_layers(cfg)
         # BN keeps the embedding about unit scale: comfortable in fp16 on the wire
         self.bottleneck = conv_bn(c, cfg.embedding_channels, 1, act=False)
 
@@ -340,14 +346,7 @@ class CloudRawPolicy(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.stem = conv_bn(3, cfg.stem_width, 3, stride=2)
-        stages = []
-        c = cfg.stem_width
-        for width, depth in zip(cfg.stage_widths[:cfg.shared_stages],
-                                cfg.stage_depths[:cfg.shared_stages], strict=True):
-            stages.append(make_stage(c, width, depth, cfg))
-            c = width
-        self.stages = nn.Sequential(*stages)
+        self.stem, self.stages, c = early_layers(cfg)
         _, h, w = cfg.embedding_shape
         self.trunk = Trunk(cfg, c, (h, w))
         self.goal = GoalMLP(cfg.goal_hidden, cfg.goal_scale_m)
