@@ -12,6 +12,12 @@ dataset. ``--workers`` runs episodes in parallel processes (one twin each).
 ``--steer-noise`` perturbs the *executed* steering with temporally correlated noise (DART-style)
 while the dataset keeps the expert's clean label, so the policies also learn to recover from
 off-route states they would otherwise never see.
+
+``--driver DIR`` is DAgger (Ross et al., 2011): a learned policy of the bundle DIR (``--driver-policy``,
+default ``cloud``) drives each tick with probability 1 - ``--beta`` while the expert labels every
+frame, so the data covers the states the *learner* gets itself into (a false halt that never
+ends, a late swerve) with the expert's answer for them. A DAgger folder is a dataset like any other; training on it
+together with the expert folder (aggregation) is not built yet.
 """
 
 from __future__ import annotations
@@ -47,6 +53,9 @@ class CollectPlan:
     steer_noise_rad: float = 0.0
     noise_tau_s: float = 0.5
     every: int = 1  # record every k-th control tick
+    driver: str | None = None  # DAgger: a bundle whose learned policy drives (None: the expert)
+    driver_policy: str = "cloud"
+    beta: float = 0.5  # DAgger: probability that the expert, not the learner, drives a tick
 
     def episode(self, i: int, route_names: list[str]) -> dict[str, Any]:
         d = len(self.densities)
@@ -55,25 +64,37 @@ class CollectPlan:
 
 
 class _NoisyExpert:
-    """The expert, with its executed steering perturbed; ``label`` keeps the clean command."""
+    """The expert, with its executed steering perturbed, or (DAgger) a learner driving some ticks;
+    ``label`` keeps the expert's clean command and ``learner_drove`` who drove the last tick."""
 
-    def __init__(self, expert: Any, std: float, tau_s: float, dt: float, seed: int) -> None:
+    def __init__(self, expert: Any, std: float, tau_s: float, dt: float, seed: int,
+                 learner: Any = None, beta: float = 1.0) -> None:
         self.expert, self.std = expert, std
+        self.learner, self.beta = learner, beta
         self.name, self.payload_bytes = expert.name, expert.payload_bytes
         self.alpha = float(np.exp(-dt / tau_s)) if tau_s > 0 else 0.0
         self.rng = np.random.default_rng([seed, 11])
         self.noise = 0.0
         self.label = None
+        self.learner_drove = False
 
     def reset(self, world: Any) -> None:
         self.expert.reset(world)
+        if self.learner is not None:
+            self.learner.reset(world)
         self.noise = 0.0
 
     def act(self, obs: Any) -> Any:
         from dataclasses import replace
 
-        decision = self.expert.act(obs)
+        decision = self.expert.act(obs)  # every tick: the expert's halt state must stay current
         self.label = decision.command
+        self.learner_drove = False
+        if self.learner is not None:
+            learned = self.learner.act(obs)  # every tick too: its history stays current
+            if self.rng.random() >= self.beta:
+                self.learner_drove = True
+                return learned
         if self.std <= 0:
             return decision
         self.noise = (self.alpha * self.noise
@@ -96,15 +117,22 @@ def record_episode(world: Any, plan: CollectPlan, job: dict[str, Any], routes: d
 
     car = world.cfg.car
     expert = Expert()
+    learner = None
+    if plan.driver is not None:
+        from sim.agent_policy import make_bundle_policy
+
+        learner = make_bundle_policy(plan.driver_policy, plan.driver, seed=job["seed"])
     policy = _NoisyExpert(expert, plan.steer_noise_rad, plan.noise_tau_s, world.cfg.dt,
-                          job["seed"])
+                          job["seed"], learner=learner, beta=plan.beta)
     rows: dict[str, list] = {k: [] for k in ("images", "goals", "actions", "ranges", "poses",
                                              "speeds", "t", "blocked")}
+    learner_ticks = [0]
     tick = [0]
 
     def on_step(obs: Any, decision: Any, result: Any) -> None:
         k = tick[0]
         tick[0] += 1
+        learner_ticks[0] += policy.learner_drove
         if k % plan.every:
             return
         label = policy.label
@@ -127,7 +155,8 @@ def record_episode(world: Any, plan: CollectPlan, job: dict[str, Any], routes: d
              "reason": rec.reason, "RC": m.get("RC"), "SR": m.get("SR"),
              "collisions": m.get("collisions"), "NS": m.get("NS"),
              "blocked_frac": round(float(arrays["blocked"].mean()), 4) if len(arrays["blocked"])
-             else 0.0}
+             else 0.0,
+             "learner_frac": round(learner_ticks[0] / max(1, tick[0]), 4)}
     return arrays, entry
 
 
@@ -163,6 +192,8 @@ def collect(plan: CollectPlan, out: str | Path, workers: int = 1, progress: bool
     for d in plan.densities:
         if d not in DENSITIES:
             raise ValueError(f"unknown density {d!r}; choose from {', '.join(DENSITIES)}")
+    if plan.driver is not None:
+        _check_driver(plan)
     twin_config = twin_config or TwinConfig()
     if not twin_config.render:
         raise ValueError("collect needs camera frames: the twin config has render=False")
@@ -170,7 +201,8 @@ def collect(plan: CollectPlan, out: str | Path, workers: int = 1, progress: bool
     if (out / "manifest.json").is_file():
         manifest = read_manifest(out)
         old = manifest.get("plan", {})
-        for key in ("densities", "routes", "seed", "steer_noise_rad", "every"):
+        for key in ("densities", "routes", "seed", "steer_noise_rad", "every", "driver",
+                    "driver_policy", "beta"):
             if key in old and old[key] != _jsonable(getattr(plan, key)):
                 raise DatasetError(f"{out} was collected with {key}={old[key]!r}, not "
                                    f"{getattr(plan, key)!r}: use another --out, or the same "
@@ -234,6 +266,22 @@ def collect(plan: CollectPlan, out: str | Path, workers: int = 1, progress: bool
     return manifest
 
 
+def _check_driver(plan: CollectPlan) -> None:
+    """Fail before any episode runs if the DAgger driver cannot drive."""
+    from onboard.bundle import BundleError, load_bundle
+    from sim.agent_policy import BUNDLE_POLICIES
+
+    if plan.driver_policy not in BUNDLE_POLICIES:
+        raise ValueError(f"unknown --driver-policy {plan.driver_policy!r}; choose from "
+                         f"{', '.join(BUNDLE_POLICIES)}")
+    if not 0.0 <= plan.beta <= 1.0:
+        raise ValueError(f"--beta must be in [0, 1], got {plan.beta}")
+    try:
+        load_bundle(plan.driver)
+    except BundleError as e:
+        raise ValueError(f"--driver {plan.driver}: {e}") from None
+
+
 def _jsonable(v: Any) -> Any:
     return json.loads(json.dumps(v, default=list))
 
@@ -261,6 +309,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--steer-noise", type=float, default=0.0,
                    help="std (rad) of the correlated noise on the executed steering (default 0)")
     p.add_argument("--every", type=int, default=1, help="record every k-th tick (default 1)")
+    p.add_argument("--driver", default=None,
+                   help="DAgger: a model bundle whose learned policy drives (labels stay the "
+                        "expert's)")
+    p.add_argument("--driver-policy", default="cloud",
+                   help="which policy of --driver drives: local, cloud, cloud-raw (default cloud)")
+    p.add_argument("--beta", type=float, default=0.5,
+                   help="DAgger: probability that the expert drives a tick (default 0.5)")
     p.add_argument("--workers", type=int, default=1, help="parallel twin processes")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true", help="print a summary as JSON")
@@ -271,7 +326,8 @@ def _main(args: argparse.Namespace) -> int:
     plan = CollectPlan(episodes=args.episodes,
                        densities=tuple(d.strip() for d in args.densities.split(",") if d.strip()),
                        routes=args.routes, seed=args.seed, steer_noise_rad=args.steer_noise,
-                       every=max(1, args.every))
+                       every=max(1, args.every), driver=args.driver,
+                       driver_policy=args.driver_policy, beta=args.beta)
     t0 = time.monotonic()
     try:
         manifest = collect(plan, args.out, workers=args.workers, progress=not args.no_progress)

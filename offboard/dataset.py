@@ -280,6 +280,20 @@ class DrivingDataset(torch.utils.data.Dataset):
                                f"{list(self.preprocessing.image_size)}")
         self.augmentation = augmentation or AugmentConfig.none()
 
+    def extend(self, other: DrivingDataset) -> None:
+        """Append another folder's frames (DAgger aggregation); same frame size and action scale."""
+        if other.images.shape[1:] != self.images.shape[1:]:
+            raise DatasetError(f"{other.root}: frames are {list(other.images.shape[1:3])}, not "
+                               f"{list(self.images.shape[1:3])} like {self.root}")
+        if other.manifest.get("action") != self.manifest.get("action"):
+            raise DatasetError(f"{other.root}: action scale {other.manifest.get('action')} differs "
+                               f"from {self.root}'s {self.manifest.get('action')}")
+        self.images = np.concatenate([self.images, other.images])
+        self.goals = torch.cat([self.goals, other.goals])
+        self.actions = torch.cat([self.actions, other.actions])
+        self.blocked = torch.cat([self.blocked, other.blocked])
+        self.episode_of = np.concatenate([self.episode_of, -1 - other.episode_of])
+
     def __len__(self) -> int:
         return len(self.images)
 

@@ -70,13 +70,16 @@ class TrainConfig:
     log_dir: str | None = None  # default runs/<name of out>
     resume: bool = False
     progress: bool = True
+    extra_data: tuple[str, ...] = ()  # more folders for training only (DAgger aggregation)
+    init: str | None = None  # a trained bundle/checkpoint folder to start every phase from
 
     def to_json(self) -> dict[str, Any]:
         return {"data": self.data, "epochs": self.epochs, "batch_size": self.batch_size,
                 "lr": self.lr, "weight_decay": self.weight_decay,
                 "lr_schedule": self.lr_schedule, "val_frac": self.val_frac, "seed": self.seed,
                 "augment": self.augment.to_json(), "model": self.model.to_json(),
-                "phases": list(self.phases), "loss": "L1", "optimizer": "AdamW"}
+                "phases": list(self.phases), "loss": "L1", "optimizer": "AdamW",
+                "extra_data": list(self.extra_data), "init": self.init}
 
 
 # -- the loop --------------------------------------------------------------------------------------
@@ -213,10 +216,17 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
     manifest = read_manifest(cfg.data)
     train_eps, val_eps = split_episodes(manifest["episodes"], cfg.val_frac, cfg.seed)
     train_ds = DrivingDataset(cfg.data, train_eps, augmentation=cfg.augment)
+    extra = []
+    for folder in cfg.extra_data:
+        more = DrivingDataset(folder)
+        train_ds.extend(more)
+        extra.append({"path": str(folder), "episodes": len(more.episodes), "frames": len(more)})
     summary_path = out / "train.json"
     previous = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     if cfg.resume and "preprocessing" in previous:
         pre = preprocessing_from_json(previous["preprocessing"])
+    elif cfg.init is not None:  # the weights were trained on this normalisation: keep it
+        pre = preprocessing_from_json(_init_checkpoint(cfg, "cloud")["preprocessing"])
     else:
         mean, std = channel_stats(train_ds.images, seed=cfg.seed)
         pre = Preprocessing(image_size=tuple(train_ds.images.shape[1:3]), mean=mean, std=std)
@@ -233,7 +243,7 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
                     "frames": len(train_ds) + (len(val_ds) if val_ds else 0),
                     "train_episodes": train_eps, "val_episodes": val_eps,
                     "densities": sorted({str(e.get("density")) for e in manifest["episodes"]}),
-                    "routes": manifest.get("routes")},
+                    "routes": manifest.get("routes"), "extra": extra},
         "versions": {"torch": torch.__version__, "numpy": np.__version__,
                      "python": platform.python_version()},
         "action": manifest.get("action", {"steering_max_rad": 0.45, "speed_max_mps": 1.5}),
@@ -262,6 +272,8 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
             model = LocalPolicy(cfg.model, ref.extractor)
         else:
             model = CloudRawPolicy(cfg.model)
+        if cfg.init is not None:
+            _warm_start(cfg, kind, model)
         model.to(device, memory_format=torch.channels_last)
         result = train_phase(kind, model, train_ds, val_ds, cfg, pre, device, log_dir)
         summary["phases"][kind] = {**result, "done": True}
@@ -270,6 +282,26 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
         tmp.replace(summary_path)
     summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _init_checkpoint(cfg: TrainConfig, kind: str) -> dict[str, Any]:
+    assert cfg.init is not None
+    blob = load_checkpoint(Path(cfg.init) / "checkpoints" / FILES[kind])
+    if ModelConfig.from_json(blob["model_config"]) != cfg.model:
+        raise ValueError(f"--init {cfg.init}: its {kind} checkpoint has another model config "
+                         "than this training (see its train.json)")
+    return blob
+
+
+def _warm_start(cfg: TrainConfig, kind: str, model: nn.Module) -> None:
+    """Start from --init's weights. The local head starts from them too when they exist; the
+    extractor under it is always the new cloud's."""
+    blob = _init_checkpoint(cfg, kind)
+    if kind == "local":
+        assert isinstance(model, LocalPolicy)
+        model.head.load_state_dict(blob["state_dict"])
+    else:
+        model.load_state_dict(blob["state_dict"])
 
 
 # -- CLI -------------------------------------------------------------------------------------------
@@ -301,6 +333,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="dataset folder written by `collect`")
     p.add_argument("--out", required=True, help="output folder, e.g. models/NAME")
+    p.add_argument("--extra-data", default="",
+                   help="comma-separated dataset folders added to the training split (e.g. "
+                        "DAgger data from `collect --driver`); validation stays on --data")
+    p.add_argument("--init", default=None,
+                   help="start every phase from this folder's checkpoints (a warm start, e.g. "
+                        "after adding DAgger data); needs the same model config")
     p.add_argument("--epochs", type=int, default=20, help="epochs of every phase (default 20)")
     for kind in PHASES:
         p.add_argument(f"--epochs-{kind.replace('_', '-')}", type=int, default=None,
@@ -341,7 +379,9 @@ def _main(args: argparse.Namespace) -> int:
         seed=args.seed, augment=augment, model=_overrides(args.model, ModelConfig(), "model"),
         phases=tuple(s.strip() for s in args.phases.split(",") if s.strip()),
         device=args.device, threads=args.threads, log_dir=args.log_dir, resume=args.resume,
-        progress=not args.no_progress)
+        progress=not args.no_progress,
+        extra_data=tuple(s.strip() for s in args.extra_data.split(",") if s.strip()),
+        init=args.init)
     summary = train_policies(cfg)
     brief = {k: {"best_epoch": v["best_epoch"], "val": v["val"], "seconds": v["seconds"]}
              for k, v in summary["phases"].items()}

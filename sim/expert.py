@@ -1,9 +1,12 @@
 """The privileged expert that drives the twin for data collection (PAPER.md, Scenarios).
 
-Pure pursuit along the route, with speed limited in tight curves, and a halt while a pedestrian
-is, or within the next 1.2 s will be, in the car's swept corridor; it resumes once the corridor
-has been clear for a few ticks. It reads ground truth (pose, pedestrians) and so exists only in
-the twin.
+Pure pursuit along the route, with speed limited in tight curves, a slower pace near people and
+a halt while a pedestrian stands in the car's swept corridor ahead. It reads ground truth (pose,
+pedestrian positions) and so exists only in the twin.
+
+The halt rule looks only at where people *are* (with a wide margin), not where their true
+velocities will take them: a policy imitating the expert sees one camera frame, and a rule it
+cannot see in that frame teaches it nothing but a blurred average (docs/models.md).
 """
 
 from __future__ import annotations
@@ -18,19 +21,18 @@ from sim.runner import NOMINAL_LOCAL_S, Decision
 from sim.types import Command, Observation
 from sim.world import TwinWorld
 
-HORIZONS_S = np.array([0.0, 0.4, 0.8, 1.2])
-
 
 @dataclass
 class ExpertParams:
     lookahead_m: float = 0.9
     lookahead_gain_s: float = 0.35
     lateral_accel_mps2: float = 2.0
-    stop_distance_m: float = 1.6  # length of the corridor checked ahead of the front bumper
-    corridor_margin_m: float = 0.25
+    stop_distance_m: float = 1.8  # length of the corridor checked ahead of the front bumper
+    corridor_margin_m: float = 0.45  # beyond body half-width + pedestrian radius
     caution_distance_m: float = 4.0
-    caution_speed_mps: float = 0.8
-    clear_ticks: int = 4
+    caution_lateral_m: float = 1.2  # someone this close to the path ahead -> caution speed
+    caution_speed_mps: float = 1.0
+    clear_ticks: int = 1
 
 
 class Expert:
@@ -79,21 +81,19 @@ class Expert:
         return min(v, pr.caution_speed_mps) if near else v
 
     def pedestrian_threat(self, obs: Observation, steer: float) -> tuple[bool, bool]:
-        """(someone is or will be in the stopping corridor, someone is close to the path)."""
+        """(someone is in the stopping corridor, someone is close to the path ahead)."""
         w, pr = self.world, self.params
         crowd = w.crowd
         if crowd is None or crowd.n == 0:
             return False, False
         pose = obs.truth.pose
         car = w.cfg.car
-        pos, vel = crowd.positions(), crowd.velocities()
-        future = pos[None] + HORIZONS_S[:, None, None] * vel[None]  # (H, n, 2)
-        local = to_frame(future.reshape(-1, 2), pose.x, pose.y, pose.yaw)
+        local = to_frame(crowd.positions(), pose.x, pose.y, pose.yaw)
         path = swept_path(steer, car.wheelbase_m, car.footprint_x[1] + pr.caution_distance_m)
         d = np.hypot(local[:, None, 0] - path[None, :, 0], local[:, None, 1] - path[None, :, 1])
         half = car.footprint_half_width_m + crowd.radius + pr.corridor_margin_m
         reach = path[:, 2] <= car.footprint_x[1] + pr.stop_distance_m
         blocked = bool((d[:, reach] < half).any())
-        near = bool((d[: crowd.n] < 2 * half).any())
+        near = bool((d < pr.caution_lateral_m).any())
         return blocked, near
 

@@ -18,7 +18,7 @@ from sim.geometry import Polyline
 CROSSING, ALONG, STANDING = 0, 1, 2
 STOPPED_CAR_MPS = 0.3
 AVOID_RADIUS_M = 1.1
-PASS_M = 0.8  # how wide of a stopped car's centre people pass
+PASS_M = 1.0  # how wide of a stopped car's centre people pass
 
 
 @dataclass
@@ -52,11 +52,6 @@ class Crowd:
 
     def positions(self) -> np.ndarray:
         return self.a + self.unit * self.u[:, None] + self.offset
-
-    def velocities(self) -> np.ndarray:
-        """Current walking velocity (zero while paused); used by the expert's prediction."""
-        moving = (self.timer <= 0) & (self.kind != STANDING)
-        return self.unit * (self.speed * self.direction * moving)[:, None]
 
     def headings(self) -> np.ndarray:
         u = self.unit * self.direction[:, None]

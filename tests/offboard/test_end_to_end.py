@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("pybullet")
@@ -42,8 +43,37 @@ def test_collect_is_resumable(tmp_path: Path) -> None:
     assert manifest["image_size"] == [96, 96]
 
 
+def test_dagger_collect_lets_the_learner_drive_and_keeps_expert_labels(
+        tmp_path: Path, exported_bundle: Path) -> None:
+    from offboard.dataset import load_episode
+
+    plan = CollectPlan(episodes=2, densities=("low",), routes="train", seed=3,
+                       driver=str(exported_bundle), beta=0.0)
+    m = collect(plan, tmp_path / "dagger", progress=False, twin_config=SHORT)
+    assert all(e["learner_frac"] == 1.0 for e in m["episodes"])  # beta 0: the learner always
+    expert_only = collect(CollectPlan(episodes=2, densities=("low",), routes="train", seed=3),
+                          tmp_path / "expert", progress=False, twin_config=SHORT)
+    assert all(e["learner_frac"] == 0.0 for e in expert_only["episodes"])
+    # the untrained tiny learner drives elsewhere than the expert from the same start
+    a = load_episode(tmp_path / "dagger", m["episodes"][0])
+    b = load_episode(tmp_path / "expert", expert_only["episodes"][0])
+    n = min(len(a["poses"]), len(b["poses"]))
+    assert not np.allclose(a["poses"][:n], b["poses"][:n], atol=1e-3)
+    with pytest.raises(ValueError, match="--beta"):
+        collect(CollectPlan(episodes=1, densities=("low",), routes="train",
+                            driver=str(exported_bundle), beta=1.5), tmp_path / "x",
+                progress=False, twin_config=SHORT)
+    with pytest.raises(ValueError, match="--driver"):
+        collect(CollectPlan(episodes=1, densities=("low",), routes="train",
+                            driver=str(tmp_path / "nothing")), tmp_path / "y",
+                progress=False, twin_config=SHORT)
+
+
 @pytest.mark.slow
 def test_collect_train_export_verify_drive(tmp_path: Path, tiny_cfg) -> None:
+    import torch
+
+    from offboard.checkpoints import load_checkpoint
     from sim.agent_policy import make_bundle_policy
     from sim.routes import load_routes
     from sim.runner import run_episode
@@ -64,6 +94,28 @@ def test_collect_train_export_verify_drive(tmp_path: Path, tiny_cfg) -> None:
     assert problems == [] and report["ok"] and report["parity_max_abs"] <= 1e-4
     train_json = json.loads((models / "train.json").read_text())
     assert train_json["phases"]["local"]["done"]
+
+    # DAgger: the trained bundle drives, the expert labels; a warm start on the aggregate
+    dagger = tmp_path / "dagger"
+    collect(CollectPlan(episodes=1, densities=("high",), routes="train", driver=str(models),
+                        beta=0.5), dagger, progress=False, twin_config=SHORT)
+    warm = tmp_path / "models" / "warm"
+    again = train_policies(TrainConfig(
+        data=str(data), out=str(warm), epochs={"cloud": 0, "local": 0, "cloud_raw": 0},
+        batch_size=16, val_frac=0.5, model=tiny_cfg, log_dir=str(tmp_path / "runs2"),
+        progress=False, threads=1, extra_data=(str(dagger),), init=str(models)))
+    extra = again["dataset"]["extra"]
+    assert extra[0]["frames"] > 0
+    assert again["dataset"]["frames"] == summary["dataset"]["frames"] + extra[0]["frames"]
+    assert again["preprocessing"] == summary["preprocessing"]
+    for name in ("cloud.pt", "cloud_raw.pt", "local.pt"):  # 0 epochs: exactly the init weights
+        a = load_checkpoint(models / "checkpoints" / name)["state_dict"]
+        b = load_checkpoint(warm / "checkpoints" / name)["state_dict"]
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="another model config"):
+        train_policies(TrainConfig(data=str(data), out=str(tmp_path / "bad"),
+                                   epochs={"cloud": 0, "local": 0, "cloud_raw": 0},
+                                   init=str(models), progress=False))
 
     world = TwinWorld(SHORT)
     route = load_routes("eval")[0]

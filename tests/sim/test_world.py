@@ -164,6 +164,26 @@ def test_expert_passes_a_crossing_pedestrian_without_collision(world):
     assert res.reason == "goal"
 
 
+@pytest.mark.parametrize(("lateral_m", "ahead_m", "blocked"), [
+    (0.0, 1.5, True),   # on the path, inside the stopping corridor
+    (0.7, 1.5, True),   # beside the body, but within the corridor margin
+    (1.0, 1.5, False),  # clear of the corridor: walk on (slowly)
+    (0.0, 3.5, False),  # on the path but beyond the stopping distance
+])
+def test_expert_halt_rule_reads_current_positions_only(world, lateral_m, ahead_m, blocked):
+    """What the camera shows decides the halt: position in the corridor, not true velocity."""
+    world.reset(0, straight_route(20.0), 0)
+    nose = world.cfg.car.footprint_x[1]
+    world.add_pedestrians([[nose + ahead_m, lateral_m]], b=[[nose + ahead_m, -lateral_m - 5]],
+                          speed=1.2)
+    expert = Expert()
+    expert.reset(world)
+    obs = world.step(Command(0.0, 0.0)).obs
+    got, near = expert.pedestrian_threat(obs, 0.0)
+    assert got is blocked
+    assert near  # everyone here is close enough to the path to slow down for
+
+
 def test_bad_resolution_is_a_config_error():
     with pytest.raises(ConfigError, match="camera width"):
         TwinConfig().with_resolution(1000, 96)
