@@ -25,11 +25,16 @@ test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q -p no:cacheprovider
 
-# Reproduce models/default from scratch: expert data from the twin, imitation learning, export,
-# verification, evaluation on the held-out routes (figures go into the bundle's manifest).
+# Reproduce models/default from scratch (docs/models.md): expert data from the twin, imitation
+# learning (round 1, exported to runs/round1), one DAgger round (round 1's cloud policy drives,
+# the expert labels; round 2 warm-starts from round 1 on both data sets), export, verification,
+# evaluation on the held-out routes (figures go into the bundle's manifest).
 models: $(STAMP)
 	$(PY) -m offboard collect --episodes 96 --densities low,medium,high,crowd --routes train --out data/expert --every 2 --steer-noise 0.05 --workers 2
-	$(PY) -m offboard train-policies --data data/expert --out models/default --epochs-cloud 7 --epochs-local 8 --epochs-cloud-raw 4 --augment flip=0.5
+	$(PY) -m offboard train-policies --data data/expert --out runs/round1 --epochs-cloud 10 --epochs-local 8 --epochs-cloud-raw 4 --augment flip=0.5
+	$(PY) -m offboard export --checkpoints runs/round1 --out runs/round1
+	$(PY) -m offboard collect --episodes 48 --densities low,medium,high,crowd --routes train --out data/dagger1 --seed 1000 --every 2 --steer-noise 0.05 --driver runs/round1 --beta 0.5 --workers 2
+	$(PY) -m offboard train-policies --data data/expert --extra-data data/dagger1 --init runs/round1 --out models/default --epochs-cloud 4 --epochs-local 8 --epochs-cloud-raw 0 --augment flip=0.5
 	$(PY) -m offboard export --checkpoints models/default --out models/default
 	$(PY) -m offboard verify-models models/default --json
 	$(PY) -m offboard evaluate-models models/default --episodes 20 --workers 2 --extra 'cloud@high@gaussian:0.5,0.1'
