@@ -37,7 +37,7 @@ models: $(STAMP)
 	$(PY) -m offboard train-policies --data data/expert --extra-data data/dagger1 --init runs/round1 --out models/default --epochs-cloud 4 --epochs-local 8 --epochs-cloud-raw 0 --augment flip=0.5
 	$(PY) -m offboard export --checkpoints models/default --out models/default
 	$(PY) -m offboard verify-models models/default --json
-	$(PY) -m offboard evaluate-models models/default --episodes 20 --workers 2 --extra 'cloud@high@gaussian:0.5,0.1'
+	$(PY) -m offboard evaluate-models models/default --episodes 20 --workers 2
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

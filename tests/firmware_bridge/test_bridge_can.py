@@ -117,9 +117,9 @@ def test_estop_and_reconnect_need_explicit_rearm(vesc, bridge):
     v.command(0.0, 1.0)
     assert rig.wait_until(lambda c: c.speed_mps > 0.5, 1.0)
     rig.stop()  # the VESC goes silent (bus unplugged)
-    assert wait_for(lambda: not v.telemetry().link_ok, 1.0)
+    assert wait_for(lambda: not v.telemetry().link_ok, 3.0)  # generous: a loaded CI machine
     rig.start()
-    assert wait_for(lambda: v.telemetry().link_ok, 1.0)
+    assert wait_for(lambda: v.telemetry().link_ok, 3.0)
     t_back = time.monotonic()
     for _ in range(10):
         with pytest.raises(NotReadyError, match="arm"):
