@@ -259,19 +259,16 @@ class DrivingDataset(torch.utils.data.Dataset):
             raise DatasetError(f"{self.root}: episodes {missing} are not in the manifest")
         parts: dict[str, list[np.ndarray]] = {k: [] for k in
                                               ("images", "goals", "actions", "blocked")}
-        episode_of = []
         for i in chosen:
             data = load_episode(self.root, entries[i])
             for k in parts:
                 parts[k].append(data[k])
-            episode_of.append(np.full(len(data["images"]), i, np.int32))
         if not chosen or sum(len(a) for a in parts["images"]) == 0:
             raise DatasetError(f"{self.root}: no frames in episodes {chosen}")
         self.images = np.concatenate(parts["images"])
         self.goals = torch.from_numpy(np.concatenate(parts["goals"]).astype(np.float32))
         self.actions = torch.from_numpy(np.concatenate(parts["actions"]).astype(np.float32))
         self.blocked = torch.from_numpy(np.concatenate(parts["blocked"]))
-        self.episode_of = np.concatenate(episode_of)
         self.episodes = chosen
         h, w = self.images.shape[1:3]
         self.preprocessing = preprocessing or Preprocessing(image_size=(h, w))
@@ -292,7 +289,6 @@ class DrivingDataset(torch.utils.data.Dataset):
         self.goals = torch.cat([self.goals, other.goals])
         self.actions = torch.cat([self.actions, other.actions])
         self.blocked = torch.cat([self.blocked, other.blocked])
-        self.episode_of = np.concatenate([self.episode_of, -1 - other.episode_of])
 
     def __len__(self) -> int:
         return len(self.images)
