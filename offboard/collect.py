@@ -13,11 +13,11 @@ dataset. ``--workers`` runs episodes in parallel processes (one twin each).
 while the dataset keeps the expert's clean label, so the policies also learn to recover from
 off-route states they would otherwise never see.
 
-``--driver DIR`` is DAgger (Ross et al., 2011): a learned policy of the bundle DIR (``--driver-policy``,
-default ``cloud``) drives each tick with probability 1 - ``--beta`` while the expert labels every
-frame, so the data covers the states the *learner* gets itself into (a false halt that never
-ends, a late swerve) with the expert's answer for them. A DAgger folder is a dataset like any other; training on it
-together with the expert folder (aggregation) is not built yet.
+``--driver DIR`` is DAgger (Ross et al., 2011): a learned policy of the bundle DIR
+(``--driver-policy``, default ``cloud``) drives each tick with probability 1 - ``--beta`` while
+the expert labels every frame, so the data covers the states the *learner* gets itself into (a
+false halt that never ends, a late swerve) with the expert's answer for them. Train on it
+together with the expert folder with ``train-policies --data EXPERT --extra-data DAGGER``.
 """
 
 from __future__ import annotations
