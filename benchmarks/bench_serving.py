@@ -9,7 +9,8 @@ embeddings, no emulated latency) and prints one line per figure plus a JSON summ
 - 64 closed-loop clients, max batch 1 vs max batch 64: target: batching >= 3x throughput
 plus two figures for context: one car back-to-back (the server's own round trip, no idle time in
 between) and, with --floor, one car at 20 Hz against a minimal v2 servicer that computes nothing
-(what gRPC in Python costs on this machine, the floor under any Python server).
+(what gRPC in Python costs on this machine, the floor under any Python server; its transport
+settings are compared by benchmarks/bench_grpc_floor.py).
 The machine is shared: rerun a figure that looks off (each line shows the 1-minute load average).
 """
 
@@ -23,6 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.bench_grpc_floor import FloorServer  # noqa: E402
 from offboard.serving.bench import BenchConfig, run_bench  # noqa: E402
 
 
@@ -42,54 +44,6 @@ def scenario(name: str, cars: int, rate: float, seconds: float, args, server_arg
     return {"name": name, **result, "replies": info["replies"], "loadavg_1min": load}
 
 
-def serve_floor() -> int:
-    """A v2 servicer that answers a constant action: gRPC's cost in Python, nothing else."""
-    import time
-    from concurrent.futures import ThreadPoolExecutor
-
-    import grpc
-    import numpy as np
-
-    from onboard.oip import open_inference_grpc_pb2 as pb
-    from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
-
-    action = np.zeros((1, 2), "<f4").tobytes()
-
-    class Floor(pb_grpc.GRPCInferenceServiceServicer):
-        def ModelMetadata(self, request, context):
-            t = pb.ModelMetadataResponse.TensorMetadata
-            return pb.ModelMetadataResponse(name=request.name, inputs=[
-                t(name="embedding", datatype="FP32", shape=[-1, 1, 24, 24]),
-                t(name="goal", datatype="FP32", shape=[-1, 2])])
-
-        def ModelInfer(self, request, context):
-            r = pb.ModelInferResponse(model_name=request.model_name, id=request.id)
-            r.outputs.add(name="action", datatype="FP32", shape=[1, 2])
-            r.raw_output_contents.append(action)
-            return r
-
-    server = grpc.server(ThreadPoolExecutor(16))
-    pb_grpc.add_GRPCInferenceServiceServicer_to_server(Floor(), server)
-    port = server.add_insecure_port("127.0.0.1:0")
-    server.start()
-    print(json.dumps({"event": "serving", "address": f"127.0.0.1:{port}"}), flush=True)
-    while True:
-        time.sleep(3600)
-
-
-class FloorServer:
-    def __enter__(self) -> str:
-        import subprocess
-
-        self.proc = subprocess.Popen([sys.executable, __file__, "--floor-server"],
-                                     stdout=subprocess.PIPE, text=True)
-        return json.loads(self.proc.stdout.readline())["address"]
-
-    def __exit__(self, *exc) -> None:
-        self.proc.terminate()
-        self.proc.wait(10)
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=20.0, help="measured seconds per scenario")
@@ -99,10 +53,7 @@ def main() -> int:
     p.add_argument("--only", choices=["one", "sixteen", "batching"], default=None)
     p.add_argument("--floor", action="store_true",
                    help="also measure a minimal servicer that computes nothing")
-    p.add_argument("--floor-server", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
-    if args.floor_server:
-        return serve_floor()
     s = args.seconds
     rows = []
     if args.only in (None, "one"):
