@@ -5,8 +5,10 @@ a halt while a pedestrian stands in the car's swept corridor ahead. It reads gro
 pedestrian positions) and so exists only in the twin.
 
 The halt rule looks only at where people *are* (with a wide margin), not where their true
-velocities will take them: a policy imitating the expert sees one camera frame, and a rule it
-cannot see in that frame teaches it nothing but a blurred average (docs/models.md).
+velocities will take them, and only at people inside the camera's field of view: a policy
+imitating the expert sees one camera frame, and a rule it cannot see in that frame teaches it
+nothing but a blurred average (docs/models.md). People never walk into the car
+(sim/pedestrians.py), so what the camera cannot see cannot hit it.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from onboard.safety import swept_path
+from sim.config import CameraConfig
 from sim.geometry import to_frame
 from sim.runner import NOMINAL_LOCAL_S, Decision
 from sim.types import Command, Observation
@@ -89,6 +92,9 @@ class Expert:
         pose = obs.truth.pose
         car = w.cfg.car
         local = to_frame(crowd.positions(), pose.x, pose.y, pose.yaw)
+        local = local[in_view(local, w.cfg.camera)]
+        if len(local) == 0:
+            return False, False
         path = swept_path(steer, car.wheelbase_m, car.footprint_x[1] + pr.caution_distance_m)
         d = np.hypot(local[:, None, 0] - path[None, :, 0], local[:, None, 1] - path[None, :, 1])
         half = car.footprint_half_width_m + crowd.radius + pr.corridor_margin_m
@@ -96,4 +102,12 @@ class Expert:
         blocked = bool((d[:, reach] < half).any())
         near = bool((d < pr.caution_lateral_m).any())
         return blocked, near
+
+
+def in_view(points: np.ndarray, camera: CameraConfig) -> np.ndarray:
+    """Which car-frame points lie inside the camera's horizontal field of view."""
+    m = camera.mount
+    rel = to_frame(points, m.x, m.y, m.yaw)
+    half = np.arctan(np.tan(np.radians(camera.fov_deg) / 2) * camera.width / camera.height)
+    return (rel[:, 0] > 0) & (np.abs(np.arctan2(rel[:, 1], rel[:, 0])) < half)
 

@@ -2,8 +2,14 @@
 
 Each pedestrian walks back and forth between two points A and B (crossers across the route,
 walkers along it), pausing at the ends; standing ones have A == B. Motion is vectorised numpy on
-kinematic state, so a tick costs the same few array operations for 5 or 70 people. People walk
-around a car that has stopped (as people do), but not out of the way of a moving one.
+kinematic state, so a tick costs the same few array operations for 5 or 70 people.
+
+People walk around a car that has stopped, and never step into a car, moving or not: they wait
+rather than walk into it (as people do), but they do not get out of the way of a car driving at
+them. So every collision is the car driving into someone, which is what its forward camera can
+see coming; with people walking blindly into a moving car's sides, most collisions at High came
+from outside the camera's view, and neither a camera policy nor the expert restricted to that
+view could avoid them (docs/models.md).
 """
 
 from __future__ import annotations
@@ -13,12 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.config import PedestrianConfig
-from sim.geometry import Polyline
+from sim.geometry import Box2D, Polyline, box_circle_distance
 
 CROSSING, ALONG, STANDING = 0, 1, 2
 STOPPED_CAR_MPS = 0.3
 AVOID_RADIUS_M = 1.1
 PASS_M = 1.0  # how wide of a stopped car's centre people pass
+YIELD_GAP_M = 0.2  # people stop rather than walk closer than this to the car's body
 
 
 @dataclass
@@ -57,15 +64,18 @@ class Crowd:
         u = self.unit * self.direction[:, None]
         return np.arctan2(u[:, 1], u[:, 0])
 
-    def step(self, dt: float, car_xy: np.ndarray, car_speed: float) -> None:
+    def step(self, dt: float, car: Box2D, car_speed: float) -> None:
+        """Advance everyone by ``dt``; ``car`` is the car's body footprint."""
         if self.n == 0:
             return
+        car_xy = np.array([car.x, car.y])
         waiting = self.timer > 0
         self.timer = np.where(waiting, self.timer - dt, self.timer)
         moving = ~waiting & (self.kind != STANDING)
         advance = self.speed * dt * moving
         if abs(car_speed) < STOPPED_CAR_MPS:
             advance = self._avoid_stopped_car(dt, car_xy, advance)
+        advance = self._wait_for_car(car, advance)
         self.u = self.u + self.direction * advance
         length = self.path_len
         at_end = moving & (((self.direction > 0) & (self.u >= length))
@@ -92,6 +102,16 @@ class Crowd:
             perp = np.stack([-walk[:, 1], walk[:, 0]], 1)
             self.offset = self.offset + (self.speed * dt * near * away)[:, None] * perp
         return advance
+
+    def _wait_for_car(self, car: Box2D, advance: np.ndarray) -> np.ndarray:
+        """Hold still anyone whose step would take them closer than ``YIELD_GAP_M`` to the
+        car's body (a side-step around a stopped car still goes on)."""
+        now = self.positions()
+        step = self.unit * (self.direction * advance)[:, None]
+        gap_now = box_circle_distance(car, now, self.radius)
+        gap_next = box_circle_distance(car, now + step, self.radius)
+        hold = (gap_next < YIELD_GAP_M) & (gap_next < gap_now)
+        return np.where(hold, 0.0, advance)
 
 
 def spawn_crowd(line: Polyline, count: int, rng: np.random.Generator, cfg: PedestrianConfig

@@ -199,7 +199,7 @@ class TwinWorld:
         state = self._vehicle_state()
         t1 = time.perf_counter()
         box = self.car_box(state.pose)
-        self.crowd.step(dt, np.array([box.x, box.y]), state.speed_mps)
+        self.crowd.step(dt, box, state.speed_mps)
         self._sync_pedestrians()
         self.timings["physics"] = t1 - t0
         self.timings["pedestrians"] = time.perf_counter() - t1

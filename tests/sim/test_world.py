@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from sim.config import DENSITIES, ConfigError, TwinConfig, pedestrian_count
-from sim.expert import Expert
+from sim.expert import Expert, in_view
+from sim.geometry import box_circle_distance
 from sim.routes import Obstacle, load_routes
 from sim.types import Command
 from sim.world import TwinWorld
@@ -182,6 +183,34 @@ def test_expert_halt_rule_reads_current_positions_only(world, lateral_m, ahead_m
     got, near = expert.pedestrian_threat(obs, 0.0)
     assert got is blocked
     assert near  # everyone here is close enough to the path to slow down for
+
+
+def test_expert_ignores_people_outside_the_camera_view(world):
+    """Someone beside the front bumper is inside the old corridor margin but out of view: the
+    expert drives on, as a camera policy would have to (people never walk into the car)."""
+    world.reset(0, straight_route(20.0), 0)
+    nose = world.cfg.car.footprint_x[1]
+    world.add_pedestrians([[nose + 0.2, 0.7]])
+    expert = Expert()
+    expert.reset(world)
+    obs = world.step(Command(0.0, 0.0)).obs
+    assert expert.pedestrian_threat(obs, 0.0) == (False, False)
+    assert in_view(np.array([[nose + 1.5, 0.7], [nose + 0.2, 0.7], [-1.0, 0.0]]),
+                   world.cfg.camera).tolist() == [True, False, False]
+
+
+def test_people_wait_rather_than_walk_into_a_moving_car(world):
+    """A pedestrian timed to walk into the car's flank stops short and crosses behind it."""
+    world.reset(0, straight_route(12.0), 0)
+    (idx,) = world.add_pedestrians([[2.9, -1.4]], b=[[2.9, 3.0]], speed=1.0, delay_s=2.0)
+    gaps = []
+    for _ in range(120):
+        res = world.step(Command(0.0, 1.0))
+        assert res.reason != "collision"
+        gaps.append(box_circle_distance(world.car_box(res.obs.truth.pose),
+                                        world.crowd.positions()[idx], world.crowd.radius)[0])
+    assert min(gaps) > 0.1
+    assert world.crowd.positions()[idx][1] > 1.0  # it walked on once the car had passed
 
 
 def test_bad_resolution_is_a_config_error():
