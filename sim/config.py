@@ -93,7 +93,7 @@ class PedestrianConfig:
     height_m: float = 1.6
     speed_mps: tuple[float, float] = (0.5, 1.2)
     mix: tuple[float, float, float] = (0.5, 0.3, 0.2)  # crossing, along, standing
-    avoid_stopped_car: bool = True  # people walk around a car that has stopped
+    avoid_stopped_car: bool = True  # people side-step around a car that has stopped
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,7 @@ class Crowd:
     timer: np.ndarray  # remaining pause (or initial delay), s
     offset: np.ndarray  # (n, 2) side-step displacement from avoiding a stopped car
     radius: float
+    avoid_stopped_car: bool = True  # PedestrianConfig.avoid_stopped_car
 
     @property
     def n(self) -> int:
@@ -73,7 +74,7 @@ class Crowd:
         self.timer = np.where(waiting, self.timer - dt, self.timer)
         moving = ~waiting & (self.kind != STANDING)
         advance = self.speed * dt * moving
-        if abs(car_speed) < STOPPED_CAR_MPS:
+        if self.avoid_stopped_car and abs(car_speed) < STOPPED_CAR_MPS:
             advance = self._avoid_stopped_car(dt, car_xy, advance)
         advance = self._wait_for_car(car, advance)
         self.u = self.u + self.direction * advance
@@ -150,4 +151,5 @@ def spawn_crowd(line: Polyline, count: int, rng: np.random.Generator, cfg: Pedes
             u[i] = np.hypot(*(b[i] - a[i]))
             direction[i] = -1.0
     return Crowd(kind=kind, a=a, b=b, speed=speed, wait=wait, u=u, direction=direction,
-                 timer=timer, offset=np.zeros((count, 2)), radius=cfg.radius_m)
+                 timer=timer, offset=np.zeros((count, 2)), radius=cfg.radius_m,
+                 avoid_stopped_car=cfg.avoid_stopped_car)

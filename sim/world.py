@@ -150,7 +150,8 @@ class TwinWorld:
                            wait=np.r_[c.wait, np.full(n, 1e9)], u=np.r_[c.u, np.zeros(n)],
                            direction=np.r_[c.direction, np.ones(n)],
                            timer=np.r_[c.timer, np.full(n, float(delay_s))],
-                           offset=np.r_[c.offset, np.zeros((n, 2))], radius=c.radius)
+                           offset=np.r_[c.offset, np.zeros((n, 2))], radius=c.radius,
+                           avoid_stopped_car=c.avoid_stopped_car)
         new = self._build_pedestrians(n)
         self.ped_ids = self.ped_ids + new
         self._sync_pedestrians()

@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim.config import DENSITIES, ConfigError, TwinConfig, pedestrian_count
+from sim.config import DENSITIES, ConfigError, PedestrianConfig, TwinConfig, pedestrian_count
 from sim.expert import Expert, in_view
 from sim.geometry import box_circle_distance
 from sim.routes import Obstacle, load_routes
@@ -211,6 +211,23 @@ def test_people_wait_rather_than_walk_into_a_moving_car(world):
                                         world.crowd.positions()[idx], world.crowd.radius)[0])
     assert min(gaps) > 0.1
     assert world.crowd.positions()[idx][1] > 1.0  # it walked on once the car had passed
+
+
+@pytest.mark.parametrize("avoid", [True, False])
+def test_people_side_step_around_a_stopped_car_unless_told_not_to(avoid):
+    """Walking at a stopped car's nose: around it (avoid_stopped_car), else wait before it."""
+    cfg = TwinConfig(render=False, pedestrians=PedestrianConfig(avoid_stopped_car=avoid))
+    w = TwinWorld(cfg)
+    try:
+        w.reset(0, straight_route(12.0), 0)
+        (idx,) = w.add_pedestrians([[2.0, 0.05]], b=[[-3.0, 0.05]], speed=1.0)
+        for _ in range(120):
+            res = w.step(Command(0.0, 0.0))
+            assert res.reason != "collision"
+        x = w.crowd.positions()[idx][0]
+        assert (x < -1.0) if avoid else (0.5 < x < 1.0)
+    finally:
+        w.close()
 
 
 def test_bad_resolution_is_a_config_error():
