@@ -2,6 +2,7 @@
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
+DENSITY ?= high
 STAMP := $(VENV)/.installed
 
 .PHONY: demo demo-expert test lint models bench clean venv
@@ -15,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m onboard demo --models models/default --density high --routes eval
+	$(PY) -m onboard demo --models models/default --density $(DENSITY) --routes eval
 
 demo-expert: $(STAMP)
 	$(PY) -m sim run --policy expert --density high --routes eval --episodes 6 --trajectories runs/expert/trajectories.json

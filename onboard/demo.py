@@ -147,12 +147,15 @@ def combine_plots(out: Path, routers: list[str]) -> None:
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="server + twin + agent on loopback, every router, one table")
-    p.add_argument("--models", default="models/default")
+    p.add_argument("--models", default="models/default", help="model bundle (default %(default)s)")
     p.add_argument("--routers", default=",".join(DEMO_ROUTERS),
-                   type=lambda s: [r for r in s.split(",") if r])
-    p.add_argument("--routes", default="eval")
-    p.add_argument("--density", default="high", choices=["low", "medium", "high", "crowd"])
-    p.add_argument("--episodes", type=int, default=6)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None)
+                   type=lambda s: [r for r in s.split(",") if r],
+                   help="comma-separated routers to run, one after another (default %(default)s)")
+    p.add_argument("--routes", default="eval", help="route set (train, eval) or a route JSON file")
+    p.add_argument("--density", default="high", choices=["low", "medium", "high", "crowd"],
+                   help="pedestrian density (default %(default)s)")
+    p.add_argument("--episodes", type=int, default=6, help="episodes per router (default 6)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--out", default=None,
+                   help="output folder (default runs/<date-time>/): summary, plot, recordings")
     p.set_defaults(func=run_demo)
