@@ -206,7 +206,7 @@ class TwinWorld:
         self.timings["pedestrians"] = time.perf_counter() - t1
         self._update_odometry(state)
         self._update_progress(state)
-        hit = self._collision(state.pose)
+        hit = self._collision(box)
         reason = self._termination(hit, state)
         if hit:
             self.progress.collisions += 1
@@ -273,8 +273,7 @@ class TwinWorld:
         return Box2D(pose.x + cx * np.cos(pose.yaw), pose.y + cx * np.sin(pose.yaw), pose.yaw, hx,
                      car.footprint_half_width_m)
 
-    def _collision(self, pose: Pose2D) -> str | None:
-        box = self.car_box(pose)
+    def _collision(self, box: Box2D) -> str | None:
         if self.crowd.n and box_circle_distance(box, self.crowd.positions(),
                                                 self.crowd.radius).min() <= 0:
             return "pedestrian"
