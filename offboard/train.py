@@ -221,12 +221,15 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
         more = DrivingDataset(folder)
         train_ds.extend(more)
         extra.append({"path": str(folder), "episodes": len(more.episodes), "frames": len(more)})
+    # --init: every phase's checkpoint, read (and checked) once, before any training
+    init = {k: _init_checkpoint(cfg, k) for k in cfg.phases if k in PHASES} if cfg.init else {}
     summary_path = out / "train.json"
     previous = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     if cfg.resume and "preprocessing" in previous:
         pre = preprocessing_from_json(previous["preprocessing"])
     elif cfg.init is not None:  # the weights were trained on this normalisation: keep it
-        pre = preprocessing_from_json(_init_checkpoint(cfg, "cloud")["preprocessing"])
+        blob = init["cloud"] if "cloud" in init else _init_checkpoint(cfg, "cloud")
+        pre = preprocessing_from_json(blob["preprocessing"])
     else:
         mean, std = channel_stats(train_ds.images, seed=cfg.seed)
         pre = Preprocessing(image_size=tuple(train_ds.images.shape[1:3]), mean=mean, std=std)
@@ -272,8 +275,8 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
             model = LocalPolicy(cfg.model, ref.extractor)
         else:
             model = CloudRawPolicy(cfg.model)
-        if cfg.init is not None:
-            _warm_start(cfg, kind, model)
+        if kind in init:
+            _warm_start(init[kind], kind, model)
         model.to(device, memory_format=torch.channels_last)
         result = train_phase(kind, model, train_ds, val_ds, cfg, pre, device, log_dir)
         summary["phases"][kind] = {**result, "done": True}
@@ -293,10 +296,9 @@ def _init_checkpoint(cfg: TrainConfig, kind: str) -> dict[str, Any]:
     return blob
 
 
-def _warm_start(cfg: TrainConfig, kind: str, model: nn.Module) -> None:
-    """Start from --init's weights. The local head starts from them too when they exist; the
-    extractor under it is always the new cloud's."""
-    blob = _init_checkpoint(cfg, kind)
+def _warm_start(blob: dict[str, Any], kind: str, model: nn.Module) -> None:
+    """Start from --init's weights. For the local phase only its head: the extractor under it
+    is always the new cloud's."""
     if kind == "local":
         assert isinstance(model, LocalPolicy)
         model.head.load_state_dict(blob["state_dict"])
