@@ -67,6 +67,17 @@ def serve_floor(options=()) -> int:
         time.sleep(3600)
 
 
+def _command(variant: str, *args: str) -> list[str]:
+    """This script in a fresh interpreter under ``variant``'s CPU pinning (a process's gRPC core
+    reads GRPC_* once, so each side of each variant needs its own process)."""
+    cmd = [sys.executable, __file__, *args]
+    return ["taskset", "-c", "0", *cmd] if VARIANTS[variant][2] else cmd
+
+
+def _env(variant: str) -> dict[str, str]:
+    return dict(os.environ, **VARIANTS[variant][1])
+
+
 class FloorServer:
     """The floor servicer in a subprocess (its own GIL); ``with FloorServer() as address``."""
 
@@ -74,11 +85,8 @@ class FloorServer:
         self.variant = variant
 
     def __enter__(self) -> str:
-        options, env, pin = VARIANTS[self.variant]
-        cmd = [sys.executable, __file__, "--serve", self.variant]
-        self.proc = subprocess.Popen(["taskset", "-c", "0", *cmd] if pin else cmd,
-                                     stdout=subprocess.PIPE, text=True,
-                                     env=dict(os.environ, **env))
+        self.proc = subprocess.Popen(_command(self.variant, "--serve", self.variant),
+                                     stdout=subprocess.PIPE, text=True, env=_env(self.variant))
         return json.loads(self.proc.stdout.readline())["address"]
 
     def __exit__(self, *exc) -> None:
@@ -110,20 +118,11 @@ def round_trips(address: str, options, rate_hz: float, n: int, warmup: int = 50)
     return np.asarray(out)
 
 
-def measure(variant: str, requests: int) -> dict:
-    options, env, pin = VARIANTS[variant]
-    saved_env, saved_cpus = dict(os.environ), os.sched_getaffinity(0)
-    os.environ.update(env)  # the client's gRPC core reads GRPC_* at first use in this process
-    if pin:
-        os.sched_setaffinity(0, {0})
-    try:
-        with FloorServer(variant) as address:
-            paced = round_trips(address, options, 20.0, requests)
-            closed = round_trips(address, options, 0.0, requests * 5)
-    finally:
-        os.environ.clear()
-        os.environ.update(saved_env)
-        os.sched_setaffinity(0, saved_cpus)
+def measure_client(variant: str, address: str, requests: int) -> dict:
+    """One variant's client side (run in its own process by ``measure``)."""
+    options = VARIANTS[variant][0]
+    paced = round_trips(address, options, 20.0, requests)
+    closed = round_trips(address, options, 0.0, requests * 5)
 
     def pct(a: np.ndarray, q: float) -> float:
         return round(float(np.percentile(a, q)), 3)
@@ -131,6 +130,16 @@ def measure(variant: str, requests: int) -> dict:
     return {"variant": variant, "p50_ms_20hz": pct(paced, 50), "p99_ms_20hz": pct(paced, 99),
             "p50_ms_back_to_back": pct(closed, 50), "p99_ms_back_to_back": pct(closed, 99),
             "loadavg_1min": round(os.getloadavg()[0], 2)}
+
+
+def measure(variant: str, requests: int) -> dict:
+    """Server and client of one variant, each in a fresh process with its settings."""
+    with FloorServer(variant) as address:
+        out = subprocess.run(
+            _command(variant, "--client", variant, "--address", address,
+                     "--requests", str(requests)),
+            env=_env(variant), capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
 
 
 def main() -> int:
@@ -141,9 +150,14 @@ def main() -> int:
                    help=f"comma-separated subset of {', '.join(VARIANTS)}")
     p.add_argument("--json", action="store_true", help="print one JSON document at the end")
     p.add_argument("--serve", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--client", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--address", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.serve:
         return serve_floor(VARIANTS[args.serve][0])
+    if args.client:
+        print(json.dumps(measure_client(args.client, args.address, args.requests)))
+        return 0
     rows = []
     for variant in args.variants.split(","):
         if variant not in VARIANTS:
