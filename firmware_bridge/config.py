@@ -34,20 +34,24 @@ class _Model(BaseModel):
 class Limits(_Model):
     """What the bridge lets through, whatever the agent asks: the last software line of safety."""
 
-    steering_max_rad: float = Field(0.45, gt=0, le=1.0)
-    speed_max_mps: float = Field(1.5, gt=0, le=20.0)
-    speed_min_mps: float = Field(0.0, le=0.0, description="most negative speed; 0 = no reverse")
-    steering_slew_rad_s: float = Field(3.2, gt=0, description="servo slew (F1TENTH uses 3.2)")
-    accel_mps2: float = Field(2.5, gt=0, description="speed magnitude increasing")
-    decel_mps2: float = Field(4.0, gt=0, description="speed magnitude decreasing (braking)")
+    steering_max_rad: float = Field(0.45, gt=0, le=1.0, description="largest wheel angle, rad")
+    speed_max_mps: float = Field(1.5, gt=0, le=20.0, description="highest forward speed, m/s")
+    speed_min_mps: float = Field(
+        0.0, le=0.0,
+        description="most negative speed, m/s; 0 = no reverse")
+    steering_slew_rad_s: float = Field(3.2, gt=0, description="servo slew limit, rad/s")
+    accel_mps2: float = Field(2.5, gt=0, description="speed magnitude may grow this fast, m/s^2")
+    decel_mps2: float = Field(
+        4.0, gt=0,
+        description="speed magnitude may shrink this fast (braking), m/s^2")
 
 
 class RcChannel(_Model):
     """An ArduPilot RCn_MIN/TRIM/MAX triple in microseconds; must match the autopilot's values."""
 
-    min: int = Field(1100, ge=800, le=2200)
-    trim: int = Field(1500, ge=800, le=2200)
-    max: int = Field(1900, ge=800, le=2200)
+    min: int = Field(1100, ge=800, le=2200, description="RCn_MIN, microseconds")
+    trim: int = Field(1500, ge=800, le=2200, description="RCn_TRIM, microseconds")
+    max: int = Field(1900, ge=800, le=2200, description="RCn_MAX, microseconds")
 
     @model_validator(mode="after")
     def _ordered(self) -> RcChannel:
@@ -60,26 +64,51 @@ class MavlinkConfig(_Model):
     """ArduPilot Rover over MAVLink: the bridge is a GCS (sysid 255 = Rover's SYSID_MYGCS)."""
 
     url: str = "udpout:127.0.0.1:14550"
-    command_style: CommandStyle = "attitude"
-    source_system: int = Field(255, ge=1, le=255)
-    source_component: int = Field(190, ge=0, le=255)  # MAV_COMP_ID_MISSIONPLANNER
-    wheelbase_m: float = Field(0.325, gt=0)
-    wp_speed_mps: float = Field(2.0, gt=0, description="WP_SPEED; SET_ATTITUDE_TARGET thrust 1")
-    read_wp_speed: bool = Field(True, description="read WP_SPEED from the vehicle at connect")
-    steering_channel: int = Field(1, ge=1, le=8)  # RCMAP_ROLL
-    throttle_channel: int = Field(3, ge=1, le=8)  # RCMAP_THROTTLE
-    rc_steering: RcChannel = RcChannel()
-    rc_throttle: RcChannel = RcChannel()
-    rc_full_steering_rad: float = Field(0.45, gt=0, description="wheel angle at full stick")
-    rc_full_throttle_mps: float = Field(1.5, gt=0, description="speed at full throttle")
-    connect_timeout_s: float = Field(5.0, gt=0, description="wait for the first HEARTBEAT")
+    command_style: CommandStyle = Field(
+        "attitude",
+        description='"attitude" (SET_ATTITUDE_TARGET), "rc_override" or "manual_control"')
+    source_system: int = Field(
+        255, ge=1, le=255,
+        description="our MAVLink system id (Rover's SYSID_MYGCS, usually 255)")
+    source_component: int = Field(
+        190, ge=0, le=255,
+        description="our MAVLink component id (190 = mission planner)")
+    wp_speed_mps: float = Field(
+        2.0, gt=0,
+        description="Rover WP_SPEED, m/s: the speed of SET_ATTITUDE_TARGET thrust 1")
+    read_wp_speed: bool = Field(True, description="read WP_SPEED from the vehicle when connecting")
+    steering_channel: int = Field(
+        1, ge=1, le=8,
+        description="RC channel of the steering (RCMAP_ROLL)")
+    throttle_channel: int = Field(
+        3, ge=1, le=8,
+        description="RC channel of the throttle (RCMAP_THROTTLE)")
+    rc_steering: RcChannel = Field(
+        RcChannel(),
+        description="steering channel's RCn_MIN/TRIM/MAX, microseconds")
+    rc_throttle: RcChannel = Field(
+        RcChannel(),
+        description="throttle channel's RCn_MIN/TRIM/MAX, microseconds")
+    rc_full_steering_rad: float = Field(
+        0.45, gt=0,
+        description="wheel angle at full steering stick, rad")
+    rc_full_throttle_mps: float = Field(1.5, gt=0, description="speed at full throttle stick, m/s")
+    connect_timeout_s: float = Field(
+        5.0, gt=0,
+        description="wait this long for the first HEARTBEAT, s")
     heartbeat_timeout_s: float = Field(
-        3.0, gt=0, description="silence (no HEARTBEAT or telemetry) that means link lost")
-    ack_timeout_s: float = Field(1.5, gt=0)
+        3.0, gt=0,
+        description="HEARTBEAT silence that means the link is lost, s")
+    ack_timeout_s: float = Field(1.5, gt=0, description="wait this long for a COMMAND_ACK, s")
     firmware_timeout_s: float | None = Field(
-        1.0, gt=0, description="pushed as GUID_TIMEOUT / RC_OVERRIDE_TIME; None leaves them")
-    telemetry_hz: float = Field(10.0, gt=0, le=50)
-    battery_hz: float = Field(2.0, gt=0, le=50)
+        1.0, gt=0,
+        description="pushed as GUID_TIMEOUT / RC_OVERRIDE_TIME, s (must exceed watchdog_s)")
+    telemetry_hz: float = Field(
+        10.0, gt=0, le=50,
+        description="telemetry stream rate asked of the autopilot, Hz")
+    battery_hz: float = Field(
+        2.0, gt=0, le=50,
+        description="battery status rate asked of the autopilot, Hz")
 
     @model_validator(mode="after")
     def _channels(self) -> MavlinkConfig:
@@ -92,22 +121,38 @@ class VescConfig(_Model):
     """One VESC on a CAN bus driving the motor and the steering servo (servo output enabled)."""
 
     url: str = "can:virtual:vesc0"
-    vesc_id: int = Field(0, ge=0, le=254)
-    sender_id: int = Field(254, ge=0, le=255, description="our id in PROCESS_SHORT_BUFFER")
-    motor_mode: MotorMode = "rpm"
-    erpm_per_mps: float = Field(4614.0, description="ERPM per m/s (pole pairs, gearing, wheel)")
-    speed_at_full_duty_mps: float = Field(1.5, gt=0, description="duty 1.0 ~ this speed")
+    vesc_id: int = Field(0, ge=0, le=254, description="the VESC's CAN id")
+    sender_id: int = Field(254, ge=0, le=255, description="our id in PROCESS_SHORT_BUFFER frames")
+    motor_mode: MotorMode = Field("rpm", description='"rpm", "duty" or "current" motor control')
+    erpm_per_mps: float = Field(
+        4614.0,
+        description="electrical RPM per m/s (pole pairs, gearing, wheel size)")
+    speed_at_full_duty_mps: float = Field(1.5, gt=0, description="speed at duty 1.0, m/s")
     servo_gain: float = Field(-0.75, description="servo position per radian of wheel angle")
-    servo_offset: float = Field(0.5, ge=0, le=1, description="servo position for straight")
-    servo_min: float = Field(0.15, ge=0, le=1)
-    servo_max: float = Field(0.85, ge=0, le=1)
-    current_kp_a_per_mps: float = Field(10.0, gt=0, description="current-mode speed loop gain")
-    current_max_a: float = Field(20.0, gt=0)
-    brake_current_a: float = Field(10.0, ge=0, description="neutral in current mode")
-    bitrate: int | None = Field(500000, description="passed to interfaces that take one")
-    connect_timeout_s: float = Field(2.0, gt=0, description="wait for the first STATUS frame")
-    status_timeout_s: float = Field(0.5, gt=0, description="STATUS silence that means link lost")
-    arm_min_battery_V: float | None = Field(None, gt=0)
+    servo_offset: float = Field(
+        0.5, ge=0, le=1,
+        description="servo position for straight ahead (0..1)")
+    servo_min: float = Field(0.15, ge=0, le=1, description="lowest servo position (0..1)")
+    servo_max: float = Field(0.85, ge=0, le=1, description="highest servo position (0..1)")
+    current_kp_a_per_mps: float = Field(
+        10.0, gt=0,
+        description="current-mode speed loop gain, A per m/s")
+    current_max_a: float = Field(20.0, gt=0, description="largest motor current, A")
+    brake_current_a: float = Field(
+        10.0, ge=0,
+        description="brake current used as neutral in current mode, A")
+    bitrate: int | None = Field(
+        500000,
+        description="CAN bitrate for interfaces that take one, bit/s")
+    connect_timeout_s: float = Field(
+        2.0, gt=0,
+        description="wait this long for the first STATUS frame, s")
+    status_timeout_s: float = Field(
+        0.5, gt=0,
+        description="STATUS silence that means the link is lost, s")
+    arm_min_battery_V: float | None = Field(
+        None, gt=0,
+        description="refuse to arm below this battery voltage, V")
 
     @model_validator(mode="after")
     def _servo(self) -> VescConfig:
@@ -124,11 +169,19 @@ class BridgeConfig(_Model):
     """The whole bridge: which link, the limits and watchdog shared by both backends."""
 
     link: Literal["mavlink", "can"] = "mavlink"
-    limits: Limits = Limits()
-    watchdog_s: float = Field(0.25, gt=0, le=2.0, description="no fresh command -> neutral")
-    rate_hz: float = Field(50.0, ge=5, le=200, description="command send rate (VESC wants ~50)")
-    mavlink: MavlinkConfig = MavlinkConfig()
-    vesc: VescConfig = VescConfig()
+    limits: Limits = Field(
+        Limits(),
+        description="what the bridge lets through, whatever the agent asks")
+    watchdog_s: float = Field(
+        0.25, gt=0, le=2.0,
+        description="no fresh command for this long -> the bridge sends neutral, s")
+    rate_hz: float = Field(
+        50.0, ge=5, le=200,
+        description="command send rate to the vehicle, Hz (a VESC wants ~50)")
+    mavlink: MavlinkConfig = Field(
+        MavlinkConfig(),
+        description='ArduPilot Rover settings (used when backend = "mavlink")')
+    vesc: VescConfig = Field(VescConfig(), description='VESC settings (used when backend = "can")')
 
     @model_validator(mode="after")
     def _layered(self) -> BridgeConfig:

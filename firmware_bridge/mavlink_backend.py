@@ -43,6 +43,7 @@ from firmware_bridge.errors import (  # noqa: E402
     UnsupportedVehicleError,
     UrlError,
 )
+from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry  # noqa: E402
 from firmware_bridge.vehicle import Pose, Setpoint  # noqa: E402
 
 mavlink = mavutil.mavlink
@@ -111,9 +112,11 @@ class MavlinkLink:
     vehicle_type = "rover"
 
     def __init__(self, cfg: MavlinkConfig | None = None, limits: Limits | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 geometry: CarGeometry = DEFAULT_GEOMETRY) -> None:
         self.cfg = cfg or MavlinkConfig()
         self.limits = limits or Limits()
+        self.geometry = geometry
         self.url = self.cfg.url
         self._clock = clock
         self._conn = None
@@ -423,7 +426,7 @@ class MavlinkLink:
         if style == "attitude":
             thrust = min(max(sp.speed_mps / self.wp_speed, -1.0), 1.0)
             speed = thrust * self.wp_speed
-            yaw_rate_ned = -speed * math.tan(sp.steering_rad) / self.cfg.wheelbase_m
+            yaw_rate_ned = -self.geometry.yaw_rate(speed, sp.steering_rad)
             ms = int(1e3 * (self._clock() - self._t0)) & 0xFFFFFFFF
             self._send(lambda mav: mav.set_attitude_target_send(
                 ms, self.target_system, self.target_component, ATTITUDE_TYPE_MASK,

@@ -69,7 +69,8 @@ class SafeVehicle:
     """``vehicle.Vehicle`` over any ``backend.Link``; owns a sender thread at ``rate_hz``.
 
     The thread re-sends the limited command every period (firmware timeouts need a steady stream),
-    and switches to neutral the moment the newest command is older than ``watchdog_s``.
+    sends a new command at once (``command()`` wakes it: no up-to-a-period delay on the bus), and
+    switches to neutral the moment the newest command is older than ``watchdog_s``.
     """
 
     def __init__(self, link: Link, config: BridgeConfig | None = None,
@@ -91,6 +92,7 @@ class SafeVehicle:
         self._disarm_pending = False
         self._disarm_sent_t = -1e9
         self._stop = threading.Event()
+        self._wake = threading.Event()  # a new command, or stop: send now
         self._thread: threading.Thread | None = None
         self.watchdog_trips = 0
         self.faults = 0
@@ -148,6 +150,11 @@ class SafeVehicle:
             reason = self._not_ready()
         if reason:
             raise NotReadyError(reason)
+        self._wake.set()
+
+    def limited(self, steering_rad: float, speed_mps: float) -> Setpoint:
+        """What the clamps let through of a command (before slew limiting)."""
+        return self._limiter.clamp(Setpoint(float(steering_rad), float(speed_mps)))
 
     def telemetry(self) -> Telemetry:
         st = self.link.state()
@@ -187,6 +194,7 @@ class SafeVehicle:
             self._target = self._target_t = None
             self._limiter.reset()
         self._stop.set()
+        self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=1.0)
         if self._connected:
@@ -247,7 +255,9 @@ class SafeVehicle:
             with self._lock:  # wake exactly when the watchdog expires, not a tick later
                 if self._target_t is not None and not self._watchdog_tripped:
                     wake = min(wake, self._target_t + self.cfg.watchdog_s + 1e-4)
-            self._stop.wait(max(0.0, wake - self._clock()))
+            if self._wake.wait(max(0.0, wake - self._clock())):
+                self._wake.clear()  # a fresh command goes out now; the stream restarts from it
+                next_t = self._clock()
 
     def _tick(self, now: float, dt: float) -> None:
         st = self.link.state()

@@ -73,9 +73,10 @@ def _init(bundle_dir: str, routes: str, seed: int, twin_config: Any = None) -> N
 
 
 def _run(job: Job) -> tuple[Job, dict[str, Any], Any]:
+    from onboard.episodes import episode_plan
     from sim.agent_policy import make_bundle_policy
     from sim.config import pedestrian_count
-    from sim.runner import episode_plan, run_many
+    from sim.runner import run_many
 
     routes, seed = _W["routes"], _W["seed"]
     route, ep_seed = list(episode_plan(routes, job.index + 1, seed))[job.index]
@@ -92,7 +93,7 @@ def _run(job: Job) -> tuple[Job, dict[str, Any], Any]:
 def _stats(ep: dict[str, Any]) -> Any:
     from dataclasses import fields
 
-    from sim.metrics import EpisodeStats
+    from onboard.metrics import EpisodeStats
 
     return EpisodeStats(**{f.name: ep[f.name] for f in fields(EpisodeStats)})
 
@@ -189,7 +190,7 @@ def run_jobs(bundle_dir: str | Path, jobs: Sequence[Job], routes: str = "eval", 
 
 
 def summaries(results: dict[str, list]) -> dict[str, dict[str, Any]]:
-    from sim.metrics import summarize
+    from onboard.metrics import summarize
 
     return {row: {k: round(v, 6) if isinstance(v, float) else v
                   for k, v in summarize([s for _, _, s in eps]).items()}
@@ -342,7 +343,7 @@ def evaluate_models(bundle_dir: str | Path, episodes: int = 20,
 
 
 def format_results(evaluation: dict[str, Any]) -> str:
-    from sim.cli import format_table
+    from onboard.report import format_table
 
     s = evaluation["summary"]
     rows = {}
@@ -353,7 +354,7 @@ def format_results(evaluation: dict[str, Any]) -> str:
     for e in evaluation["extra"]:
         if e["row"] in s:
             rows[f"{e['policy']} @ {e['density']}, latency {e['latency']}"] = s[e["row"]]
-    lines = [format_table(rows), ""]
+    lines = [format_table(rows, "modelled"), ""]
     for c in evaluation["checks"]:
         lines.append(f"[{'PASS' if c['ok'] else 'FAIL'}] {c['check']}: {c['detail']}")
     return "\n".join(lines)

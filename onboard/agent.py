@@ -1,10 +1,9 @@
-"""One UniLCD decision per control tick (ARCHITECTURE.md, "One control tick", steps 2-5).
+"""One UniLCD decision per control tick (docs/architecture.md, "One control tick", steps 2-5).
 
 The agent is the part of the loop that does not touch hardware: local head -> router -> cloud
 (deadline-aware, with local fallback, or the paper's blocking mode) -> safety supervisor. The
-loop (onboard/drive.py) feeds it the newest sensor values and sends its command to the vehicle;
-the twin's evaluation (sim/agent_policy.py) feeds it the twin's observations in simulated time.
-Both therefore run exactly this code.
+control loop (onboard/car.py) feeds it the newest sensor values and sends its command to the
+vehicle, on the car, on the twin through its buses, and in ``sim run``.
 
 Modes:
 - ``deadline`` (the car's default): send the embedding and wait at most ``deadline_s`` for the
@@ -24,11 +23,10 @@ import numpy as np
 from onboard.bundle import Bundle, preprocess
 from onboard.cloud_link import CloudLink
 from onboard.inference import OnnxModel
+from onboard.metrics import NOMINAL_LOCAL_S, Decision
 from onboard.routers import History, Router, RouterInput
 from onboard.safety import SafetySupervisor, Verdict
 from onboard.types import NEUTRAL, Command, LaserScan
-
-NOMINAL_LOCAL_S = 0.010  # modelled time of one local decision in simulated time
 
 
 @dataclass(frozen=True)
@@ -37,7 +35,7 @@ class AgentConfig:
     deadline_s: float = 0.030
     blocking_timeout_s: float = 2.0
     history: int = 4
-    measure_time: bool = False  # decision time from the wall clock instead of the model
+    measure_time: bool = False  # decision and wait times from the wall clock, not the model
 
     def __post_init__(self) -> None:
         if self.mode not in ("deadline", "blocking"):
@@ -58,6 +56,12 @@ class TickOutput:
     verdict: Verdict | None
     local_action: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)  # wall seconds per stage
+    wait_s: float = 0.0  # time spent waiting for the cloud in this tick
+
+    def decision(self) -> Decision:
+        """This tick as the books count it."""
+        return Decision(self.command, self.cloud_request, self.bytes_sent, self.decision_s,
+                        self.new_decision, self.source, self.wait_s)
 
 
 @dataclass
@@ -130,18 +134,18 @@ class Agent:
         seq = self.cloud.request(t, payload, g, self.cfg.deadline_s)
         action = self.cloud.reply(seq, 0.0, self.cfg.deadline_s)
         timings["cloud"] = time.perf_counter() - t3
-        if action is None and self.cfg.mode == "blocking":
+        measured = timings["cloud"] if self.cfg.measure_time else None
+        if action is None and self.cfg.mode == "blocking":  # the wait is booked on arrival
             self._waiting = (seq, t, a_local)
-            return self._hold(t, scan, speed_mps, timings, local_s, request=True)
+            return self._hold(scan, speed_mps, timings, local_s, 0.0, request=True)
         if action is None:
             self.counters.fallbacks += 1
-            wait = self.cfg.deadline_s if not self.cfg.measure_time else timings["cloud"]
+            wait = self.cfg.deadline_s if measured is None else measured
             return self._finish(a_local, "fallback", a_local, scan, speed_mps, timings,
-                                local_s + wait, request=True)
-        rtt = self.cloud.latency(seq) or 0.0
-        wait = timings["cloud"] if self.cfg.measure_time else rtt
+                                local_s + wait, request=True, wait_s=wait)
+        wait = (self.cloud.latency(seq) or 0.0) if measured is None else measured
         return self._finish(action, "cloud", a_local, scan, speed_mps, timings, local_s + wait,
-                            request=True)
+                            request=True, wait_s=wait)
 
     def _poll_blocking(self, t, scan, speed_mps, timings) -> TickOutput | None:
         seq, sent_t, a_local = self._waiting
@@ -152,26 +156,26 @@ class Agent:
             self._waiting = None
             rtt = self.cloud.latency(seq) or (t - sent_t)
             return self._finish(action, "cloud", a_local, scan, speed_mps, timings, rtt,
-                                request=False, new=False)
+                                request=False, new=False, wait_s=rtt)
         if t - sent_t >= self.cfg.blocking_timeout_s:
             self._waiting = None
             self.counters.fallbacks += 1
             return None  # give up on it: decide afresh this tick
-        return self._hold(t, scan, speed_mps, timings, 0.0, request=False)
+        return self._hold(scan, speed_mps, timings, 0.0, 0.0, request=False)
 
-    def _hold(self, t, scan, speed_mps, timings, decision_s, request) -> TickOutput:
+    def _hold(self, scan, speed_mps, timings, decision_s, wait_s, request) -> TickOutput:
         """Keep executing the previous command while the blocking reply is on its way; the
-        supervisor still watches."""
+        supervisor still watches. The whole wait is booked when the reply arrives."""
         self.counters.holds += 1
         prev = self._previous
         verdict = self._supervise(prev, scan, speed_mps, timings)
         cmd = Command(verdict.steering_rad, verdict.speed_mps) if verdict else prev
         return TickOutput(cmd, prev, "hold", request, request,
                           self.cloud.bytes_per_request if request else 0, decision_s, verdict,
-                          np.zeros(2, np.float32), timings)
+                          np.zeros(2, np.float32), timings, wait_s)
 
     def _finish(self, action, source, a_local, scan, speed_mps, timings, decision_s, request,
-                new: bool = True) -> TickOutput:
+                new: bool = True, wait_s: float = 0.0) -> TickOutput:
         cmd = self.to_command(action)
         self._previous = cmd
         from_cloud = source == "cloud"
@@ -184,7 +188,7 @@ class Agent:
         final = Command(verdict.steering_rad, verdict.speed_mps) if verdict else cmd
         return TickOutput(final, cmd, source, new, request,
                           self.cloud.bytes_per_request if request else 0, decision_s, verdict,
-                          a_local, timings)
+                          a_local, timings, wait_s)
 
     def _supervise(self, cmd: Command, scan, speed_mps, timings) -> Verdict | None:
         if self.supervisor is None:

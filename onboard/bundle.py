@@ -130,6 +130,38 @@ class Bundle:
         return self.model("local_head").output("embedding").shape[1:]
 
 
+def router_spec_from_file(path: str | Path) -> ModelSpec:
+    """The spec of a router ONNX outside a bundle, read from the file's own signature; a file
+    that is missing, not ONNX, or not ``features [-1, R] -> logits [-1, 2]`` is a BundleError."""
+    import onnx
+
+    path = Path(path)
+    if not path.is_file():
+        raise BundleError(f"router file {path} does not exist (router.onnx in the profile)")
+    try:
+        graph = onnx.load(str(path), load_external_data=False).graph
+    except Exception as e:  # onnx raises DecodeError and friends
+        raise BundleError(f"router file {path} is not an ONNX model: {e}") from None
+
+    def specs(values) -> dict[str, TensorSpec]:
+        out = {}
+        for v in values:
+            dims = tuple(d.dim_value if d.HasField("dim_value") else -1
+                         for d in v.type.tensor_type.shape.dim)
+            out[v.name] = TensorSpec(v.name, dims, "float32")
+        return out
+
+    ins, outs = specs(graph.input), specs(graph.output)
+    feats, logits = ins.get("features"), outs.get("logits")
+    if feats is None or logits is None or len(feats.shape) != 2 or feats.shape[1] <= 0 \
+            or logits.shape[-1:] != (2,):
+        raise BundleError(f"router file {path} must map 'features' [-1, R] to 'logits' [-1, 2]; "
+                          f"it has inputs {[(t.name, t.shape) for t in ins.values()]} and "
+                          f"outputs {[(t.name, t.shape) for t in outs.values()]}")
+    return ModelSpec("router", path, sha256_file(path), (TensorSpec("features", (-1,
+                     feats.shape[1]), "float32"),), (TensorSpec("logits", (-1, 2), "float32"),))
+
+
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from onboard.camera_source import source_kind
 from onboard.latest import Latest
 from onboard.types import Image
 
@@ -99,18 +100,6 @@ class FrameProcessor:
             bgr = cv2.resize(bgr, self.size,
                              interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def source_kind(source: str | int) -> str:
-    """device, pipeline, url or file."""
-    s = str(source).strip()
-    if s.isdigit():
-        return "device"
-    if "!" in s:
-        return "pipeline"
-    if "://" in s:
-        return "url"
-    return "file"
 
 
 def _quiet_open(*args) -> cv2.VideoCapture:

@@ -1,40 +1,54 @@
-"""The real-time loop: newest timestamped sensor values -> agent -> vehicle, at a fixed rate.
+"""The control loop: newest timestamped sensor values -> agent -> vehicle, once per tick.
 
-ARCHITECTURE.md, one control tick: read the newest camera frame, LiDAR scan and odometry (a value
-older than its ``stale_after_s`` stops the car: it is an error, never silently reused), run the
-agent, send the command through the bridge, record. The same ``ControlLoop`` drives a car (ports
-from the profile: OpenCV camera, X2 LiDAR, the bridge's telemetry) and the real-time twin
-(ports from ``sim serve --realtime --link``), so a hardware-in-the-loop run tests the car's code.
+docs/architecture.md, one control tick: read the newest camera frame, LiDAR scan and odometry (a
+value older than its ``stale_after_s`` stops the car: it is an error, never silently reused), run
+the agent, send the command through the bridge, book and record the tick. ``ControlLoop.tick`` is
+the only control tick there is: a car runs it on the wall clock with its drivers
+(``CarPorts``), the twin runs it through its buses with ``onboard.twin_ports.TwinPorts`` (in
+lockstep on the twin's clock), and ``sim run`` runs it in-process. What is learned or measured in
+the twin is therefore what the car runs.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from onboard.agent import Agent
+from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry
+from onboard.agent import Agent, TickOutput
+from onboard.energy import EnergyModel
 from onboard.loop import Profiler, RateLoop
-from onboard.route import Polyline, RouteTracker
-from onboard.types import Image, LaserScan
+from onboard.metrics import DecisionBook
+from onboard.route import RouteTracker
+from onboard.types import NEUTRAL, Command, Image, LaserScan, Pose2D
 
 log = logging.getLogger("onboard.car")
 
 
 @dataclass(frozen=True)
 class Snapshot:
-    """The newest value of every input, each with its own timestamp (None: never received)."""
+    """The newest value of every input, each with its own timestamp (None: never received).
+
+    ``truth`` and ``progress`` come only from the twin (privileged: metrics and plots, never
+    the agent); ``done``/``reason`` end an episode (the twin's verdict, or the car's route end).
+    """
 
     image: Image | None
     scan: LaserScan | None
     speed_mps: float | None
     speed_t: float | None
     goal: np.ndarray | None
+    pose: Pose2D | None = None  # where the car believes it is (odometry / autopilot)
+    truth: object | None = None  # onboard.twin_protocol.Truth
+    progress: object | None = None  # onboard.twin_protocol.Progress
+    done: bool = False
+    reason: str | None = None
+    barrier_timeouts: int = 0
     extra: dict = field(default_factory=dict)
 
 
@@ -59,137 +73,159 @@ class Staleness:
 
 
 class CarPorts:
-    """Camera, LiDAR and the bridge's telemetry; the goal from the route and the car's pose."""
+    """Camera, LiDAR and the bridge's telemetry; the goal from the route and the car's pose
+    (the autopilot's, or dead reckoning from speed and steering with the car's wheelbase)."""
 
-    def __init__(self, camera, lidar, vehicle, tracker: RouteTracker) -> None:
+    def __init__(self, camera, lidar, vehicle, tracker: RouteTracker,
+                 geometry: CarGeometry = DEFAULT_GEOMETRY, goal_tolerance_m: float = 0.75) -> None:
         self.camera, self.lidar, self.vehicle, self.tracker = camera, lidar, vehicle, tracker
+        self.geometry = geometry
+        self.goal_tolerance_m = goal_tolerance_m
         self._dead_reckoned = np.zeros(3)
         self._last_t: float | None = None
 
     def read(self, now: float) -> Snapshot:
         tel = self.vehicle.telemetry()
         pose = self._pose(tel, now)
-        goal = None
+        goal, done = None, False
         if pose is not None:
-            self.tracker.update(pose[0], pose[1])
-            goal = self.tracker.goal(*pose)
-        return Snapshot(self.camera.read(), self.lidar.read(), tel.speed_mps, tel.speed_t, goal)
+            self.tracker.update(pose.x, pose.y)
+            goal = self.tracker.goal(pose.x, pose.y, pose.yaw)
+            done = self.tracker.s >= self.tracker.line.length - self.goal_tolerance_m
+        return Snapshot(self.camera.read(), self.lidar.read(), tel.speed_mps, tel.speed_t, goal,
+                        pose=pose, done=done, reason="goal" if done else None)
 
-    def _pose(self, tel, now: float):
-        """The autopilot's pose if it has one, else dead reckoning from speed and steering."""
+    def _pose(self, tel, now: float) -> Pose2D | None:
         if tel.pose is not None:
-            return tel.pose.x, tel.pose.y, tel.pose.yaw
+            return Pose2D(tel.pose.t, tel.pose.x, tel.pose.y, tel.pose.yaw)
         if tel.speed_mps is None:
             return None
         dt = 0.0 if self._last_t is None else now - self._last_t
         self._last_t = now
         x, y, yaw = self._dead_reckoned
-        yaw += tel.speed_mps * math.tan(tel.command.steering_rad) / 0.325 * dt
+        yaw += self.geometry.yaw_rate(tel.speed_mps, tel.command.steering_rad) * dt
         self._dead_reckoned = np.array([x + tel.speed_mps * math.cos(yaw) * dt,
                                         y + tel.speed_mps * math.sin(yaw) * dt, yaw])
-        return tuple(self._dead_reckoned)
+        return Pose2D(now, *self._dead_reckoned)
 
     def close(self) -> None:
         for port in (self.camera, self.lidar):
             port.close()
 
 
-class TwinRealtimePorts:
-    """The real-time twin's sensor link; values are stamped when the twin produced them."""
-
-    def __init__(self, link) -> None:
-        self.link = link
-        self._seen: tuple[int, float] | None = None  # (twin tick, local time first seen)
-        self.last = None
-
-    def read(self, now: float) -> Snapshot:
-        s = self.link.latest()
-        self.last = s
-        if self._seen is None or s.k != self._seen[0]:
-            self._seen = (s.k, now)
-        t = self._seen[1]  # a twin that stopped ticking goes stale, like a dead sensor
-        return Snapshot(Image(t, s.image.rgb), LaserScan(t, s.scan.angle_min,
-                        s.scan.angle_increment, s.scan.range_min, s.scan.range_max,
-                        s.scan.ranges), s.odom_speed_mps, t, s.goal,
-                        {"done": s.done, "reason": s.reason})
-
-    def close(self) -> None:
-        self.link.close()
-
-
 class ControlLoop:
-    """One tick: read, check staleness, decide, command, record. Never raises into the loop:
-    a failing stage stops the car for that tick and is counted."""
+    """One tick: read, check staleness, decide, command, book, record. Never raises into the
+    loop: a failing stage stops the car for that tick and is counted."""
 
     def __init__(self, agent: Agent, ports, vehicle, staleness: Staleness | None = None,
-                 recorder=None, clock=time.monotonic) -> None:
+                 recorder=None, energy: EnergyModel | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.agent, self.ports, self.vehicle = agent, ports, vehicle
         self.staleness = staleness or Staleness()
         self.recorder = recorder
+        self.energy = energy or EnergyModel()
         self.clock = clock
         self.profiler = Profiler()
         self.counts = {"ticks": 0, "stale": 0, "errors": 0, "refused": 0, "cloud": 0,
                        "fallback": 0}
         self.last_error: str | None = None
         self.sources: list[str] = []
+        self.snapshot: Snapshot | None = None
+        self.output: TickOutput | None = None
+        self.sent: Command = NEUTRAL  # what went on the bus last, as the bridge lets it through
+        self.reset_episode()
 
-    def tick(self, k: int, now: float) -> None:
+    def reset_episode(self) -> None:
+        """Fresh books and trajectory (the agent's own state is reset by its owner)."""
+        self.book = DecisionBook(self.energy)
+        self.trajectory: list[tuple[float, float, float, float]] = []
+
+    def tick(self, k: int, now: float) -> TickOutput | None:
+        """One control period; the agent's output, or None when the car was stopped."""
         t0 = self.clock()
         self.counts["ticks"] += 1
+        self.output = None
         try:
-            snap = self.ports.read(now)
+            snap = self.snapshot = self.ports.read(now)
             t1 = self.clock()
             self.profiler.add("read", t1 - t0)
             stale = self.staleness.check(snap, now)
             if stale:
                 self.counts["stale"] += 1
-                self._command(0.0, 0.0)
-                self._record_event(now, "stale", {"inputs": stale})
+                self._command(NEUTRAL)
+                self._event(now, "stale", {"inputs": stale})
                 self.sources.append("stale")
-                return
+                return None
             out = self.agent.tick(now, snap.image.rgb, snap.goal, snap.scan, snap.speed_mps)
             self.profiler.add_all(out.timings)
+            t2 = self.clock()
+            self._command(out.command)
+            self.profiler.add("bridge", self.clock() - t2)
+            self.output = out
             self.sources.append(out.source)
             if out.source in ("cloud", "fallback"):
                 self.counts[out.source] += 1
-            t2 = self.clock()
-            self._command(out.command.steering_rad, out.command.speed_mps)
-            self.profiler.add("bridge", self.clock() - t2)
+            joules = self.book.add(out.decision())
+            self._trace(now, snap, out)
             if self.recorder is not None:
-                self.recorder.image(now, snap.image.rgb)
-                self.recorder.scan(now, snap.scan)
-                self.recorder.scalars("/agent/decision", now, {
-                    "source": out.source, "steering_rad": out.command.steering_rad,
-                    "speed_mps": out.command.speed_mps, "bytes_sent": out.bytes_sent,
-                    "policy_speed_mps": out.policy_command.speed_mps})
-                if out.verdict is not None and out.verdict.intervened:
-                    self._record_event(now, "safety", {"reason": out.verdict.reason,
-                                                       "to_speed_mps": out.command.speed_mps})
+                record_tick(self.recorder, now, snap, out, joules)
+            return out
         except Exception as e:  # the loop must survive anything a stage throws
             self.counts["errors"] += 1
             self.last_error = f"{type(e).__name__}: {e}"
             log.warning("tick %d failed, stopping the car for this tick: %s", k, self.last_error)
-            self._command(0.0, 0.0)
+            self._command(NEUTRAL)
+            self._event(now, "error", {"error": self.last_error})
+            return None
         finally:
             self.profiler.add("tick", self.clock() - t0)
 
-    def _command(self, steering: float, speed: float) -> None:
+    def _command(self, cmd: Command) -> None:
         from firmware_bridge.errors import BridgeError
 
+        limited = getattr(self.vehicle, "limited", None)
+        sp = limited(cmd.steering_rad, cmd.speed_mps) if limited else cmd
+        self.sent = Command(sp.steering_rad, sp.speed_mps)
         try:
-            self.vehicle.command(steering, speed)
+            self.vehicle.command(cmd.steering_rad, cmd.speed_mps)
         except BridgeError as e:  # not armed, e-stop, link lost: the bridge holds neutral
             self.counts["refused"] += 1
             self.last_error = str(e)
 
-    def _record_event(self, t: float, kind: str, data: dict) -> None:
+    def _trace(self, now: float, snap: Snapshot, out: TickOutput) -> None:
+        """Where the car was and who decided (plots): the twin's truth, else its own pose."""
+        where = snap.truth if snap.truth is not None else snap.pose
+        if where is not None:
+            self.trajectory.append((now, where.x, where.y, float(out.source in ("cloud", "hold"))))
+
+    def _event(self, t: float, kind: str, data: dict) -> None:
         if self.recorder is not None:
             self.recorder.scalars(f"/events/{kind}", t, data)
 
 
+def record_tick(recorder, t: float, snap: Snapshot, out: TickOutput, energy_J: float) -> None:
+    """The tick's telemetry: the same topics and fields on a car and on the twin."""
+    recorder.image(t, snap.image.rgb)
+    recorder.scan(t, snap.scan)
+    if snap.pose is not None:
+        recorder.pose(t, snap.pose)
+    recorder.scalars("/agent/decision", t, {
+        "source": out.source, "cloud_request": out.cloud_request, "bytes_sent": out.bytes_sent,
+        "steering_rad": out.command.steering_rad, "speed_mps": out.command.speed_mps,
+        "policy_speed_mps": out.policy_command.speed_mps,
+        "local_steering": float(out.local_action[0]), "local_speed": float(out.local_action[1]),
+        "decision_s": out.decision_s, "wait_s": out.wait_s, "energy_J": energy_J})
+    recorder.scalars("/agent/timing_ms", t, {k: v * 1e3 for k, v in out.timings.items()})
+    if out.verdict is not None and out.verdict.intervened:
+        recorder.scalars("/events/safety", t, {
+            "reason": out.verdict.reason, "free_m": min(out.verdict.free_m, 1e3),
+            "from_speed_mps": out.policy_command.speed_mps, "to_speed_mps": out.command.speed_mps})
+
+
 def run_loop(loop: ControlLoop, rate_hz: float, seconds: float | None = None,
-             stop=None) -> RateLoop:
-    """Run at ``rate_hz`` until ``stop`` is set or ``seconds`` pass; returns the scheduler."""
+             stop=None, until_done: bool = False) -> RateLoop:
+    """On the wall clock at ``rate_hz`` until ``stop`` is set, ``seconds`` pass or (with
+    ``until_done``) the ports say the run is over; returns the scheduler."""
     sched = RateLoop(rate_hz)
     end = None if seconds is None else time.monotonic() + seconds
 
@@ -197,64 +233,9 @@ def run_loop(loop: ControlLoop, rate_hz: float, seconds: float | None = None,
         loop.tick(k, now)
         if stop is not None and stop.is_set():
             return False
+        if until_done and loop.snapshot is not None and loop.snapshot.done:
+            return False
         return end is None or now < end
 
     sched.run(tick)
     return sched
-
-
-def load_route_line(route: str) -> Polyline:
-    """The first route of a unilcd-routes/1 file (waypoints in the odometry frame)."""
-    path = Path(route)
-    try:
-        doc = json.loads(path.read_text())
-        return Polyline(np.asarray(doc["routes"][0]["waypoints"], dtype=np.float64))
-    except FileNotFoundError:
-        raise ValueError(f"route file {path} not found ([control] route in the profile)") from None
-    except (KeyError, IndexError, TypeError, ValueError) as e:
-        raise ValueError(f"route file {path} is not a unilcd-routes/1 file: {e}") from None
-
-
-def run_car(args) -> int:
-    """``onboard drive --profile FILE`` on a real car."""
-    import signal
-    import threading
-
-    from firmware_bridge.connect import open_vehicle
-    from onboard.camera import open_camera
-    from onboard.drive import agent_from_profile
-    from onboard.lidar_x2 import X2Lidar
-    from onboard.profile import load_profile
-    from onboard.telemetry import Recorder
-
-    prof = load_profile(args.profile)
-    if prof.is_twin:
-        raise ValueError(f"{args.profile} takes its sensors from the twin: use "
-                         "`onboard drive --twin --profile ...`")
-    agent = agent_from_profile(prof)
-    tracker = RouteTracker(load_route_line(prof.control.route))
-    camera = open_camera(prof.camera)
-    lidar = X2Lidar(prof.lidar.source, prof.lidar.baudrate, beams=prof.lidar.beams,
-                    range_min_m=prof.lidar.range_min_m, range_max_m=prof.lidar.range_max_m)
-    vehicle = open_vehicle(config=prof.vehicle.bridge_config())
-    out = Path(prof.telemetry.dir) / time.strftime("%Y%m%d-%H%M%S")
-    recorder = Recorder.from_profile(out / "run.mcap", prof)
-    stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
-    ports = CarPorts(camera, lidar, vehicle, tracker)
-    staleness = Staleness(prof.camera.stale_after_s, prof.lidar.stale_after_s,
-                          prof.odometry.stale_after_s)
-    try:
-        vehicle.connect()
-        vehicle.arm()
-        loop = ControlLoop(agent, ports, vehicle, staleness, recorder)
-        sched = run_loop(loop, prof.control.rate_hz, args.seconds, stop)
-    finally:
-        vehicle.close()
-        recorder.close()
-        ports.close()
-    print(json.dumps({"ticks": loop.counts, "overruns": sched.stats.overruns,
-                      "jitter_ms": sched.jitter_ms(), "stages": loop.profiler.summary(),
-                      "recording": str(out / "run.mcap")}))
-    return 0

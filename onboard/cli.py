@@ -14,10 +14,8 @@ import sys
 from collections.abc import Callable, Sequence
 
 COMMAND_MODULES = {
-    "init": "onboard.profile",
+    "init": "onboard.profile.init",
     "drive": "onboard.drive",
-    "bench": "onboard.bench",
-    "demo": "onboard.demo",
 }
 
 

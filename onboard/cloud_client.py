@@ -1,15 +1,24 @@
 """The car's cloud link: an Open Inference Protocol (KServe v2) gRPC client for the cloud head.
 
-Two ways to use it:
+It is the agent's cloud port on a real network (``onboard.cloud_link.CloudLink``: ``request``,
+``reply``, ``latency``, ``reset``); the deadline and blocking policies are the agent's. Ways to
+use it:
 
 - Non-blocking, for the 20 Hz control loop: ``seq = client.submit(embedding, goal, deadline_s)``
-  returns at once; each tick ``client.poll()`` returns the reply to the *newest* request if it has
-  arrived, else None. A reply to an older request is dropped (``stats.stale``); submitting cancels
-  the older requests still in flight (``cancel_superseded``). Nothing here blocks or raises into
-  the loop: every failure (bad input, timeout, server down, load shed, circuit open) becomes a
-  counted event in ``stats`` and ``last_error``.
-- Blocking, the paper's model: ``client.infer(embedding, goal, timeout_s)`` waits for the reply up
-  to the timeout and returns it, or None (never raises either).
+  returns at once; ``client.poll()`` returns the reply to the *newest* request if it has arrived,
+  else None; ``client.wait_reply(seq, timeout_s)`` sleeps on a condition until that reply arrives
+  or the timeout passes (no polling loop). A reply to an older request is dropped
+  (``stats.stale``); submitting cancels the older requests still in flight
+  (``cancel_superseded``). Nothing here raises into the loop: every failure (bad input, timeout,
+  server down, load shed, circuit open) becomes a counted event in ``stats`` and ``last_error``.
+- Blocking, for tools: ``client.infer(embedding, goal, timeout_s)`` is ``submit`` + ``wait_reply``.
+
+Network emulation on the wall clock (the car profile's ``cloud.latency``): with
+``emulate=NetworkEmulator(profile)`` every real reply is held back by a sampled delay on top of
+its real round trip, or dropped when the profile loses it (``stats.emulated_lost``).
+
+Credentials: a bearer token is only sent over TLS, or to a loopback address (a token in the
+clear on a network is refused at construction).
 
 Resilience: every RPC carries a gRPC deadline; the channel reconnects by itself with exponential
 backoff (100 ms growing to ``max_backoff_s``); a circuit breaker stops sending after
@@ -24,43 +33,28 @@ A 1x24x24 FP16 embedding is 1152 payload bytes.
 
 from __future__ import annotations
 
+import heapq
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import grpc
 import numpy as np
 
+from onboard.netem import NetworkEmulator
 from onboard.oip import open_inference_grpc_pb2 as pb
 from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
+from onboard.tokens import is_loopback, read_tokens
 
 _GRPC_PREFIX = 5  # compressed flag + 4-byte length in front of every gRPC message
 _WIRE = {"FP16": np.dtype("<f2"), "FP32": np.dtype("<f4")}
 _INPUT_FOR_MODEL = {"cloud_head": "embedding", "cloud_raw": "image"}
 # Every failed RPC counts for the breaker, whatever its code: its job is to stop spending bytes
 # and waiting on a link that keeps not delivering. Requests we cancel ourselves do not count.
-
-
-def read_tokens(path: str | Path) -> list[str]:
-    """Tokens from a file: one per line, blank lines and '#' comments ignored."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise ValueError(f"cannot read token file {path}: {getattr(e, 'strerror', None) or e}"
-                         ) from None
-    tokens = [line.strip() for line in text.splitlines()
-              if line.strip() and not line.lstrip().startswith("#")]
-    if not tokens:
-        raise ValueError(f"token file {path} holds no token (one per line)")
-    bad = [t for t in tokens if any(c.isspace() for c in t) or not t.isascii()]
-    if bad:
-        raise ValueError(f"token file {path}: tokens must be printable ASCII without spaces")
-    return tokens
 
 
 @dataclass(frozen=True)
@@ -88,6 +82,7 @@ class ClientStats:
     rejected: int = 0  # RESOURCE_EXHAUSTED: the server shed load
     failed: int = 0  # every other RPC failure (UNAVAILABLE, UNAUTHENTICATED, ...)
     invalid: int = 0  # inputs refused before sending (shape, NaN, fp16 overflow)
+    emulated_lost: int = 0  # replies the network emulation dropped
     short_circuited: int = 0  # not sent: circuit breaker open
     throttled: int = 0  # not sent: max_in_flight reached
     breaker_opens: int = 0
@@ -166,6 +161,14 @@ class _InFlight:
     probe: bool
 
 
+@dataclass(order=True)
+class _Held:
+    """A reply the network emulation releases at ``ready_t``."""
+
+    ready_t: float
+    reply: Reply = field(compare=False)
+
+
 class CloudClient:
     def __init__(self, address: str = "127.0.0.1:8001", *, model: str = "cloud_head",
                  input_name: str | None = None, fp16: bool = True,
@@ -174,13 +177,16 @@ class CloudClient:
                  tls_server_name: str | None = None, default_deadline_s: float = 0.1,
                  breaker_failures: int = 5, breaker_open_s: float = 0.5,
                  max_backoff_s: float = 5.0, max_in_flight: int = 4,
-                 cancel_superseded: bool = True,
+                 cancel_superseded: bool = True, emulate: NetworkEmulator | None = None,
+                 payload_bytes_hint: int = 0,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        """Raises ValueError for unusable options (unreadable token or CA file); after that,
-        nothing raises."""
+        """Raises ValueError for unusable options (unreadable token or CA file, a token that
+        would travel in the clear); after that, nothing raises."""
         self.address = address
         self.model = model
         self.input_name = input_name or _INPUT_FOR_MODEL.get(model, "embedding")
+        self.payload = "embedding" if self.input_name == "embedding" else "image"
+        self.tls = tls or tls_ca is not None
         self.datatype = "FP16" if fp16 else "FP32"
         self.default_deadline_s = default_deadline_s
         self.max_in_flight = max_in_flight
@@ -188,18 +194,25 @@ class CloudClient:
         self._clock = clock
         if token_file is not None:
             token = read_tokens(token_file)[0]
+        if token and not self.tls and not is_loopback(address):
+            raise ValueError(f"refusing to send the cloud token to {address} in the clear: "
+                             "use TLS (cloud.tls_ca = the server's CA file, or cloud.tls = true)")
         self._metadata = (("authorization", f"Bearer {token}"),) if token else None
         self.stats = ClientStats()
         self.breaker = CircuitBreaker(breaker_failures, breaker_open_s, max_backoff_s, clock)
         self.last_request_bytes = 0
+        self.payload_bytes_hint = payload_bytes_hint
         self.connectivity: str = "idle"
+        self.emulate = emulate
         self._lock = threading.RLock()
+        self._arrival = threading.Condition(self._lock)  # a reply arrived (or was released)
+        self._held: list[_Held] = []
+        self._got: Reply | None = None  # the last reply handed to the agent
         self._seq = 0
         self._newest = 0
         self._in_flight: dict[int, _InFlight] = {}
         self._replies: deque[Reply] = deque()
-        self._channel = self._make_channel(max_backoff_s, tls or tls_ca is not None, tls_ca,
-                                           tls_server_name)
+        self._channel = self._make_channel(max_backoff_s, self.tls, tls_ca, tls_server_name)
         self._channel.subscribe(self._on_connectivity, try_to_connect=True)
         self._stub = pb_grpc.GRPCInferenceServiceStub(self._channel)
 
@@ -237,23 +250,65 @@ class CloudClient:
 
     def poll(self) -> Reply | None:
         """The reply to the newest request, once, if it has arrived; else None."""
-        best = None
-        for reply in self.take_replies():
-            if reply.seq < self._newest:
-                self.stats.stale += 1
-            else:
-                best = reply
-        if best is not None:
-            self.stats.delivered += 1
-        return best
+        with self._lock:
+            self._release_held()
+            best = None
+            while self._replies:
+                reply = self._replies.popleft()
+                if reply.seq < self._newest:
+                    self.stats.stale += 1
+                else:
+                    best = reply
+            if best is not None:
+                self.stats.delivered += 1
+            return best
 
-    def take_replies(self) -> list[Reply]:
-        """Every reply received since the last call, oldest first, without the staleness filter
-        (for wrappers such as onboard.netem.DelayedCloudClient; the control loop uses poll)."""
-        out = []
-        while self._replies:
-            out.append(self._replies.popleft())
-        return out
+    def wait_reply(self, seq: int, timeout_s: float) -> Reply | None:
+        """The reply to request ``seq`` if it arrives within ``timeout_s``; sleeps until it
+        does (woken by its arrival or by the emulation's release time), never spins."""
+        deadline = self._clock() + max(timeout_s, 0.0)
+        with self._arrival:
+            while True:
+                reply = self.poll()
+                if reply is not None and reply.seq == seq:
+                    return reply
+                now = self._clock()
+                if now >= deadline or seq != self._newest:
+                    return None
+                wake = min([deadline] + [h.ready_t for h in self._held[:1]])
+                self._arrival.wait(max(wake - now, 0.0))
+
+    # -- the agent's cloud port (onboard.cloud_link.CloudLink) ---------------------------------
+
+    @property
+    def bytes_per_request(self) -> int:
+        """Bytes one request transmits (the last one's, or the hint before the first)."""
+        return self.last_request_bytes or self.payload_bytes_hint
+
+    def request(self, t: float, x: np.ndarray, goal: np.ndarray, deadline_s: float) -> int:
+        return self.submit(x, goal, deadline_s)
+
+    def reply(self, seq: int, elapsed_s: float, wait_s: float) -> np.ndarray | None:
+        """The action for ``seq`` if its reply is here or arrives within ``wait_s`` (wall
+        clock; ``elapsed_s`` is the caller's own bookkeeping and not needed here)."""
+        got = self.wait_reply(seq, wait_s)
+        if got is None:
+            return None
+        self._got = got
+        return got.action
+
+    def latency(self, seq: int) -> float | None:
+        got = self._got
+        return got.rtt if got is not None and got.seq == seq else None
+
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode: forget replies, re-seed the emulation."""
+        with self._lock:
+            self._replies.clear()
+            self._held.clear()
+            self._got = None
+            if self.emulate is not None and seed is not None:
+                self.emulate = NetworkEmulator(self.emulate.profile, seed)
 
     @property
     def newest_seq(self) -> int:
@@ -277,33 +332,9 @@ class CloudClient:
 
     def infer(self, x: np.ndarray, goal: Sequence[float] | np.ndarray,
               timeout_s: float | None = None) -> Reply | None:
-        """Paper-faithful mode: wait up to ``timeout_s`` for the action; None on any failure."""
-        with self._lock:
-            seq = self._next_seq()
-            if self.cancel_superseded:
-                self._cancel_older(seq)
-            request = self._request(seq, x, goal)
-            if request is None:
-                return None
-            if not self.breaker.allow():
-                self.stats.short_circuited += 1
-                return None
-            nbytes = self._count_sent(request)
-        sent_t = self._clock()
-        try:
-            response = self._stub.ModelInfer(request, timeout=timeout_s or self.default_deadline_s,
-                                             metadata=self._metadata, wait_for_ready=False)
-        except grpc.RpcError as e:
-            with self._lock:
-                self._record_rpc_error(e)
-            return None
-        except Exception as e:
-            with self._lock:
-                self._fail(f"infer failed: {e!r}")
-                self._breaker_failure()
-            return None
-        with self._lock:
-            return self._record_response(seq, response, sent_t, nbytes, queue=False)
+        """Wait up to ``timeout_s`` for the action; None on any failure (never raises)."""
+        timeout = timeout_s or self.default_deadline_s
+        return self.wait_reply(self.submit(x, goal, timeout), timeout)
 
     # -- connection ----------------------------------------------------------------------------
 
@@ -416,23 +447,36 @@ class CloudClient:
             if error is not None:
                 self._record_rpc_error(error)
                 return
-            self._record_response(seq, call.result(), entry.sent_t, entry.nbytes, queue=True)
+            self._record_response(seq, call.result(), entry.sent_t, entry.nbytes)
 
-    def _record_response(self, seq, response, sent_t, nbytes, queue: bool) -> Reply | None:
+    def _record_response(self, seq, response, sent_t, nbytes) -> None:
         recv_t = self._clock()
         action = _decode_action(response)
         if action is None:
             self._fail(f"bad reply from {self.address}: no finite 'action' [1,2] output")
             self._breaker_failure()
-            return None
+            return
         self.breaker.success()
         self.stats.replies += 1
-        reply = Reply(seq, action, sent_t, recv_t, nbytes)
-        if queue:
+        self._arrive(Reply(seq, action, sent_t, recv_t, nbytes))
+
+    def _arrive(self, reply: Reply) -> None:
+        """Queue a reply (after its emulated delay, if any) and wake a waiting agent."""
+        if self.emulate is None:
             self._replies.append(reply)
         else:
-            self.stats.delivered += 1
-        return reply
+            delay = self.emulate.delay(reply.bytes_sent)
+            if delay is None:
+                self.stats.emulated_lost += 1
+                return
+            ready = reply.recv_t + delay
+            heapq.heappush(self._held, _Held(ready, replace(reply, recv_t=ready)))
+        self._arrival.notify_all()
+
+    def _release_held(self) -> None:
+        now = self._clock()
+        while self._held and self._held[0].ready_t <= now:
+            self._replies.append(heapq.heappop(self._held).reply)
 
     def _record_rpc_error(self, error) -> None:
         code = error.code() if hasattr(error, "code") else grpc.StatusCode.UNKNOWN

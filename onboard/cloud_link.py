@@ -1,7 +1,8 @@
 """The agent's cloud port: ask for an action, and learn whether the reply came in time.
 
 Two adapters behind one interface:
-- ``GrpcCloud``: the real thing, the v2 gRPC client (onboard.cloud_client), on the wall clock.
+- ``onboard.cloud_client.CloudClient``: the real thing, the v2 gRPC client, on the wall clock
+  (optionally with emulated extra latency, also on the wall clock).
 - ``EmulatedCloud``: the cloud head run in-process, with the reply delayed by the network
   emulator in the caller's (simulated) clock, for deterministic evaluation and RL in the twin.
 
@@ -14,7 +15,6 @@ request-to-reply time once known, so the caller can account what the decision co
 from __future__ import annotations
 
 import math
-import time
 from typing import Protocol
 
 import numpy as np
@@ -71,39 +71,3 @@ class EmulatedCloud:
 
     def latency(self, seq: int) -> float | None:
         return self._pending.get(seq, (None, None))[0]
-
-
-class GrpcCloud:
-    """The v2 gRPC client as a cloud port; waits on the wall clock, at most until ``until_t``."""
-
-    POLL_S = 0.0002
-
-    def __init__(self, client, payload: str = "embedding", bytes_per_request: int = 0) -> None:
-        self.client = client
-        self.payload = payload
-        self.bytes_per_request = bytes_per_request
-        self._arrived: dict[int, tuple[float, np.ndarray]] = {}  # seq -> (rtt, action)
-
-    def reset(self, seed: int | None = None) -> None:
-        self._arrived.clear()
-
-    def request(self, t: float, x: np.ndarray, goal: np.ndarray, deadline_s: float) -> int:
-        seq = self.client.submit(x, goal, deadline_s)
-        self.bytes_per_request = self.client.last_request_bytes or self.bytes_per_request
-        return seq
-
-    def reply(self, seq: int, elapsed_s: float, wait_s: float) -> np.ndarray | None:
-        until = time.monotonic() + max(wait_s, 0.0)
-        while True:
-            got = self.client.poll()
-            if got is not None:
-                self._arrived = {got.seq: (got.rtt, got.action)}
-            if seq in self._arrived:
-                return self._arrived[seq][1]
-            if time.monotonic() >= until:
-                return None
-            time.sleep(self.POLL_S)
-
-    def latency(self, seq: int) -> float | None:
-        got = self._arrived.get(seq)
-        return got[0] if got else None

@@ -4,6 +4,11 @@ PAPER.md: E_local = 0.15 J (the local head runs every step), E_cloud = 1.5 J for
 transmission of the paper's 24x24 embedding, 6.94e-5 J per transmitted byte. A cloud step costs
 E_local + E_cloud, corrected by the per-byte cost of whatever differs from the reference payload,
 so a raw image costs more to send than an embedding while the paper's constants stay exact.
+
+Beyond the paper: ``idle_W`` is the compute power the car draws while it sits waiting for a
+cloud reply (a Jetson does not switch off while its radio waits); ``wait_J(s)`` books it. The
+paper's figures assume 0, which is the default; a calibrated car profile sets it
+(``calib energy``).
 """
 
 from __future__ import annotations
@@ -19,10 +24,16 @@ class EnergyModel:
     cloud_J: float = 1.5
     per_byte_J: float = 6.94e-5
     reference_bytes: int = EMBEDDING_BYTES_FP16
+    idle_W: float = 0.0
 
     def __post_init__(self) -> None:
-        if min(self.local_J, self.cloud_J, self.per_byte_J) < 0 or self.reference_bytes < 0:
+        if min(self.local_J, self.cloud_J, self.per_byte_J, self.idle_W) < 0 or \
+                self.reference_bytes < 0:
             raise ValueError(f"energy constants must be >= 0, got {self}")
+
+    def wait_J(self, wait_s: float) -> float:
+        """Energy drawn while waiting ``wait_s`` for a reply (idle power x time)."""
+        return self.idle_W * max(wait_s, 0.0)
 
     def step_J(self, cloud: bool, bytes_sent: int = 0) -> float:
         """Energy of one control step; ``bytes_sent`` only matters for a cloud step."""

@@ -6,7 +6,9 @@ car, the twin and training agree on what "the next waypoint" is.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -102,3 +104,15 @@ class RouteTracker:
     def goal(self, x: float, y: float, yaw: float) -> np.ndarray:
         target = self.line.point_at(self.s + self.lookahead_m)
         return to_frame(target[None], x, y, yaw)[0].astype(np.float32)
+
+
+def load_route_line(route: str | Path) -> Polyline:
+    """The first route of a unilcd-routes/1 file (waypoints in the odometry frame)."""
+    path = Path(route)
+    try:
+        doc = json.loads(path.read_text())
+        return Polyline(np.asarray(doc["routes"][0]["waypoints"], dtype=np.float64))
+    except FileNotFoundError:
+        raise ValueError(f"route file {path} not found ([control] route in the profile)") from None
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise ValueError(f"route file {path} is not a unilcd-routes/1 file: {e}") from None

@@ -118,8 +118,8 @@ class LidarProximityRouter:
 
 
 class OnnxRouter:
-    """A learned router from a bundle: input ``features`` = [router features, flattened history],
-    output ``logits`` (local, cloud)."""
+    """A learned router from a bundle (or any ONNX file with the same signature): input
+    ``features`` = [router features, flattened history], output ``logits`` (local, cloud)."""
 
     def __init__(self, spec, providers=("cpu",), threads: int = 1) -> None:
         from onboard.inference import OnnxModel
@@ -127,6 +127,14 @@ class OnnxRouter:
         self.model = OnnxModel.load(spec, providers, threads)
         self.width = spec.input("features").shape[-1]
         self.name = f"onnx:{Path(spec.path).stem}"
+
+    @classmethod
+    def from_file(cls, path: str | Path, providers=("cpu",), threads: int = 1) -> OnnxRouter:
+        """A router ONNX outside a bundle (the profile's ``router.onnx``); its signature is read
+        from the file and must be ``features [-1, R] -> logits [-1, 2]``."""
+        from onboard.bundle import router_spec_from_file
+
+        return cls(router_spec_from_file(path), providers, threads)
 
     def reset(self) -> None:
         pass
@@ -141,8 +149,10 @@ class OnnxRouter:
 
 
 def make_router(kind: str, *, period: int = 5, lidar_threshold_m: float = 2.0, bundle=None,
-                providers=("cpu",), threads: int = 1) -> Router:
-    """Routers by name: local, cloud, periodic, lidar, onnx (the bundle's router model)."""
+                providers=("cpu",), threads: int = 1, onnx_file: str | Path | None = None
+                ) -> Router:
+    """Routers by name: local, cloud, periodic, lidar, onnx (``onnx_file``, else the bundle's
+    router model)."""
     if kind == "local":
         return LocalRouter()
     if kind == "cloud":
@@ -152,6 +162,8 @@ def make_router(kind: str, *, period: int = 5, lidar_threshold_m: float = 2.0, b
     if kind == "lidar":
         return LidarProximityRouter(lidar_threshold_m)
     if kind == "onnx":
+        if onnx_file is not None:
+            return OnnxRouter.from_file(onnx_file, providers, threads)
         if bundle is None:
             raise ValueError("the onnx router needs a model bundle with a router model")
         return OnnxRouter(bundle.model("router"), providers, threads)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry
 from onboard.types import LaserScan
 
 
@@ -25,13 +26,6 @@ class SupervisorConfig:
     corridor_half_width_m: float = 0.25  # beside the body (half width of the body is added)
     decel_mps2: float = 4.0  # braking the supervisor may count on
     lookahead_m: float = 4.0
-    # car geometry in its base frame (rear axle): defaults are the twin's 1/10 car
-    wheelbase_m: float = 0.325
-    front_m: float = 0.43
-    half_width_m: float = 0.155
-    lidar_x_m: float = 0.265
-    lidar_y_m: float = 0.0
-    lidar_yaw: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -54,38 +48,42 @@ def swept_path(steer: float, wheelbase: float, length: float, step: float = 0.15
 
 
 class SafetySupervisor:
-    def __init__(self, config: SupervisorConfig | None = None) -> None:
+    """Reads the car's body and the LiDAR's mount from the one geometry record."""
+
+    def __init__(self, config: SupervisorConfig | None = None,
+                 geometry: CarGeometry = DEFAULT_GEOMETRY) -> None:
         self.cfg = config or SupervisorConfig()
+        self.geometry = geometry
         self.interventions = 0
 
     def points(self, scan: LaserScan) -> np.ndarray:
         """Valid returns as (x, y) in the car's base frame."""
-        c = self.cfg
+        m = self.geometry.lidar_mount
         valid = scan.ranges > 0
         r = scan.ranges[valid].astype(np.float64)
-        a = scan.angle_min + np.nonzero(valid)[0] * scan.angle_increment + c.lidar_yaw
-        return np.stack([c.lidar_x_m + r * np.cos(a), c.lidar_y_m + r * np.sin(a)], 1)
+        a = scan.angle_min + np.nonzero(valid)[0] * scan.angle_increment + m.yaw
+        return np.stack([m.x + r * np.cos(a), m.y + r * np.sin(a)], 1)
 
     def free_distance(self, scan: LaserScan, steer: float) -> float:
         """Distance the front bumper can travel along the commanded arc before a LiDAR return
         enters its corridor (body half width + margin either side), or inf."""
-        c = self.cfg
+        c, g = self.cfg, self.geometry
         pts = self.points(scan)
         if not len(pts):
             return float("inf")
-        kappa = np.tan(steer) / c.wheelbase_m
+        kappa = np.tan(steer) / g.wheelbase_m
         if abs(kappa) < 1e-6:
-            free, lateral = pts[:, 0] - c.front_m, pts[:, 1]
+            free, lateral = pts[:, 0] - g.front_m, pts[:, 1]
         else:
             radius = 1.0 / kappa  # signed: the turning centre is at (0, radius)
             rel = pts - (0.0, radius)
-            bumper = np.array([c.front_m, -radius])
+            bumper = np.array([g.front_m, -radius])
             r_front = float(np.hypot(*bumper))
             ang = np.arctan2(rel[:, 1], rel[:, 0]) - np.arctan2(bumper[1], bumper[0])
             ang = (ang + np.pi) % (2 * np.pi) - np.pi
             free = ang * np.sign(kappa) * r_front
             lateral = np.hypot(rel[:, 0], rel[:, 1]) - r_front
-        hit = (np.abs(lateral) < c.half_width_m + c.corridor_half_width_m) & (free > -0.05)
+        hit = (np.abs(lateral) < g.half_width_m + c.corridor_half_width_m) & (free > -0.05)
         hit &= free < c.lookahead_m
         return float(max(free[hit].min(), 0.0)) if hit.any() else float("inf")
 

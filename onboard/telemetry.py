@@ -227,8 +227,8 @@ class Recorder:
 
     @classmethod
     def from_profile(cls, path: str | Path, profile, **kwargs) -> Recorder:
-        """A recorder set up from a car profile's [telemetry] and [lidar.mount]."""
-        m = profile.lidar.mount
+        """A recorder set up from a car profile's [telemetry] and [car.lidar_mount]."""
+        m = profile.car.lidar_mount
         meta = {"profile": str(profile.path or ""), "vehicle": profile.vehicle.backend,
                 "router": profile.router.kind, "cloud_mode": profile.cloud.mode,
                 "latency": profile.cloud.latency, "bundle": str(profile.models.bundle)}

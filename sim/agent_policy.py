@@ -1,10 +1,12 @@
-"""The onboard agent as a twin policy: the car's decision code, run in simulated time.
+"""The onboard agent as a twin policy: the car's own control loop, run in simulated time.
 
 ``python -m sim run --policy agent --router R`` and the bundle policies (``local``: router local,
 no supervisor; ``cloud``: router cloud on the embedding; ``cloud-raw``: router cloud on the raw
-image; the paper's blocking mode with the emulated network) all drive the twin through
-``onboard.agent.Agent`` with an in-process cloud head (``onboard.cloud_link.EmulatedCloud``), so
-evaluation measures exactly what the car runs.
+image; the paper's blocking mode with the emulated network) all drive the twin through the car's
+``onboard.car.ControlLoop`` and ``onboard.agent.Agent``, with an in-process cloud head
+(``onboard.cloud_link.EmulatedCloud``), so evaluation measures exactly what the car runs. The
+twin's observation is the loop's ports; the loop's command is what the runner steps the world
+with.
 """
 
 from __future__ import annotations
@@ -13,11 +15,13 @@ from pathlib import Path
 
 from onboard.agent import Agent, AgentConfig
 from onboard.bundle import load_bundle
+from onboard.car import ControlLoop, Snapshot
 from onboard.cloud_link import EmulatedCloud
 from onboard.inference import OnnxModel
+from onboard.metrics import Decision
 from onboard.routers import make_router
 from onboard.safety import SafetySupervisor, SupervisorConfig
-from sim.runner import Decision
+from onboard.types import NEUTRAL, Command
 from sim.types import Observation
 
 BUNDLE_POLICIES = {  # --policy -> (router, payload, supervisor)
@@ -25,6 +29,27 @@ BUNDLE_POLICIES = {  # --policy -> (router, payload, supervisor)
     "cloud": ("cloud", "embedding", False),
     "cloud-raw": ("cloud", "image", False),
 }
+
+
+class ObservationPorts:
+    """The twin's observation of this tick, as the control loop's ports (in-process)."""
+
+    def __init__(self) -> None:
+        self.obs: Observation | None = None
+
+    def read(self, now: float) -> Snapshot:
+        o = self.obs
+        return Snapshot(o.image, o.scan, o.odom.speed_mps, o.odom.t, o.goal, pose=o.odom.pose)
+
+
+class CommandSink:
+    """The loop's vehicle: keeps the command for the runner, which steps the world with it."""
+
+    def __init__(self) -> None:
+        self.last: Command = NEUTRAL
+
+    def command(self, steering_rad: float, speed_mps: float) -> None:
+        self.last = Command(steering_rad, speed_mps)
 
 
 class AgentPolicy:
@@ -46,23 +71,33 @@ class AgentPolicy:
             cloud,
             SafetySupervisor(supervisor_config) if supervisor else None,
             AgentConfig(mode=mode, deadline_s=deadline_s, history=history))
+        self.ports, self.vehicle = ObservationPorts(), CommandSink()
+        self.loop = ControlLoop(self.agent, self.ports, self.vehicle)
         self.name = name or f"agent:{self.agent.router.name}"
         self.payload_bytes = cloud.bytes_per_request if cloud else 0
         self.seed = seed
         self._episode = 0
+        self._k = 0
 
     def reset(self, world) -> None:
         """Per episode; the network delays are seeded by (seed, episode number)."""
         self.agent.reset(seed=self.seed * 100003 + self._episode)
+        self.loop.reset_episode()
         self._episode += 1
+        self._k = 0
 
     def act(self, obs: Observation) -> Decision:
         if obs.image is None:
             raise ValueError("the agent needs camera frames (the twin was built with render=False)")
-        out = self.agent.tick(obs.t, obs.image.rgb, obs.goal, obs.scan, obs.odom.speed_mps)
-        return Decision(out.command, cloud=out.cloud_request, bytes_sent=out.bytes_sent,
-                        decision_s=out.decision_s, new_decision=out.new_decision,
-                        source=out.source)
+        self.ports.obs = obs
+        errors = self.loop.counts["errors"]
+        out = self.loop.tick(self._k, obs.t)
+        self._k += 1
+        if self.loop.counts["errors"] > errors:  # on a car the loop stops and goes on; here,
+            raise RuntimeError(f"the agent failed: {self.loop.last_error}")  # fail loudly
+        if out is None:
+            return Decision(self.vehicle.last, new_decision=False, source="stale")
+        return out.decision()
 
 
 def make_bundle_policy(kind: str, bundle_dir: str | Path, latency: str = "none", seed: int = 0,

@@ -11,8 +11,7 @@ import numpy as np
 
 def bench(density: str | None, pedestrians: int | None, steps: int, seed: int,
           camera: tuple[int, int], routes: str = "eval") -> dict:
-    from sim.cli import pedestrian_count
-    from sim.config import TwinConfig
+    from sim.config import TwinConfig, pedestrian_count
     from sim.expert import Expert
     from sim.routes import load_routes
     from sim.world import TwinWorld
@@ -60,7 +59,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    from sim.cli import add_world_args, non_negative_int
+    from sim.args import add_world_args, non_negative_int
 
     p = sub.add_parser("bench", help="measure simulator steps/s and per-stage times")
     p.add_argument("--steps", type=non_negative_int, default=500)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry, Mount
+
 DENSITIES = {"low": 5, "medium": 15, "high": 30, "crowd": 70}
 MAX_RESOLUTION = 480
 
@@ -12,15 +14,7 @@ class ConfigError(ValueError):
     """A twin setting that cannot work; the message names the setting."""
 
 
-@dataclass(frozen=True)
-class MountPose:
-    """Sensor pose in the car's base frame (rear axle centre on the ground), metres/radians."""
-
-    x: float
-    y: float = 0.0
-    z: float = 0.3
-    pitch: float = 0.0  # positive looks down
-    yaw: float = 0.0
+MountPose = Mount  # a sensor's pose in the car's base frame (firmware_bridge.geometry)
 
 
 @dataclass(frozen=True)
@@ -28,7 +22,7 @@ class CameraConfig:
     width: int = 96
     height: int = 96
     fov_deg: float = 90.0  # vertical field of view
-    mount: MountPose = field(default_factory=lambda: MountPose(x=0.38, z=0.30, pitch=0.12))
+    mount: MountPose = DEFAULT_GEOMETRY.camera_mount
     near_m: float = 0.05
     far_m: float = 20.0
 
@@ -52,7 +46,7 @@ class LidarConfig:
     noise_frac: float = 0.01  # range noise std as a fraction of the range
     noise_floor_m: float = 0.005
     dropout: float = 0.01  # probability that a valid return is reported invalid
-    mount: MountPose = field(default_factory=lambda: MountPose(x=0.265, z=0.325))
+    mount: MountPose = DEFAULT_GEOMETRY.lidar_mount
 
     def __post_init__(self) -> None:
         if not isinstance(self.beams, int) or not 8 <= self.beams <= 4096:
@@ -63,7 +57,7 @@ class LidarConfig:
 
 @dataclass(frozen=True)
 class CarConfig:
-    """pybullet_data's racecar.urdf: a 1/10 RC car, wheelbase 0.325 m, wheel radius 0.05 m."""
+    """pybullet_data's racecar.urdf, a 1/10 RC car; its body is the geometry record's."""
 
     max_speed_mps: float = 1.5
     max_reverse_mps: float = 0.0
@@ -71,12 +65,12 @@ class CarConfig:
     steering_rate_rad_s: float = 5.0  # servo slew
     accel_mps2: float = 3.0
     decel_mps2: float = 6.0
-    wheelbase_m: float = 0.325
-    track_m: float = 0.2
-    wheel_radius_m: float = 0.05
+    wheelbase_m: float = DEFAULT_GEOMETRY.wheelbase_m
+    track_m: float = DEFAULT_GEOMETRY.track_m
+    wheel_radius_m: float = DEFAULT_GEOMETRY.wheel_radius_m
     # body footprint for collisions, in the base frame (rear axle at x = 0)
-    footprint_x: tuple[float, float] = (-0.08, 0.43)
-    footprint_half_width_m: float = 0.155
+    footprint_x: tuple[float, float] = DEFAULT_GEOMETRY.footprint_x
+    footprint_half_width_m: float = DEFAULT_GEOMETRY.half_width_m
     odom_speed_noise: float = 0.02  # fraction
     odom_yaw_rate_noise: float = 0.01  # rad/s std
 
@@ -125,6 +119,14 @@ class TwinConfig:
 
     def with_resolution(self, width: int, height: int) -> TwinConfig:
         return replace(self, camera=replace(self.camera, width=width, height=height))
+
+    def with_geometry(self, g: CarGeometry) -> TwinConfig:
+        """The twin of a car with body and sensor mounts ``g`` (a profile's ``[car]``)."""
+        car = replace(self.car, wheelbase_m=g.wheelbase_m, track_m=g.track_m,
+                      wheel_radius_m=g.wheel_radius_m, footprint_x=g.footprint_x,
+                      footprint_half_width_m=g.half_width_m)
+        return replace(self, car=car, camera=replace(self.camera, mount=g.camera_mount),
+                       lidar=replace(self.lidar, mount=g.lidar_mount))
 
 
 def pedestrian_count(density: str | None, count: int | None) -> int:

@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.metrics import NOMINAL_LOCAL_S, Decision
 from onboard.safety import swept_path
 from sim.config import CameraConfig
 from sim.geometry import to_frame
-from sim.runner import NOMINAL_LOCAL_S, Decision
 from sim.types import Command, Observation
 from sim.world import TwinWorld
 

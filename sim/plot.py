@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -16,15 +15,6 @@ from sim.pedestrians import ALONG, CROSSING, STANDING, spawn_crowd
 from sim.routes import Route, load_routes
 
 PED_COLOURS = {CROSSING: "tab:red", ALONG: "tab:purple", STANDING: "tab:brown"}
-
-
-def save_trajectories(path: str | Path, records: Sequence, routes: str, pedestrians: int) -> None:
-    doc = {"routes": str(routes), "pedestrians": pedestrians, "episodes": [
-        {"route": r.route, "seed": r.seed, "reason": r.reason,
-         "trajectory": np.round(r.trajectory, 4).tolist()} for r in records]}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(doc))
 
 
 def draw_episode(ax, route: Route, seed: int, pedestrians: int, trajectory: np.ndarray | None,
@@ -102,15 +92,14 @@ def plot(out: str | Path, routes: str, pedestrians: int, seed: int, run: str | N
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from sim.config import pedestrian_count
+    from sim.args import pedestrians_of
 
-    n = pedestrian_count(None if args.pedestrians is not None else args.density, args.pedestrians)
-    print(plot(args.out, args.routes, n, args.seed, args.run, args.route))
+    print(plot(args.out, args.routes, pedestrians_of(args), args.seed, args.run, args.route))
     return 0
 
 
 def register(sub) -> None:
-    from sim.cli import add_world_args
+    from sim.args import add_world_args
 
     p = sub.add_parser("plot", help="draw a top-down PNG of routes, pedestrians and trajectories")
     p.add_argument("--out", default="runs/twin.png", help="PNG file to write")

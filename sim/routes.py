@@ -207,3 +207,21 @@ def regenerate() -> list[Path]:
         save_routes(generate(shapes, seed), path)
         paths.append(path)
     return paths
+
+
+def register(sub) -> None:
+    """``python -m sim routes [--regenerate]``."""
+    p = sub.add_parser("routes", help="list the route sets (or regenerate them)")
+    p.add_argument("--regenerate", action="store_true",
+                   help="rebuild sim/data/*.json from the generator (same seeds, same routes)")
+    p.set_defaults(func=_cmd_routes)
+
+
+def _cmd_routes(args) -> int:
+    if args.regenerate:
+        for path in regenerate():
+            print(f"wrote {path}")
+    for which in ROUTE_SETS:
+        for r in load_routes(which):
+            print(f"{which:<6} {r.name:<22} {r.length:5.1f} m  {len(r.obstacles)} obstacles")
+    return 0

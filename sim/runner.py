@@ -1,40 +1,27 @@
 """Episodes in simulated time: a policy drives the twin, the runner keeps the books.
 
-A policy returns a ``Decision`` per tick: the command, whether the cloud was used, the bytes it
-sent and the time the decision took. In simulated time that time is modelled (a nominal local
-compute time plus the emulated network delay), so that the same seed prints the same figures;
-``measure_time=True`` uses the wall clock instead.
+A policy returns a ``Decision`` per tick (``onboard.metrics``): the command, whether the cloud
+was used, the bytes it sent and the time the decision took. In simulated time that time is
+modelled (a nominal local compute time plus the emulated network delay), so that the same seed
+prints the same figures; ``measure_time=True`` uses the wall clock instead. The books are the
+car's own (``onboard.metrics.DecisionBook``).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-from onboard.agent import NOMINAL_LOCAL_S
 from onboard.energy import EnergyModel
-from sim.metrics import EpisodeStats, episode_metrics, summarize
+from onboard.episodes import episode_plan
+from onboard.metrics import Decision, DecisionBook, EpisodeStats, episode_metrics, summarize
 from sim.routes import Route
-from sim.types import Command, Observation
+from sim.types import Observation
 from sim.world import StepResult, TwinWorld
-
-
-@dataclass(frozen=True)
-class Decision:
-    """What a policy did this tick. ``new_decision`` is False on ticks that only hold the
-    previous command while a blocking cloud reply is on its way: the paper counts decisions
-    (N_local + N_cloud), not ticks, in energy and FPS."""
-
-    command: Command
-    cloud: bool = False
-    bytes_sent: int = 0
-    decision_s: float = NOMINAL_LOCAL_S
-    new_decision: bool = True
-    source: str = "local"
 
 
 class Policy(Protocol):
@@ -46,33 +33,6 @@ class Policy(Protocol):
     def reset(self, world: TwinWorld) -> None: ...
 
     def act(self, obs: Observation) -> Decision: ...
-
-
-@dataclass
-class DecisionBook:
-    """Counts decisions, energy and decision time the paper's way (decisions, not ticks)."""
-
-    energy: EnergyModel = field(default_factory=EnergyModel)
-    n_local: int = 0
-    n_cloud: int = 0
-    energy_J: float = 0.0
-    decision_s: float = 0.0
-
-    def add(self, d: Decision, wall_s: float | None = None) -> None:
-        self.decision_s += d.decision_s if wall_s is None else wall_s
-        if d.new_decision:
-            self.n_cloud += d.cloud
-            self.n_local += not d.cloud
-            self.energy_J += self.energy.step_J(d.cloud, d.bytes_sent)
-
-    def stats(self, *, route_length_m: float, progress_m: float, distance_m: float,
-              collisions: int, max_deviation_m: float, success: bool, payload_bytes: int
-              ) -> EpisodeStats:
-        return EpisodeStats(
-            route_length_m=route_length_m, progress_m=progress_m, distance_m=distance_m,
-            collisions=collisions, max_deviation_m=max_deviation_m, success=success,
-            n_local=self.n_local, n_cloud=self.n_cloud, energy_J=self.energy_J,
-            max_step_J=self.energy.max_step_J(payload_bytes), decision_s=self.decision_s)
 
 
 @dataclass
@@ -126,12 +86,6 @@ def run_episode(world: TwinWorld, policy: Policy, route: Route, seed: int, pedes
                        payload_bytes=policy.payload_bytes or 0)
     return EpisodeRecord(route.name, seed, pedestrians, result.reason, world.k, obs.t, stats,
                          np.asarray(traj))
-
-
-def episode_plan(routes: Sequence[Route], episodes: int, seed: int) -> Iterator[tuple[Route, int]]:
-    """Episode i drives route i mod len(routes) with seed ``seed + i``."""
-    for i in range(episodes):
-        yield routes[i % len(routes)], seed + i
 
 
 def run_many(world: TwinWorld, policy: Policy, routes: Sequence[Route], episodes: int,

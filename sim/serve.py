@@ -27,6 +27,7 @@ from collections.abc import Callable
 from typing import Protocol
 
 from firmware_bridge.errors import BridgeError
+from firmware_bridge.geometry import DEFAULT_GEOMETRY
 from sim.devices.device import Device
 from sim.types import NEUTRAL, Command, Pose2D, VehicleState
 
@@ -47,7 +48,7 @@ class KinematicTwin:
     default ``CarConfig``.
     """
 
-    def __init__(self, period_s: float = 0.05, wheelbase_m: float = 0.325,
+    def __init__(self, period_s: float = 0.05, wheelbase_m: float = DEFAULT_GEOMETRY.wheelbase_m,
                  max_speed_mps: float = 1.5, max_reverse_mps: float = 1.5,
                  max_steering_rad: float = 0.45, steering_rate_rad_s: float = 5.0,
                  accel_mps2: float = 3.0, decel_mps2: float = 6.0, battery_V: float = 8.0) -> None:
@@ -210,7 +211,7 @@ def _param(text: str) -> tuple[str, float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The serve flags; the scenario flags come from ``sim.cli.add_world_args``."""
+    """The serve flags; the scenario flags come from ``sim.args.add_world_args``."""
     p.add_argument("--vehicle", choices=("mavlink", "vesc"), default="mavlink",
                    help="which low-level controller to play (default mavlink)")
     p.add_argument("--address", default=None,
@@ -234,8 +235,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub) -> None:
-    """Add ``serve`` to ``python -m sim`` (called by ``sim.cli.build_parser``)."""
-    from sim.cli import add_world_args
+    """Add ``serve`` to ``python -m sim``."""
+    from sim.args import add_world_args
 
     p = sub.add_parser("serve", help="serve the twin as an ArduPilot Rover (MAVLink/UDP) or a "
                                      "VESC (CAN) for firmware_bridge, MAVProxy, ...")
@@ -247,16 +248,15 @@ def register(sub) -> None:
 def _make_twin(args: argparse.Namespace) -> TwinPort:
     if args.twin == "kinematic":
         return KinematicTwin(max_speed_mps=args.max_speed)
-    from sim.cli import world_config
-    from sim.config import pedestrian_count
+    from sim.args import pedestrians_of, world_config
     from sim.routes import load_routes
 
     routes = load_routes(args.routes)
     if not 0 <= args.route_index < len(routes):
         raise IndexError(f"--route-index {args.route_index}: {args.routes} has {len(routes)} "
                          "routes")
-    return WorldTwin(routes[args.route_index], args.seed,
-                     pedestrian_count(args.density, args.pedestrians), world_config(args))
+    return WorldTwin(routes[args.route_index], args.seed, pedestrians_of(args),
+                     world_config(args))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -308,15 +308,16 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _make_linked_twin(args: argparse.Namespace):
-    from sim.cli import world_config
+    from sim.args import pedestrians_of, world_config
     from sim.routes import load_routes
     from sim.twin_link import LinkedWorld
 
-    return LinkedWorld(load_routes(args.routes), world_config(args))
+    return LinkedWorld(load_routes(args.routes), world_config(args), pedestrians_of(args),
+                       str(args.routes), args.seed, restart=args.realtime)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sim.cli import add_world_args
+    from sim.args import add_world_args
 
     p = argparse.ArgumentParser(prog="python -m sim serve", description=__doc__.split("\n")[0])
     add_arguments(p)

@@ -1,14 +1,16 @@
-"""The twin's side of the sensor link (onboard/twin_link.py has the protocol and the client).
+"""The twin's side of the sensor link (the protocol: onboard/twin_protocol.py).
 
 ``LinkedWorld`` is a ``sim.serve.TwinPort`` over ``TwinWorld`` that keeps the whole observation
 (camera, LiDAR, goal), not only the car's state; ``TwinLinkServer`` answers one agent at a time:
 
-- lockstep (default): ``reset`` starts an episode; ``step`` first waits (briefly, on the wall
-  clock) until the vehicle device has received the command the agent says it just sent, then
-  advances the twin one control period and returns the new sensors. Twin and agent therefore
-  share one simulated clock, and a run through the buses matches ``sim run``.
-- real time (``sim serve --realtime``): the serve loop advances the twin on the wall clock;
-  ``latest`` returns the newest sensors.
+- lockstep (default): ``Reset`` starts an episode; ``Step(command)`` first waits (up to
+  ``BARRIER_S`` on the wall clock) until the vehicle device outputs the agent's command, i.e.
+  until what the agent put on the bus has arrived, then advances the twin one control period and
+  returns the new sensors. Twin and agent therefore share one simulated clock, and a run through
+  the buses matches ``sim run``. A step whose command never arrived still advances; it is
+  counted in every later ``Sensors.barrier_timeouts`` of the session.
+- real time (``sim serve --realtime``): the serve loop advances the twin on the wall clock
+  (restarting episodes on the next route as they end); ``Latest`` returns the newest sensors.
 """
 
 from __future__ import annotations
@@ -18,7 +20,22 @@ import socket
 import threading
 import time
 
-from onboard.twin_link import LinkError, encode_sensors, recv_message, send_message
+from onboard.twin_protocol import (
+    PROTOCOL,
+    Bye,
+    Error,
+    Hello,
+    Latest,
+    LinkError,
+    Progress,
+    Reset,
+    Sensors,
+    Step,
+    Truth,
+    Welcome,
+    recv,
+    send,
+)
 from sim.config import TwinConfig
 from sim.routes import Route
 from sim.types import Command, VehicleState
@@ -30,24 +47,35 @@ BARRIER_S = 0.25  # how long a lockstep step waits for the agent's command to re
 class LinkedWorld:
     """TwinWorld behind ``TwinPort``, keeping the newest full observation for the link."""
 
-    def __init__(self, routes: list[Route], config: TwinConfig | None = None) -> None:
+    def __init__(self, routes: list[Route], config: TwinConfig | None = None,
+                 pedestrians: int = 0, route_set: str = "", seed: int = 0,
+                 restart: bool = False) -> None:
         self.world = TwinWorld(config or TwinConfig())
         self.routes = {r.name: r for r in routes}
+        self.route_set = route_set
+        self.pedestrians = pedestrians
         self.period_s = self.world.cfg.dt
+        self.restart = restart  # real time: a finished episode is followed by the next route
         self.lock = threading.Lock()
         self.result: StepResult | None = None
-        self.reset(0, next(iter(self.routes)), 0)
+        self._seed, self._episodes = seed, 0
+        self.reset(seed, next(iter(self.routes)), pedestrians)
 
-    def reset(self, seed: int, route: str, pedestrians: int) -> StepResult:
+    def reset(self, seed: int, route: str, pedestrians: int | None = None) -> StepResult:
         if route not in self.routes:
             raise ValueError(f"unknown route {route!r}; have {', '.join(self.routes)}")
         with self.lock:
-            obs = self.world.reset(seed, self.routes[route], pedestrians)
+            n = self.pedestrians if pedestrians is None else pedestrians
+            obs = self.world.reset(seed, self.routes[route], n)
             self.result = StepResult(obs, False, None, None)
             self.state = obs.truth
             return self.result
 
     def step(self, cmd: Command) -> VehicleState:
+        if self.restart and self.result is not None and self.result.done:
+            self._episodes += 1
+            names = list(self.routes)
+            self.reset(self._seed + self._episodes, names[self._episodes % len(names)])
         with self.lock:
             if self.result is not None and self.result.done:
                 return self.state  # the episode is over: hold still until the next reset
@@ -55,33 +83,35 @@ class LinkedWorld:
             self.state = self.result.obs.truth
             return self.state
 
-    def message(self) -> tuple[dict, tuple[bytes, bytes]]:
+    def sensors(self, barrier_timeouts: int = 0) -> Sensors:
         with self.lock:
             r, w = self.result, self.world
-            o = r.obs
-            pr = w.progress
-            truth = {"x": o.truth.pose.x, "y": o.truth.pose.y, "yaw": o.truth.pose.yaw,
-                     "speed": o.truth.speed_mps}
-            progress = {"route": w.route.name, "route_length_m": w.line.length,
-                        "progress_m": pr.progress_m, "distance_m": pr.distance_m,
-                        "max_deviation_m": pr.max_deviation_m, "collisions": pr.collisions}
-            return encode_sensors(w.k, o.t, r.done, r.reason, o.goal, o.odom.speed_mps,
-                                  o.image.rgb, o.scan, truth, progress)
+            o, pr = r.obs, w.progress
+            s = o.truth
+            return Sensors(
+                k=w.k, t=o.t, done=r.done, reason=r.reason, goal=o.goal, odom=o.odom,
+                image=o.image, scan=o.scan,
+                truth=Truth(s.pose.x, s.pose.y, s.pose.yaw, s.speed_mps),
+                progress=Progress(w.route.name, w.line.length, pr.progress_m, pr.distance_m,
+                                  pr.max_deviation_m, pr.collisions),
+                barrier_timeouts=barrier_timeouts)
+
+    def welcome(self, lockstep: bool) -> Welcome:
+        return Welcome(PROTOCOL, lockstep, self.period_s, tuple(self.routes), self.route_set,
+                       self.pedestrians)
 
     def close(self) -> None:
         self.world.close()
 
 
-def command_reached(device_cmd: Command, sent: list[float] | None, tol: float = 0.02) -> bool:
+def command_reached(device_cmd: Command, sent: Command, tol: float = 0.02) -> bool:
     """Has the device picked up the agent's command? Steering is unobservable at standstill on
     some command styles (a yaw rate means nothing at zero speed), so it is compared only when
     moving; tolerances cover the wire's quantisation (PWM microseconds, float16 servo)."""
-    if sent is None:
-        return True
-    steer, speed = sent
-    if abs(device_cmd.speed_mps - speed) > max(tol * 1.5, 0.03):
+    if abs(device_cmd.speed_mps - sent.speed_mps) > max(tol * 1.5, 0.03):
         return False
-    return speed < 0.05 or abs(device_cmd.steering_rad - steer) <= max(tol, 0.01)
+    return sent.speed_mps < 0.05 or abs(device_cmd.steering_rad - sent.steering_rad) <= max(
+        tol, 0.01)
 
 
 class TwinLinkServer:
@@ -89,13 +119,14 @@ class TwinLinkServer:
     real-time serve loop."""
 
     def __init__(self, world: LinkedWorld, server, address: str = "127.0.0.1:0",
-                 lockstep: bool = True) -> None:
+                 lockstep: bool = True, barrier_s: float = BARRIER_S) -> None:
         host, _, port = address.rpartition(":")
         self.world, self.server, self.lockstep = world, server, lockstep
+        self.barrier_s = barrier_s
         self.sock = socket.create_server((host or "127.0.0.1", int(port)))
         bound_host, bound_port = self.sock.getsockname()[:2]
         self.address = f"{bound_host}:{bound_port}"
-        self.barrier_timeouts = 0
+        self.barrier_timeouts = 0  # in the current session
         self._stop = threading.Event()
         self._lock = threading.Lock()  # the device is shared with the idle pump
         self._last_step = time.monotonic()
@@ -133,38 +164,49 @@ class TwinLinkServer:
                 return
             with conn:
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self.barrier_timeouts = 0
                 self._session(conn)
 
     def _session(self, conn: socket.socket) -> None:
         while not self._stop.is_set():
             try:
-                header, _ = recv_message(conn)
-            except (LinkError, OSError):
-                return
-            op = header.get("op")
-            try:
-                if op == "bye":
+                msg = recv(conn)
+            except LinkError as e:
+                if "closed by the other side" in str(e):
                     return
-                if op == "reset":
-                    with self._lock:
-                        self.world.reset(int(header["seed"]), str(header["route"]),
-                                         int(header["pedestrians"]))
-                        self._last_step = time.monotonic()
-                elif op == "step":
-                    if not self.lockstep:
-                        raise ValueError("this twin runs in real time: use 'latest'")
-                    self._step(header.get("command"))
-                elif op != "latest":
-                    raise ValueError(f"unknown op {op!r}")
-                send_message(conn, *self.world.message())
-            except (KeyError, TypeError, ValueError) as e:
-                send_message(conn, {"op": "error", "message": str(e)})
+                reply = Error(str(e))  # a malformed message: say so, keep the session
+            except OSError:
+                return
+            else:
+                if isinstance(msg, Bye):
+                    return
+                reply = self._answer(msg)
+            try:
+                send(conn, reply)
             except OSError:
                 return
 
-    def _step(self, sent: list[float] | None) -> None:
+    def _answer(self, msg) -> Welcome | Sensors | Error:
+        try:
+            if isinstance(msg, Hello):
+                return self.world.welcome(self.lockstep)
+            if isinstance(msg, Reset):
+                with self._lock:
+                    self.world.reset(msg.seed, msg.route, msg.pedestrians)
+                    self._last_step = time.monotonic()
+            elif isinstance(msg, Step):
+                if not self.lockstep:
+                    return Error("this twin runs in real time: ask for Latest, not Step")
+                self._step(msg.command)
+            elif not isinstance(msg, Latest):
+                return Error(f"the twin does not take {type(msg).__name__} messages")
+            return self.world.sensors(self.barrier_timeouts)
+        except ValueError as e:
+            return Error(str(e))
+
+    def _step(self, sent: Command) -> None:
         """Wait for the agent's command to arrive on the bus, then advance one period."""
-        deadline = time.monotonic() + BARRIER_S
+        deadline = time.monotonic() + self.barrier_s
         with self._lock:
             dev, srv = self.server.device, self.server
             while True:

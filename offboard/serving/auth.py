@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterable
 
 import grpc
 
-from onboard.cloud_client import read_tokens
+from onboard.tokens import read_tokens
 
 __all__ = ["TokenAuthInterceptor", "read_tokens"]
 

@@ -51,7 +51,7 @@ def _port(text: str) -> int:
 
 
 def _token(path: str | None) -> str | None:
-    from onboard.cloud_client import read_tokens
+    from onboard.tokens import read_tokens
 
     return read_tokens(path)[0] if path else None
 
@@ -113,7 +113,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from offboard.serving.bench import default_models_dir
     from offboard.serving.server import InferenceServer, ServerConfig, ServingError
-    from onboard.cloud_client import read_tokens
+    from onboard.tokens import read_tokens
 
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from pymavlink.mavutil import mode_mapping_rover
 
+from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry
 from sim.devices.device import Every
 from sim.types import NEUTRAL, Command, Pose2D, VehicleState
 
@@ -95,7 +96,7 @@ class RoverConfig:
     compid: int = 1
     steering_max_rad: float = 0.45  # wheel angle at full steering stick
     speed_max_mps: float = 1.5  # speed at full throttle in the manual modes
-    wheelbase_m: float = 0.325  # bicycle model for GUIDED turn rates
+    geometry: CarGeometry = DEFAULT_GEOMETRY  # bicycle model for GUIDED turn rates
     heading_kp: float = 2.0  # wheel angle per radian of heading error (GUIDED heading target)
     has_position: bool = True  # EKF position estimate: GUIDED needs it
     peer_timeout_s: float = 10.0  # forget a ground station silent for this long
@@ -453,7 +454,7 @@ class MavlinkRover:
         if g is None:
             return NEUTRAL
         if g.yaw_rate is not None:
-            steer = 0.0 if abs(g.speed) < 1e-3 else math.atan(g.yaw_rate * cfg.wheelbase_m / g.speed)
+            steer = cfg.geometry.steering(g.yaw_rate, g.speed)
         else:
             yaw = self._state.pose.yaw if self._state else g.yaw
             err = math.atan2(math.sin(g.yaw - yaw), math.cos(g.yaw - yaw))
@@ -535,7 +536,7 @@ class MavlinkRover:
             return mav.local_position_ned_encode(ms, s.pose.y, s.pose.x, 0.0,
                                                  v * math.cos(yaw_ned), v * math.sin(yaw_ned), 0.0)
         if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
-            yaw_rate = v * math.tan(s.steering_rad) / self.cfg.wheelbase_m
+            yaw_rate = self.cfg.geometry.yaw_rate(v, s.steering_rad)
             return mav.attitude_encode(ms, 0.0, 0.0, yaw_ned, 0.0, 0.0, -yaw_rate)
         mv = int(round(s.battery_V * 1000))
         if mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from onboard.energy import EnergyModel
-from sim.metrics import EpisodeStats, episode_metrics, summarize
+from onboard.metrics import EpisodeStats, episode_metrics, summarize
 
 E = EnergyModel()
 

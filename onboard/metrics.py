@@ -1,4 +1,9 @@
-"""The paper's metrics (PAPER.md), without the official code's bugs (notes/unilcd.md).
+"""The paper's metrics (PAPER.md), without the official code's bugs (notes/unilcd.md), and the
+books they are computed from.
+
+They live on the car's side because the car keeps them too: a run on the car, on the twin through
+its buses, and ``sim run`` all count decisions, energy and time with ``DecisionBook`` and score
+episodes with ``episode_metrics``.
 
 - RC is progress along the route / route length (the official code never advanced its index).
 - Per-metre figures divide by the distance actually driven (the official code summed distances
@@ -12,7 +17,12 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+
+from onboard.energy import EnergyModel
+from onboard.types import Command
+
+NOMINAL_LOCAL_S = 0.010  # modelled time of one local decision in simulated time
 
 P_I = 0.5
 P_RD_PENALTY = 0.8
@@ -109,3 +119,50 @@ def summarize(stats: Sequence[EpisodeStats]) -> dict[str, float | int]:
 
 def as_dict(m: EpisodeMetrics) -> dict[str, float]:
     return asdict(m)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What a policy did this tick. ``new_decision`` is False on ticks that only hold the
+    previous command while a blocking cloud reply is on its way: the paper counts decisions
+    (N_local + N_cloud), not ticks, in energy and FPS. ``wait_s`` is how long the car sat
+    waiting for the cloud this tick (it still draws its idle power meanwhile)."""
+
+    command: Command
+    cloud: bool = False
+    bytes_sent: int = 0
+    decision_s: float = NOMINAL_LOCAL_S
+    new_decision: bool = True
+    source: str = "local"
+    wait_s: float = 0.0
+
+
+@dataclass
+class DecisionBook:
+    """Counts decisions, energy and decision time the paper's way (decisions, not ticks)."""
+
+    energy: EnergyModel = field(default_factory=EnergyModel)
+    n_local: int = 0
+    n_cloud: int = 0
+    energy_J: float = 0.0
+    decision_s: float = 0.0
+
+    def add(self, d: Decision, wall_s: float | None = None) -> float:
+        """Book one tick; returns the energy it cost (J)."""
+        self.decision_s += d.decision_s if wall_s is None else wall_s
+        joules = self.energy.wait_J(d.wait_s)
+        if d.new_decision:
+            self.n_cloud += d.cloud
+            self.n_local += not d.cloud
+            joules += self.energy.step_J(d.cloud, d.bytes_sent)
+        self.energy_J += joules
+        return joules
+
+    def stats(self, *, route_length_m: float, progress_m: float, distance_m: float,
+              collisions: int, max_deviation_m: float, success: bool, payload_bytes: int
+              ) -> EpisodeStats:
+        return EpisodeStats(
+            route_length_m=route_length_m, progress_m=progress_m, distance_m=distance_m,
+            collisions=collisions, max_deviation_m=max_deviation_m, success=success,
+            n_local=self.n_local, n_cloud=self.n_cloud, energy_J=self.energy_J,
+            max_step_J=self.energy.max_step_J(payload_bytes), decision_s=self.decision_s)

@@ -1,60 +1,17 @@
-"""Network emulation for the twin: latency profiles, packet loss and bandwidth.
-
-A profile is written as one string (a ``--latency`` flag, or the car profile's network entry)::
-
-    KIND[:ARG,ARG,...]      positional numbers first, then key=value options
-
-    none                         no delay
-    const:0.05                   always 50 ms            (const:50ms is the same)
-    uniform:0,0.2                uniform in [0, 0.2] s   (the official UniLCD code's U(0, 0.2))
-    gaussian:0.5,0.1             the paper: mean 0.5 s, VARIANCE 0.1 s^2 (std 0.316 s)
-    gaussian:mean=0.5,std=0.1    the same family by standard deviation instead
-    pareto                       Pareto with the paper Gaussian's mean and variance (0.5 s, 0.1 s^2):
-                                 shape 2.871, scale 0.326 s
-    pareto:3,0.25                Pareto by shape and scale (scale = the minimum delay, in s)
-    pareto:mean=0.5,shape=3      Pareto by mean and shape (also: mean=..,var=..)
-    trace:rtt.txt                replay measured round-trip times, in order, wrapping around
-
-Options valid for every kind: ``loss=P`` (probability 0 <= P < 1 that the reply never comes),
-``bw=RATE`` (bytes per second, suffix k/M/G for 1e3/1e6/1e9, or kbit/Mbit/Gbit for bits: a
-request of B bytes takes an extra B / RATE seconds, so a raw image is slower than an embedding).
-Example: ``gaussian:0.5,0.1,loss=0.02,bw=2M``.
-
-Decisions, documented:
-- The paper says "Gaussian with an average time of 0.5 s and variance of 0.1 s". Its second number
-  is taken at its word, as a variance (s^2): ``gaussian:0.5,0.1`` has a standard deviation of
-  sqrt(0.1) = 0.316 s. Use ``std=`` to give a standard deviation instead.
-- A delay cannot be negative: Gaussian samples below ``min`` (default 0) are redrawn, i.e. the
-  distribution is truncated, not clipped (no point mass at 0). For the paper's profile this makes
-  the realised mean 0.538 s, not 0.5 s (``LatencyProfile.mean()`` gives it).
-- The paper's Pareto variant gives no parameters; the default has the same mean and variance as
-  its Gaussian, and a heavy tail (P(delay > x) = (scale / x) ** shape).
-- Time values take an optional unit suffix, ``s`` or ``ms`` (``const:50ms``); a variance is
-  always in s^2. A trace file holds one round-trip time per line: seconds by default, or with an
-  ``ms``/``s`` suffix per line, or all lines in ms with ``trace:FILE,unit=ms``; a line reading
-  ``lost`` is a lost reply; blank lines and ``#`` comments are skipped.
-
-Two uses:
-- Simulated time (the twin's lockstep clock): ``profile.sample(rng, payload_bytes)`` returns the
-  delay in seconds, or None if the reply is lost; the twin delays the reply in its own clock.
-  Given the same numpy Generator state it returns the same value (trace profiles also advance
-  their own cursor). ``NetworkEmulator`` bundles a profile with a seeded Generator.
-- Real time: ``DelayedCloudClient`` wraps an ``onboard.cloud_client.CloudClient`` and holds each
-  real reply back by a sampled delay (or drops it), on the wall clock.
-"""
+"""The latency profile grammar (see ``onboard.netem``), trace files, and ``LatencyProfile``."""
 
 from __future__ import annotations
 
-import heapq
 import math
 import re
-import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
+
+from onboard.netem.distributions import Constant, Gaussian, Pareto, Trace, Uniform
 
 PAPER_MEAN_S = 0.5
 PAPER_VARIANCE_S2 = 0.1
@@ -63,107 +20,6 @@ PAPER_VARIANCE_S2 = 0.1
 class LatencySpecError(ValueError):
     """A latency profile string that cannot be used; the message shows the accepted syntax."""
 
-
-# -- distributions --------------------------------------------------------------------------
-
-class Distribution(Protocol):
-    def draw(self, rng: np.random.Generator) -> float | None: ...
-    def mean(self) -> float: ...
-
-
-@dataclass(frozen=True)
-class Constant:
-    value: float
-
-    def draw(self, rng: np.random.Generator) -> float:
-        return self.value
-
-    def mean(self) -> float:
-        return self.value
-
-
-@dataclass(frozen=True)
-class Uniform:
-    low: float
-    high: float
-
-    def draw(self, rng: np.random.Generator) -> float:
-        return float(rng.uniform(self.low, self.high))
-
-    def mean(self) -> float:
-        return (self.low + self.high) / 2
-
-
-@dataclass(frozen=True)
-class Gaussian:
-    """Normal(mean, std) truncated below at ``minimum`` by redrawing."""
-
-    mu: float
-    std: float
-    minimum: float = 0.0
-
-    def draw(self, rng: np.random.Generator) -> float:
-        while True:
-            x = float(rng.normal(self.mu, self.std))
-            if x >= self.minimum:
-                return x
-
-    def mean(self) -> float:
-        """Mean of the truncated distribution."""
-        if self.std == 0:
-            return max(self.mu, self.minimum)
-        a = (self.minimum - self.mu) / self.std
-        pdf = math.exp(-a * a / 2) / math.sqrt(2 * math.pi)
-        tail = 0.5 * math.erfc(a / math.sqrt(2))  # P(Z >= a)
-        return self.mu + self.std * pdf / tail
-
-
-@dataclass(frozen=True)
-class Pareto:
-    """Pareto type I: x >= scale, P(X > x) = (scale / x) ** shape."""
-
-    shape: float
-    scale: float
-
-    def draw(self, rng: np.random.Generator) -> float:
-        return float(self.scale * (1.0 + rng.pareto(self.shape)))  # numpy's pareto is Lomax
-
-    def mean(self) -> float:
-        return self.shape * self.scale / (self.shape - 1)
-
-    def variance(self) -> float:
-        if self.shape <= 2:
-            return math.inf
-        return self.scale ** 2 * self.shape / ((self.shape - 1) ** 2 * (self.shape - 2))
-
-    @classmethod
-    def from_mean_variance(cls, mean: float, variance: float) -> Pareto:
-        shape = 1.0 + math.sqrt(1.0 + mean * mean / variance)
-        return cls(shape, mean * (shape - 1) / shape)
-
-
-@dataclass
-class Trace:
-    """Replays samples in order (None = a lost reply), wrapping around; ignores the rng."""
-
-    samples: tuple[float | None, ...]
-    source: str = ""
-    cursor: int = 0
-
-    def draw(self, rng: np.random.Generator) -> float | None:
-        x = self.samples[self.cursor]
-        self.cursor = (self.cursor + 1) % len(self.samples)
-        return x
-
-    def mean(self) -> float:
-        kept = [s for s in self.samples if s is not None]
-        return sum(kept) / len(kept) if kept else math.inf
-
-    def reset(self) -> None:
-        self.cursor = 0
-
-
-# -- the profile ----------------------------------------------------------------------------
 
 @dataclass
 class LatencyProfile:
@@ -190,19 +46,6 @@ class LatencyProfile:
     def __str__(self) -> str:
         return self.spec
 
-
-class NetworkEmulator:
-    """A profile plus its own seeded Generator: ``delay(payload_bytes) -> seconds | None``."""
-
-    def __init__(self, profile: LatencyProfile | str, seed: int | None = 0) -> None:
-        self.profile = parse_latency(profile) if isinstance(profile, str) else profile
-        self.rng = np.random.default_rng(seed)
-
-    def delay(self, payload_bytes: int = 0) -> float | None:
-        return self.profile.sample(self.rng, payload_bytes)
-
-
-# -- parsing --------------------------------------------------------------------------------
 
 SYNTAX = ("latency profile syntax: none | const:S | uniform:LOW,HIGH | gaussian:MEAN,VARIANCE | "
           "gaussian:mean=S,std=S | pareto[:SHAPE,SCALE] | pareto:mean=S,shape=A | trace:FILE; "
@@ -425,93 +268,3 @@ def _rate(text: str, spec: str) -> float:
     if value <= 0:
         raise LatencySpecError(f"{spec!r}: bandwidth must be > 0")
     return value
-
-
-# -- real-time wrapper ----------------------------------------------------------------------
-
-@dataclass
-class EmulationStats:
-    lost: int = 0  # replies the profile dropped
-    late: int = 0  # replies whose emulated arrival came after the request's deadline
-    delayed: int = 0  # replies delivered after an emulated delay
-    stale: int = 0  # delayed replies dropped because a newer request had been made
-
-
-@dataclass(order=True)
-class _Pending:
-    ready_t: float
-    seq: int
-    reply: Any = field(compare=False)
-
-
-class DelayedCloudClient:
-    """Real-time network emulation around a CloudClient (same submit / poll / infer API).
-
-    Each real reply is held back by ``profile.sample(rng, request bytes)`` on top of its real
-    round trip, or dropped if the profile loses it or it would arrive after the request's deadline.
-    """
-
-    def __init__(self, inner, profile: LatencyProfile | str, seed: int | None = 0,
-                 clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
-        self.inner = inner
-        self.profile = parse_latency(profile) if isinstance(profile, str) else profile
-        self.rng = np.random.default_rng(seed)
-        self.emulation = EmulationStats()
-        self._clock = clock
-        self._sleep = sleep
-        self._delays: dict[int, tuple[float | None, float]] = {}  # seq -> (delay, deadline_s)
-        self._pending: list[_Pending] = []
-
-    @property
-    def stats(self):
-        return self.inner.stats
-
-    def submit(self, x, goal, deadline_s: float | None = None) -> int:
-        seq = self.inner.submit(x, goal, deadline_s)
-        delay = self.profile.sample(self.rng, self.inner.last_request_bytes)
-        self._delays[seq] = (delay, deadline_s or self.inner.default_deadline_s)
-        return seq
-
-    def poll(self):
-        for reply in self.inner.take_replies():
-            delay, deadline = self._delays.pop(reply.seq, (0.0, math.inf))
-            if delay is None:
-                self.emulation.lost += 1
-            elif reply.rtt + delay > deadline:
-                self.emulation.late += 1
-            else:
-                heapq.heappush(self._pending, _Pending(reply.recv_t + delay, reply.seq, reply))
-        for seq in [s for s in self._delays if s < self.inner.newest_seq - 64]:
-            del self._delays[seq]  # requests that never got a real reply
-        now = self._clock()
-        best = None
-        while self._pending and self._pending[0].ready_t <= now:
-            p = heapq.heappop(self._pending)
-            self.emulation.delayed += 1
-            if p.seq < self.inner.newest_seq:
-                self.emulation.stale += 1
-            else:
-                best = replace(p.reply, recv_t=p.ready_t)
-        return best
-
-    def infer(self, x, goal, timeout_s: float | None = None):
-        timeout = timeout_s or self.inner.default_deadline_s
-        t0 = self._clock()
-        reply = self.inner.infer(x, goal, timeout)
-        delay = self.profile.sample(self.rng, self.inner.last_request_bytes)
-        if reply is None:
-            return None
-        if delay is None or reply.rtt + delay > timeout:
-            if delay is None:
-                self.emulation.lost += 1
-            else:
-                self.emulation.late += 1
-            self._sleep(max(0.0, t0 + timeout - self._clock()))
-            return None
-        self._sleep(max(0.0, reply.recv_t + delay - self._clock()))
-        self.emulation.delayed += 1
-        return replace(reply, recv_t=reply.recv_t + delay)
-
-    def close(self) -> None:
-        self.inner.close()

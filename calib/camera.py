@@ -1,0 +1,365 @@
+"""``calib camera``: intrinsics and distortion from views of a chessboard (or ChArUco) board.
+
+    python -m calib camera --images DIR --board 9x6 --square-mm 25 --profile cars/red/car.toml
+    python -m calib camera --device 0 --board 9x6 --square-mm 25 --profile ... --frames 20
+
+OpenCV's pinhole model with 4, 5 (default) or 8 distortion coefficients, fitted by
+``cv2.calibrateCamera`` to the board corners found in every image; images where the board is not
+found are skipped and listed. Written to the profile: ``camera.intrinsics`` (fx, fy, cx, cy and
+the width/height they hold at) and ``camera.distortion``, which the agent's camera uses to
+undistort every frame (``cv2.initUndistortRectifyMap`` with K as the new camera matrix).
+
+Decisions, documented:
+- ``--board COLSxROWS`` counts inner corners, as OpenCV does (a board of 10x7 squares is 9x6).
+  For ChArUco the same count is given (the board then has COLS+1 x ROWS+1 squares).
+- Chessboard corners come from ``cv2.findChessboardCornersSB`` (sub-pixel, robust to blur and
+  lighting), falling back to ``findChessboardCorners`` + ``cornerSubPix``.
+- The check of the undistortion the car applies: every used view's corners are undistorted
+  exactly as the agent's frames are (new camera matrix = K) and fitted with a homography to the
+  flat board; the residual (``straightness_px``) is what distortion is left after correction.
+- ``--device`` keeps a frame only when the board is found, at least ``--interval`` seconds after
+  the last kept one and moved by more than 5 % of the image diagonal, so the views differ.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calib.common import CalibError, iterate, print_json, progress, progress_enabled, rounded
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
+MIN_VIEWS = 3
+DIST_FLAGS = {4: cv2.CALIB_FIX_K3, 5: 0, 8: cv2.CALIB_RATIONAL_MODEL}
+JSON_KEYS = ("fx", "fy", "cx", "cy", "dist", "rms_px", "images_used", "images_skipped")
+
+
+@dataclass(frozen=True)
+class Board:
+    """The calibration target; ``cols`` x ``rows`` inner corners, ``square_m`` apart."""
+
+    cols: int
+    rows: int
+    square_m: float
+    kind: str = "chessboard"
+    marker_m: float | None = None
+    dictionary: str = "DICT_4X4_50"
+
+    def object_points(self) -> np.ndarray:
+        """Inner corners in the board plane (z = 0), row by row, metres."""
+        grid = np.mgrid[0:self.cols, 0:self.rows].T.reshape(-1, 2)
+        pts = np.zeros((self.cols * self.rows, 3), np.float32)
+        pts[:, :2] = grid * self.square_m
+        return pts
+
+    def charuco(self) -> cv2.aruco.CharucoBoard:
+        name = self.dictionary.upper()
+        if not hasattr(cv2.aruco, name):
+            raise CalibError(f"unknown ArUco dictionary {self.dictionary!r} (e.g. DICT_4X4_50, "
+                             "DICT_5X5_100, DICT_6X6_250)")
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+        marker = self.marker_m if self.marker_m is not None else 0.75 * self.square_m
+        return cv2.aruco.CharucoBoard((self.cols + 1, self.rows + 1), self.square_m, marker,
+                                      dictionary)
+
+
+@dataclass(frozen=True)
+class View:
+    name: str
+    image_points: np.ndarray  # (N, 1, 2) float32
+    object_points: np.ndarray  # (N, 3) float32
+
+
+@dataclass
+class Calibration:
+    size: tuple[int, int]  # (width, height)
+    K: np.ndarray
+    dist: np.ndarray
+    rms_px: float
+    residuals: dict[str, float]  # per used image, RMS reprojection error, pixels
+    skipped: list[str]
+    straightness_px: float = 0.0
+    views: list[View] = field(default_factory=list, repr=False)
+
+    @property
+    def intrinsics(self) -> dict[str, float]:
+        return {"fx": float(self.K[0, 0]), "fy": float(self.K[1, 1]),
+                "cx": float(self.K[0, 2]), "cy": float(self.K[1, 2])}
+
+    def to_json(self) -> dict:
+        return {**{k: rounded(v, 8) for k, v in self.intrinsics.items()},
+                "dist": [rounded(float(d), 8) for d in self.dist],
+                "rms_px": rounded(self.rms_px, 6),
+                "images_used": [{"image": n, "rms_px": rounded(r, 6)}
+                                for n, r in self.residuals.items()],
+                "images_skipped": list(self.skipped)}
+
+    def profile_updates(self) -> dict[str, dict]:
+        w, h = self.size
+        intr = {k: rounded(v, 8) for k, v in self.intrinsics.items()}
+        return {"camera": {"distortion": [rounded(float(d), 8) for d in self.dist]},
+                "camera.intrinsics": {**intr, "width": int(w), "height": int(h)}}
+
+
+# -- detection ------------------------------------------------------------------------------
+
+def detect(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray] | None:
+    """(image points, object points) of the board in a grey image, or None when not found."""
+    if board.kind == "charuco":
+        return _detect_charuco(gray, board)
+    size = (board.cols, board.rows)
+    if hasattr(cv2, "findChessboardCornersSB"):
+        flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+        found, corners = cv2.findChessboardCornersSB(gray, size, flags=flags)
+    else:  # pragma: no cover - OpenCV < 4
+        found, corners = cv2.findChessboardCorners(
+            gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if found:
+            crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
+            corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1), crit)
+    if not found:
+        return None
+    return corners.astype(np.float32).reshape(-1, 1, 2), board.object_points()
+
+
+def _detect_charuco(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray] | None:
+    cb = board.charuco()
+    corners, ids, _, _ = cv2.aruco.CharucoDetector(cb).detectBoard(gray)
+    if ids is None or len(ids) < 6:
+        return None
+    obj, img = cb.matchImagePoints(corners, ids)
+    if obj is None or len(obj) < 6:
+        return None
+    return img.astype(np.float32).reshape(-1, 1, 2), obj.astype(np.float32).reshape(-1, 3)
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+# -- calibration ----------------------------------------------------------------------------
+
+def find_views(frames: Iterable[tuple[str, np.ndarray]], board: Board, show: bool = False
+               ) -> tuple[list[View], list[str], tuple[int, int] | None]:
+    """The views where the board is found, the names of the others, and the image size."""
+    views, skipped, size = [], [], None
+    for name, image in iterate(frames, "detecting the board", show):
+        h, w = image.shape[:2]
+        if size is None:
+            size = (w, h)
+        elif size != (w, h):
+            raise CalibError(f"{name} is {w}x{h} but the first image is {size[0]}x{size[1]}: "
+                             "calibrate one resolution at a time")
+        found = detect(_gray(image), board)
+        if found is None:
+            skipped.append(name)
+        else:
+            views.append(View(name, *found))
+    return views, skipped, size
+
+
+def calibrate(frames: Iterable[tuple[str, np.ndarray]], board: Board, dist_coeffs: int = 5,
+              show: bool = False, what: str = "the images") -> Calibration:
+    """Fit K and distortion to every view of the board (see the module docstring)."""
+    if dist_coeffs not in DIST_FLAGS:
+        raise CalibError(f"--dist-coeffs must be one of {sorted(DIST_FLAGS)}, got {dist_coeffs}")
+    views, skipped, size = find_views(frames, board, show)
+    tried = len(views) + len(skipped)
+    if tried == 0:
+        raise CalibError(f"no image in {what}")
+    if len(views) < MIN_VIEWS:
+        raise CalibError(f"the {board.cols}x{board.rows} board was found in {len(views)} of "
+                         f"{tried} images of {what}; need at least {MIN_VIEWS} (10-20 advised): "
+                         "check that --board counts inner corners, and the lighting")
+    obj = [v.object_points for v in views]
+    img = [v.image_points for v in views]
+    flags = DIST_FLAGS[dist_coeffs]
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-10)
+    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None, flags=flags,
+                                                     criteria=crit)
+    dist = np.asarray(dist, np.float64).ravel()[: dist_coeffs]
+    residuals = {}
+    for v, r, t in zip(views, rvecs, tvecs, strict=True):
+        proj, _ = cv2.projectPoints(v.object_points, r, t, K, dist)
+        err = proj.reshape(-1, 2) - v.image_points.reshape(-1, 2)
+        residuals[v.name] = float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))))
+    cal = Calibration(size, K, dist, float(rms), residuals, skipped, views=views)
+    cal.straightness_px = straightness(cal)
+    return cal
+
+
+def straightness(cal: Calibration) -> float:
+    """RMS distance of the undistorted corners (new K = K, as the car does it) from the best
+    plane-to-image homography of each view: 0 for a perfect pinhole after correction."""
+    sq = []
+    for v in cal.views:
+        und = cv2.undistortPoints(v.image_points, cal.K, cal.dist, P=cal.K).reshape(-1, 2)
+        plane = v.object_points[:, :2].astype(np.float64)
+        H, _ = cv2.findHomography(plane, und, 0)
+        if H is None:
+            continue
+        mapped = cv2.perspectiveTransform(plane.reshape(-1, 1, 2), H).reshape(-1, 2)
+        sq.extend(np.sum((mapped - und) ** 2, axis=1))
+    return float(np.sqrt(np.mean(sq))) if sq else float("nan")
+
+
+# -- sources --------------------------------------------------------------------------------
+
+def images_in(folder: Path) -> Iterator[tuple[str, np.ndarray]]:
+    """Every image file in ``folder`` (sorted by name); unreadable files are skipped."""
+    if not folder.is_dir():
+        raise CalibError(f"--images {folder}: not a folder")
+    for path in sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is not None:
+            yield path.name, image
+
+
+def capture(source: str, board: Board, frames: int, seconds: float, interval_s: float,
+            save: Path | None = None, show: bool = False) -> list[tuple[str, np.ndarray]]:
+    """Grab distinct views of the board from a camera (index, video file, URL or pipeline)."""
+    cap = _open(source)
+    kept: list[tuple[str, np.ndarray]] = []
+    last_t, last_pts = -1e9, None
+    end = time.monotonic() + seconds
+    bar = progress(total=frames, desc="views of the board", enabled=show, unit="view")
+    try:
+        while len(kept) < frames and time.monotonic() < end:
+            ok, image = cap.read()
+            if not ok or image is None:
+                break  # a video file ended, or the device went away
+            now = time.monotonic()
+            if now - last_t < interval_s:
+                continue
+            found = detect(_gray(image), board)
+            if found is None or not _moved(found[0], last_pts, image.shape):
+                continue
+            last_t, last_pts = now, found[0]
+            name = f"frame{len(kept):03d}.png"
+            kept.append((name, image))
+            bar.update(1)
+            if save is not None:
+                save.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(save / name), image)
+    finally:
+        bar.close()
+        cap.release()
+    return kept
+
+
+def _open(source: str) -> cv2.VideoCapture:
+    target: int | str = int(source) if source.isdigit() else source
+    if isinstance(target, str) and "!" in target:
+        cap = cv2.VideoCapture(target, cv2.CAP_GSTREAMER)
+    else:
+        cap = cv2.VideoCapture(target)
+    if not cap.isOpened():
+        hint = f"is /dev/video{source} there and readable?" if source.isdigit() else \
+            "check the path, URL or pipeline"
+        raise CalibError(f"camera {source} could not be opened: {hint}")
+    return cap
+
+
+def _moved(points: np.ndarray, last: np.ndarray | None, shape: tuple[int, ...]) -> bool:
+    if last is None or last.shape != points.shape:
+        return True
+    diag = float(np.hypot(shape[0], shape[1]))
+    return float(np.mean(np.linalg.norm(points - last, axis=-1))) > 0.05 * diag
+
+
+# -- command --------------------------------------------------------------------------------
+
+def parse_board(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m or min(int(m.group(1)), int(m.group(2))) < 2:
+        raise argparse.ArgumentTypeError(f"--board wants COLSxROWS inner corners, e.g. 9x6; "
+                                         f"got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def register(sub) -> None:
+    from calib.cli import add_progress_flags
+
+    p = sub.add_parser("camera", help="intrinsics and distortion from views of a board",
+                       description=__doc__.split("\n\n")[0] + " Writes camera.intrinsics and "
+                       "camera.distortion.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--images", type=Path, metavar="DIR", help="folder of board images")
+    src.add_argument("--device", metavar="N", help="camera to grab views from: a device index, "
+                     "a video file, a URL or a GStreamer pipeline")
+    p.add_argument("--board", type=parse_board, required=True, metavar="COLSxROWS",
+                   help="inner corners, as OpenCV counts them (10x7 squares -> 9x6)")
+    p.add_argument("--square-mm", type=_positive, required=True, metavar="S",
+                   help="side of one square, mm")
+    p.add_argument("--profile", type=Path, required=True, metavar="FILE",
+                   help="the car profile (car.toml or its folder) to write")
+    p.add_argument("--pattern", choices=("chessboard", "charuco"), default="chessboard",
+                   help="board type (default chessboard)")
+    p.add_argument("--marker-mm", type=_positive, metavar="M",
+                   help="ChArUco marker side, mm (default 0.75 x square)")
+    p.add_argument("--dictionary", default="DICT_4X4_50", help="ChArUco ArUco dictionary")
+    p.add_argument("--dist-coeffs", type=int, choices=sorted(DIST_FLAGS), default=5,
+                   help="distortion model: 4 (k1 k2 p1 p2), 5 (+k3, default), 8 (rational)")
+    p.add_argument("--frames", type=int, default=20, help="--device: views to collect")
+    p.add_argument("--seconds", type=_positive, default=120.0,
+                   help="--device: give up collecting after this long")
+    p.add_argument("--interval", type=float, default=0.5, metavar="S",
+                   help="--device: at least this long between kept views")
+    p.add_argument("--save", type=Path, metavar="DIR", help="--device: save the kept views here")
+    p.add_argument("--json", action="store_true", help=f"print one JSON object {JSON_KEYS}")
+    add_progress_flags(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from calib.common import load, profile_file
+    from calib.profile_edit import update_profile
+
+    load(args.profile)  # a broken profile is reported before any work
+    show = progress_enabled(args.progress)
+    cols, rows = args.board
+    board = Board(cols, rows, args.square_mm / 1000.0, args.pattern,
+                  None if args.marker_mm is None else args.marker_mm / 1000.0, args.dictionary)
+    if args.images is not None:
+        frames: Iterable[tuple[str, np.ndarray]] = images_in(args.images)
+        what = str(args.images)
+    else:
+        frames = capture(args.device, board, args.frames, args.seconds, args.interval,
+                         args.save, show)
+        what = f"camera {args.device}"
+    cal = calibrate(frames, board, args.dist_coeffs, show, what)
+    written = update_profile(args.profile, cal.profile_updates())
+    if args.json:
+        print_json(cal.to_json())
+        return 0
+    i = cal.intrinsics
+    print(f"camera: {len(cal.residuals)} views used, {len(cal.skipped)} skipped, "
+          f"{cal.size[0]}x{cal.size[1]}")
+    print(f"  fx {i['fx']:.2f}  fy {i['fy']:.2f}  cx {i['cx']:.2f}  cy {i['cy']:.2f}")
+    print(f"  distortion {', '.join(f'{d:.5f}' for d in cal.dist)}")
+    print(f"  reprojection RMS {cal.rms_px:.3f} px; after the car's undistortion the board is "
+          f"flat to {cal.straightness_px:.3f} px")
+    worst = sorted(cal.residuals.items(), key=lambda kv: -kv[1])[:3]
+    print("  worst views: " + ", ".join(f"{n} {r:.3f} px" for n, r in worst))
+    if cal.skipped:
+        print(f"  skipped (no board found): {', '.join(cal.skipped)}")
+    print(f"wrote camera.intrinsics and camera.distortion to {profile_file(args.profile)} "
+          f"(backup {written.backup.name})")
+    return 0

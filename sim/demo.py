@@ -1,0 +1,236 @@
+"""``python -m sim demo``: the README's main command, the whole system on loopback.
+
+Three kinds of process, as on a real deployment: the offboard cloud server (``offboard serve``),
+the twin as an ArduPilot Rover on MAVLink or a VESC on CAN (``sim serve``, lockstep, with its
+sensor link), and the car's own agent (``onboard drive --profile twin.toml``), run once per
+router. The twin profile is written into the run folder, so any run can be repeated by hand.
+It prints a paper-style table (FPS measured on the wall clock: real processes ran) and writes
+runs/<stamp>/ with each router's MCAP, summary and trajectories, a combined summary.json (each
+router's entry has its lockstep ``barrier_timeouts``) and a PNG of the trajectories coloured by
+local/cloud decisions. Ctrl-C stops everything cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from sim.args import non_negative_int
+
+DEMO_ROUTERS = ("local", "cloud", "periodic", "lidar")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_line(proc: subprocess.Popen, prefix: str, timeout_s: float = 90.0) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if prefix in line:
+            return line
+    raise RuntimeError(f"a process did not start (waiting for {prefix!r}); exit code "
+                       f"{proc.poll()}")
+
+
+class Processes:
+    """Child processes started for a run, stopped newest first (the agent before the twin)."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, cmd: list[str], capture: bool = True) -> subprocess.Popen:
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True,
+                             stderr=subprocess.STDOUT if capture else None)
+        self.procs.insert(0, p)
+        return p
+
+    @staticmethod
+    def drain(p: subprocess.Popen) -> None:
+        """Keep reading a child's output so that a full pipe never blocks it."""
+        import threading
+
+        threading.Thread(target=lambda: [None for _ in p.stdout], daemon=True).start()
+
+    def forget(self, p: subprocess.Popen) -> None:
+        self.procs.remove(p)
+
+    def stop_all(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        self.procs.clear()
+
+
+def start_cloud(procs: Processes, models: str) -> str:
+    port = free_port()
+    server = procs.start([sys.executable, "-m", "offboard", "serve", "--models", models,
+                          "--host", "127.0.0.1", "--port", str(port)])
+    wait_for_line(server, '"serving"')
+    procs.drain(server)
+    return f"127.0.0.1:{port}"
+
+
+def start_twin(procs: Processes, vehicle: str, routes: str, density: str,
+               realtime: bool = False) -> tuple[str, str]:
+    """``sim serve`` on free ports; returns (bus URL, sensor link address)."""
+    if vehicle == "mavlink":
+        device, address = "mavlink", "127.0.0.1:0"
+    else:  # a CAN bus that crosses processes on loopback, on a port of its own
+        device, address = "vesc", f"udp_multicast:239.74.163.2?port={free_udp_port()}"
+    cmd = [sys.executable, "-m", "sim", "serve", "--vehicle", device, "--address", address,
+           "--link", "127.0.0.1:0", "--routes", routes, "--density", density]
+    twin = procs.start(cmd + (["--realtime"] if realtime else []))
+    bus = wait_for_line(twin, "connect with ").rsplit("connect with ", 1)[1].strip()
+    link = wait_for_line(twin, "twin-link: ").split()[1]
+    procs.drain(twin)
+    return bus, link
+
+
+def write_twin_profile(path: Path, vehicle: str, bus: str, link: str, models: str,
+                       cloud: str, lockstep: bool = True) -> Path:
+    """A twin car profile pointing at the processes just started."""
+    from onboard.profile import profile_from_dict, render_profile_toml, twin_profile_data
+
+    data = twin_profile_data("mavlink" if vehicle == "mavlink" else "can", bus, link, lockstep)
+    data["models"] = {"bundle": str(Path(models).resolve())}
+    data["cloud"] = {"address": cloud}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(render_profile_toml(profile_from_dict(data), relative_to=path.parent))
+    return path
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from onboard.bundle import load_bundle
+
+    load_bundle(args.models)  # fail early, with the bundle's own message
+    out = Path(args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S"))
+    procs = Processes()
+    interrupted = False
+
+    def on_signal(*_):
+        nonlocal interrupted
+        interrupted = True
+        raise KeyboardInterrupt
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    results: dict[str, dict] = {}
+    try:
+        cloud = start_cloud(procs, args.models)
+        bus, link = start_twin(procs, args.vehicle, args.routes, args.density)
+        profile = write_twin_profile(out / "twin.toml", args.vehicle, bus, link, args.models,
+                                     cloud)
+        print(f"demo: cloud server {cloud}, twin {bus}, sensor link {link}, profile {profile}",
+              flush=True)
+        for router in args.routers:
+            t0 = time.monotonic()
+            agent = procs.start(
+                [sys.executable, "-m", "onboard", "drive", "--profile", str(profile), "--router",
+                 router, "--episodes", str(args.episodes), "--seed", str(args.seed), "--out",
+                 str(out / router), "--json"], capture=False)
+            stdout, _ = agent.communicate()
+            procs.forget(agent)
+            if agent.returncode != 0:
+                print(f"demo: the agent failed with router {router} (exit {agent.returncode})",
+                      file=sys.stderr)
+                return agent.returncode
+            results[router] = json.loads(stdout.strip().splitlines()[-1])
+            print(f"demo: router {router} done in {time.monotonic() - t0:.0f} s", flush=True)
+    except KeyboardInterrupt:
+        print("demo: interrupted, shutting down", file=sys.stderr)
+    finally:
+        procs.stop_all()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    if not results:
+        return 130 if interrupted else 1
+    write_results(out, results, args)
+    return 130 if interrupted else 0
+
+
+def write_results(out: Path, results: dict[str, dict], args: argparse.Namespace) -> None:
+    from onboard.report import format_table
+
+    (out / "summary.json").write_text(json.dumps(
+        {"routers": {r: v["summary"] for r, v in results.items()},
+         "config": {"models": args.models, "routes": args.routes, "density": args.density,
+                    "episodes": args.episodes, "seed": args.seed, "vehicle": args.vehicle}},
+        indent=1))
+    print(format_table({f"UniLCD agent, {r} router": v["summary"] for r, v in results.items()},
+                       "wall clock"))
+    timeouts = {r: v["summary"]["barrier_timeouts"] for r, v in results.items()}
+    print(f"lockstep barrier timeouts: {timeouts}")
+    plot_routers(out, list(results))
+    print(f"wrote {out}/ (summary.json, trajectories.png, <router>/run.mcap)")
+
+
+def plot_routers(out: Path, routers: list[str]) -> None:
+    """Each router's trajectories as a PNG, and one PNG with all of them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image as mpimg
+    import matplotlib.pyplot as plt
+
+    from sim.plot import plot
+
+    images = []
+    for r in routers:
+        traj = out / r / "trajectories.json"
+        if traj.exists():
+            doc = json.loads(traj.read_text())
+            images.append((r, plot(out / r / "trajectories.png", doc["routes"],
+                                   doc["pedestrians"], 0, run=str(traj))))
+    if not images:
+        return
+    fig, axes = plt.subplots(len(images), 1, figsize=(12, 4.2 * len(images)), squeeze=False)
+    for ax, (router, path) in zip(axes[:, 0], images, strict=True):
+        ax.imshow(mpimg.imread(path))
+        ax.set_title(f"router: {router}", fontsize=10)
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(out / "trajectories.png", dpi=100)
+    plt.close(fig)
+
+
+def register(sub) -> None:
+    from sim.config import DENSITIES
+
+    p = sub.add_parser("demo", help="cloud server + twin + the car's agent on loopback, every "
+                                    "router, one table")
+    p.add_argument("--models", default="models/default", help="model bundle (default %(default)s)")
+    p.add_argument("--routers", default=",".join(DEMO_ROUTERS),
+                   type=lambda s: [r for r in s.split(",") if r],
+                   help="comma-separated routers to run, one after another (default %(default)s)")
+    p.add_argument("--vehicle", choices=("mavlink", "can"), default="mavlink",
+                   help="the bus: an ArduPilot Rover on MAVLink or a VESC on CAN")
+    p.add_argument("--routes", default="eval", help="route set (train, eval) or a route JSON file")
+    p.add_argument("--density", default="high", choices=list(DENSITIES),
+                   help="pedestrian density (default %(default)s)")
+    p.add_argument("--episodes", type=non_negative_int, default=6,
+                   help="episodes per router (default 6)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--out", default=None,
+                   help="output folder (default runs/<date-time>/): summary, plot, recordings")
+    p.set_defaults(func=run_demo)
