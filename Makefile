@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m onboard demo --models models/default --density $(DENSITY) --routes eval
+	$(PY) -m sim demo --models models/default --density $(DENSITY) --routes eval
 
 demo-expert: $(STAMP)
 	$(PY) -m sim run --policy expert --density high --routes eval --episodes 6 --trajectories runs/expert/trajectories.json

@@ -93,6 +93,9 @@ class SafeVehicle:
         self._disarm_sent_t = -1e9
         self._stop = threading.Event()
         self._wake = threading.Event()  # a new command, or stop: send now
+        self._sent = threading.Condition(self._lock)
+        self._target_seq = 0  # commands accepted so far
+        self._sent_seq = 0  # the newest command that has gone out on the link
         self._thread: threading.Thread | None = None
         self.watchdog_trips = 0
         self.faults = 0
@@ -147,10 +150,17 @@ class SafeVehicle:
         with self._lock:
             self._target = Setpoint(float(steering_rad), float(speed_mps))
             self._target_t = self._clock()
+            self._target_seq += 1
             reason = self._not_ready()
         if reason:
             raise NotReadyError(reason)
         self._wake.set()
+
+    def wait_sent(self, timeout_s: float) -> bool:
+        """Block until the newest command has gone out on the link (or ``timeout_s``): a
+        lockstep twin can then be told to advance knowing the frame is on the bus."""
+        with self._sent:
+            return self._sent.wait_for(lambda: self._sent_seq >= self._target_seq, timeout_s)
 
     def limited(self, steering_rad: float, speed_mps: float) -> Setpoint:
         """What the clamps let through of a command (before slew limiting)."""
@@ -299,7 +309,11 @@ class SafeVehicle:
             else:
                 self._watchdog_tripped = False
                 sp = self._limiter.step(self._target, dt)
+            seq = self._target_seq
         self.link.send(sp)
+        with self._sent:
+            self._sent_seq = seq
+            self._sent.notify_all()
         if disarm:
             self.link.disarm(force=self._estop, wait=False)
 

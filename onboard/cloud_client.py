@@ -350,6 +350,7 @@ class CloudClient:
         with self._lock:
             for entry in self._in_flight.values():
                 entry.call.cancel()
+        self._channel.unsubscribe(self._on_connectivity)  # stops gRPC's connectivity poller
         self._channel.close()
 
     def __enter__(self) -> CloudClient:

@@ -50,9 +50,12 @@ def drive_twin_episode(loop: ControlLoop, ports, route: str, seed: int,
     loop.agent.reset(seed)
     loop.reset_episode()
     traj = [(start.t, start.truth.x, start.truth.y, 0.0)]  # as sim run: where each tick led
+    wait_sent = getattr(loop.vehicle, "wait_sent", None)
     k = 0
     while True:
         out = loop.tick(k, ports.now)
+        if wait_sent is not None:  # the frame is on the bus before the twin is told to step
+            wait_sent(0.1)
         sensors = ports.advance(loop.sent)
         traj.append((sensors.t, sensors.truth.x, sensors.truth.y,
                      float(out is not None and out.source in ("cloud", "hold"))))

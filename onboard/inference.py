@@ -28,11 +28,9 @@ def resolve_providers(wanted: Sequence[str]) -> list[str]:
     chosen = []
     for name in wanted:
         full = PROVIDER_ALIASES.get(name.lower(), name)
-        if full in available and full not in chosen:
+        if full in available and full not in chosen and full != "CPUExecutionProvider":
             chosen.append(full)
-    if "CPUExecutionProvider" not in chosen:
-        chosen.append("CPUExecutionProvider")
-    return chosen
+    return [*chosen, "CPUExecutionProvider"]
 
 
 @dataclass

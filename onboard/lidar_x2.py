@@ -19,7 +19,7 @@ Decisions, documented:
 - The X2 measures angles **clockwise** (seen from above) from its 0 degree mark. The scans this
   module produces are counter-clockwise like the twin's LiDAR and ROS: the sensor-frame bearing is
   ``-angle_cw``, binned into ``beams`` beams from -pi (beam k looks along -pi + k * 2 pi / beams).
-  The sensor's +x axis is its 0 degree mark; ``[lidar.mount] yaw`` places it on the car.
+  The sensor's +x axis is its 0 degree mark; ``[car.lidar_mount] yaw`` places it on the car.
 - A bin takes the *nearest* valid sample that falls in it (the X2 gives ~430 samples per
   revolution at 7 Hz, more than 360 bins): conservative for the safety supervisor.
 - 0.0 means no valid return: distance 0, or outside [range_min, range_max] (the X2 is rated

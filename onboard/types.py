@@ -2,7 +2,7 @@
 
 Every value carries ``t`` in seconds on the producer's clock (simulated time in the twin, the
 monotonic clock on the car), so that a consumer can tell a fresh value from a stale one
-(ARCHITECTURE.md: "a stale value is an error").
+(docs/architecture.md: "a stale value is an error").
 """
 
 from __future__ import annotations

@@ -104,14 +104,18 @@ class LinkedWorld:
         self.world.close()
 
 
-def command_reached(device_cmd: Command, sent: Command, tol: float = 0.02) -> bool:
+SPEED_TOL_MPS = 0.006  # > half the coarsest speed quantum on a bus (1 us of RC PWM: 3.75 mm/s)
+STEER_TOL_RAD = 0.004  # > half the coarsest steering quantum (1 us of PWM, the VESC's servo)
+
+
+def command_reached(device_cmd: Command, sent: Command) -> bool:
     """Has the device picked up the agent's command? Steering is unobservable at standstill on
     some command styles (a yaw rate means nothing at zero speed), so it is compared only when
-    moving; tolerances cover the wire's quantisation (PWM microseconds, float16 servo)."""
-    if abs(device_cmd.speed_mps - sent.speed_mps) > max(tol * 1.5, 0.03):
+    moving; the tolerances cover the wire's quantisation, no more."""
+    if abs(device_cmd.speed_mps - sent.speed_mps) > SPEED_TOL_MPS:
         return False
-    return sent.speed_mps < 0.05 or abs(device_cmd.steering_rad - sent.steering_rad) <= max(
-        tol, 0.01)
+    return abs(sent.speed_mps) < 1e-3 or abs(device_cmd.steering_rad - sent.steering_rad) <= \
+        STEER_TOL_RAD
 
 
 class TwinLinkServer:

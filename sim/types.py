@@ -1,7 +1,7 @@
 """Timestamped values that cross the twin's boundary.
 
 Every value carries ``t``, the twin's simulated time in seconds since reset, so that a consumer can
-tell a fresh value from a stale one (ARCHITECTURE.md: "a stale value is an error").
+tell a fresh value from a stale one (docs/architecture.md: "a stale value is an error").
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from onboard.camera import Camera, CameraError, FrameProcessor, open_camera
-from onboard.profile import CameraConfig
+from onboard.profile.schema import CameraConfig
 
 K = (200.0, 200.0, 160.0, 120.0)  # fx, fy, cx, cy of a 320x240 frame
 D = (-0.3, 0.1, 0.0, 0.0, 0.0)  # barrel distortion

@@ -10,7 +10,9 @@ import pytest
 from offboard.serving.server import load_models
 from offboard.serving.synthetic import make_synthetic_bundle
 from offboard.serving.tls import make_self_signed
-from onboard.cloud_client import CircuitBreaker, CloudClient, read_tokens
+from onboard.cloud_client import CircuitBreaker, CloudClient
+from onboard.netem import NetworkEmulator
+from onboard.tokens import read_tokens
 from tests.offboard.serving.helpers import start_server
 
 EMB = np.random.default_rng(0).uniform(-1, 1, (1, 24, 24)).astype(np.float32)
@@ -129,7 +131,8 @@ def test_deadline_turns_into_a_counted_timeout(servers, clients):
     assert wait_for(lambda: c.stats.timeouts == 1)
     assert c.poll() is None
     assert c.stats.last_error.startswith("DEADLINE_EXCEEDED")
-    assert c.infer(EMB, GOAL, timeout_s=0.05) is None and c.stats.timeouts == 2
+    assert c.infer(EMB, GOAL, timeout_s=0.05) is None
+    assert wait_for(lambda: c.stats.timeouts == 2)
 
 
 def test_bad_inputs_never_raise(servers, clients):
@@ -223,3 +226,45 @@ def test_token_and_tls(servers, clients, tmp_path):
     assert no_token.stats.last_error.startswith("UNAUTHENTICATED")
     with pytest.raises(ValueError, match="token file"):
         CloudClient(address, token_file=tmp_path / "missing")
+
+
+def test_wait_reply_sleeps_until_the_reply_and_no_longer(servers, clients):
+    server = servers(slow_s=0.1, max_batch=1)
+    c = clients(server.address)
+    seq = c.submit(EMB, GOAL, deadline_s=2.0)
+    t0 = time.monotonic()
+    assert c.wait_reply(seq, 0.02) is None  # not there yet: waited the 20 ms asked, no more
+    assert 0.018 <= time.monotonic() - t0 < 0.09
+    got = c.wait_reply(seq, 2.0)
+    waited = time.monotonic() - t0
+    assert got is not None and got.seq == seq and 0.09 <= waited < 0.6  # woken by the reply
+
+
+def test_the_client_is_the_agents_cloud_port(servers, clients, models):
+    server = servers()
+    c = clients(server.address, payload_bytes_hint=1160)
+    assert c.payload == "embedding" and c.bytes_per_request == 1160
+    seq = c.request(0.0, EMB, GOAL, 2.0)
+    action = c.reply(seq, 0.0, 2.0)
+    np.testing.assert_allclose(action, expected(models), atol=1e-5)
+    assert 0 < c.latency(seq) < 2.0 and c.bytes_per_request == c.last_request_bytes
+    assert c.latency(seq + 1) is None
+
+
+def test_emulated_latency_holds_real_replies_back_on_the_wall_clock(servers, clients):
+    server = servers()
+    c = clients(server.address, emulate=NetworkEmulator("const:0.15", 0))
+    seq = c.request(0.0, EMB, GOAL, 2.0)
+    assert c.reply(seq, 0.0, 0.05) is None  # the real reply is in after ~2 ms, held back
+    assert c.reply(seq, 0.0, 1.0) is not None
+    assert 0.15 <= c.latency(seq) < 0.5
+    lossy = clients(server.address, emulate=NetworkEmulator("const:0.0,loss=0.999", 0))
+    assert lossy.infer(EMB, GOAL, 0.3) is None and lossy.stats.emulated_lost == 1
+
+
+def test_a_token_is_never_sent_in_the_clear_to_another_host(tmp_path):
+    (tmp_path / "token").write_text("secret\n")
+    with pytest.raises(ValueError, match="in the clear"):
+        CloudClient("10.1.2.3:8001", token_file=tmp_path / "token")
+    CloudClient("127.0.0.1:8001", token_file=tmp_path / "token").close()  # loopback is fine
+    CloudClient("10.1.2.3:8001", token_file=tmp_path / "token", tls=True).close()

@@ -20,7 +20,7 @@ from onboard.lidar_x2 import (
     encode_revolution,
     open_lidar,
 )
-from onboard.profile import LidarConfig
+from onboard.profile.schema import LidarConfig
 from onboard.types import LaserScan
 
 # The zero packet of the SDK protocol document, byte for byte.

@@ -127,14 +127,51 @@ def test_supervisor_follows_the_steering_arc():
     assert not sup.check(-0.35, 1.0, scan, 1.0).intervened
 
 
-def test_supervisor_only_makes_commands_safer():
-    sup = SafetySupervisor(SupervisorConfig())
+def test_supervisor_matches_an_independent_oracle_when_driving_straight():
+    """Straight ahead the corridor is a rectangle: stop when the nearest return in it leaves
+    less than the clearance or under ttc_brake_s at the commanded speed, else at most the
+    speed that can still stop in the room (and the slow cap under ttc_slow_s)."""
+    cfg, g = SupervisorConfig(), SafetySupervisor().geometry
+    sup = SafetySupervisor(cfg)
     rng = np.random.default_rng(0)
-    for _ in range(200):
-        pts = rng.uniform([-2, -3], [6, 3], size=(rng.integers(0, 20), 2))
-        steer, speed = rng.uniform(-0.45, 0.45), rng.uniform(0, 1.5)
-        v = sup.check(steer, speed, scan_with(pts), rng.uniform(0, 1.5))
-        assert v.steering_rad == steer and 0 <= v.speed_mps <= speed
+    braked = passed = 0
+    for _ in range(300):
+        pts = rng.uniform([0.3, -1.0], [5.0, 1.0], size=(rng.integers(1, 6), 2))
+        speed = rng.uniform(0.3, 1.5)
+        scan = scan_with(pts)
+        # the scan's beams quantise the points: recover them as the supervisor sees them
+        seen = sup.points(scan)
+        inside = (np.abs(seen[:, 1]) < g.half_width_m + cfg.corridor_half_width_m) & (
+            seen[:, 0] - g.front_m > -0.05) & (seen[:, 0] - g.front_m < cfg.lookahead_m)
+        room = (max((seen[inside, 0] - g.front_m).min(), 0.0) if inside.any() else np.inf
+                ) - cfg.min_clearance_m
+        v = sup.check(0.0, speed, scan, speed)
+        if room <= 0 or room / speed < cfg.ttc_brake_s:
+            assert v.speed_mps == 0.0 and v.intervened, (pts, speed, room)
+            braked += 1
+        else:
+            cap = np.sqrt(2 * cfg.decel_mps2 * room)
+            if room / speed < cfg.ttc_slow_s:
+                cap = min(cap, cfg.slow_speed_mps)
+            assert v.speed_mps == pytest.approx(min(cap, speed)), (pts, speed, room)
+            passed += 1
+    assert braked > 30 and passed > 30  # both branches were exercised
+
+
+def test_the_lidar_mount_moves_the_supervisors_rays():
+    from firmware_bridge.geometry import CarGeometry, Mount
+
+    # a return at the LiDAR's own 180-degree bearing, 1 m away
+    ranges = np.zeros(360, np.float32)
+    ranges[0] = 1.0  # beam 0 looks along -pi in the sensor frame
+    scan = LaserScan(0.0, -np.pi, 2 * np.pi / 360, 0.1, 8.0, ranges)
+    forward = SafetySupervisor(geometry=CarGeometry())  # mark ahead: the return is behind
+    backward = SafetySupervisor(geometry=CarGeometry(lidar_mount=Mount(x=0.265, z=0.325,
+                                                                        yaw=np.pi)))
+    assert not forward.check(0.0, 1.0, scan, 1.0).intervened
+    v = backward.check(0.0, 1.0, scan, 1.0)  # mounted backwards: the return is dead ahead
+    assert v.intervened and v.speed_mps == 0.0
+    assert backward.points(scan)[0] == pytest.approx([0.265 + 1.0, 0.0], abs=1e-6)
 
 
 def test_disabled_supervisor_never_intervenes():

@@ -1,15 +1,14 @@
-"""Latency profiles: parsing, statistics, determinism, trace replay, loss, bandwidth, wrapper."""
+"""Latency profiles: parsing, statistics, determinism, trace replay, loss, bandwidth (the
+real-time emulation is the cloud client's: tests/onboard/test_cloud_client.py)."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
 
 from onboard.netem import (
-    DelayedCloudClient,
     Gaussian,
     LatencySpecError,
     NetworkEmulator,
@@ -146,86 +145,3 @@ def test_bad_trace_lines_are_located(tmp_path):
 
 
 # -- the real-time wrapper, around a fake client on a fake clock ------------------------------
-
-@dataclass
-class FakeReply:
-    seq: int
-    sent_t: float
-    recv_t: float
-    action: tuple = (0.0, 0.5)
-    bytes_sent: int = 100
-
-    @property
-    def rtt(self):
-        return self.recv_t - self.sent_t
-
-
-@dataclass
-class FakeClient:
-    clock: list
-    rtt: float = 0.001
-    newest_seq: int = 0
-    last_request_bytes: int = 100
-    default_deadline_s: float = 1.0
-    pending: list = field(default_factory=list)
-    stats: object = None
-
-    def submit(self, x, goal, deadline_s=None):
-        self.newest_seq += 1
-        self.pending.append(FakeReply(self.newest_seq, self.clock[0], self.clock[0] + self.rtt))
-        return self.newest_seq
-
-    def take_replies(self):
-        ready = [r for r in self.pending if r.recv_t <= self.clock[0]]
-        self.pending = [r for r in self.pending if r.recv_t > self.clock[0]]
-        return ready
-
-    def infer(self, x, goal, timeout_s=None):
-        self.newest_seq += 1
-        reply = FakeReply(self.newest_seq, self.clock[0], self.clock[0] + self.rtt)
-        self.clock[0] += self.rtt
-        return reply
-
-
-def test_delayed_client_holds_replies_back_by_the_profile():
-    clock = [100.0]
-    inner = FakeClient(clock)
-    slept = []
-
-    def sleep(s):
-        slept.append(s)
-        clock[0] += s
-
-    link = DelayedCloudClient(inner, "const:0.2", clock=lambda: clock[0], sleep=sleep)
-    seq = link.submit(None, None, deadline_s=1.0)
-    clock[0] += 0.1
-    assert link.poll() is None  # the real reply is in, the emulated one is not
-    clock[0] += 0.11
-    reply = link.poll()
-    assert reply.seq == seq and reply.rtt == pytest.approx(0.201)
-    # past the deadline: dropped as late
-    link.submit(None, None, deadline_s=0.1)
-    clock[0] += 0.5
-    assert link.poll() is None and link.emulation.late == 1
-    # blocking mode sleeps for the emulated delay
-    reply = link.infer(None, None, timeout_s=1.0)
-    assert reply.rtt == pytest.approx(0.201) and slept[-1] == pytest.approx(0.2)
-
-
-def test_delayed_client_loss_and_staleness():
-    clock = [0.0]
-    inner = FakeClient(clock)
-    link = DelayedCloudClient(inner, "const:0.05,loss=0.5", seed=1, clock=lambda: clock[0])
-    for _ in range(200):
-        link.submit(None, None)
-        clock[0] += 0.1  # one tick: the reply (if not lost) is due within it
-        link.poll()
-    assert link.emulation.lost + link.emulation.delayed == 200
-    assert 70 < link.emulation.lost < 130
-    # two requests before the first reply is due: the older reply is stale
-    link = DelayedCloudClient(inner, "const:0.05", clock=lambda: clock[0])
-    link.submit(None, None)
-    clock[0] += 0.01
-    newest = link.submit(None, None)
-    clock[0] += 0.2
-    assert link.poll().seq == newest and link.emulation.stale == 1

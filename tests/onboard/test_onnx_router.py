@@ -34,9 +34,29 @@ def test_onnx_router_decides_from_features_and_history(tmp_path):
         router.decide(RouterInput(0.0, np.zeros(5, np.float32), hist, None))
 
 
-def test_providers_fall_back_to_cpu():
-    assert resolve_providers(["tensorrt", "cuda", "cpu"])[-1] == "CPUExecutionProvider"
-    assert resolve_providers(["tensorrt"]) == [p for p in resolve_providers(["tensorrt"])
-                                               if p in ("TensorrtExecutionProvider",
-                                                        "CPUExecutionProvider")]
+def test_providers_keep_the_wanted_order_skip_missing_ones_and_end_with_cpu(monkeypatch):
+    import onnxruntime as ort
+
+    monkeypatch.setattr(ort, "get_available_providers",
+                        lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert resolve_providers(["tensorrt", "cuda", "cpu"]) == ["CUDAExecutionProvider",
+                                                              "CPUExecutionProvider"]
+    assert resolve_providers(["tensorrt"]) == ["CPUExecutionProvider"]  # missing: skipped
+    assert resolve_providers(["cpu", "cuda"]) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
     assert resolve_providers([]) == ["CPUExecutionProvider"]
+
+
+def test_a_router_onnx_file_outside_a_bundle(tmp_path):
+    from onboard.bundle import BundleError
+    from onboard.routers import make_router
+
+    export_router(tmp_path / "mine.onnx", 10)
+    router = make_router("onnx", onnx_file=tmp_path / "mine.onnx")
+    assert router.name == "onnx:mine" and router.width == 10
+    hist = np.zeros((2, 3), np.float32)
+    assert router.decide(RouterInput(0.0, np.array([1, 0, 0, 0], np.float32), hist, None))
+    with pytest.raises(BundleError, match="does not exist"):
+        make_router("onnx", onnx_file=tmp_path / "none.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(BundleError, match="not an ONNX model"):
+        make_router("onnx", onnx_file=tmp_path / "junk.onnx")

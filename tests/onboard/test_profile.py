@@ -11,7 +11,6 @@ import pytest
 
 from firmware_bridge.config import BridgeConfig
 from onboard.profile import (
-    SHIPPED_BUNDLE,
     ProfileError,
     default_profile,
     load_profile,
@@ -19,6 +18,7 @@ from onboard.profile import (
     render_profile_toml,
     twin_profile,
 )
+from onboard.profile.schema import SHIPPED_BUNDLE
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -73,7 +73,7 @@ cx = 320.0
 cy = 240.0
 [lidar]
 source = "socket://127.0.0.1:9000"
-[lidar.mount]
+[car.lidar_mount]
 yaw = 3.14159
 [cloud]
 token_file = "secrets/token"
@@ -117,8 +117,8 @@ def test_every_field_has_a_comment_and_all_sections_are_there():
             assert lines[i - 1].startswith("# "), f"no comment above {line!r}"
     assert keys > 80
     doc = tomllib.loads(text)
-    assert set(doc) == {"vehicle", "camera", "lidar", "odometry", "cloud", "energy", "models",
-                        "router", "control", "safety", "telemetry"}
+    assert set(doc) == {"vehicle", "car", "camera", "lidar", "odometry", "twin", "cloud",
+                        "energy", "models", "router", "control", "safety", "telemetry"}
     assert "url" not in doc["vehicle"]["mavlink"]  # one URL per car: vehicle.url
     assert "# [camera.intrinsics]" in text and "# token_file = " in text
 
@@ -133,8 +133,11 @@ def test_defaults_match_the_brief():
     assert (p.odometry.source, p.odometry.stale_after_s) == ("vehicle", 0.25)
     c = p.cloud
     assert (c.address, c.deadline_ms, c.mode, c.payload, c.latency) == (
-        "127.0.0.1:8001", 150.0, "nonblocking", "fp16", "none")
+        "127.0.0.1:8001", 150.0, "deadline", "fp16", "none")
     assert (p.energy.local_J, p.energy.cloud_J, p.energy.per_byte_J) == (0.15, 1.5, 6.94e-5)
+    assert p.energy.idle_W == 0.0 and p.control.route is None
+    assert (p.car.wheelbase_m, p.car.lidar_mount.x, p.car.camera_mount.pitch) == (0.325, 0.265,
+                                                                                  0.12)
     assert p.energy.model().step_J(cloud=False) == 0.15
     assert p.models.bundle == SHIPPED_BUNDLE and p.models.providers == ("tensorrt", "cuda", "cpu")
     assert (p.router.period, p.router.lidar_threshold_m, p.router.history) == (5, 2.0, 4)
@@ -146,7 +149,8 @@ def test_defaults_match_the_brief():
 
 def test_twin_profile_and_bridge_config():
     p = twin_profile("mavlink", url="udpout:127.0.0.1:14560")
-    assert p.is_twin and p.odometry.source == "twin"
+    assert p.is_twin and p.odometry.source == "twin" and p.twin.lockstep
+    assert p.vehicle.limits.accel_mps2 >= 100  # lockstep: the twin models the actuators
     bridge = p.vehicle.bridge_config()
     assert type(bridge) is BridgeConfig
     assert (bridge.link, bridge.mavlink.url) == ("mavlink", "udpout:127.0.0.1:14560")
@@ -179,7 +183,15 @@ def test_twin_profile_and_bridge_config():
                                                       "camera.intrinsics"),
     ('[lidar]\nrange_min_m = 9.0\n', "lidar: need lidar.range_min_m < lidar.range_max_m"),
     ('[cloud]\naddress = "localhost"\n', "cloud.address: 'localhost' is not HOST:PORT"),
-    ('[cloud]\nmode = "async"\n', "cloud.mode = 'async': should be 'nonblocking' or 'blocking'"),
+    ('[cloud]\nmode = "async"\n', "cloud.mode = 'async': should be 'deadline' or 'blocking'"),
+    ('[cloud]\naddress = "10.0.0.5:8001"\ntoken_file = "t"\n', "cloud: cloud.token_file would "
+                                                             "send the token to 10.0.0.5:8001 in "
+                                                             "the clear"),
+    ('[camera]\nsource = "twin"\n', "camera from the twin but not lidar, odometry"),
+    ('[router]\nonnx = "r.onnx"\n', "router.onnx is set but router.kind is 'local'"),
+    ('[control]\nroute = "eval"\n', "control.route 'eval' names a twin route: a car needs a "
+                                     "route file"),
+    ('[car]\nwheelbase_m = 0\n', "car.wheelbase_m = 0: should be greater than 0"),
     ('[cloud]\npayload = "int8"\n', "cloud.payload = 'int8': should be 'fp16' or 'fp32'"),
     ('[cloud]\nlatency = "gauss:1"\n', "cloud.latency: unknown latency profile kind 'gauss'"),
     ('[cloud]\nlatency = "trace:missing.txt"\n', "cloud.latency: cannot read latency trace "),
@@ -254,6 +266,7 @@ tls_ca = "/etc/ssl/ca.pem"
 [models]
 bundle = "../../models/mine"
 [router]
+kind = "onnx"
 onnx = "router.onnx"
 [control]
 route = "lab.json"
@@ -277,11 +290,9 @@ def test_non_paths_are_left_alone(tmp_path):
 source = "nvarguscamerasrc ! video/x-raw(memory:NVMM),width=1280 ! nvvidconv ! appsink drop=1"
 [lidar]
 source = "/dev/ttyUSB1"
-[control]
-route = "train"
 """))
     assert p.camera.kind == "pipeline" and p.camera.source.startswith("nvarguscamerasrc !")
-    assert p.lidar.source == "/dev/ttyUSB1" and p.control.route == "train"
+    assert p.lidar.source == "/dev/ttyUSB1"
 
 
 def test_trace_latency_path_resolves_against_the_profile(tmp_path):
@@ -331,3 +342,38 @@ def test_init_writes_refuses_and_forces(tmp_path):
     assert '"vehicle": "mavlink"' in r.stdout
     assert "# my edits" not in path.read_text()
     assert load_profile(path).vehicle.backend == "mavlink"
+
+
+def test_a_lockstep_twin_profile_with_wall_clock_slew_limits_is_refused(tmp_path):
+    text = render_profile_toml(twin_profile()).replace("accel_mps2 = 100.0", "accel_mps2 = 2.5")
+    (line,) = problems(tmp_path, text)
+    assert "slew rates act on the wall clock" in line
+    realtime = twin_profile(lockstep=False)
+    assert realtime.vehicle.limits.accel_mps2 == 2.5  # on the wall clock they apply
+
+
+def test_twin_route_names_and_car_route_files(tmp_path):
+    twin = render_profile_toml(twin_profile()) + ""
+    p = load_profile(write(tmp_path, twin.replace('# route = "route.json"', 'route = "loop"')))
+    assert p.control.route == "loop"
+    (line,) = problems(tmp_path, twin.replace('# route = "route.json"', 'route = "a/r.json"'))
+    assert "is a file: the twin drives its own routes" in line
+
+
+def test_overrides_are_validated_with_the_profile(tmp_path):
+    from onboard.profile import with_overrides
+
+    p = load_profile(write(tmp_path, render_profile_toml(twin_profile())))
+    q = with_overrides(p, {"router.kind": "periodic", "twin.link": "127.0.0.1:9"})
+    assert (q.router.kind, q.twin.link, q.path) == ("periodic", "127.0.0.1:9", p.path)
+    with pytest.raises(ProfileError, match=r"with router.kind from the command line.*"
+                                           r"router.kind = 'magic'"):
+        with_overrides(p, {"router.kind": "magic"})
+
+
+def test_init_twin_writes_a_twin_profile(tmp_path):
+    r = run_onboard("init", "twin", "--twin", "--vehicle", "can", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    p = load_profile(tmp_path / "twin")
+    assert p.is_twin and p.vehicle.backend == "can" and p.twin.lockstep
+    assert "python -m sim serve --vehicle vesc" in r.stdout

@@ -10,7 +10,7 @@ from offboard.serving.server import InferenceServer, ServerConfig
 from onboard.agent import Agent, AgentConfig
 from onboard.bundle import load_bundle
 from onboard.car import ControlLoop, Snapshot, Staleness, run_loop
-from onboard.drive import grpc_cloud
+from onboard.cloud_client import CloudClient
 from onboard.routers import CloudRouter, LocalRouter
 from onboard.safety import SafetySupervisor
 from onboard.types import Image, LaserScan
@@ -22,9 +22,14 @@ FRAME = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
 
 
 class FreshPorts:
-    """Sensors that are always fresh: the test is about the cloud, not the sensors."""
+    """Sensors that are always fresh: the test is about the cloud, not the sensors. Keeps the
+    time of every read, so a test can tell when something happened."""
+
+    def __init__(self):
+        self.times = []
 
     def read(self, now):
+        self.times.append(now)
         scan = LaserScan(now, -np.pi, 2 * np.pi / 360, 0.1, 8.0, np.zeros(360, np.float32))
         return Snapshot(Image(now, FRAME), scan, 0.0, now, np.array([2.0, 0.0], np.float32))
 
@@ -42,9 +47,10 @@ def test_agent_survives_a_dead_cloud_server_and_comes_back(exported_bundle):
     server = InferenceServer.from_bundle(exported_bundle, ServerConfig(port=0, log_every_s=0))
     server.start()
     port = server.port
-    cloud = grpc_cloud(f"127.0.0.1:{port}", None)
+    cloud = CloudClient(f"127.0.0.1:{port}")
     agent = Agent(bundle, CloudRouter(), cloud, None, AgentConfig(deadline_s=0.02))
-    loop = ControlLoop(agent, FreshPorts(), NullVehicle(), Staleness())
+    ports = FreshPorts()
+    loop = ControlLoop(agent, ports, NullVehicle(), Staleness())
     sched = run_loop(loop, 20, seconds=1.0)
     assert loop.sources[-5:] == ["cloud"] * 5  # the cloud answers in time on loopback
 
@@ -61,13 +67,13 @@ def test_agent_survives_a_dead_cloud_server_and_comes_back(exported_bundle):
     back_at = time.monotonic()
     n = len(loop.sources)
     run_loop(loop, 20, seconds=2.5)
-    after = loop.sources[n:]
-    assert "cloud" in after
-    first_cloud_s = after.index("cloud") / 20
+    after, times = loop.sources[n:], ports.times[n:]
+    assert "cloud" in after, after
+    first_cloud_s = times[after.index("cloud")] - back_at  # the tick's own clock
     assert first_cloud_s <= 2.0, f"cloud used again only after {first_cloud_s:.2f} s"
-    assert time.monotonic() - back_at >= 2.0
+    assert after[-5:] == ["cloud"] * 5  # and it stays back
     restarted.stop(grace=0)
-    cloud.client.close()
+    cloud.close()
 
 
 class FullSpeedAhead:

@@ -129,7 +129,7 @@ def test_from_profile_and_image_every(tmp_path):
 
     assert default_profile().telemetry.image_every == 1
     profile = profile_from_dict({"telemetry": {"image_every": 3, "jpeg_quality": 50},
-                                 "lidar": {"mount": {"x": 0.3, "y": 0.01, "yaw": 0.5}}})
+                                 "car": {"lidar_mount": {"x": 0.3, "y": 0.01, "yaw": 0.5}}})
     path = tmp_path / "run.mcap"
     img = np.zeros((8, 8, 3), np.uint8)
     with Recorder.from_profile(path, profile) as rec:
