@@ -22,6 +22,12 @@ from onboard.car import ControlLoop
 from onboard.metrics import EpisodeStats, episode_metrics, summarize
 
 R = TypeVar("R")
+REFUSED_TICKS_MAX = 20  # a second of lockstep ticks the vehicle would not take: give up
+
+
+class VehicleRefusedError(OSError):
+    """The vehicle keeps refusing commands (disarmed, failsafe, e-stop): the run cannot go on
+    (an OSError: like an absent device, the user fixes it on the vehicle's side)."""
 
 
 @dataclass
@@ -51,9 +57,14 @@ def drive_twin_episode(loop: ControlLoop, ports, route: str, seed: int,
     loop.reset_episode()
     traj = [(start.t, start.truth.x, start.truth.y, 0.0)]  # as sim run: where each tick led
     wait_sent = getattr(loop.vehicle, "wait_sent", None)
-    k = 0
+    k = refused = 0
     while True:
+        before = loop.counts["refused"]
         out = loop.tick(k, ports.now)
+        refused = refused + 1 if loop.counts["refused"] > before else 0
+        if refused >= REFUSED_TICKS_MAX:  # every step would wait out the barrier for nothing
+            raise VehicleRefusedError(f"the vehicle refused {refused} commands in a row: "
+                                      f"{loop.last_error}")
         if wait_sent is not None:  # the frame is on the bus before the twin is told to step
             wait_sent(0.1)
         sensors = ports.advance(loop.sent)

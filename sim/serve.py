@@ -122,8 +122,8 @@ class Server:
         self.state = twin.state
         self.last_command: Command = NEUTRAL
         self.sim_t = 0.0
-        self.idle_s = 0.0  # wall time spent idle in lockstep (no agent stepping), see idle()
         self._t0: float | None = None  # wall-clock origin, kept across run() calls
+        self._lockstep_t0 = clock()
         self.ticks = 0
         self.overruns = 0
 
@@ -138,21 +138,23 @@ class Server:
         return self.state
 
     def tick(self) -> VehicleState:
-        """Lockstep: one control period of simulated time (device timeouts follow it)."""
+        """Lockstep: one control period of simulated time for the world."""
         state = self._control(self.device_t)
         self.sim_t += self.twin.period_s
         return state
 
     @property
     def device_t(self) -> float:
-        """The devices' clock in lockstep: simulated time, plus the time the agent was idle."""
-        return self.sim_t + self.idle_s
+        """The devices' clock in lockstep: the wall clock. The world moves in simulated time,
+        but the bus peers' timers (the bridge's heartbeats, resends and watchdog, the firmware's
+        GUID_TIMEOUT, GCS failsafe and VESC app timeout) all run on the wall clock: a device on
+        simulated time would see a twin running 5x faster than real time miss heartbeats."""
+        return self._clock() - self._lockstep_t0
 
-    def idle(self, dt: float) -> None:
-        """Lockstep with no agent stepping: keep the device alive (heartbeats, acks) on the wall
-        clock without moving the world, so connecting and arming work and a hung agent still
-        trips the firmware's own timeouts."""
-        self.idle_s += dt
+    def idle(self) -> None:
+        """Lockstep with no agent stepping: keep the device talking (heartbeats, acks) without
+        moving the world, so connecting and arming work and a hung agent trips the firmware's
+        own timeouts."""
         self.device.poll(self.device_t)
         self.device.publish(self.device_t, self.state)
 

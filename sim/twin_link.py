@@ -141,14 +141,11 @@ class TwinLinkServer:
             self.sock.close()
 
     def _idle_pump(self) -> None:
-        """While no agent is stepping, keep the device talking on the wall clock."""
-        last = time.monotonic()
+        """While no agent is stepping, keep the device talking (its clock is the wall's)."""
         while not self._stop.wait(0.01):
-            now = time.monotonic()
             with self._lock:
-                if now - self._last_step > 0.05:
-                    self.server.idle(now - last)
-            last = now
+                if time.monotonic() - self._last_step > 0.05:
+                    self.server.idle()
 
     def start(self) -> threading.Thread:
         t = threading.Thread(target=self.serve_forever, name="twin-link", daemon=True)

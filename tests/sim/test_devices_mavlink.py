@@ -6,6 +6,7 @@ are checked without sleeping; the bytes still travel over real UDP loopback.
 
 import math
 import os
+import random
 import socket
 import time
 
@@ -120,7 +121,8 @@ def test_garbage_bytes_are_ignored_and_counted(dev, gcs):
             g.c.mav)
         bad_crc = bytearray(good)
         bad_crc[-1] ^= 0xFF
-        for junk in (os.urandom(200), b"\xfd\x09\x00\x00", bytes(bad_crc), b"\x00" * 64):
+        junk_bytes = random.Random(7).randbytes(200)  # fixed: random junk can hold a packet
+        for junk in (junk_bytes, b"\xfd\x09\x00\x00", bytes(bad_crc), b"\x00" * 64):
             raw.sendto(junk, d.address)
         d.poll(0.5)
         assert d.counters.bad_packets >= 4 and d.counters.bad_bytes > 60

@@ -38,15 +38,22 @@ def test_kinematic_twin_follows_the_bicycle_model():
     assert s.t == pytest.approx(3.01)
 
 
-def test_lockstep_tick_drives_device_timeouts_in_simulated_time():
+def test_lockstep_moves_the_world_in_simulated_time_and_the_device_on_the_wall_clock():
     dev = MavlinkRover(("127.0.0.1", 0))
+    wall = [100.0]
     try:
-        server = Server(KinematicTwin(), dev)
+        server = Server(KinematicTwin(), dev, clock=lambda: wall[0])
         dev.armed, dev.mode = True, 15  # GUIDED
         dev._guided = _Guided(speed=1.0, t=0.0, yaw_rate=0.0)
-        speeds = [server.tick().speed_mps for _ in range(80)]  # 4 s of simulated time
-        assert server.sim_t == pytest.approx(4.0)
-        assert max(speeds) > 0.9 and server.last_command == Command(0.0, 0.0)  # GUID_TIMEOUT
+        speeds = []
+        for _ in range(80):  # 4 s of simulated time in 0.8 s of wall time (5x real time)
+            wall[0] += 0.01
+            speeds.append(server.tick().speed_mps)
+        assert server.sim_t == pytest.approx(4.0) and server.device_t == pytest.approx(0.8)
+        assert min(speeds[20:]) > 0.9  # GUID_TIMEOUT (3 s) has not passed on the wall clock
+        wall[0] += 2.5  # the agent hangs: 3.3 s since the target on the wall clock
+        server.idle()
+        assert server.tick().speed_mps < 0.9 and server.last_command == Command(0.0, 0.0)
         assert any("target not received" in t for _, t in dev.texts)
     finally:
         dev.close()

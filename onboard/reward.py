@@ -1,0 +1,82 @@
+"""The router's per-step reward: the paper's multiplicative reward and the additive ablation.
+
+PAPER.md (Eq. 2-6): r = (r_geo * r_speed * r_energy * r_action)^(1/4) - r_collision, with
+- r_geo = 1 - tanh(d_geo), d_geo the distance from the car to the nearest point of the route;
+- r_speed = v / m_v, m_v = 1.5 m/s (the car's measured speed);
+- r_energy = 1 - e / m_e, e this step's energy and m_e the most one step can cost;
+- r_action = 1(|r_speed| < 0.97) * 1(|d / d_m| < 0.97): zero for saturated actions (d the
+  executed steering, d_m its limit);
+- r_collision: ``COLLISION_PENALTY`` on the step of a collision, which also ends the episode.
+
+Decisions, documented (the paper leaves them open; notes/unilcd.md has the official code's):
+- The collision penalty is 10, not the official code's 50: a step's reward lies in [0, 1] and
+  an episode runs ~700 steps, so 10 already outweighs the rest of a typical crash-free stretch
+  while keeping PPO's value targets on a scale its [256, 256] critic fits; the official code
+  replaced the reward by -50 instead of subtracting. The penalty is subtracted, as the paper
+  says, and the episode ends (the environment's job).
+- Terms are clipped to [0, 1] before the product (a car reversing, or a step costing more than
+  m_e with a long idle wait, would otherwise make the fourth root undefined).
+- The additive "standard reward" ablation: r = a_g r_geo + a_s r_speed + a_e r_energy
+  - a_c r_collision with (a_g, a_s, a_e, a_c) = (0.4, 0.3, 0.3, 10): equal scale to the paper's.
+
+Both the twin (privileged terms) and the car (terms from its own LiDAR and odometry) call these
+functions, so twin training and on-car fine-tuning optimise the same thing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+M_V = 1.5  # m/s, the paper's speed normaliser
+EPS = 0.97  # the paper's saturation threshold
+ALPHA = 0.25
+COLLISION_PENALTY = 10.0
+ADDITIVE_WEIGHTS = (0.4, 0.3, 0.3, 10.0)  # geo, speed, energy, collision
+REWARDS = ("paper", "additive")
+
+
+@dataclass(frozen=True)
+class RewardTerms:
+    """One step's terms (logged) and the reward they make."""
+
+    geo: float
+    speed: float
+    energy: float
+    action: float
+    collision: float  # the penalty applied this step (0 or the penalty)
+    reward: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"r_geo": self.geo, "r_speed": self.speed, "r_energy": self.energy,
+                "r_action": self.action, "r_collision": self.collision, "reward": self.reward}
+
+
+def _unit(x: float) -> float:
+    return min(max(x, 0.0), 1.0)
+
+
+def terms(d_geo_m: float, speed_mps: float, energy_J: float, max_energy_J: float,
+          steering_norm: float, collided: bool) -> tuple[float, float, float, float, float]:
+    """(r_geo, r_speed, r_energy, r_action, r_collision) of one step."""
+    r_geo = _unit(1.0 - math.tanh(max(d_geo_m, 0.0)))
+    r_speed = speed_mps / M_V
+    r_action = float(abs(r_speed) < EPS and abs(steering_norm) < EPS)
+    r_energy = _unit(1.0 - energy_J / max_energy_J) if max_energy_J > 0 else 1.0
+    return r_geo, _unit(r_speed), r_energy, r_action, COLLISION_PENALTY if collided else 0.0
+
+
+def step_reward(kind: str, d_geo_m: float, speed_mps: float, energy_J: float,
+                max_energy_J: float, steering_norm: float, collided: bool) -> RewardTerms:
+    """The reward ``kind`` ("paper" or "additive") of one step, with its terms."""
+    geo, speed, energy, action, collision = terms(d_geo_m, speed_mps, energy_J, max_energy_J,
+                                                  steering_norm, collided)
+    if kind == "paper":
+        r = (geo * speed * energy * action) ** ALPHA - collision
+    elif kind == "additive":
+        a_g, a_s, a_e, a_c = ADDITIVE_WEIGHTS
+        r = a_g * geo + a_s * speed + a_e * energy - (a_c if collided else 0.0)
+        collision = a_c if collided else 0.0
+    else:
+        raise ValueError(f"unknown reward {kind!r}; choose one of {', '.join(REWARDS)}")
+    return RewardTerms(geo, speed, energy, action, collision, r)
