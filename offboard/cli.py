@@ -25,6 +25,8 @@ COMMAND_MODULES = {
     "export": "offboard.export",
     "verify-models": "offboard.verify",
     "evaluate-models": "offboard.evaluate",
+    "train-router": "offboard.train_router",
+    "train-selective-query": "offboard.train_selective",
 }
 
 

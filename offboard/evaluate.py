@@ -251,24 +251,10 @@ def bar_chart(s: dict[str, dict[str, Any]], densities: Sequence[str], policies: 
 
 
 def record_in_manifest(bundle_dir: str | Path, evaluation: dict[str, Any]) -> None:
-    """Replace the manifest's ``evaluation`` section, rewriting it through write_manifest (the
-    digests are recomputed and the bundle is validated again)."""
-    from onboard.bundle import TensorSpec, load_bundle, write_manifest
+    """Replace the manifest's ``evaluation`` section (digests recomputed, bundle validated)."""
+    from onboard.bundle import rewrite_manifest
 
-    bundle = load_bundle(bundle_dir)
-    m = bundle.manifest
-
-    def specs(entry: dict, key: str) -> list[TensorSpec]:
-        return [TensorSpec(t["name"], tuple(t["shape"]), t["dtype"]) for t in entry[key]]
-
-    models = {kind: (e["file"], specs(e, "inputs"), specs(e, "outputs"))
-              for kind, e in m["models"].items()}
-    extra = {k: v for k, v in m.items()
-             if k not in ("format", "name", "preprocessing", "action", "models")}
-    extra["evaluation"] = evaluation
-    write_manifest(bundle_dir, name=bundle.name, preprocessing=bundle.preprocessing,
-                   steering_max_rad=bundle.steering_max_rad, speed_max_mps=bundle.speed_max_mps,
-                   models=models, extra=extra)
+    rewrite_manifest(bundle_dir, sections={"evaluation": evaluation})
 
 
 def parse_extra(text: str) -> tuple[str, str, str]:

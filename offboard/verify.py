@@ -160,8 +160,43 @@ def verify_models(root: str | Path, data: str | Path | None = None, frames: int 
     report["parity_max_abs"] = worst
     if not worst <= PARITY_TOL:
         problems.append(f"torch vs onnxruntime differ by {worst:.3g} (> {PARITY_TOL:g})")
+    if "router" in bundle.models:
+        report["router"] = verify_router(bundle, problems, seed)
     report["ok"] = not problems
     return report, problems
+
+
+def verify_router(bundle: Bundle, problems: list[str], seed: int) -> dict[str, Any]:
+    """The agent's onnx router loads from the bundle, and its logits match the trained policy
+    (checkpoints/router_model.zip with its VecNormalize) within 1e-5."""
+    from offboard.router_export import PARITY_TOL as ROUTER_TOL
+    from offboard.router_export import load_trained, parity
+    from onboard.routers import make_router
+
+    out: dict[str, Any] = {"loads": False, "parity_max_abs": None, "layout": None}
+    try:
+        router = make_router("onnx", bundle=bundle)
+        out["loads"], out["layout"] = True, router.layout.to_json()
+    except (BundleError, ValueError) as e:
+        problems.append(f"the agent's onnx router does not load: {e}")
+        return out
+    try:
+        model, vecnorm = load_trained(bundle.root / "checkpoints")
+    except (OSError, ValueError) as e:
+        problems.append(f"router parity needs checkpoints/router_model.zip: {e}")
+        return out
+    rng = np.random.default_rng(seed)
+    width = router.layout.width
+    if vecnorm is not None:
+        rms = vecnorm.obs_rms
+        obs = rng.normal(rms.mean, np.sqrt(rms.var), (256, width))
+    else:
+        obs = rng.normal(0.0, 1.0, (256, width))
+    out["parity_max_abs"] = parity(model, vecnorm, router.model.spec.path, obs)
+    if not out["parity_max_abs"] <= ROUTER_TOL:
+        problems.append(f"router.onnx vs the trained policy differ by "
+                        f"{out['parity_max_abs']:.3g} (> {ROUTER_TOL:g})")
+    return out
 
 
 def _training_data(bundle: Bundle) -> Path | None:

@@ -5,12 +5,22 @@ The agent is the part of the loop that does not touch hardware: local head -> ro
 control loop (onboard/car.py) feeds it the newest sensor values and sends its command to the
 vehicle, on the car, on the twin through its buses, and in ``sim run``.
 
-Modes:
+Modes, and how a delay d maps onto ticks in simulated time (the world is frozen during a tick's
+own compute and waits; the command then holds for the whole period):
 - ``deadline`` (the car's default): send the embedding and wait at most ``deadline_s`` for the
-  reply within this tick; if it is late, act on the local action (a "fallback").
-- ``blocking`` (paper-faithful): the same wait within the tick; if the reply is not there yet,
-  keep executing the previous command on the following ticks until it arrives (or
-  ``blocking_timeout_s`` passes), then act on it.
+  reply within this tick. d <= deadline: the cloud action acts in this tick, as on the car;
+  else the local action does (a "fallback") and the late reply is dropped.
+- ``blocking`` (paper-faithful, realistic): the same wait within the tick; if the reply is not
+  there yet, keep executing the previous command on the following ticks (source ``hold``; the
+  world moves on) until it arrives, ceil(d / period) ticks later (or ``blocking_timeout_s``
+  passes), then act on it.
+- ``sync`` (the paper's CARLA: the world waits for the reply): wait up to
+  ``blocking_timeout_s`` within the tick and act on the reply in this tick; the latency costs
+  decision time (FPS) and idle energy, never position. Only simulated time (the twin) or a
+  lockstep twin can make the world wait; a car cannot.
+
+The agent also keeps what it has seen of the network (``NetworkStats``: smoothed round-trip
+time and deadline-miss rate), an optional input of learned routers.
 """
 
 from __future__ import annotations
@@ -28,20 +38,60 @@ from onboard.routers import History, Router, RouterInput
 from onboard.safety import SafetySupervisor, Verdict
 from onboard.types import NEUTRAL, Command, LaserScan
 
+MODES = ("deadline", "blocking", "sync")
+
 
 @dataclass(frozen=True)
 class AgentConfig:
-    mode: str = "deadline"  # "deadline" | "blocking"
+    mode: str = "deadline"  # "deadline" | "blocking" | "sync"
     deadline_s: float = 0.030
     blocking_timeout_s: float = 2.0
     history: int = 4
     measure_time: bool = False  # decision and wait times from the wall clock, not the model
 
     def __post_init__(self) -> None:
-        if self.mode not in ("deadline", "blocking"):
-            raise ValueError(f"cloud mode must be 'deadline' or 'blocking', got {self.mode!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"cloud mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.deadline_s <= 0 or self.blocking_timeout_s <= 0:
             raise ValueError("cloud deadline and blocking timeout must be > 0")
+
+
+class NetworkStats:
+    """Exponential averages of what the car saw: round-trip time of replies (s) and the rate
+    of deadline misses (a late or lost reply counts 1, a reply in time 0)."""
+
+    def __init__(self, alpha: float = 0.1) -> None:
+        self.alpha = alpha
+        self.reset()
+
+    def reset(self) -> None:
+        self.rtt_s = 0.0
+        self.miss = 0.0
+
+    def replied(self, rtt_s: float) -> None:
+        a = self.alpha
+        self.rtt_s += a * (rtt_s - self.rtt_s)
+        self.miss += a * (0.0 - self.miss)
+
+    def missed(self, waited_s: float) -> None:
+        a = self.alpha
+        self.rtt_s += a * (max(waited_s, self.rtt_s) - self.rtt_s)  # at least this long
+        self.miss += a * (1.0 - self.miss)
+
+    def vector(self) -> np.ndarray:
+        return np.array([self.rtt_s, self.miss], np.float32)
+
+
+@dataclass
+class LocalOutputs:
+    """The local head's outputs on one frame, computed once per tick (``Agent.observe``)."""
+
+    t: float
+    frame: np.ndarray
+    x: np.ndarray  # the preprocessed frame
+    goal: np.ndarray  # (1, 2)
+    out: dict[str, np.ndarray]
+    timings: dict[str, float]
 
 
 @dataclass(frozen=True)
@@ -85,7 +135,9 @@ class Agent:
         self.cfg = config or AgentConfig()
         self.local = local or OnnxModel.load(bundle.model("local_head"), providers, threads)
         self.history = History(self.cfg.history)
+        self.network = NetworkStats()
         self.counters = AgentCounters()
+        self._check_router(router)
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -95,12 +147,45 @@ class Agent:
             self.cloud.reset(seed)
         self._waiting: tuple[int, float, np.ndarray] | None = None  # (seq, sent_t, local action)
         self._previous = NEUTRAL
+        self._local: LocalOutputs | None = None
+        self.network.reset()
         self.counters = AgentCounters()
 
     def swap_router(self, router: Router) -> None:
         """Hot-swap between ticks (e.g. a fine-tuned router); its history carries over."""
+        self._check_router(router)
         router.reset()
         self.router = router
+
+    def _check_router(self, router: Router) -> None:
+        layout = getattr(router, "layout", None)
+        if layout is not None and layout.history != self.cfg.history:
+            raise ValueError(f"router {router.name} was trained on a history of "
+                             f"{layout.history} actions, the agent keeps {self.cfg.history} "
+                             f"(set router.history = {layout.history})")
+
+    def observe(self, t: float, rgb: np.ndarray, goal: np.ndarray, scan: LaserScan | None
+                ) -> RouterInput:
+        """What the router sees this tick. Runs the local head on the frame (once: ``tick``
+        on the same frame reuses it), so a learner can read the observation before it
+        decides."""
+        loc = self._local_outputs(t, rgb, goal)
+        return RouterInput(t, loc.out["router_features"][0], self.history.array(), scan,
+                           loc.out["action"][0], self.network.vector(), loc.out["embedding"],
+                           loc.goal)
+
+    def _local_outputs(self, t: float, rgb: np.ndarray, goal: np.ndarray) -> LocalOutputs:
+        c = self._local
+        if c is not None and c.t == t and c.frame is rgb:
+            return c
+        t0 = time.perf_counter()
+        x = preprocess(rgb, self.bundle.preprocessing)
+        g = np.asarray(goal, np.float32).reshape(1, 2)
+        t1 = time.perf_counter()
+        out = self.local.run({"image": x, "goal": g})
+        t2 = time.perf_counter()
+        self._local = LocalOutputs(t, rgb, x, g, out, {"preprocess": t1 - t0, "local": t2 - t1})
+        return self._local
 
     def to_command(self, action: np.ndarray) -> Command:
         b = self.bundle
@@ -115,24 +200,23 @@ class Agent:
             held = self._poll_blocking(t, scan, speed_mps, timings)
             if held is not None:
                 return held
-        t0 = time.perf_counter()
-        x = preprocess(rgb, self.bundle.preprocessing)
-        g = np.asarray(goal, np.float32).reshape(1, 2)
-        t1 = time.perf_counter()
-        out = self.local.run({"image": x, "goal": g})
+        ri = self.observe(t, rgb, goal, scan)
+        loc = self._local
         t2 = time.perf_counter()
-        a_local = out["action"][0]
-        use_cloud = self.cloud is not None and self.router.decide(RouterInput(
-            t, out["router_features"][0], self.history.array(), scan))
+        a_local = ri.local_action
+        use_cloud = self.cloud is not None and self.router.decide(ri)
         t3 = time.perf_counter()
-        timings.update(preprocess=t1 - t0, local=t2 - t1, router=t3 - t2)
-        local_s = t3 - t0 if self.cfg.measure_time else NOMINAL_LOCAL_S
+        timings.update(loc.timings, router=t3 - t2)
+        local_s = sum(loc.timings.values()) + t3 - t2 if self.cfg.measure_time else \
+            NOMINAL_LOCAL_S
         if not use_cloud:
             return self._finish(a_local, "local", a_local, scan, speed_mps, timings, local_s,
                                 request=False)
-        payload = out["embedding"] if self.cloud.payload == "embedding" else x
-        seq = self.cloud.request(t, payload, g, self.cfg.deadline_s)
-        action = self.cloud.reply(seq, 0.0, self.cfg.deadline_s)
+        payload = loc.out["embedding"] if self.cloud.payload == "embedding" else loc.x
+        seq = self.cloud.request(t, payload, loc.goal, self.cfg.deadline_s)
+        wait_for = self.cfg.blocking_timeout_s if self.cfg.mode == "sync" else \
+            self.cfg.deadline_s
+        action = self.cloud.reply(seq, 0.0, wait_for)
         timings["cloud"] = time.perf_counter() - t3
         measured = timings["cloud"] if self.cfg.measure_time else None
         if action is None and self.cfg.mode == "blocking":  # the wait is booked on arrival
@@ -140,10 +224,13 @@ class Agent:
             return self._hold(scan, speed_mps, timings, local_s, 0.0, request=True)
         if action is None:
             self.counters.fallbacks += 1
-            wait = self.cfg.deadline_s if measured is None else measured
+            wait = wait_for if measured is None else measured
+            self.network.missed(wait)
             return self._finish(a_local, "fallback", a_local, scan, speed_mps, timings,
                                 local_s + wait, request=True, wait_s=wait)
-        wait = (self.cloud.latency(seq) or 0.0) if measured is None else measured
+        rtt = self.cloud.latency(seq) or 0.0
+        self.network.replied(rtt)
+        wait = rtt if measured is None else measured
         return self._finish(action, "cloud", a_local, scan, speed_mps, timings, local_s + wait,
                             request=True, wait_s=wait)
 
@@ -155,11 +242,13 @@ class Agent:
         if action is not None:
             self._waiting = None
             rtt = self.cloud.latency(seq) or (t - sent_t)
+            self.network.replied(rtt)
             return self._finish(action, "cloud", a_local, scan, speed_mps, timings, rtt,
                                 request=False, new=False, wait_s=rtt)
         if t - sent_t >= self.cfg.blocking_timeout_s:
             self._waiting = None
             self.counters.fallbacks += 1
+            self.network.missed(t - sent_t)
             return None  # give up on it: decide afresh this tick
         return self._hold(scan, speed_mps, timings, 0.0, 0.0, request=False)
 

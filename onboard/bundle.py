@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 FORMAT = "unilcd-bundle/1"
-MODEL_KINDS = ("local_head", "cloud_head", "cloud_raw", "router")
+MODEL_KINDS = ("local_head", "cloud_head", "cloud_raw", "router", "selective_query")
 DTYPES = ("float32", "float16", "int64")
 
 
@@ -172,20 +172,20 @@ def sha256_file(path: Path) -> str:
 
 def write_manifest(root: str | Path, *, name: str, preprocessing: Preprocessing,
                    steering_max_rad: float, speed_max_mps: float,
-                   models: dict[str, tuple[str, list[TensorSpec], list[TensorSpec]]],
-                   extra: dict[str, Any] | None = None) -> Bundle:
+                   models: dict[str, tuple], extra: dict[str, Any] | None = None) -> Bundle:
     """Write root/manifest.json for model files already in ``root``, then load and validate it.
 
-    ``models`` maps a kind to (file name, inputs, outputs); sha256 digests are computed here.
+    ``models`` maps a kind to (file name, inputs, outputs[, meta]); sha256 digests are computed
+    here; ``meta`` (a dict: a router's observation layout, training figures) joins the entry.
     ``extra`` adds top-level sections (``training``, ``evaluation``, ...). Written atomically.
     """
     root = Path(root)
     entries = {}
-    for kind, (file, inputs, outputs) in models.items():
+    for kind, (file, inputs, outputs, *meta) in models.items():
         path = root / file
         if not path.is_file():
             raise BundleError(f"cannot write the manifest: {path} is missing")
-        entries[kind] = {"file": file, "sha256": sha256_file(path),
+        entries[kind] = {**(meta[0] if meta else {}), "file": file, "sha256": sha256_file(path),
                          "inputs": [t.to_json() for t in inputs],
                          "outputs": [t.to_json() for t in outputs]}
     manifest: dict[str, Any] = {
@@ -200,6 +200,29 @@ def write_manifest(root: str | Path, *, name: str, preprocessing: Preprocessing,
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(tmp, root / "manifest.json")
     return load_bundle(root)
+
+
+def rewrite_manifest(root: str | Path, *, models: dict[str, tuple] | None = None,
+                     sections: dict[str, Any] | None = None) -> Bundle:
+    """Rewrite a bundle's manifest with some model entries (kind -> (file, inputs, outputs,
+    meta)) and top-level sections replaced, everything else kept; digests are recomputed and the
+    bundle is validated again."""
+    bundle = load_bundle(root, check_hashes=False)
+    m = bundle.manifest
+
+    def specs(entry: dict, key: str) -> list[TensorSpec]:
+        return [TensorSpec(t["name"], tuple(t["shape"]), t["dtype"]) for t in entry[key]]
+
+    kept = {kind: (e["file"], specs(e, "inputs"), specs(e, "outputs"),
+                   {k: v for k, v in e.items() if k not in ("file", "sha256", "inputs",
+                                                            "outputs")})
+            for kind, e in m["models"].items()}
+    extra = {k: v for k, v in m.items()
+             if k not in ("format", "name", "preprocessing", "action", "models")}
+    return write_manifest(root, name=bundle.name, preprocessing=bundle.preprocessing,
+                          steering_max_rad=bundle.steering_max_rad,
+                          speed_max_mps=bundle.speed_max_mps, models={**kept, **(models or {})},
+                          extra={**extra, **(sections or {})})
 
 
 def load_bundle(root: str | Path, *, check_hashes: bool = True) -> Bundle:

@@ -132,6 +132,7 @@ class ControlLoop:
         self.sources: list[str] = []
         self.snapshot: Snapshot | None = None
         self.output: TickOutput | None = None
+        self.energy_J = 0.0  # what the last tick cost
         self.sent: Command = NEUTRAL  # what went on the bus last, as the bridge lets it through
         self.reset_episode()
 
@@ -145,6 +146,7 @@ class ControlLoop:
         t0 = self.clock()
         self.counts["ticks"] += 1
         self.output = None
+        self.energy_J = 0.0
         try:
             snap = self.snapshot = self.ports.read(now)
             t1 = self.clock()
@@ -165,7 +167,7 @@ class ControlLoop:
             self.sources.append(out.source)
             if out.source in ("cloud", "fallback"):
                 self.counts[out.source] += 1
-            joules = self.book.add(out.decision())
+            joules = self.energy_J = self.book.add(out.decision())
             self._trace(now, snap, out)
             if self.recorder is not None:
                 record_tick(self.recorder, now, snap, out, joules)

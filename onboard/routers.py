@@ -2,14 +2,20 @@
 
 All routers share one interface, so a learned router from a bundle (ONNX) and the rule-based
 baselines are interchangeable in the loop, and a new router can be hot-swapped between ticks.
-The router sees the local head's router features, the history of the last k (action, source)
-pairs (H_t in the paper), and the LiDAR scan (for the proximity rule).
+The router sees the local head's router features, the current local action, the history of the
+last k (action, source) pairs (H_t in the paper: the paper appends the current local action to
+H_t before deciding), what the car has seen of the network (round-trip time and deadline
+misses, smoothed), and the LiDAR scan (for the proximity rule).
+
+A learned router's input is one flat float32 vector laid out by ``ObservationLayout``: the same
+function builds it for training in the twin (sim/router_env.py) and on the car (``OnnxRouter``),
+so a router sees on the car exactly what it was trained on.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
@@ -24,6 +30,56 @@ class RouterInput:
     features: np.ndarray  # (F,) float32 from the local head
     history: np.ndarray  # (k, 3) float32: steering (norm.), speed (norm.), 1 if from the cloud
     scan: LaserScan | None
+    local_action: np.ndarray = field(default_factory=lambda: np.zeros(2, np.float32))
+    network: np.ndarray = field(default_factory=lambda: np.zeros(2, np.float32))  # rtt s, miss
+    embedding: np.ndarray | None = None  # the local head's embedding (what the cloud gets)
+    goal: np.ndarray | None = None  # (1, 2), the goal input of both heads
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """What a learned router's input vector holds, in order: the local head's router features,
+    the current local action (if ``local_action``), the flattened history (k x 3), and (if
+    ``network``) the smoothed round-trip time (s) and deadline-miss rate."""
+
+    features: int
+    history: int = 4
+    local_action: bool = True
+    network: bool = False
+
+    @property
+    def width(self) -> int:
+        return self.features + 2 * self.local_action + 3 * self.history + 2 * self.network
+
+    def vector(self, x: RouterInput) -> np.ndarray:
+        parts = [x.features.ravel()]
+        if self.local_action:
+            parts.append(np.asarray(x.local_action, np.float32).ravel())
+        parts.append(x.history.ravel())
+        if self.network:
+            parts.append(np.asarray(x.network, np.float32).ravel())
+        v = np.concatenate(parts).astype(np.float32)
+        if v.size != self.width:
+            raise ValueError(f"router input has {v.size} values, the layout {self} wants "
+                             f"{self.width} (router features {x.features.size}, history "
+                             f"{x.history.shape[0]})")
+        return v
+
+    def to_json(self) -> dict:
+        return {"features": self.features, "history": self.history,
+                "local_action": self.local_action, "network": self.network,
+                "width": self.width}
+
+    @classmethod
+    def from_json(cls, doc: dict) -> ObservationLayout:
+        try:
+            layout = cls(int(doc["features"]), int(doc["history"]), bool(doc["local_action"]),
+                         bool(doc["network"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"router observation layout {doc!r} is malformed: {e}") from None
+        if "width" in doc and int(doc["width"]) != layout.width:
+            raise ValueError(f"router observation layout {doc!r}: width does not add up")
+        return layout
 
 
 class Router(Protocol):
@@ -118,34 +174,110 @@ class LidarProximityRouter:
 
 
 class OnnxRouter:
-    """A learned router from a bundle (or any ONNX file with the same signature): input
-    ``features`` = [router features, flattened history], output ``logits`` (local, cloud)."""
+    """A learned router: input ``features`` [-1, width] laid out by ``layout``, output
+    ``logits`` (local, cloud); cloud when the cloud logit is the larger."""
 
-    def __init__(self, spec, providers=("cpu",), threads: int = 1) -> None:
+    def __init__(self, spec, layout: ObservationLayout, providers=("cpu",), threads: int = 1
+                 ) -> None:
         from onboard.inference import OnnxModel
 
         self.model = OnnxModel.load(spec, providers, threads)
         self.width = spec.input("features").shape[-1]
+        if self.width != layout.width:
+            raise ValueError(f"router {spec.path} takes {self.width} inputs but its layout "
+                             f"{layout.to_json()} makes {layout.width}")
+        self.layout = layout
         self.name = f"onnx:{Path(spec.path).stem}"
 
     @classmethod
     def from_file(cls, path: str | Path, providers=("cpu",), threads: int = 1) -> OnnxRouter:
-        """A router ONNX outside a bundle (the profile's ``router.onnx``); its signature is read
-        from the file and must be ``features [-1, R] -> logits [-1, 2]``."""
-        from onboard.bundle import router_spec_from_file
+        """A router ONNX outside a bundle (the profile's ``router.onnx``): its signature is read
+        from the file, its input layout from ``<file>.json`` beside it (written by the
+        exporter)."""
+        import json
 
-        return cls(router_spec_from_file(path), providers, threads)
+        from onboard.bundle import BundleError, router_spec_from_file
+
+        spec = router_spec_from_file(path)
+        side = Path(path).with_suffix(".json")
+        try:
+            layout = ObservationLayout.from_json(json.loads(side.read_text())["observation"])
+        except FileNotFoundError:
+            raise BundleError(f"router file {path} has no {side.name} beside it (its input "
+                              "layout, written by `offboard train-router`)") from None
+        except (KeyError, ValueError) as e:
+            raise BundleError(f"{side}: {e}") from None
+        return cls(spec, layout, providers, threads)
 
     def reset(self) -> None:
         pass
 
+    def logits(self, x: RouterInput) -> np.ndarray:
+        return self.model.run({"features": self.layout.vector(x)[None]})["logits"][0]
+
     def decide(self, x: RouterInput) -> bool:
-        feats = np.concatenate([x.features.ravel(), x.history.ravel()]).astype(np.float32)
-        if feats.size != self.width:
-            raise ValueError(f"router {self.name} expects {self.width} features, got "
-                             f"{feats.size} (router features + 3 x history length)")
-        logits = self.model.run({"features": feats[None]})["logits"][0]
+        logits = self.logits(x)
         return bool(logits[1] > logits[0])
+
+
+class ExternalRouter:
+    """Decides what it is told: a training environment or a fine-tuning learner sets
+    ``choice`` before each tick."""
+
+    name = "external"
+
+    def __init__(self) -> None:
+        self.choice = False
+
+    def reset(self) -> None:
+        self.choice = False
+
+    def decide(self, x: RouterInput) -> bool:
+        return bool(self.choice)
+
+
+class RandomRouter:
+    """Cloud with probability ``p`` per tick (the baseline at a learned router's cloud rate)."""
+
+    def __init__(self, p: float, seed: int = 0) -> None:
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"random router probability must be in [0, 1], got {p}")
+        self.p, self.seed = p, seed
+        self.name = f"random{p:.2f}"
+        self._episode = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng([self.seed, self._episode])
+        self._episode += 1
+
+    def decide(self, x: RouterInput) -> bool:
+        return bool(self.rng.random() < self.p)
+
+
+class SelectiveQueryRouter:
+    """Selective query (Kag et al., ICLR 2023, for a regressor): a classifier trained to predict
+    when the cloud's action differs from the local one by more than a margin; cloud when its
+    probability exceeds ``threshold``. Input: the router features and the local action."""
+
+    def __init__(self, spec, threshold: float = 0.5, providers=("cpu",), threads: int = 1
+                 ) -> None:
+        from onboard.inference import OnnxModel
+
+        self.model = OnnxModel.load(spec, providers, threads)
+        self.threshold = threshold
+        self.name = f"selective-query{threshold:g}"
+
+    def reset(self) -> None:
+        pass
+
+    def probability(self, x: RouterInput) -> float:
+        v = np.concatenate([x.features.ravel(), np.asarray(x.local_action).ravel()])
+        logit = float(self.model.run({"features": v.astype(np.float32)[None]})["logits"][0, 0])
+        return 1.0 / (1.0 + np.exp(-logit))
+
+    def decide(self, x: RouterInput) -> bool:
+        return self.probability(x) > self.threshold
 
 
 def make_router(kind: str, *, period: int = 5, lidar_threshold_m: float = 2.0, bundle=None,
@@ -166,8 +298,23 @@ def make_router(kind: str, *, period: int = 5, lidar_threshold_m: float = 2.0, b
             return OnnxRouter.from_file(onnx_file, providers, threads)
         if bundle is None:
             raise ValueError("the onnx router needs a model bundle with a router model")
-        return OnnxRouter(bundle.model("router"), providers, threads)
+        return OnnxRouter(bundle.model("router"), bundle_router_layout(bundle), providers,
+                          threads)
     raise ValueError(f"unknown router {kind!r}; choose local, cloud, periodic, lidar or onnx")
+
+
+def bundle_router_layout(bundle) -> ObservationLayout:
+    """The input layout of a bundle's router, from its manifest entry."""
+    from onboard.bundle import BundleError
+
+    entry = bundle.manifest.get("models", {}).get("router", {})
+    try:
+        return ObservationLayout.from_json(entry["observation"])
+    except KeyError:
+        raise BundleError(f"bundle {bundle.root}: the router entry has no 'observation' "
+                          "layout (re-export it with `offboard train-router`)") from None
+    except ValueError as e:
+        raise BundleError(f"bundle {bundle.root}: {e}") from None
 
 
 ROUTERS = ("local", "cloud", "periodic", "lidar", "onnx")

@@ -17,6 +17,7 @@ from onboard.agent import Agent, AgentConfig
 from onboard.bundle import load_bundle
 from onboard.car import ControlLoop, Snapshot
 from onboard.cloud_link import EmulatedCloud
+from onboard.energy import EnergyModel
 from onboard.inference import OnnxModel
 from onboard.metrics import Decision
 from onboard.routers import make_router
@@ -53,31 +54,43 @@ class CommandSink:
 
 
 class AgentPolicy:
-    def __init__(self, bundle_dir: str | Path, router: str = "local", payload: str = "embedding",
+    """``router`` is a router name (``onboard.routers.make_router``) or a router object, or a
+    callable ``(bundle, cloud_model) -> router`` for routers that need the bundle's models."""
+
+    def __init__(self, bundle_dir: str | Path, router="local", payload: str = "embedding",
                  supervisor: bool = True, latency: str = "none", mode: str = "blocking",
                  deadline_s: float = 0.03, seed: int = 0, period: int = 5,
                  lidar_threshold_m: float = 2.0, history: int = 4, name: str | None = None,
-                 supervisor_config: SupervisorConfig | None = None) -> None:
+                 supervisor_config: SupervisorConfig | None = None,
+                 energy: EnergyModel | None = None) -> None:
         self.bundle = load_bundle(bundle_dir)
         kind = "cloud_head" if payload == "embedding" else "cloud_raw"
         cloud = None
         if router != "local":
             cloud = EmulatedCloud(OnnxModel.load(self.bundle.model(kind)), network=latency,
                                   payload=payload, seed=seed)
+        if isinstance(router, str):
+            router = make_router(router, period=period, lidar_threshold_m=lidar_threshold_m,
+                                 bundle=self.bundle)
+        elif callable(router) and not hasattr(router, "decide"):
+            router = router(self.bundle, cloud.model if cloud else None)
         self.agent = Agent(
-            self.bundle,
-            make_router(router, period=period, lidar_threshold_m=lidar_threshold_m,
-                        bundle=self.bundle),
-            cloud,
+            self.bundle, router, cloud,
             SafetySupervisor(supervisor_config) if supervisor else None,
             AgentConfig(mode=mode, deadline_s=deadline_s, history=history))
+        self.energy = energy or EnergyModel()
         self.ports, self.vehicle = ObservationPorts(), CommandSink()
-        self.loop = ControlLoop(self.agent, self.ports, self.vehicle)
+        self.loop = ControlLoop(self.agent, self.ports, self.vehicle, energy=self.energy)
         self.name = name or f"agent:{self.agent.router.name}"
         self.payload_bytes = cloud.bytes_per_request if cloud else 0
         self.seed = seed
         self._episode = 0
         self._k = 0
+
+    def seed_episodes(self, seed: int) -> None:
+        """Restart the episode count: the next episode's network delays depend on ``seed``
+        alone (an evaluation worker can then run any episode and get the same draws)."""
+        self.seed, self._episode = seed, 0
 
     def reset(self, world) -> None:
         """Per episode; the network delays are seeded by (seed, episode number)."""

@@ -16,6 +16,8 @@ COMMAND_MODULES = {
     "serve": "sim.serve",
     "demo": "sim.demo",
     "hil-bench": "sim.hil_bench",
+    "eval": "sim.eval_suite",
+    "paper-tables": "sim.paper_tables",
 }
 
 

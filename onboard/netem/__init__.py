@@ -14,6 +14,7 @@ A profile is written as one string (a ``--latency`` flag, or the car profile's n
     pareto:3,0.25                Pareto by shape and scale (scale = the minimum delay, in s)
     pareto:mean=0.5,shape=3      Pareto by mean and shape (also: mean=..,var=..)
     trace:rtt.txt                replay measured round-trip times, in order, wrapping around
+    trace:rtt.txt,order=random   draw from them with the emulator's rng (an empirical law)
 
 Options valid for every kind: ``loss=P`` (probability 0 <= P < 1 that the reply never comes),
 ``bw=RATE`` (bytes per second, suffix k/M/G for 1e3/1e6/1e9, or kbit/Mbit/Gbit for bits: a

@@ -88,13 +88,18 @@ class Pareto:
 
 @dataclass
 class Trace:
-    """Replays samples in order (None = a lost reply), wrapping around; ignores the rng."""
+    """Measured samples (None = a lost reply): replayed in order, wrapping around (the rng is
+    not used), or with ``random`` drawn uniformly with the rng (an empirical distribution: a
+    seeded emulator then gives every episode its own sequence)."""
 
     samples: tuple[float | None, ...]
     source: str = ""
     cursor: int = 0
+    random: bool = False
 
     def draw(self, rng: np.random.Generator) -> float | None:
+        if self.random:
+            return self.samples[int(rng.integers(len(self.samples)))]
         x = self.samples[self.cursor]
         self.cursor = (self.cursor + 1) % len(self.samples)
         return x

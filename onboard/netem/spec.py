@@ -48,12 +48,13 @@ class LatencyProfile:
 
 
 SYNTAX = ("latency profile syntax: none | const:S | uniform:LOW,HIGH | gaussian:MEAN,VARIANCE | "
-          "gaussian:mean=S,std=S | pareto[:SHAPE,SCALE] | pareto:mean=S,shape=A | trace:FILE; "
+          "gaussian:mean=S,std=S | pareto[:SHAPE,SCALE] | pareto:mean=S,shape=A | "
+          "trace:FILE[,order=random]; "
           "options: ,loss=P ,bw=BYTES_PER_S (e.g. gaussian:0.5,0.1,loss=0.01,bw=2M)")
 _KEYS = {
     "none": set(), "const": {"value"}, "uniform": {"low", "high"},
     "gaussian": {"mean", "var", "std", "min"}, "pareto": {"shape", "scale", "mean", "var"},
-    "trace": {"unit"},
+    "trace": {"unit", "order"},
 }
 _POSITIONAL = {"none": (), "const": ("value",), "uniform": ("low", "high"),
                "gaussian": ("mean", "var"), "pareto": ("shape", "scale"), "trace": ()}
@@ -98,7 +99,12 @@ def parse_latency(spec: str | LatencyProfile, *, base_dir: str | Path | None = N
     try:
         if kind == "trace":
             unit = options.pop("unit", "s")
+            order = options.pop("order", "replay")
+            if order not in ("replay", "random"):
+                raise LatencySpecError(f"{spec!r}: trace order must be 'replay' or 'random', "
+                                       f"got {order!r}")
             base = load_trace(path, unit=unit, base_dir=base_dir)
+            base.random = order == "random"
         else:
             base = _BUILDERS[kind](spec, _values(spec, kind, positional, options))
         loss = _number(options.pop("loss", "0"), "loss", spec)

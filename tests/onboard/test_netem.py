@@ -145,3 +145,17 @@ def test_bad_trace_lines_are_located(tmp_path):
 
 
 # -- the real-time wrapper, around a fake client on a fake clock ------------------------------
+
+
+def test_a_trace_in_random_order_is_an_empirical_distribution(tmp_path):
+    (tmp_path / "rtt.txt").write_text("0.01\n0.02\n0.5\nlost\n")
+    spec = f"trace:{tmp_path / 'rtt.txt'},order=random"
+    a = [NetworkEmulator(spec, 1).delay() for _ in range(1)]
+    e1, e2 = NetworkEmulator(spec, 1), NetworkEmulator(spec, 2)
+    s1, s2 = [e1.delay() for _ in range(400)], [e2.delay() for _ in range(400)]
+    assert s1 != s2 and s1[:1] == a  # seeded: each episode its own sequence, reproducible
+    assert set(s1) == {0.01, 0.02, 0.5, None} and 60 < s1.count(None) < 140
+    replay = NetworkEmulator(f"trace:{tmp_path / 'rtt.txt'}", 5)
+    assert [replay.delay() for _ in range(5)] == [0.01, 0.02, 0.5, None, 0.01]
+    with pytest.raises(LatencySpecError, match="order must be 'replay' or 'random'"):
+        parse_latency(f"trace:{tmp_path / 'rtt.txt'},order=shuffle")

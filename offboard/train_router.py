@@ -1,0 +1,218 @@
+"""``python -m offboard train-router``: learn the local/cloud router with PPO in the twin.
+
+The environment is ``sim.router_env.RouterEnv``: the car's own control loop and agent over the
+twin, the paper's reward (or the additive ablation), the paper's history of k actions.
+
+PPO (stable-baselines3), as the paper says where it says anything: policy MLP [16, 16], value
+MLP [256, 256], gamma 0.99. The rest, documented here: n_steps 512 per env, batch 256, 10 epochs,
+learning rate 3e-4, GAE lambda 0.95, clip 0.2, entropy coefficient 0.01 (the cloud is rarely the
+immediately better choice, so early exploration needs the push); observations and rewards
+normalised by VecNormalize (its observation statistics are baked into router.onnx), ``envs``
+twins in ``SubprocVecEnv`` processes.
+
+The run folder holds TensorBoard logs (``tb/``), checkpoints (``checkpoints/``: the model and
+VecNormalize every ``--checkpoint-every`` steps, taken during rollouts; ``--resume`` continues
+from the newest), the final ``router_model.zip`` + ``router_vecnormalize.pkl``, ``router.onnx`` +
+``router.json`` (exported from the final model) and ``train.json`` (configuration, timings,
+parity). With
+``--install``, the router goes into the model bundle (``--models``) as its ``router`` entry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PPO_PARAMS = {"n_steps": 512, "batch_size": 256, "n_epochs": 10, "learning_rate": 3e-4,
+              "gamma": 0.99, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.01}
+NET_ARCH = {"pi": [16, 16], "vf": [256, 256]}
+
+
+def env_config(args: argparse.Namespace):
+    """The RouterEnvConfig the flags describe (a named condition, then explicit overrides)."""
+    from onboard.profile import load_profile
+    from sim.router_env import RouterEnvConfig
+
+    energy = load_profile(args.profile).energy.model() if args.profile else None
+    kw: dict[str, Any] = {"models": str(args.models), "densities": tuple(args.density),
+                          "routes": args.routes, "condition": args.condition,
+                          "history": args.history, "network": args.network,
+                          "reward": args.reward}
+    if args.latency is not None:
+        kw["latency"] = args.latency
+    if args.cloud_mode is not None:
+        kw["cloud_mode"] = args.cloud_mode
+    if args.deadline_ms is not None:
+        kw["deadline_s"] = args.deadline_ms / 1000
+    if energy is not None:
+        kw["energy"] = energy
+    return RouterEnvConfig(**kw)
+
+
+def make_vec_env(cfg, n: int, seed: int):
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+
+    def factory(rank: int):
+        def make():
+            from sim.router_env import RouterEnv
+
+            return RouterEnv(cfg, seed=seed + 1000 * rank)
+        return make
+
+    fns = [factory(i) for i in range(n)]
+    venv = SubprocVecEnv(fns, start_method="forkserver") if n > 1 else DummyVecEnv(fns)
+    return VecMonitor(venv, info_keywords=("episode_metrics",))
+
+
+class EpisodeFigures:
+    """A callback logging the paper's metrics of finished episodes to TensorBoard."""
+
+    def __new__(cls, *a, **kw):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class _Figures(BaseCallback):
+            def _on_step(self) -> bool:
+                for info in self.locals.get("infos", []):
+                    m = info.get("episode_metrics")
+                    if m:
+                        for key in ("ENS", "NS", "cloud_fraction", "RC"):
+                            self.logger.record_mean(f"episode/{key}", m[key])
+                return True
+
+        return _Figures(*a, **kw)
+
+
+def newest_checkpoint(folder: Path) -> tuple[Path, Path] | None:
+    """The newest (model zip, vecnormalize pkl) pair in ``folder``."""
+    found = []
+    for z in folder.glob("router_*_steps.zip"):
+        m = re.match(r"router_(\d+)_steps", z.stem)
+        norm = folder / f"router_vecnormalize_{m.group(1)}_steps.pkl"
+        if m and norm.is_file():
+            found.append((int(m.group(1)), z, norm))
+    return max(found)[1:] if found else None
+
+
+def train(args: argparse.Namespace) -> dict:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from offboard.router_export import (
+        PARITY_TOL,
+        ROUTER_MODEL,
+        ROUTER_NORM,
+        export_router,
+        install_router,
+        parity,
+    )
+    from onboard.routers import ObservationLayout
+
+    torch.set_num_threads(1)  # the learner's MLPs are tiny; the twins need the cores
+    cfg = env_config(args)
+    out = Path(args.out)
+    ckpt = out / "checkpoints"
+    venv = make_vec_env(cfg, args.envs, args.seed)
+    resumed = newest_checkpoint(ckpt) if args.resume else None
+    if args.resume and resumed is None:
+        raise ValueError(f"--resume: no checkpoint in {ckpt}")
+    t0 = time.monotonic()
+    if resumed:
+        vecnorm = VecNormalize.load(str(resumed[1]), venv)
+        model = PPO.load(str(resumed[0]), env=vecnorm, tensorboard_log=str(out / "tb"))
+    else:
+        vecnorm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0,
+                               gamma=PPO_PARAMS["gamma"])
+        model = PPO("MlpPolicy", vecnorm, seed=args.seed, verbose=0,
+                    tensorboard_log=str(out / "tb"), policy_kwargs={"net_arch": NET_ARCH},
+                    **PPO_PARAMS)
+    callbacks = CallbackList([
+        CheckpointCallback(max(args.checkpoint_every // args.envs, 1), str(ckpt), "router",
+                           save_vecnormalize=True),
+        EpisodeFigures()])
+    left = args.timesteps - (model.num_timesteps if resumed else 0)
+    if left > 0:
+        model.learn(left, callback=callbacks, progress_bar=not args.no_progress,
+                    reset_num_timesteps=not resumed, tb_log_name="ppo")
+    train_s = time.monotonic() - t0
+    model.save(str(out / ROUTER_MODEL))
+    vecnorm.save(str(out / ROUTER_NORM))
+    obs = np.concatenate([vecnorm.get_original_obs()] + [venv.reset()
+                                                         for _ in range(2)]).astype(np.float32)
+    venv.close()
+    features = model.observation_space.shape[0] - 2 - 3 * cfg.history - 2 * cfg.network
+    layout = ObservationLayout(features, cfg.history, True, cfg.network)
+    onnx_path = export_router(model, vecnorm, layout, out / "router.onnx")
+    worst = parity(model, vecnorm, onnx_path, obs)
+    if worst > PARITY_TOL:
+        raise RuntimeError(f"router.onnx disagrees with the trained policy by {worst:.2e} "
+                           f"(> {PARITY_TOL:g})")
+    summary = {"algo": "ppo", "timesteps": int(model.num_timesteps), "envs": args.envs,
+               "seed": args.seed, "env": {**asdict(cfg), "energy": asdict(cfg.energy)},
+               "ppo": PPO_PARAMS, "net_arch": NET_ARCH, "train_s": round(train_s, 1),
+               "steps_per_s": round(max(left, 0) / train_s, 1) if train_s > 0 else None,
+               "parity_max_abs": worst, "resumed_from": str(resumed[0]) if resumed else None}
+    export_router(model, vecnorm, layout, onnx_path, {"training": summary})
+    (out / "train.json").write_text(json.dumps(summary, indent=1))
+    if args.install:
+        install_router(args.models, onnx_path, layout, {"training": summary})
+    return summary
+
+
+def register(sub) -> None:
+    from onboard.reward import REWARDS
+    from sim.conditions import CONDITIONS
+    from sim.config import DENSITIES
+
+    p = sub.add_parser("train-router", help="learn the local/cloud router with PPO in the twin",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", default="models/default", help="model bundle (local and cloud "
+                                                              "heads; --install puts the router "
+                                                              "here)")
+    p.add_argument("--timesteps", type=int, default=200_000, help="environment steps in all")
+    p.add_argument("--envs", type=int, default=2, help="twins in parallel processes")
+    p.add_argument("--density", default=["high", "crowd"],
+                   type=lambda s: [d for d in s.split(",") if d],
+                   help=f"comma-separated densities drawn per episode ({', '.join(DENSITIES)})")
+    p.add_argument("--routes", default="train", help="route set or file to train on")
+    p.add_argument("--condition", default="none", choices=list(CONDITIONS),
+                   help="named network condition (sim/conditions.py)")
+    p.add_argument("--latency", default=None, help="override the condition's latency profile")
+    p.add_argument("--cloud-mode", default=None, choices=["deadline", "blocking", "sync"],
+                   help="override the condition's cloud mode")
+    p.add_argument("--deadline-ms", type=float, default=None, help="override the deadline")
+    p.add_argument("--history", type=int, default=4, help="k past actions (0: no history)")
+    p.add_argument("--network", action="store_true",
+                   help="the network-aware variant: also observe RTT and deadline misses")
+    p.add_argument("--reward", default="paper", choices=REWARDS)
+    p.add_argument("--profile", default=None,
+                   help="car profile whose [energy] figures the reward and books use")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=20_000, metavar="STEPS")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
+    p.add_argument("--install", action="store_true", help="put router.onnx into --models")
+    p.add_argument("--out", default="runs/router", help="run folder")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    if args.envs < 1 or args.timesteps < 1:
+        raise ValueError("--envs and --timesteps must be >= 1")
+    summary = train(args)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"trained {summary['timesteps']} steps in {summary['train_s']} s "
+              f"({summary['steps_per_s']} steps/s); router.onnx parity "
+              f"{summary['parity_max_abs']:.1e}; wrote {args.out}/")
+    return 0

@@ -1,0 +1,167 @@
+"""``RouterEnv``: the router's learning problem as a gymnasium environment, over the twin and the
+car's own control loop.
+
+One step is one control period of the car's ``ControlLoop``: the agent has already run its local
+head on the frame (the observation), the action says local (0) or cloud (1), the loop ticks with
+that decision (cloud head in process, network emulated in simulated time, safety supervisor on,
+as on the car), and the world advances one period. What is learned here is what the car runs:
+the observation vector is ``onboard.routers.ObservationLayout.vector``, which the car's
+``OnnxRouter`` builds the same way, and the reward is ``onboard.reward.step_reward``.
+
+- Observation: Box float32 = router features (the bundle manifest's layout: 38 today), the
+  current local action, the last k (steering, speed, from-cloud) history entries (k = 0 is the
+  no-history ablation) and, with ``network=True``, the smoothed round-trip time and
+  deadline-miss rate the car has seen.
+- Action: Discrete(2). In blocking mode, ticks spent waiting for a reply ignore the action.
+- Reward: the paper's (or the additive ablation), from the twin's truth: distance to the route,
+  the car's speed, the tick's energy (the car profile's figures; idle power while waiting), the
+  executed steering, collision. Every term is in ``info["reward_terms"]``.
+- Episodes end as in the paper: collision, goal, > 3 m off the route (terminated), 1500 steps
+  (truncated). Each reset draws a route (of ``routes``), a density (of ``densities``) and an
+  episode seed from the environment's generator; ``options={"route": i, "seed": s,
+  "pedestrians": n}`` fixes them (evaluation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from onboard.agent import Agent, AgentConfig
+from onboard.bundle import load_bundle
+from onboard.car import ControlLoop
+from onboard.cloud_link import EmulatedCloud
+from onboard.energy import EnergyModel
+from onboard.inference import OnnxModel
+from onboard.metrics import episode_metrics
+from onboard.reward import step_reward
+from onboard.routers import ExternalRouter, ObservationLayout
+from onboard.safety import SafetySupervisor
+from sim.agent_policy import CommandSink, ObservationPorts
+from sim.conditions import condition
+from sim.config import DENSITIES, TwinConfig
+from sim.routes import load_routes
+from sim.world import TwinWorld
+
+
+@dataclass(frozen=True)
+class RouterEnvConfig:
+    models: str = "models/default"
+    densities: tuple[str, ...] = ("high",)
+    routes: str = "train"
+    condition: str = "none"  # sim.conditions: latency, cloud mode, deadline
+    latency: str | None = None  # None: the condition's
+    cloud_mode: str | None = None
+    deadline_s: float | None = None
+    history: int = 4
+    network: bool = False
+    reward: str = "paper"
+    energy: EnergyModel = EnergyModel()
+    max_steps: int = 1500
+
+    def __post_init__(self) -> None:
+        bad = [d for d in self.densities if d not in DENSITIES]
+        if bad or not self.densities:
+            raise ValueError(f"densities must be some of {', '.join(DENSITIES)}, got "
+                             f"{list(self.densities)}")
+        if self.history < 0:
+            raise ValueError(f"history must be >= 0, got {self.history}")
+        condition(self.condition)
+
+    @property
+    def network_setting(self) -> tuple[str, str, float]:
+        """(latency profile, cloud mode, deadline s): the condition's, with the overrides."""
+        c = condition(self.condition)
+        return (c.latency if self.latency is None else self.latency,
+                c.mode if self.cloud_mode is None else self.cloud_mode,
+                c.deadline_s if self.deadline_s is None else self.deadline_s)
+
+
+class RouterEnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, config: RouterEnvConfig | None = None, seed: int | None = None) -> None:
+        self.cfg = cfg = config or RouterEnvConfig()
+        latency, mode, deadline_s = cfg.network_setting
+        self.bundle = load_bundle(cfg.models)
+        self.router = ExternalRouter()
+        cloud = EmulatedCloud(OnnxModel.load(self.bundle.model("cloud_head")),
+                              network=latency, seed=seed or 0)
+        self.agent = Agent(self.bundle, self.router, cloud, SafetySupervisor(),
+                           AgentConfig(mode=mode, deadline_s=deadline_s, history=cfg.history))
+        self.ports, self.vehicle = ObservationPorts(), CommandSink()
+        self.loop = ControlLoop(self.agent, self.ports, self.vehicle, energy=cfg.energy)
+        features = self.bundle.model("local_head").output("router_features").shape[-1]
+        self.layout = ObservationLayout(features, cfg.history, True, cfg.network)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.layout.width,),
+                                                np.float32)
+        self.action_space = gym.spaces.Discrete(2)
+        self.world = TwinWorld(replace(TwinConfig(), max_steps=cfg.max_steps))
+        self.routes = load_routes(cfg.routes)
+        wait = deadline_s if mode == "deadline" else self.agent.cfg.blocking_timeout_s
+        self.max_step_J = (cfg.energy.max_step_J(cloud.bytes_per_request)
+                           + cfg.energy.wait_J(wait))
+        self._obs = None
+        self._k = 0
+        if seed is not None:
+            self.reset(seed=seed)
+
+    # -- gymnasium ---------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        opts = options or {}
+        rng = self.np_random
+        route = self.routes[int(opts.get("route", rng.integers(len(self.routes))))]
+        density = self.cfg.densities[int(rng.integers(len(self.cfg.densities)))]
+        peds = int(opts.get("pedestrians", DENSITIES[density]))
+        episode_seed = int(opts.get("seed", rng.integers(2**31 - 1)))
+        self._obs = self.world.reset(episode_seed, route, peds)
+        self.agent.reset(seed=episode_seed)
+        self.loop.reset_episode()
+        self._k = 0
+        self._episode = {"route": route.name, "seed": episode_seed, "pedestrians": peds}
+        return self._vector(), dict(self._episode)
+
+    def step(self, action):
+        self.router.choice = bool(int(action))
+        obs = self._obs
+        self.ports.obs = obs
+        out = self.loop.tick(self._k, obs.t)
+        self._k += 1
+        if out is None:
+            raise RuntimeError(f"the agent could not tick: {self.loop.last_error}")
+        result = self.world.step(self.vehicle.last)
+        self._obs = result.obs
+        terms = step_reward(
+            self.cfg.reward, self.world.progress.deviation_m, result.obs.truth.speed_mps,
+            self.loop.energy_J, self.max_step_J,
+            out.command.steering_rad / self.bundle.steering_max_rad,
+            result.reason == "collision")
+        terminated = result.done and result.reason != "timeout"
+        truncated = result.reason == "timeout"
+        info = {"source": out.source, "reward_terms": terms.as_dict(), **self._episode}
+        if result.done:
+            info["reason"] = result.reason
+            info["episode_metrics"] = vars(episode_metrics(self.episode_stats(result.reason)))
+        return self._vector(), float(terms.reward), terminated, truncated, info
+
+    def close(self) -> None:
+        self.world.close()
+
+    # -- helpers -----------------------------------------------------------------------------
+
+    def _vector(self) -> np.ndarray:
+        o = self._obs
+        return self.layout.vector(self.agent.observe(o.t, o.image.rgb, o.goal, o.scan))
+
+    def episode_stats(self, reason: str | None):
+        pr = self.world.progress
+        return self.loop.book.stats(
+            route_length_m=self.world.line.length, progress_m=pr.progress_m,
+            distance_m=pr.distance_m, collisions=pr.collisions,
+            max_deviation_m=pr.max_deviation_m, success=reason == "goal",
+            payload_bytes=self.agent.cloud.bytes_per_request)

@@ -1,0 +1,133 @@
+"""RouterEnv: a valid gymnasium env over the car's loop; the router it trains is what the car runs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from sim.router_env import RouterEnv, RouterEnvConfig
+
+
+@pytest.fixture(scope="module")
+def env(exported_bundle):
+    e = RouterEnv(RouterEnvConfig(models=str(exported_bundle), densities=("low",),
+                                  routes="eval", max_steps=60), seed=0)
+    yield e
+    e.close()
+
+
+def test_check_env_passes(env):
+    check_env(env, skip_render_check=True)
+
+
+def test_the_observation_is_the_layout_the_car_builds(env):
+    obs, info = env.reset(seed=3, options={"route": 0, "seed": 11})
+    assert obs.shape == env.observation_space.shape == (env.layout.width,)
+    o = env._obs
+    ri = env.agent.observe(o.t, o.image.rgb, o.goal, o.scan)
+    np.testing.assert_array_equal(obs, env.layout.vector(ri))
+    assert env.layout.width == ri.features.size + 2 + 3 * 4
+    np.testing.assert_array_equal(obs[ri.features.size:ri.features.size + 2], ri.local_action)
+    assert info["seed"] == 11 and info["route"] == env.routes[0].name
+
+
+def test_actions_route_the_tick_and_the_reward_charges_the_cloud(env):
+    env.reset(seed=0, options={"route": 0, "seed": 5})
+    sources, rewards = [], []
+    for a in [0, 1] * 10:
+        _, r, term, trunc, info = env.step(a)
+        sources.append(info["source"])
+        rewards.append((a, r, info["reward_terms"]["r_energy"]))
+        assert not term
+    assert sources == ["local", "cloud"] * 10
+    assert all(e == 0.0 for a, _, e in rewards if a == 1)  # a cloud step costs m_e
+    assert all(e > 0.9 for a, _, e in rewards if a == 0)
+
+
+def test_episodes_end_as_in_the_paper_and_report_their_metrics(env):
+    env.reset(seed=0, options={"route": 0, "seed": 1})
+    for _ in range(200):
+        _, _, term, trunc, info = env.step(0)
+        if term or trunc:
+            break
+    assert trunc and info["reason"] == "timeout"  # max_steps = 60 here (1500 by default)
+    assert 0 <= info["episode_metrics"]["NS"] <= 100 and info["episode_metrics"]["RC"] > 0
+
+
+def test_history_zero_and_network_inputs_change_the_layout(exported_bundle):
+    e = RouterEnv(RouterEnvConfig(models=str(exported_bundle), densities=("low",), history=0,
+                                  network=True, condition="wifi", max_steps=20), seed=0)
+    try:
+        obs, _ = e.reset(seed=0)
+        features = e.bundle.model("local_head").output("router_features").shape[-1]
+        assert obs.shape == (features + 2 + 2,)
+        for _ in range(5):
+            obs, *_ = e.step(1)
+        assert obs[-2] > 0.0  # the smoothed round-trip time of the WiFi replies
+    finally:
+        e.close()
+
+
+def test_sync_mode_waits_for_the_reply_in_simulated_time(exported_bundle):
+    e = RouterEnv(RouterEnvConfig(models=str(exported_bundle), densities=("low",),
+                                  latency="const:0.4", cloud_mode="sync", max_steps=20), seed=0)
+    try:
+        e.reset(seed=0)
+        _, _, _, _, info = e.step(1)
+        out = e.loop.output
+        assert info["source"] == "cloud" and out.wait_s == pytest.approx(0.4)
+        assert out.decision_s == pytest.approx(0.41)  # latency costs FPS, not position
+    finally:
+        e.close()
+
+
+def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
+    bundle = tmp_path / "bundle"
+    shutil.copytree(exported_bundle, bundle)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "offboard", "train-router", "--models", str(bundle),
+                        "--timesteps", "256", "--envs", "1", "--density", "low", "--routes",
+                        "eval", "--out", str(out), "--install", "--no-progress", "--json",
+                        "--checkpoint-every", "256"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["parity_max_abs"] <= 1e-5 and summary["timesteps"] >= 256
+    assert (out / "checkpoints").is_dir() and list((out / "tb").iterdir())
+
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from onboard.bundle import load_bundle
+    from onboard.routers import make_router
+
+    loaded = load_bundle(bundle)
+    router = make_router("onnx", bundle=loaded)  # the agent's onnx router loads it
+    assert router.layout.width == loaded.manifest["models"]["router"]["observation"]["width"]
+    zip_path, norm_path = out / "router_model.zip", out / "router_vecnormalize.pkl"
+    cfg = RouterEnvConfig(models=str(bundle), densities=("low",), routes="eval", max_steps=80)
+    env = RouterEnv(cfg, seed=4)
+    vec = VecNormalize.load(str(norm_path), DummyVecEnv([lambda: RouterEnv(cfg, seed=4)]))
+    model = PPO.load(str(zip_path))
+    agree = 0
+    obs, _ = env.reset(seed=4)
+    for _ in range(40):
+        o = env._obs
+        ri = env.agent.observe(o.t, o.image.rgb, o.goal, o.scan)
+        car = router.decide(ri)
+        learned, _ = model.predict(vec.normalize_obs(obs[None]), deterministic=True)
+        agree += car == bool(learned[0])
+        obs, *_ = env.step(int(car))
+    env.close()
+    assert agree == 40  # the car's ONNX router decides as the trained policy does
+
+    from offboard.verify import verify_models
+
+    report, problems = verify_models(bundle, frames=4)
+    assert report["router"]["loads"] and report["router"]["parity_max_abs"] <= 1e-5, problems
