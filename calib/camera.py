@@ -12,8 +12,10 @@ undistort every frame (``cv2.initUndistortRectifyMap`` with K as the new camera 
 Decisions, documented:
 - ``--board COLSxROWS`` counts inner corners, as OpenCV does (a board of 10x7 squares is 9x6).
   For ChArUco the same count is given (the board then has COLS+1 x ROWS+1 squares).
-- Chessboard corners come from ``cv2.findChessboardCornersSB`` (sub-pixel, robust to blur and
-  lighting), falling back to ``findChessboardCorners`` + ``cornerSubPix``.
+- Chessboard corners come from ``cv2.findChessboardCornersSB`` (sector-based, sub-pixel, robust
+  to blur and lighting), falling back to ``findChessboardCorners`` + ``cornerSubPix``. Its
+  ``ACCURACY`` and ``EXHAUSTIVE`` flags are not used: on the synthetic test views they changed
+  fx by < 0.2 % and made a miss (a view without the board) three times slower.
 - The check of the undistortion the car applies: every used view's corners are undistorted
   exactly as the agent's frames are (new camera matrix = K) and fitted with a homography to the
   flat board; the residual (``straightness_px``) is what distortion is left after correction.
@@ -116,7 +118,7 @@ def detect(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray] | No
         return _detect_charuco(gray, board)
     size = (board.cols, board.rows)
     if hasattr(cv2, "findChessboardCornersSB"):
-        flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+        flags = cv2.CALIB_CB_NORMALIZE_IMAGE
         found, corners = cv2.findChessboardCornersSB(gray, size, flags=flags)
     else:  # pragma: no cover - OpenCV < 4
         found, corners = cv2.findChessboardCorners(
@@ -296,9 +298,10 @@ def _positive(text: str) -> float:
 
 def register(sub) -> None:
     from calib.cli import add_progress_flags
+    from calib.common import summary
 
     p = sub.add_parser("camera", help="intrinsics and distortion from views of a board",
-                       description=__doc__.split("\n\n")[0] + " Writes camera.intrinsics and "
+                       description=summary(__doc__) + " Writes camera.intrinsics and "
                        "camera.distortion.")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", type=Path, metavar="DIR", help="folder of board images")

@@ -32,7 +32,9 @@ class OneLineParser(argparse.ArgumentParser):
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; with ``command``, only that command's module is imported."""
-    parser = OneLineParser(prog="python -m calib", description=__doc__.split("\n\n")[0])
+    from calib.common import summary
+
+    parser = OneLineParser(prog="python -m calib", description=summary(__doc__))
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True,
                                 parser_class=OneLineParser)
     names = [command] if command in COMMANDS else list(COMMANDS)
@@ -57,7 +59,10 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
-    args = build_parser(command).parse_args(argv)
+    try:
+        args = build_parser(command).parse_args(argv)
+    except SystemExit as e:  # --help, or a bad argument (already printed as one line)
+        return int(e.code or 0)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -70,6 +70,12 @@ def wheelbase_m(profile: Any) -> float:
     return DEFAULT_WHEELBASE_M
 
 
+def summary(doc: str | None) -> str:
+    """A module docstring's first paragraph, as plain text for ``--help``."""
+    first = (doc or "").split("\n\n")[0]
+    return " ".join(first.replace("``", "").split())
+
+
 def print_json(obj: dict[str, Any]) -> None:
     print(json.dumps(obj, allow_nan=False))
 

@@ -15,9 +15,12 @@ for: serialisation, the radio, the server's queue and compute. A request without
   both bias-corrected), written ``pareto:SHAPE,SCALE``.
 
 ``--out`` receives the samples as a ``trace:`` file (one round trip per line in seconds, ``lost``
-for a lost request), which the twin replays. With ``--profile``, ``cloud.latency`` is set to the
-family chosen by ``--model`` (``best`` = the smaller KS distance; ``trace`` = the file itself),
-plus ``loss=P`` when requests were lost.
+for a lost request), which the twin replays. With ``--profile``, ``cloud.measured_latency`` is set
+to the family chosen by ``--model`` (``best`` = the smaller KS distance; ``trace`` = the file
+itself), plus ``loss=P`` when requests were lost: what the twin and router training emulate for
+this car (``offboard train-router --profile``). ``cloud.latency`` (emulation added on top of the
+real link) is set too in a twin profile, and in a car's only with ``--set-latency``: on a car the
+measured delay would otherwise count twice.
 
 Decisions, documented:
 - One request at a time: the next one leaves at its slot or, if the previous reply came later,
@@ -33,6 +36,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -78,18 +82,19 @@ class Measurement:
 def measure(infer: Callable[[], bool], seconds: float, rate_hz: float, warmup: int = 10,
             show: bool = False, clock: Callable[[], float] = time.monotonic,
             sleep: Callable[[float], None] = time.sleep) -> Measurement:
-    """Call ``infer()`` (True: a reply came) at ``rate_hz`` for ``seconds``, timing each call;
-    the first ``warmup`` calls are not counted."""
+    """Call ``infer()`` (True: a reply came) ``seconds`` x ``rate_hz`` times, one per slot of
+    1/rate_hz (or at once when the previous reply came after the slot), timing each call; the
+    first ``warmup`` calls are not counted."""
     period = 1.0 / rate_hz
     for _ in range(warmup):
         infer()
     samples: list[float | None] = []
-    start = clock()
-    slot = start
-    bar = progress(total=round(seconds * rate_hz), desc="round trips", enabled=show,
-                   unit="req")
+    planned = max(1, round(seconds * rate_hz))
+    start = slot = clock()
+    bar = progress(total=planned, desc="round trips", enabled=show, unit="req")
     try:
-        while slot < start + seconds:
+        for k in range(planned):
+            slot = max(start + k * period, clock() if k else slot)
             wait = slot - clock()
             if wait > 0:
                 sleep(wait)
@@ -97,7 +102,6 @@ def measure(infer: Callable[[], bool], seconds: float, rate_hz: float, warmup: i
             ok = infer()
             samples.append(clock() - t0 if ok else None)
             bar.update(1)
-            slot = max(slot + period, clock())
     finally:
         bar.close()
     return Measurement(tuple(samples), rate_hz, seconds)
@@ -221,22 +225,28 @@ def _count(text: str) -> int:
 
 def register(sub) -> None:
     from calib.cli import add_progress_flags
+    from calib.common import summary
 
     p = sub.add_parser("network", help="round trips to the cloud; its latency profile",
-                       description=__doc__.split("\n\n")[0] + " Writes a trace file and, with "
+                       description=summary(__doc__) + " Writes a trace file and, with "
                        "--profile, cloud.latency.")
     p.add_argument("--address", help="the server, HOST:PORT (default: the profile's)")
     p.add_argument("--token-file", type=Path, metavar="F", help="bearer token file (default: "
                    "the profile's)")
     p.add_argument("--tls-ca", type=Path, metavar="F", help="CA of the server (default: the "
                    "profile's)")
-    p.add_argument("--seconds", type=_positive, required=True, help="measured seconds")
+    p.add_argument("--seconds", type=_positive, required=True,
+                   help="how long to measure: SECONDS x HZ requests")
     p.add_argument("--rate", type=_positive, required=True, metavar="HZ",
                    help="requests per second (the car sends at its control rate)")
     p.add_argument("--out", type=Path, required=True, metavar="FILE",
                    help="the trace file to write (trace: format of onboard/netem.py)")
     p.add_argument("--profile", type=Path, metavar="FILE",
-                   help="the car profile whose cloud.latency to set")
+                   help="the profile: its [cloud] settings are the defaults, and its "
+                        "cloud.measured_latency is set (and cloud.latency, see --set-latency)")
+    p.add_argument("--set-latency", action="store_true",
+                   help="set cloud.latency even in a car's profile (default: only in a twin "
+                        "profile; on a car it would add emulated delay to the real link)")
     p.add_argument("--model", choices=MODELS, default="best",
                    help="what cloud.latency becomes (default best: the closer fit by KS)")
     p.add_argument("--timeout-ms", type=_positive, default=2000.0,
@@ -270,7 +280,7 @@ def _client_settings(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from calib.common import profile_file
+    from calib.common import load, profile_file
     from calib.profile_edit import update_profile
 
     address, token, ca, fp16 = _client_settings(args)
@@ -281,11 +291,19 @@ def run(args: argparse.Namespace) -> int:
         close()
     write_trace(args.out, m, address)
     result = summarize(m)
-    written = None
+    written = note = None
     if args.profile is not None:
         folder = profile_file(args.profile).parent
         spec = latency_spec(result, args.model, args.out, folder)
-        written = update_profile(args.profile, {"cloud": {"latency": spec}})
+        values = {"measured_latency": spec}
+        if args.set_latency or getattr(load(args.profile), "is_twin", False):
+            values["latency"] = spec
+        else:
+            note = ("note: cloud.latency not set: on a car it is emulated on top of the real "
+                    "link (the delay would count twice); cloud.measured_latency holds it for "
+                    "the twin and router training (or pass --set-latency)")
+            print(note, file=sys.stderr)
+        written = update_profile(args.profile, {"cloud": values})
     if args.json:
         print_json({k: result[k] for k in JSON_KEYS})
         return 0
@@ -299,8 +317,10 @@ def run(args: argparse.Namespace) -> int:
           f"(KS {p['ks']:.3f}, p {p['p_value']:.3f})")
     print(f"wrote the trace {args.out}")
     if written is not None:
-        print(f"set cloud.latency = {written.profile.cloud.latency!r} in {written.path} "
-              f"(backup {written.backup.name})")
+        cloud = written.profile.cloud
+        print(f"set cloud.measured_latency = {cloud.measured_latency!r}"
+              + (f" and cloud.latency = {cloud.latency!r}" if "latency" in values else "")
+              + f" in {written.path} (backup {written.backup.name})")
     return 0
 
 

@@ -40,7 +40,10 @@ def env_config(args: argparse.Namespace):
     from onboard.profile import load_profile
     from sim.router_env import RouterEnvConfig
 
-    energy = load_profile(args.profile).energy.model() if args.profile else None
+    profile = load_profile(args.profile) if args.profile else None
+    energy = profile.energy.model() if profile else None
+    if profile and args.latency is None and profile.cloud.measured_latency != "none":
+        args.latency = profile.cloud.measured_latency  # the car's measured network
     kw: dict[str, Any] = {"models": str(args.models), "densities": tuple(args.density),
                           "routes": args.routes, "condition": args.condition,
                           "history": args.history, "network": args.network,
@@ -194,7 +197,8 @@ def register(sub) -> None:
                    help="the network-aware variant: also observe RTT and deadline misses")
     p.add_argument("--reward", default="paper", choices=REWARDS)
     p.add_argument("--profile", default=None,
-                   help="car profile whose [energy] figures the reward and books use")
+                   help="car profile whose [energy] figures the reward and books use, and "
+                        "whose cloud.measured_latency (calib network) the twin emulates")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=20_000, metavar="STEPS")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")

@@ -158,11 +158,20 @@ class Agent:
         self.router = router
 
     def _check_router(self, router: Router) -> None:
+        """A learned router must see what it was trained on: the same history length and the
+        router features of this bundle's local head."""
         layout = getattr(router, "layout", None)
-        if layout is not None and layout.history != self.cfg.history:
+        if layout is None:
+            return
+        if layout.history != self.cfg.history:
             raise ValueError(f"router {router.name} was trained on a history of "
                              f"{layout.history} actions, the agent keeps {self.cfg.history} "
                              f"(set router.history = {layout.history})")
+        features = self.bundle.model("local_head").output("router_features").shape[-1]
+        if layout.features != features:
+            raise ValueError(f"router {router.name} takes {layout.features} router features, "
+                             f"this bundle's local head makes {features}: it was trained with "
+                             "another bundle")
 
     def observe(self, t: float, rgb: np.ndarray, goal: np.ndarray, scan: LaserScan | None
                 ) -> RouterInput:

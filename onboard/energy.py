@@ -5,10 +5,12 @@ transmission of the paper's 24x24 embedding, 6.94e-5 J per transmitted byte. A c
 E_local + E_cloud, corrected by the per-byte cost of whatever differs from the reference payload,
 so a raw image costs more to send than an embedding while the paper's constants stay exact.
 
-Beyond the paper: ``idle_W`` is the compute power the car draws while it sits waiting for a
-cloud reply (a Jetson does not switch off while its radio waits); ``wait_J(s)`` books it. The
-paper's figures assume 0, which is the default; a calibrated car profile sets it
-(``calib energy``).
+Beyond the paper, so that energy is physical: ``idle_W`` is the power the car's computer draws
+while it sits waiting for a cloud reply (a Jetson does not switch off while its radio waits);
+``wait_J(s)`` books it. The default, 3 W, is the paper's own figure read as a power: E_local =
+0.15 J per 50 ms control step. A calibrated car profile measures it (``calib energy``). With
+no network delay nothing changes; under the paper's 0.5 s latency a cloud decision costs about
+1.5 J more, which is what a waiting car pays.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ class EnergyModel:
     cloud_J: float = 1.5
     per_byte_J: float = 6.94e-5
     reference_bytes: int = EMBEDDING_BYTES_FP16
-    idle_W: float = 0.0
+    idle_W: float = 3.0
 
     def __post_init__(self) -> None:
         if min(self.local_J, self.cloud_J, self.per_byte_J, self.idle_W) < 0 or \

@@ -276,6 +276,11 @@ class CloudConfig(_Model):
         "none", description='extra emulated latency on the real link, wall clock (onboard.netem): '
                             '"none", "gaussian:0.5,0.1", "pareto", "trace:FILE"')
 
+    measured_latency: str = Field(
+        "none", description="the link's round trips as `calib network` measured them (a netem "
+                            "profile): what the twin and router training emulate for this car; "
+                            "never added on the real link")
+
     @property
     def deadline_s(self) -> float:
         return self.deadline_ms / 1000.0
@@ -289,7 +294,7 @@ class CloudConfig(_Model):
     def _address(cls, value: str) -> str:
         return _host_port(value, "127.0.0.1:8001")
 
-    @field_validator("latency")
+    @field_validator("latency", "measured_latency")
     @classmethod
     def _latency(cls, value: str, info: ValidationInfo) -> str:
         from onboard.netem import LatencySpecError, parse_latency
@@ -319,7 +324,8 @@ class EnergyConfig(_Model):
     local_J: float = Field(0.15, ge=0, description="energy of one local step, J")
     cloud_J: float = Field(1.5, ge=0, description="extra energy of one cloud step, J")
     per_byte_J: float = Field(6.94e-5, ge=0, description="energy per transmitted byte, J")
-    idle_W: float = Field(0.0, ge=0, description="power drawn while waiting for a cloud reply, W")
+    idle_W: float = Field(3.0, ge=0, description="power drawn while waiting for a cloud reply, W "
+                                                 "(3 W = the paper's 0.15 J per 50 ms step)")
 
     def model(self):
         """The ``onboard.energy.EnergyModel`` these constants describe."""

@@ -144,10 +144,22 @@ def test_cloud_mode_and_payload_apply(exported_bundle, plain_server):
 def test_router_onnx_loads_that_file(exported_bundle, tmp_path):
     from tests.onboard.test_onnx_router import export_router
 
-    export_router(tmp_path / "mine.onnx", 38 + 3 * 4)
+    from onboard.bundle import load_bundle
+
+    features = load_bundle(exported_bundle).model("local_head").output(
+        "router_features").shape[-1]
+    export_router(tmp_path / "mine.onnx", features + 2 + 3 * 4)
     parts = assemble(profile(exported_bundle, router={"kind": "onnx",
                                                       "onnx": str(tmp_path / "mine.onnx")}))
-    assert parts.agent.router.name == "onnx:mine" and parts.agent.router.width == 50
+    assert parts.agent.router.name == "onnx:mine"
+    assert parts.agent.router.width == features + 14
+    with pytest.raises(ValueError, match="trained on a history of 4"):
+        assemble(profile(exported_bundle, router={"kind": "onnx", "history": 2,
+                                                  "onnx": str(tmp_path / "mine.onnx")}))
+    export_router(tmp_path / "other.onnx", features + 1 + 14)
+    with pytest.raises(ValueError, match="trained with another bundle"):
+        assemble(profile(exported_bundle, router={"kind": "onnx",
+                                                  "onnx": str(tmp_path / "other.onnx")}))
 
 
 def test_energy_changes_the_books(exported_bundle):

@@ -6,11 +6,17 @@ import torch
 
 from onboard.bundle import ModelSpec, TensorSpec, sha256_file
 from onboard.inference import resolve_providers
-from onboard.routers import OnnxRouter, RouterInput
+from onboard.routers import ObservationLayout, OnnxRouter, RouterInput
 
 
-def export_router(path, width):
-    """A linear 'router' that prefers the cloud when feature 0 is positive."""
+def export_router(path, width, layout: ObservationLayout | None = None):
+    """A linear 'router' that prefers the cloud when feature 0 is positive; its layout goes to
+    the sidecar JSON beside it (features + local action + k = 4 by default)."""
+    import json
+
+    layout = layout or ObservationLayout(width - 2 - 12, 4)
+    assert layout.width == width
+    path.with_suffix(".json").write_text(json.dumps({"observation": layout.to_json()}))
     lin = torch.nn.Linear(width, 2)
     with torch.no_grad():
         lin.weight.zero_()
@@ -24,14 +30,21 @@ def export_router(path, width):
                      (TensorSpec("logits", (-1, 2), "float32"),))
 
 
-def test_onnx_router_decides_from_features_and_history(tmp_path):
-    spec = export_router(tmp_path / "router.onnx", 4 + 3 * 2)
-    router = OnnxRouter(spec)
+def test_onnx_router_decides_from_its_layout(tmp_path):
+    layout = ObservationLayout(4, history=2, local_action=True, network=True)
+    spec = export_router(tmp_path / "router.onnx", layout.width, layout)
+    router = OnnxRouter(spec, layout)
     hist = np.zeros((2, 3), np.float32)
-    assert router.decide(RouterInput(0.0, np.array([1, 0, 0, 0], np.float32), hist, None))
+    x = RouterInput(0.0, np.array([1, 0, 0, 0], np.float32), hist, None)
+    assert router.decide(x)
     assert not router.decide(RouterInput(0.0, np.array([-1, 0, 0, 0], np.float32), hist, None))
-    with pytest.raises(ValueError, match="expects 10 features"):
+    v = layout.vector(RouterInput(0.0, np.arange(4, dtype=np.float32), hist + 7, None,
+                                  np.array([8, 9], np.float32), np.array([0.1, 0.2])))
+    np.testing.assert_allclose(v, [0, 1, 2, 3, 8, 9, *[7] * 6, 0.1, 0.2], rtol=1e-6)
+    with pytest.raises(ValueError, match="router input has 15 values"):
         router.decide(RouterInput(0.0, np.zeros(5, np.float32), hist, None))
+    with pytest.raises(ValueError, match="takes 14 inputs but its layout"):
+        OnnxRouter(spec, ObservationLayout(4, history=1))
 
 
 def test_providers_keep_the_wanted_order_skip_missing_ones_and_end_with_cpu(monkeypatch):
@@ -50,11 +63,15 @@ def test_a_router_onnx_file_outside_a_bundle(tmp_path):
     from onboard.bundle import BundleError
     from onboard.routers import make_router
 
-    export_router(tmp_path / "mine.onnx", 10)
+    layout = ObservationLayout(4, history=2, local_action=False)
+    export_router(tmp_path / "mine.onnx", 10, layout)
     router = make_router("onnx", onnx_file=tmp_path / "mine.onnx")
-    assert router.name == "onnx:mine" and router.width == 10
+    assert router.name == "onnx:mine" and router.width == 10 and router.layout == layout
     hist = np.zeros((2, 3), np.float32)
     assert router.decide(RouterInput(0.0, np.array([1, 0, 0, 0], np.float32), hist, None))
+    (tmp_path / "mine.json").unlink()
+    with pytest.raises(BundleError, match="has no mine.json beside it"):
+        make_router("onnx", onnx_file=tmp_path / "mine.onnx")
     with pytest.raises(BundleError, match="does not exist"):
         make_router("onnx", onnx_file=tmp_path / "none.onnx")
     (tmp_path / "junk.onnx").write_bytes(b"not a model")

@@ -135,7 +135,7 @@ def test_defaults_match_the_brief():
     assert (c.address, c.deadline_ms, c.mode, c.payload, c.latency) == (
         "127.0.0.1:8001", 150.0, "deadline", "fp16", "none")
     assert (p.energy.local_J, p.energy.cloud_J, p.energy.per_byte_J) == (0.15, 1.5, 6.94e-5)
-    assert p.energy.idle_W == 0.0 and p.control.route is None
+    assert p.energy.idle_W == 3.0 and p.control.route is None
     assert (p.car.wheelbase_m, p.car.lidar_mount.x, p.car.camera_mount.pitch) == (0.325, 0.265,
                                                                                   0.12)
     assert p.energy.model().step_J(cloud=False) == 0.15

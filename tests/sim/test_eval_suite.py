@@ -1,0 +1,67 @@
+"""`sim eval --suite paper`: the JSON contract, the same episodes for every method, CI, plot."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sim.eval_suite import ci95, plan, row
+
+ROW_KEYS = {"method", "ENS", "NS", "SR", "RC", "infractions_per_m", "energy_J_per_m", "fps",
+            "cloud_fraction", "episodes", "ci95", "ends"}
+
+
+def test_ci95_is_the_student_t_half_width():
+    v = [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert ci95(v) == pytest.approx(2.78 * np.std(v, ddof=1) / np.sqrt(5))
+    assert np.isnan(ci95([3.0]))
+
+
+def test_the_plan_gives_every_seed_its_own_episodes():
+    pairs = plan("eval", 7, [0, 1])
+    assert len(pairs) == 14 and len(set(pairs)) == 14
+    assert {s for _, s in pairs} == set(range(7)) | set(range(1000, 1007))
+
+
+def test_rows_pool_per_metre_rates_and_carry_intervals():
+    eps = [{"route_length_m": 10.0, "progress_m": p, "distance_m": p, "collisions": c,
+            "max_deviation_m": 0.1, "success": p == 10.0, "n_local": 90, "n_cloud": 10,
+            "energy_J": 28.5, "max_step_J": 1.65, "decision_s": 1.0, "reason": "goal"}
+           for p, c in ((10.0, 0), (5.0, 1))]
+    r = row("x", eps)
+    assert set(r) == ROW_KEYS and r["episodes"] == 2
+    assert r["infractions_per_m"] == pytest.approx(1 / 15, abs=1e-6)  # pooled over 15 m
+    assert r["RC"] == pytest.approx(75.0) and r["ci95"]["RC"] > 0
+
+
+def test_the_suite_cli_json_table_and_plot(exported_bundle, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "sim", "eval", "--suite", "paper", "--models",
+                        str(exported_bundle), "--pedestrians", "2", "--episodes", "2",
+                        "--seeds", "0", "--methods", "local,periodic2,oracle,random",
+                        "--random-p", "0.5", "--workers", "2", "--json", "--table",
+                        str(tmp_path / "t.md"), "--plot", str(tmp_path / "p.png"),
+                        "--no-progress"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads(r.stdout)
+    assert doc["condition"]["name"] == "none" and doc["condition"]["timing"] == "modelled"
+    rows = {x["method"]: x for x in doc["rows"]}
+    assert list(rows) == ["local", "periodic2", "random", "oracle"]  # the suite's order
+    for x in rows.values():
+        assert set(x) == ROW_KEYS and x["episodes"] == 2 and set(x["ci95"]) > {"ENS", "NS"}
+    assert rows["local"]["cloud_fraction"] == 0.0
+    assert rows["periodic2"]["cloud_fraction"] == pytest.approx(0.5, abs=0.01)
+    assert 0.3 < rows["random"]["cloud_fraction"] < 0.7
+    assert (tmp_path / "t.md").read_text().startswith("| method | ENS")
+    assert (tmp_path / "p.png").stat().st_size > 10_000
+
+
+def test_a_method_the_bundle_cannot_run_is_one_clear_line(exported_bundle):
+    r = subprocess.run([sys.executable, "-m", "sim", "eval", "--models", str(exported_bundle),
+                        "--methods", "selective-query", "--episodes", "1"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no selective_query model" in r.stderr
+    assert "Traceback" not in r.stderr
