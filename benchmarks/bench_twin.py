@@ -1,7 +1,7 @@
 """Twin speed per stage at each density, measured in one process and interleaved (round 1: Low,
 High, Crowd; round 2: ...), so that load from other work on the machine hits every density alike.
 
-    .venv/bin/python benchmarks/bench_twin.py [--steps 400] [--rounds 5] [--densities low,high,crowd]
+    .venv/bin/python benchmarks/bench_twin.py [--steps 400] [--rounds 5] [--table]
 
 The expert drives (seed 0, the evaluation routes, a new episode whenever one ends); only
 ``TwinWorld.step`` is timed, split into the world's own stages (``world.timings``): physics
@@ -10,6 +10,8 @@ render (TinyRenderer), lidar (ray casts + noise) and the rest (odometry, progres
 observation). Per density it prints one JSON line with the best round's p50s (the least disturbed
 round, by whole-step p50) and the spread of the whole-step p50 over all rounds, then a summary line
 (Crowd/Low ratio, steps/s at High). ``--table`` also prints a Markdown table for BENCHMARKS.md.
+``--lidar-caster analytic`` measures the opt-in numpy LiDAR caster (sim/sensors.py), which does not
+reproduce the ray casts' ranges exactly; the default is the twin's own.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ STAGES = ("physics", "pedestrians", "render", "lidar")
 DENSITY_PEOPLE = {"low": 5, "medium": 15, "high": 30, "crowd": 70}
 
 
-def run_round(density: str, steps: int, seed: int = 0) -> dict[str, np.ndarray]:
+def run_round(density: str, steps: int, seed: int = 0, caster: str = "bullet"
+              ) -> dict[str, np.ndarray]:
     """Seconds per world step and per stage for ``steps`` expert-driven steps at ``density``."""
     from sim.expert import Expert
     from sim.routes import load_routes
@@ -32,6 +35,8 @@ def run_round(density: str, steps: int, seed: int = 0) -> dict[str, np.ndarray]:
 
     n = DENSITY_PEOPLE[density]
     world = TwinWorld()
+    if caster != "bullet":
+        world.lidar.caster = caster
     expert = Expert()
     routes = load_routes("eval")
     out: dict[str, list[float]] = {k: [] for k in ("step", *STAGES)}
@@ -75,12 +80,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--densities", default="low,high,crowd")
     ap.add_argument("--table", action="store_true", help="also print a Markdown table")
+    ap.add_argument("--lidar-caster", choices=("bullet", "analytic"), default="bullet")
     args = ap.parse_args()
     densities = [d.strip() for d in args.densities.split(",") if d.strip()]
     rounds: dict[str, list[dict[str, np.ndarray]]] = {d: [] for d in densities}
     for _ in range(args.rounds):
         for d in densities:
-            rounds[d].append(run_round(d, args.steps))
+            rounds[d].append(run_round(d, args.steps, caster=args.lidar_caster))
     rows = {d: summarize(rounds[d]) for d in densities}
     for d, row in rows.items():
         print(json.dumps({"density": d, "pedestrians": DENSITY_PEOPLE[d], **row}))

@@ -4,7 +4,9 @@ the build time) straight to file descriptors 1 and 2, which would corrupt ``--js
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
+from collections.abc import Callable
 
 
 @contextlib.contextmanager
@@ -28,4 +30,11 @@ with quiet_fds():
     import pybullet_data
     from pybullet_utils.bullet_client import BulletClient
 
-__all__ = ["BulletClient", "p", "pybullet_data", "quiet_fds"]
+
+def bind(client: BulletClient, name: str) -> Callable:
+    """``client.<name>`` resolved once: ``BulletClient.__getattr__`` runs ``inspect.isbuiltin`` and
+    builds a ``functools.partial`` on every call, and the twin calls PyBullet ~60 times a tick."""
+    return functools.partial(getattr(p, name), physicsClientId=client._client)
+
+
+__all__ = ["BulletClient", "bind", "p", "pybullet_data", "quiet_fds"]

@@ -35,13 +35,17 @@ class Box2D:
 
 def box_circle_distance(box: Box2D, centers: np.ndarray, radius: np.ndarray | float
                         ) -> np.ndarray:
-    """Gap between a box and discs (negative or zero when they touch)."""
-    local = to_frame(np.atleast_2d(centers), box.x, box.y, box.yaw)
-    dx = np.maximum(np.abs(local[:, 0]) - box.hx, 0.0)
-    dy = np.maximum(np.abs(local[:, 1]) - box.hy, 0.0)
-    inside = (np.abs(local[:, 0]) <= box.hx) & (np.abs(local[:, 1]) <= box.hy)
-    gap = np.hypot(dx, dy) - radius
-    return np.where(inside, -np.asarray(radius, dtype=np.float64) * np.ones(len(local)), gap)
+    """Gap between a box and discs (negative or zero when they touch).
+
+    On the twin's hot path (pedestrians waiting for the car, collisions), so ``to_frame``'s
+    arithmetic is inlined (the same operations, so the same bits) and each term computed once."""
+    rel = np.atleast_2d(np.asarray(centers, dtype=np.float64)) - (box.x, box.y)
+    c, s = np.cos(box.yaw), np.sin(box.yaw)
+    ax = np.abs(c * rel[:, 0] + s * rel[:, 1])
+    ay = np.abs(-s * rel[:, 0] + c * rel[:, 1])
+    gap = np.hypot(np.maximum(ax - box.hx, 0.0), np.maximum(ay - box.hy, 0.0)) - radius
+    inside = (ax <= box.hx) & (ay <= box.hy)
+    return np.where(inside, -np.asarray(radius, dtype=np.float64), gap)
 
 
 def boxes_overlap(a: Box2D, b: Box2D) -> bool:

@@ -58,25 +58,33 @@ class Crowd:
         length = np.maximum(self.path_len, 1e-9)[:, None]
         return np.where(length > 1e-6, d / length, 0.0)
 
-    def positions(self) -> np.ndarray:
-        return self.a + self.unit * self.u[:, None] + self.offset
+    def positions(self, unit: np.ndarray | None = None) -> np.ndarray:
+        """Where everyone stands (``unit``: this crowd's ``unit``, when the caller has it)."""
+        unit = self.unit if unit is None else unit
+        return self.a + unit * self.u[:, None] + self.offset
 
-    def headings(self) -> np.ndarray:
-        u = self.unit * self.direction[:, None]
+    def headings(self, unit: np.ndarray | None = None) -> np.ndarray:
+        u = (self.unit if unit is None else unit) * self.direction[:, None]
         return np.arctan2(u[:, 1], u[:, 0])
+
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """``positions()`` and ``headings()`` with the path directions computed once."""
+        unit = self.unit
+        return self.positions(unit), self.headings(unit)
 
     def step(self, dt: float, car: Box2D, car_speed: float) -> None:
         """Advance everyone by ``dt``; ``car`` is the car's body footprint."""
         if self.n == 0:
             return
         car_xy = np.array([car.x, car.y])
+        unit = self.unit  # a and b do not change within a step
         waiting = self.timer > 0
         self.timer = np.where(waiting, self.timer - dt, self.timer)
         moving = ~waiting & (self.kind != STANDING)
         advance = self.speed * dt * moving
         if self.avoid_stopped_car and abs(car_speed) < STOPPED_CAR_MPS:
-            advance = self._avoid_stopped_car(dt, car_xy, advance)
-        advance = self._wait_for_car(car, advance)
+            advance = self._avoid_stopped_car(dt, car_xy, advance, unit)
+        advance = self._wait_for_car(car, advance, unit)
         self.u = self.u + self.direction * advance
         length = self.path_len
         at_end = moving & (((self.direction > 0) & (self.u >= length))
@@ -84,16 +92,16 @@ class Crowd:
         self.u = np.clip(self.u, 0.0, length)
         self.direction = np.where(at_end, -self.direction, self.direction)
         self.timer = np.where(at_end, self.wait, self.timer)
-        far = np.hypot(*(self.positions() - car_xy).T) > 2 * AVOID_RADIUS_M
+        far = np.hypot(*(self.positions(unit) - car_xy).T) > 2 * AVOID_RADIUS_M
         decay = np.where(far, np.exp(-dt / 3.0), 1.0)[:, None]
         self.offset = self.offset * decay
 
-    def _avoid_stopped_car(self, dt: float, car_xy: np.ndarray, advance: np.ndarray
-                           ) -> np.ndarray:
+    def _avoid_stopped_car(self, dt: float, car_xy: np.ndarray, advance: np.ndarray,
+                           unit: np.ndarray) -> np.ndarray:
         """Walk around a stopped car: anyone whose line would pass within ``PASS_M`` of its
         centre side-steps away from that line while still walking on."""
-        rel = car_xy - self.positions()  # from each pedestrian to the car
-        walk = self.unit * self.direction[:, None]
+        rel = car_xy - self.positions(unit)  # from each pedestrian to the car
+        walk = unit * self.direction[:, None]
         ahead = np.einsum("ij,ij->i", walk, rel)
         miss = walk[:, 0] * rel[:, 1] - walk[:, 1] * rel[:, 0]  # signed distance of car to line
         near = (np.hypot(*rel.T) < AVOID_RADIUS_M + PASS_M) & (ahead > 0) & (np.abs(miss) < PASS_M)
@@ -104,13 +112,13 @@ class Crowd:
             self.offset = self.offset + (self.speed * dt * near * away)[:, None] * perp
         return advance
 
-    def _wait_for_car(self, car: Box2D, advance: np.ndarray) -> np.ndarray:
+    def _wait_for_car(self, car: Box2D, advance: np.ndarray, unit: np.ndarray) -> np.ndarray:
         """Hold still anyone whose step would take them closer than ``YIELD_GAP_M`` to the
         car's body (a side-step around a stopped car still goes on)."""
-        now = self.positions()
-        step = self.unit * (self.direction * advance)[:, None]
-        gap_now = box_circle_distance(car, now, self.radius)
-        gap_next = box_circle_distance(car, now + step, self.radius)
+        now = self.positions(unit)
+        step = unit * (self.direction * advance)[:, None]
+        gap_now, gap_next = box_circle_distance(  # one call for both: the same values
+            car, np.concatenate([now, now + step]), self.radius).reshape(2, -1)
         hold = (gap_next < YIELD_GAP_M) & (gap_next < gap_now)
         return np.where(hold, 0.0, advance)
 

@@ -4,6 +4,14 @@
 reset, so an episode depends on its seed alone, bit for bit); ``step(command)`` advances one
 control period (1/20 s by default) with physics substeps and returns the observation and whether
 the episode ended (PAPER.md: collision, deviation > 3 m, goal reached, 1500 steps).
+
+A tick is kept cheap without changing anything it produces (tests/sim/test_twin_speed_equivalence.py
+holds digests recorded before these measures): PyBullet functions are bound once instead of going
+through ``BulletClient.__getattr__``; pedestrians that did not move are not teleported again; the
+camera does not draw the car's own meshes, which never reach its frame (sim/sensors.py); obstacles
+out of the car's reach skip the separating-axis test. The LiDAR still casts its rays in PyBullet,
+whose cost is the beams that first hit a pedestrian (~15 us each); ``lidar.caster = "analytic"``
+is ~10x cheaper at Crowd but does not reproduce those ranges exactly (sim/sensors.py).
 """
 
 from __future__ import annotations
@@ -15,12 +23,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from onboard.route import RouteTracker
-from sim.bullet import BulletClient, p, pybullet_data, quiet_fds
+from sim.bullet import BulletClient, bind, p, pybullet_data, quiet_fds
 from sim.config import TwinConfig
 from sim.geometry import Box2D, box_circle_distance, boxes_overlap, wrap_angle
 from sim.pedestrians import CROSSING, STANDING, Crowd, spawn_crowd
 from sim.routes import Route
-from sim.sensors import Camera, Lidar
+from sim.sensors import Camera, Lidar, LidarScene
 from sim.types import Command, Image, Observation, Odometry, Pose2D, VehicleState
 
 REAR_WHEELS, FRONT_WHEELS, STEER_HINGES = (2, 3), (5, 7), (4, 6)
@@ -58,8 +66,16 @@ class TwinWorld:
         self._p.setAdditionalSearchPath(pybullet_data.getDataPath())
         self.camera = Camera(self._p, self.cfg.camera)
         self.lidar = Lidar(self._p, self.cfg.lidar)
+        pc = self._p
+        self._step_sim = bind(pc, "stepSimulation")
+        self._motor = bind(pc, "setJointMotorControl2")
+        self._base_pose = bind(pc, "getBasePositionAndOrientation")
+        self._base_velocity = bind(pc, "getBaseVelocity")
+        self._joint_states = bind(pc, "getJointStates")
+        self._reset_pose = bind(pc, "resetBasePositionAndOrientation")
         self.route: Route | None = None
         self.crowd: Crowd | None = None
+        self._scene: _SceneCache | None = None
         self.progress = EpisodeProgress()
         self.timings: dict[str, float] = {}  # seconds spent per stage in the last step
 
@@ -72,6 +88,7 @@ class TwinWorld:
         self.route, self.line = route, route.line
         pc = self._p
         pc.resetSimulation()
+        self.hidden_car_links: list[int] = []
         pc.setGravity(0, 0, -9.81)
         pc.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.cfg.physics_hz, numSubSteps=1,
                                      deterministicOverlappingPairs=1)
@@ -80,10 +97,13 @@ class TwinWorld:
         self.obstacle_ids = [self._build_obstacle(o) for o in route.obstacles]
         self.crowd = spawn_crowd(self.line, pedestrians, self.rng, self.cfg.pedestrians)
         self.ped_ids = self._build_pedestrians(self.crowd.n)
+        self._synced: tuple[np.ndarray, np.ndarray] | None = None
         self.camera.randomize(self.rng if self.cfg.randomize else None)
         if self.cfg.randomize:
             self._randomize_appearance()
         self._obstacle_boxes = [o.box() for o in route.obstacles if not o.is_round]
+        self._obstacle_reach = np.array([(b.x, b.y, np.hypot(b.hx, b.hy))
+                                         for b in self._obstacle_boxes]).reshape(-1, 3)
         self._poles = np.array([(o.x, o.y, o.radius) for o in route.obstacles if o.is_round]
                                ).reshape(-1, 3)
         self.k = 0
@@ -93,6 +113,8 @@ class TwinWorld:
         self.tracker = RouteTracker(self.line, self.cfg.goal_lookahead_m)
         self._odom_speed = self._odom_yaw_rate = 0.0
         self._sync_pedestrians()
+        if self.cfg.render:
+            self.hidden_car_links = self.camera.hide_unseen_links(self.car)
         state = self._vehicle_state()
         self._odom_pose = np.array([state.pose.x, state.pose.y, state.pose.yaw])
         self._last_xy = np.array([state.pose.x, state.pose.y])
@@ -194,8 +216,9 @@ class TwinWorld:
         self.speed_cmd += float(np.clip(speed_target - self.speed_cmd, -rate * dt, rate * dt))
         t0 = time.perf_counter()
         self._apply_actuators()
+        step_sim = self._step_sim
         for _ in range(cfg.substeps):
-            self._p.stepSimulation()
+            step_sim()
         self.k += 1
         state = self._vehicle_state()
         t1 = time.perf_counter()
@@ -213,30 +236,41 @@ class TwinWorld:
         return StepResult(self._observe(state), reason is not None, reason, hit)
 
     def _apply_actuators(self) -> None:
-        car, pc = self.cfg.car, self._p
+        car, motor = self.cfg.car, self._motor
         left, right = ackermann(self.steer_cmd, car.wheelbase_m, car.track_m)
-        pc.setJointMotorControl2(self.car, STEER_HINGES[0], p.POSITION_CONTROL,
-                                 targetPosition=left, force=WHEEL_FORCE)
-        pc.setJointMotorControl2(self.car, STEER_HINGES[1], p.POSITION_CONTROL,
-                                 targetPosition=right, force=WHEEL_FORCE)
+        motor(self.car, STEER_HINGES[0], p.POSITION_CONTROL, targetPosition=left,
+              force=WHEEL_FORCE)
+        motor(self.car, STEER_HINGES[1], p.POSITION_CONTROL, targetPosition=right,
+              force=WHEEL_FORCE)
         omega = self.speed_cmd / car.wheel_radius_m
         for w in REAR_WHEELS:
-            pc.setJointMotorControl2(self.car, w, p.VELOCITY_CONTROL, targetVelocity=omega,
-                                     force=WHEEL_FORCE)
+            motor(self.car, w, p.VELOCITY_CONTROL, targetVelocity=omega, force=WHEEL_FORCE)
 
     def _sync_pedestrians(self) -> None:
+        """Teleport the pedestrian bodies to the crowd's positions; only those that moved or
+        turned since the last sync (a reset to the same pose changes nothing in PyBullet)."""
         if not self.ped_ids:
             return
-        pos = self.crowd.positions()
-        yaw = self.crowd.headings()
+        pos, yaw = self.crowd.pose()
+        last = self._synced
+        if last is None or len(last[1]) != len(yaw):
+            moved = np.arange(len(yaw))
+        else:
+            moved = np.flatnonzero((pos != last[0]).any(axis=1) | (yaw != last[1]))
+        self._synced = (pos, yaw)
+        if not len(moved):
+            return
         z = self.cfg.pedestrians.height_m / 2
-        for pid, (x, y), h in zip(self.ped_ids, pos, yaw, strict=True):
-            self._p.resetBasePositionAndOrientation(pid, [x, y, z], [0, 0, np.sin(h / 2),
-                                                                     np.cos(h / 2)])
+        half = yaw[moved] / 2
+        sin, cos = np.sin(half).tolist(), np.cos(half).tolist()
+        reset, ids = self._reset_pose, self.ped_ids
+        for i, (x, y), s, c in zip(moved.tolist(), pos[moved].tolist(), sin, cos, strict=True):
+            reset(ids[i], [x, y, z], [0, 0, s, c])
 
     def _vehicle_state(self) -> VehicleState:
-        pos, orn = self._p.getBasePositionAndOrientation(self.car)
-        lin, ang = self._p.getBaseVelocity(self.car)
+        pos, orn = self._base_pose(self.car)
+        lin, ang = self._base_velocity(self.car)
+        self._car_pose = (pos, orn)
         yaw = p.getEulerFromQuaternion(orn)[2]
         speed = lin[0] * np.cos(yaw) + lin[1] * np.sin(yaw)
         self._yaw_rate = ang[2]
@@ -245,8 +279,10 @@ class TwinWorld:
 
     def _update_odometry(self, state: VehicleState) -> None:
         car = self.cfg.car
-        wheel = np.mean([self._p.getJointState(self.car, w)[1] for w in REAR_WHEELS])
-        self._odom_speed = wheel * car.wheel_radius_m * (1 + self.rng.normal(0, car.odom_speed_noise))
+        left, right = self._joint_states(self.car, REAR_WHEELS)
+        wheel = 0.5 * (left[1] + right[1])  # == np.mean of the two, bit for bit
+        self._odom_speed = wheel * car.wheel_radius_m * (
+            1 + self.rng.normal(0, car.odom_speed_noise))
         self._odom_yaw_rate = self._yaw_rate + self.rng.normal(0, car.odom_yaw_rate_noise)
         x, y, yaw = self._odom_pose
         yaw_mid = yaw + 0.5 * self._odom_yaw_rate * self.cfg.dt
@@ -274,14 +310,22 @@ class TwinWorld:
                      car.footprint_half_width_m)
 
     def _collision(self, box: Box2D) -> str | None:
-        if self.crowd.n and box_circle_distance(box, self.crowd.positions(),
-                                                self.crowd.radius).min() <= 0:
-            return "pedestrian"
-        if len(self._poles) and (box_circle_distance(box, self._poles[:, :2], self._poles[:, 2])
-                                 <= 0).any():
-            return "obstacle"
-        if any(boxes_overlap(box, ob) for ob in self._obstacle_boxes):
-            return "obstacle"
+        people = self.crowd.positions() if self.crowd.n else np.zeros((0, 2))
+        if len(people) or len(self._poles):  # pedestrians and poles in one call (same values)
+            gaps = box_circle_distance(box, np.concatenate([people, self._poles[:, :2]]),
+                                       np.r_[np.full(len(people), self.crowd.radius),
+                                             self._poles[:, 2]])
+            if len(people) and gaps[:len(people)].min() <= 0:
+                return "pedestrian"
+            if (gaps[len(people):] <= 0).any():
+                return "obstacle"
+        if len(self._obstacle_boxes):
+            # boxes whose circumcircles are apart cannot overlap: skip their SAT test
+            reach = self._obstacle_reach
+            near = np.hypot(reach[:, 0] - box.x, reach[:, 1] - box.y) <= (
+                reach[:, 2] + np.hypot(box.hx, box.hy) + 1e-6)
+            if any(boxes_overlap(box, self._obstacle_boxes[i]) for i in np.flatnonzero(near)):
+                return "obstacle"
         return None
 
     def _termination(self, hit: str | None, state: VehicleState) -> str | None:
@@ -312,11 +356,11 @@ class TwinWorld:
 
     def _observe(self, state: VehicleState) -> Observation:
         t = self.t
-        pos, orn = self._p.getBasePositionAndOrientation(self.car)
+        pos, orn = self._car_pose  # read by _vehicle_state for this very state
         t0 = time.perf_counter()
         image = Image(t, self.camera.render(pos, orn)) if self.cfg.render else None
         t1 = time.perf_counter()
-        scan = self.lidar.scan(t, pos, orn, self.rng)
+        scan = self.lidar.scan(t, pos, orn, self.rng, self._lidar_scene())
         self.timings["render"] = t1 - t0
         self.timings["lidar"] = time.perf_counter() - t1
         x, y, yaw = self._odom_pose
@@ -325,9 +369,31 @@ class TwinWorld:
         return Observation(t=t, image=image, scan=scan, odom=odom,
                            goal=self.goal_vector(state.pose), truth=state)
 
+    def _lidar_scene(self) -> LidarScene | None:
+        """The solids the analytic LiDAR caster intersects (None for PyBullet's ray casts)."""
+        if self.lidar.caster != "analytic":
+            return None
+        people = self.crowd.positions()
+        scene = self._scene
+        if scene is None or scene.route is not self.route or scene.n != len(people):
+            cfg = self.cfg.pedestrians
+            self._scene = scene = _SceneCache(self.route, len(people), LidarScene.build(
+                people, cfg.radius_m, cfg.height_m, self.route.obstacles))
+        scene.scene.discs[:len(people), :2] = people
+        return scene.scene
+
     def close(self) -> None:
         with contextlib.suppress(p.error):
             self._p.disconnect()
+
+
+@dataclass
+class _SceneCache:
+    """The analytic LiDAR's scene for one route and crowd size (rebuilt when either changes)."""
+
+    route: Route
+    n: int
+    scene: LidarScene
 
 
 def episode_rng(seed: int) -> np.random.Generator:
