@@ -142,9 +142,8 @@ def test_cloud_mode_and_payload_apply(exported_bundle, plain_server):
 
 
 def test_router_onnx_loads_that_file(exported_bundle, tmp_path):
-    from tests.onboard.test_onnx_router import export_router
-
     from onboard.bundle import load_bundle
+    from tests.onboard.test_onnx_router import export_router
 
     features = load_bundle(exported_bundle).model("local_head").output(
         "router_features").shape[-1]
