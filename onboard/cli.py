@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 COMMAND_MODULES = {
     "init": "onboard.profile.init",
     "drive": "onboard.drive",
+    "reward-check": "onboard.reward_check",
 }
 
 

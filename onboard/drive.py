@@ -44,6 +44,30 @@ def load_run_profile(args: argparse.Namespace):
     return with_overrides(load_profile(args.profile), overrides)
 
 
+def add_twin_args(p: argparse.ArgumentParser) -> None:
+    """``--profile FILE`` or ``--twin`` (the default twin profile), with the link overrides."""
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--profile", help="car profile TOML (a twin profile drives the twin)")
+    g.add_argument("--twin", action="store_true",
+                   help="the twin with its default profile (`sim serve --link 127.0.0.1:7500`)")
+    p.add_argument("--twin-address", metavar="HOST:PORT", help="twin.link")
+    p.add_argument("--vehicle-url", help="vehicle.url (the twin's bus)")
+    p.add_argument("--models", help="models.bundle")
+    p.add_argument("--cloud", metavar="HOST:PORT", help="cloud.address")
+
+
+def twin_run_profile(args: argparse.Namespace, overrides: dict | None = None):
+    """The profile of ``--profile`` or ``--twin`` with the flags' overrides applied."""
+    from onboard.profile import load_profile, twin_profile, with_overrides
+
+    profile = load_profile(args.profile) if args.profile else twin_profile()
+    extra = {key: getattr(args, flag) for flag, key in OVERRIDES.items()
+             if getattr(args, flag, None) is not None}
+    if extra.get("models.bundle") is not None:
+        extra["models.bundle"] = str(Path(extra["models.bundle"]).resolve())
+    return with_overrides(profile, {**extra, **(overrides or {})})
+
+
 def cmd_drive(args: argparse.Namespace) -> int:
     from onboard.assemble import assemble
 

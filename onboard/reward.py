@@ -4,8 +4,9 @@ PAPER.md (Eq. 2-6): r = (r_geo * r_speed * r_energy * r_action)^(1/4) - r_collis
 - r_geo = 1 - tanh(d_geo), d_geo the distance from the car to the nearest point of the route;
 - r_speed = v / m_v, m_v = 1.5 m/s (the car's measured speed);
 - r_energy = 1 - e / m_e, e this step's energy and m_e the most one step can cost;
-- r_action = 1(|r_speed| < 0.97) * 1(|d / d_m| < 0.97): zero for saturated actions (d the
-  executed steering, d_m its limit);
+- r_action = 1(|v / m_v| < 0.97) * 1(|d / d_m| < 0.97): zero for saturated actions, with v and
+  d the executed command's speed and steering (PAPER.md: the action's; the official code too),
+  d_m the steering limit;
 - r_collision: ``COLLISION_PENALTY`` on the step of a collision, which also ends the episode.
 
 Decisions, documented (the paper leaves them open; notes/unilcd.md has the official code's):
@@ -14,6 +15,8 @@ Decisions, documented (the paper leaves them open; notes/unilcd.md has the offic
   while keeping PPO's value targets on a scale its [256, 256] critic fits; the official code
   replaced the reward by -50 instead of subtracting. The penalty is subtracted, as the paper
   says, and the episode ends (the environment's job).
+- r_action reads the command, not the measured speed: saturation is a property of the action,
+  and the car knows its command exactly, so its own reward and the twin's agree on it.
 - Terms are clipped to [0, 1] before the product (a car reversing, or a step costing more than
   m_e with a long idle wait, would otherwise make the fourth root undefined).
 - The additive "standard reward" ablation: r = a_g r_geo + a_s r_speed + a_e r_energy
@@ -57,20 +60,23 @@ def _unit(x: float) -> float:
 
 
 def terms(d_geo_m: float, speed_mps: float, energy_J: float, max_energy_J: float,
-          steering_norm: float, collided: bool) -> tuple[float, float, float, float, float]:
-    """(r_geo, r_speed, r_energy, r_action, r_collision) of one step."""
+          steering_norm: float, command_speed_mps: float, collided: bool
+          ) -> tuple[float, float, float, float, float]:
+    """(r_geo, r_speed, r_energy, r_action, r_collision) of one step: ``speed_mps`` is the
+    car's speed, ``steering_norm`` and ``command_speed_mps`` the executed command."""
     r_geo = _unit(1.0 - math.tanh(max(d_geo_m, 0.0)))
     r_speed = speed_mps / M_V
-    r_action = float(abs(r_speed) < EPS and abs(steering_norm) < EPS)
+    r_action = float(abs(command_speed_mps / M_V) < EPS and abs(steering_norm) < EPS)
     r_energy = _unit(1.0 - energy_J / max_energy_J) if max_energy_J > 0 else 1.0
     return r_geo, _unit(r_speed), r_energy, r_action, COLLISION_PENALTY if collided else 0.0
 
 
 def step_reward(kind: str, d_geo_m: float, speed_mps: float, energy_J: float,
-                max_energy_J: float, steering_norm: float, collided: bool) -> RewardTerms:
+                max_energy_J: float, steering_norm: float, command_speed_mps: float,
+                collided: bool) -> RewardTerms:
     """The reward ``kind`` ("paper" or "additive") of one step, with its terms."""
     geo, speed, energy, action, collision = terms(d_geo_m, speed_mps, energy_J, max_energy_J,
-                                                  steering_norm, collided)
+                                                  steering_norm, command_speed_mps, collided)
     if kind == "paper":
         r = (geo * speed * energy * action) ** ALPHA - collision
     elif kind == "additive":

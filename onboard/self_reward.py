@@ -13,7 +13,7 @@ from the car's own sensors, per tick:
 - distance to the route: the car's own pose estimate (the autopilot's, or dead reckoning from
   odometry) against its route, with a ``RouteTracker`` (windowed, so a folded route cannot jump);
 - energy: the tick's joules from the car's books (the energy model of its profile);
-- action: the executed steering, normalised by its limit.
+- action: the executed command (steering normalised by its limit, speed).
 
 Optionally a near-miss term (``ttc_penalty``): the time to collision along the heading over the
 nearest return in the corridor, penalising ttc below ``ttc_s`` linearly (off by default, so that
@@ -36,7 +36,7 @@ STOPPED_MPS = 0.05
 
 @dataclass(frozen=True)
 class SelfRewardConfig:
-    margin_m: float = 0.05  # the footprint grown by this: contact, give or take the LiDAR's noise
+    margin_m: float = 0.03  # the footprint grown by this: less than a tick of travel at 1 m/s
     stuck_s: float = 1.0
     stuck_speed_mps: float = 0.3
     ttc_s: float = 0.0  # > 0: near-miss term below this time to collision
@@ -112,7 +112,7 @@ class SelfReward:
         hit = self.contact(scan)
         jammed = self.stuck(t, commanded_mps, measured_mps)
         terms = step_reward(self.cfg.reward, d_geo, measured_mps, energy_J, self.max_step_J,
-                            steering_norm, hit or jammed)
+                            steering_norm, commanded_mps, hit or jammed)
         evidence = {"d_geo_m": d_geo, "contact": float(hit), "stuck": float(jammed)}
         if self.cfg.ttc_s > 0:
             ttc = self.time_to_collision(scan, measured_mps)

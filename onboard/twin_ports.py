@@ -67,8 +67,9 @@ class TwinLink:
             raise LinkError(f"twin answered {type(reply).__name__} where sensors were due")
         return reply
 
-    def reset(self, seed: int, route: str, pedestrians: int | None = None) -> Sensors:
-        return self._sensors(Reset(seed, route, pedestrians))
+    def reset(self, seed: int, route: str, pedestrians: int | None = None,
+              scenario: str | None = None) -> Sensors:
+        return self._sensors(Reset(seed, route, pedestrians, scenario))
 
     def step(self, command: Command) -> Sensors:
         return self._sensors(Step(command))
@@ -110,8 +111,9 @@ class TwinPorts:
             return self.sensors.t if self.sensors is not None else 0.0
         return self._clock()
 
-    def reset(self, seed: int, route: str, pedestrians: int | None = None) -> Sensors:
-        self.sensors = self.link.reset(seed, route, pedestrians)
+    def reset(self, seed: int, route: str, pedestrians: int | None = None,
+              scenario: str | None = None) -> Sensors:
+        self.sensors = self.link.reset(seed, route, pedestrians, scenario)
         return self.sensors
 
     def advance(self, command: Command) -> Sensors:

@@ -11,7 +11,8 @@ length, then the binary blobs whose sizes the header lists in ``"blobs"``.
 
 Conversation (agent -> twin, twin's reply):
 - ``Hello`` -> ``Welcome`` (protocol, lockstep or not, period, route names, pedestrians);
-- ``Reset(seed, route, pedestrians)`` -> ``Sensors`` (a new episode);
+- ``Reset(seed, route, pedestrians, scenario)`` -> ``Sensors`` (a new episode; the scenario
+  ``pedestrian-ahead`` stands someone on the route a few metres ahead, for collision tests);
 - ``Step(command)`` -> ``Sensors``: lockstep only. The twin first waits (up to its barrier time,
   on the wall clock) until its vehicle device outputs ``command``, i.e. until the command the
   agent sent on the bus has arrived, then advances one period. A step whose command never
@@ -25,7 +26,7 @@ from __future__ import annotations
 import json
 import socket
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -55,6 +56,12 @@ class Welcome:
     routes: tuple[str, ...]  # route names the twin can reset to
     route_set: str  # what they came from (a set name or a route file), for plots
     pedestrians: int  # the count a Reset without one gets
+    waypoints: dict[str, tuple[tuple[float, float], ...]] = field(default_factory=dict)
+    # each route's waypoints: the car's mission (a real car has its route file), not privileged
+
+
+SCENARIOS = ("pedestrian-ahead",)
+DENSITIES = {"low": 5, "medium": 15, "high": 30, "crowd": 70}  # the paper's pedestrian counts
 
 
 @dataclass(frozen=True)
@@ -62,6 +69,7 @@ class Reset:
     seed: int
     route: str
     pedestrians: int | None = None  # None: the twin's own default
+    scenario: str | None = None  # "pedestrian-ahead": someone stands on the route ahead
 
 
 @dataclass(frozen=True)
@@ -104,6 +112,7 @@ class Progress:
     distance_m: float
     max_deviation_m: float
     collisions: int
+    deviation_m: float = 0.0  # now: the distance from the route (the reward's d_geo)
 
 
 @dataclass(frozen=True)
@@ -135,10 +144,11 @@ def encode(msg: Message) -> tuple[dict[str, Any], tuple[bytes, ...]]:
     if isinstance(msg, Welcome):
         return {"op": "welcome", "protocol": msg.protocol, "lockstep": msg.lockstep,
                 "period_s": msg.period_s, "routes": list(msg.routes),
-                "route_set": msg.route_set, "pedestrians": msg.pedestrians}, ()
+                "route_set": msg.route_set, "pedestrians": msg.pedestrians,
+                "waypoints": {k: [list(p) for p in v] for k, v in msg.waypoints.items()}}, ()
     if isinstance(msg, Reset):
         return {"op": "reset", "seed": msg.seed, "route": msg.route,
-                "pedestrians": msg.pedestrians}, ()
+                "pedestrians": msg.pedestrians, "scenario": msg.scenario}, ()
     if isinstance(msg, Hello):
         return {"op": "hello", "protocol": msg.protocol}, ()
     if isinstance(msg, Error):
@@ -158,7 +168,8 @@ def _encode_sensors(s: Sensors) -> tuple[dict[str, Any], tuple[bytes, ...]]:
               "truth": [tr.x, tr.y, tr.yaw, tr.speed_mps],
               "progress": {"route": pr.route, "route_length_m": pr.route_length_m,
                            "progress_m": pr.progress_m, "distance_m": pr.distance_m,
-                           "max_deviation_m": pr.max_deviation_m, "collisions": pr.collisions},
+                           "max_deviation_m": pr.max_deviation_m, "collisions": pr.collisions,
+                           "deviation_m": pr.deviation_m},
               "image": list(s.image.rgb.shape[:2]),
               "scan": [sc.angle_min, sc.angle_increment, sc.range_min, sc.range_max],
               "barrier_timeouts": s.barrier_timeouts}
@@ -182,11 +193,15 @@ def decode(header: dict[str, Any], blobs: list[bytes]) -> Message:
         if op == "welcome":
             return Welcome(str(header["protocol"]), bool(header["lockstep"]),
                            float(header["period_s"]), tuple(str(r) for r in header["routes"]),
-                           str(header["route_set"]), int(header["pedestrians"]))
+                           str(header["route_set"]), int(header["pedestrians"]),
+                           {str(k): tuple((float(x), float(y)) for x, y in v)
+                            for k, v in header.get("waypoints", {}).items()})
         if op == "reset":
-            peds = header.get("pedestrians")
+            peds, scenario = header.get("pedestrians"), header.get("scenario")
+            if scenario is not None and scenario not in SCENARIOS:
+                raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
             return Reset(int(header["seed"]), str(header["route"]),
-                         None if peds is None else int(peds))
+                         None if peds is None else int(peds), scenario)
         if op == "hello":
             return Hello(str(header.get("protocol", "")))
         if op == "error":
@@ -220,7 +235,8 @@ def _decode_sensors(h: dict[str, Any], blobs: list[bytes]) -> Sensors:
         truth=Truth(*(float(v) for v in h["truth"])),
         progress=Progress(str(pr["route"]), float(pr["route_length_m"]),
                           float(pr["progress_m"]), float(pr["distance_m"]),
-                          float(pr["max_deviation_m"]), int(pr["collisions"])),
+                          float(pr["max_deviation_m"]), int(pr["collisions"]),
+                          float(pr.get("deviation_m", 0.0))),
         barrier_timeouts=int(h.get("barrier_timeouts", 0)))
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry, Mount
+from onboard.twin_protocol import DENSITIES  # the paper's pedestrian counts, one record
 
-DENSITIES = {"low": 5, "medium": 15, "high": 30, "crowd": 70}
 MAX_RESOLUTION = 480
 
 

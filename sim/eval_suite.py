@@ -3,7 +3,10 @@
 One row per method with the paper's columns (ENS, NS, SR, RC, infractions/m, J/m, FPS, cloud
 fraction), each with a 95 % confidence interval over episodes (Student t), all methods on the
 same episodes (routes and seeds), episodes spread over worker processes. Everything runs in
-simulated time through the car's own control loop (sim/agent_policy.py): FPS is modelled.
+simulated time through the car's own control loop (sim/agent_policy.py): FPS is modelled. The
+car's LiDAR safety supervisor is off unless ``--supervisor``: as in the paper, the router's own
+effect on safety (calling the cloud when it matters) is what is measured; on the car the
+supervisor stays on beneath any router.
 
 Methods (``--methods`` picks a subset):
 - ``local``, ``cloud`` (the embedding), ``cloud-raw`` (the raw image): the fixed policies;
@@ -63,6 +66,7 @@ class Setting:
     mode: str
     deadline_s: float
     random_p: float = 0.0
+    supervisor: bool = False  # the paper's routers carry their own safety (see the docstring)
 
 
 class OracleRouter:
@@ -145,7 +149,8 @@ def _policy(method: str, setting: Setting):
         payload = "image" if method == "cloud-raw" else "embedding"
         _POLICIES[key] = AgentPolicy(
             setting.models, router=lambda b, m: make_router(method, b, m, setting),
-            payload=payload, supervisor=True, latency=setting.latency, mode=setting.mode,
+            payload=payload, supervisor=setting.supervisor, latency=setting.latency,
+            mode=setting.mode,
             deadline_s=setting.deadline_s, history=history, name=method)
     return _POLICIES[key]
 
@@ -323,9 +328,10 @@ def setting_from(args: argparse.Namespace) -> tuple[Setting, dict]:
     mode = args.cloud_mode if args.cloud_mode is not None else c.mode
     deadline = args.deadline_ms / 1000 if args.deadline_ms is not None else c.deadline_s
     s = Setting(str(Path(args.models).resolve()), pedestrians_of(args), args.routes, latency,
-                mode, deadline, args.random_p)
+                mode, deadline, args.random_p, args.supervisor)
     return s, {"name": args.condition, "latency": latency, "mode": mode,
                "deadline_ms": round(deadline * 1000, 3), "density": args.density,
+               "supervisor": args.supervisor,
                "pedestrians": s.pedestrians, "routes": args.routes}
 
 
@@ -373,6 +379,8 @@ def register(sub) -> None:
                    help=f"comma-separated subset of {', '.join(METHODS)}")
     p.add_argument("--random-p", type=float, default=0.3,
                    help="random's cloud probability when unilcd-history is not run with it")
+    p.add_argument("--supervisor", action="store_true",
+                   help="run every method with the car's LiDAR safety supervisor (default off)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--table", default=None, metavar="FILE.md", help="write a markdown table")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="NS vs cloud fraction, J/m")

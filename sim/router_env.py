@@ -17,7 +17,9 @@ the observation vector is ``onboard.routers.ObservationLayout.vector``, which th
   the car's speed, the tick's energy (the car profile's figures; idle power while waiting), the
   executed steering, collision. Every term is in ``info["reward_terms"]``.
 - Episodes end as in the paper: collision, goal, > 3 m off the route (terminated), 1500 steps
-  (truncated). Each reset draws a route (of ``routes``), a density (of ``densities``) and an
+  (truncated). The car's LiDAR supervisor is off by default (``supervisor``), as in the paper and
+  the evaluation suite: the router learns to buy safety with the cloud. Each reset draws a route
+  (of ``routes``), a density (of ``densities``) and an
   episode seed from the environment's generator; ``options={"route": i, "seed": s,
   "pedestrians": n}`` fixes them (evaluation).
 """
@@ -59,6 +61,7 @@ class RouterEnvConfig:
     history: int = 4
     network: bool = False
     reward: str = "paper"
+    supervisor: bool = False  # as in the paper (and the eval suite): the router's own safety
     energy: EnergyModel = EnergyModel()
     max_steps: int = 1500
 
@@ -90,7 +93,8 @@ class RouterEnv(gym.Env):
         self.router = ExternalRouter()
         cloud = EmulatedCloud(OnnxModel.load(self.bundle.model("cloud_head")),
                               network=latency, seed=seed or 0)
-        self.agent = Agent(self.bundle, self.router, cloud, SafetySupervisor(),
+        self.agent = Agent(self.bundle, self.router, cloud,
+                           SafetySupervisor() if cfg.supervisor else None,
                            AgentConfig(mode=mode, deadline_s=deadline_s, history=cfg.history))
         self.ports, self.vehicle = ObservationPorts(), CommandSink()
         self.loop = ControlLoop(self.agent, self.ports, self.vehicle, energy=cfg.energy)
@@ -139,7 +143,7 @@ class RouterEnv(gym.Env):
         terms = step_reward(
             self.cfg.reward, self.world.progress.deviation_m, result.obs.truth.speed_mps,
             self.loop.energy_J, self.max_step_J,
-            out.command.steering_rad / self.bundle.steering_max_rad,
+            out.command.steering_rad / self.bundle.steering_max_rad, out.command.speed_mps,
             result.reason == "collision")
         terminated = result.done and result.reason != "timeout"
         truncated = result.reason == "timeout"

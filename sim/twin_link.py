@@ -61,15 +61,27 @@ class LinkedWorld:
         self._seed, self._episodes = seed, 0
         self.reset(seed, next(iter(self.routes)), pedestrians)
 
-    def reset(self, seed: int, route: str, pedestrians: int | None = None) -> StepResult:
+    def reset(self, seed: int, route: str, pedestrians: int | None = None,
+              scenario: str | None = None) -> StepResult:
         if route not in self.routes:
             raise ValueError(f"unknown route {route!r}; have {', '.join(self.routes)}")
         with self.lock:
             n = self.pedestrians if pedestrians is None else pedestrians
             obs = self.world.reset(seed, self.routes[route], n)
+            if scenario == "pedestrian-ahead":
+                obs = self._pedestrian_ahead(seed)
             self.result = StepResult(obs, False, None, None)
             self.state = obs.truth
             return self.result
+
+    def _pedestrian_ahead(self, seed: int):
+        """Someone standing on the route 4-8 m ahead (the distance drawn from the seed, not
+        from the episode's own stream, so the rest of the episode is unchanged)."""
+        import numpy as np
+
+        s = float(np.random.default_rng([seed, 99]).uniform(4.0, 8.0))
+        self.world.add_pedestrians(self.world.line.point_at(s)[None])
+        return self.world.observe()
 
     def step(self, cmd: Command) -> VehicleState:
         if self.restart and self.result is not None and self.result.done:
@@ -93,12 +105,14 @@ class LinkedWorld:
                 image=o.image, scan=o.scan,
                 truth=Truth(s.pose.x, s.pose.y, s.pose.yaw, s.speed_mps),
                 progress=Progress(w.route.name, w.line.length, pr.progress_m, pr.distance_m,
-                                  pr.max_deviation_m, pr.collisions),
+                                  pr.max_deviation_m, pr.collisions, pr.deviation_m),
                 barrier_timeouts=barrier_timeouts)
 
     def welcome(self, lockstep: bool) -> Welcome:
+        waypoints = {n: tuple(map(tuple, r.line.points.round(4).tolist()))
+                     for n, r in self.routes.items()}
         return Welcome(PROTOCOL, lockstep, self.period_s, tuple(self.routes), self.route_set,
-                       self.pedestrians)
+                       self.pedestrians, waypoints)
 
     def close(self) -> None:
         self.world.close()
@@ -193,7 +207,7 @@ class TwinLinkServer:
                 return self.world.welcome(self.lockstep)
             if isinstance(msg, Reset):
                 with self._lock:
-                    self.world.reset(msg.seed, msg.route, msg.pedestrians)
+                    self.world.reset(msg.seed, msg.route, msg.pedestrians, msg.scenario)
                     self._last_step = time.monotonic()
             elif isinstance(msg, Step):
                 if not self.lockstep:

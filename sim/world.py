@@ -354,6 +354,11 @@ class TwinWorld:
         """The next route target (lookahead ahead of the progress point) in the car frame."""
         return self.tracker.goal(pose.x, pose.y, pose.yaw)
 
+    def observe(self) -> Observation:
+        """A fresh observation of the current state (after a scenario changed the scene; it
+        draws sensor noise from the episode's stream like any observation)."""
+        return self._observe(self._vehicle_state())
+
     def _observe(self, state: VehicleState) -> Observation:
         t = self.t
         pos, orn = self._car_pose  # read by _vehicle_state for this very state

@@ -9,12 +9,12 @@ from onboard.reward import COLLISION_PENALTY, step_reward, terms
 
 def test_each_term_of_the_paper_reward():
     g, s, e, a, c = terms(d_geo_m=0.5, speed_mps=0.9, energy_J=0.15, max_energy_J=1.65,
-                          steering_norm=0.2, collided=False)
+                          steering_norm=0.2, command_speed_mps=1.0, collided=False)
     assert g == pytest.approx(1 - math.tanh(0.5))
     assert s == pytest.approx(0.9 / 1.5)
     assert e == pytest.approx(1 - 0.15 / 1.65)
     assert (a, c) == (1.0, 0.0)
-    r = step_reward("paper", 0.5, 0.9, 0.15, 1.65, 0.2, False)
+    r = step_reward("paper", 0.5, 0.9, 0.15, 1.65, 0.2, 1.0, False)
     assert r.reward == pytest.approx((g * s * e * a) ** 0.25)
 
 
@@ -22,29 +22,31 @@ def test_each_term_of_the_paper_reward():
                                                       (1.45, 0.0, False), (0.5, 0.98, True),
                                                       (0.5, -0.98, True), (0.5, 0.96, False)])
 def test_saturated_actions_earn_nothing(speed, steer, saturated):
-    r = step_reward("paper", 0.0, speed, 0.15, 1.65, steer, False)
+    r = step_reward("paper", 0.0, 1.0, 0.15, 1.65, steer, speed, False)  # the command saturates
     assert (r.action == 0.0) == saturated and (r.reward == 0.0) == saturated
+    measured = step_reward("paper", 0.0, speed, 0.15, 1.65, 0.0, 1.0, False)
+    assert measured.action == 1.0  # the car's measured speed does not make an action saturated
 
 
 def test_a_cloud_step_costs_its_whole_reward_when_it_is_the_most_a_step_can_cost():
-    local = step_reward("paper", 0.1, 1.0, 0.15, 1.65, 0.0, False)
-    cloud = step_reward("paper", 0.1, 1.0, 1.65, 1.65, 0.0, False)
+    local = step_reward("paper", 0.1, 1.0, 0.15, 1.65, 0.0, 0.5, False)
+    cloud = step_reward("paper", 0.1, 1.0, 1.65, 1.65, 0.0, 0.5, False)
     assert cloud.energy == 0.0 and cloud.reward == 0.0 and local.reward > 0.8
 
 
 def test_collision_is_subtracted_and_terms_stay_in_unit_range():
-    hit = step_reward("paper", 0.2, 1.0, 0.15, 1.65, 0.0, True)
-    free = step_reward("paper", 0.2, 1.0, 0.15, 1.65, 0.0, False)
+    hit = step_reward("paper", 0.2, 1.0, 0.15, 1.65, 0.0, 0.5, True)
+    free = step_reward("paper", 0.2, 1.0, 0.15, 1.65, 0.0, 0.5, False)
     assert hit.reward == pytest.approx(free.reward - COLLISION_PENALTY)
-    odd = step_reward("paper", -1.0, -0.5, 5.0, 1.65, 0.0, False)  # reversing, over budget
+    odd = step_reward("paper", -1.0, -0.5, 5.0, 1.65, 0.0, 0.5, False)  # reversing, over budget
     assert 0.0 <= odd.geo <= 1.0 and odd.speed == 0.0 and odd.energy == 0.0
     assert odd.reward == 0.0
 
 
 def test_the_additive_ablation():
-    r = step_reward("additive", 0.0, 0.75, 0.15, 1.65, 0.0, False)
+    r = step_reward("additive", 0.0, 0.75, 0.15, 1.65, 0.0, 0.5, False)
     assert r.reward == pytest.approx(0.4 * 1.0 + 0.3 * 0.5 + 0.3 * (1 - 0.15 / 1.65))
-    hit = step_reward("additive", 0.0, 0.75, 0.15, 1.65, 0.0, True)
+    hit = step_reward("additive", 0.0, 0.75, 0.15, 1.65, 0.0, 0.5, True)
     assert hit.reward == pytest.approx(r.reward - 10.0) and hit.collision == 10.0
     with pytest.raises(ValueError, match="unknown reward 'sum'"):
-        step_reward("sum", 0, 0, 0, 1, 0, False)
+        step_reward("sum", 0, 0, 0, 1, 0, 0, False)

@@ -29,12 +29,12 @@ def sr():
 
 
 @pytest.mark.parametrize("point, hit", [
-    ((0.45, 0.0), True),  # 2 cm ahead of the bumper: within the 5 cm margin
-    ((0.50, 0.0), False),  # 7 cm ahead
-    ((0.2, 0.19), True),  # against the left flank
-    ((0.2, 0.23), False),
+    ((0.45, 0.0), True),  # 2 cm ahead of the bumper: within the 3 cm margin
+    ((0.47, 0.0), False),  # 4 cm ahead
+    ((0.2, 0.18), True),  # against the left flank
+    ((0.2, 0.2), False),
     ((-0.1, 0.0), True),  # at the rear bumper
-    ((-0.2, 0.0), False),
+    ((-0.12, 0.0), False),
 ])
 def test_contact_is_a_return_inside_the_grown_footprint(sr, point, hit):
     assert sr.contact(scan_at([point])) is hit
@@ -72,7 +72,7 @@ def test_stuck_needs_a_command_and_no_motion_for_long_enough(sr):
 def test_the_step_is_the_paper_reward_of_the_cars_own_evidence(sr):
     terms, ev = sr.step(0.0, Pose2D(0.0, 3.0, 0.4, 0.0), scan_at([(3.0, 0.0)]), 1.0, 1.0, 0.1,
                         0.15)
-    want = step_reward("paper", 0.4, 1.0, 0.15, 1.65, 0.1, False)
+    want = step_reward("paper", 0.4, 1.0, 0.15, 1.65, 0.1, 1.0, False)
     assert terms == want and ev["d_geo_m"] == pytest.approx(0.4) and ev["contact"] == 0.0
     hit, ev = sr.step(0.05, Pose2D(0.05, 3.05, 0.4, 0.0), scan_at([(0.44, 0.0)]), 1.0, 1.0,
                       0.1, 0.15)
