@@ -116,3 +116,20 @@ def install_router(bundle_dir: str | Path, onnx_path: str | Path, layout: Observ
             [TensorSpec("logits", (-1, 2), "float32")],
             {"observation": layout.to_json(), **meta})
     rewrite_manifest(bundle_dir, models={"router": spec})
+
+
+def install_crossq(bundle_dir: str | Path, run: str | Path, layout: ObservationLayout,
+                   meta: dict[str, Any]) -> None:
+    """The CrossQ actor (router_crossq.onnx + .json) and its full model (critic included, what
+    fine-tuning continues from: checkpoints/router_crossq.zip) into a bundle."""
+    import shutil
+
+    bundle_dir, run = Path(bundle_dir), Path(run)
+    for name in ("router_crossq.onnx", "router_crossq.json"):
+        shutil.copyfile(run / name, bundle_dir / name)
+    (bundle_dir / "checkpoints").mkdir(exist_ok=True)
+    shutil.copyfile(run / "router_crossq.zip", bundle_dir / "checkpoints" / "router_crossq.zip")
+    spec = ("router_crossq.onnx", [TensorSpec("features", (-1, layout.width), "float32")],
+            [TensorSpec("mu", (-1, 1), "float32"), TensorSpec("log_std", (-1, 1), "float32")],
+            {"observation": layout.to_json(), **meta})
+    rewrite_manifest(bundle_dir, models={"router_crossq": spec})

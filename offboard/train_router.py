@@ -103,6 +103,52 @@ def newest_checkpoint(folder: Path) -> tuple[Path, Path] | None:
     return max(found)[1:] if found else None
 
 
+def train_crossq(args: argparse.Namespace) -> dict:
+    """CrossQ in the same environment with Box actions through the car's hysteresis: the warm
+    start of on-car fine-tuning (``onboard finetune``), sized for the car (onboard.learner)."""
+    from dataclasses import replace
+
+    import torch
+
+    from offboard.router_export import install_crossq
+    from onboard.learner import LearnerConfig, export_actor, make_crossq
+    from onboard.routers import ObservationLayout
+
+    torch.set_num_threads(1)
+    cfg = replace(env_config(args), continuous=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    venv = make_vec_env(cfg, args.envs, args.seed)
+    width = venv.observation_space.shape[0]
+    t0 = time.monotonic()
+    model = make_crossq(width, args.seed, LearnerConfig(), env=venv,
+                        tensorboard_log=str(out / "tb"))
+    model.learn(args.timesteps, callback=EpisodeFigures(), progress_bar=not args.no_progress,
+                tb_log_name="crossq")
+    train_s = time.monotonic() - t0
+    batch = model.replay_buffer.sample(256).observations.cpu().numpy()
+    venv.close()
+    data, worst = export_actor(model, width, batch)
+    if worst > 1e-5:
+        raise RuntimeError(f"the exported CrossQ actor differs by {worst:.2e} (> 1e-5)")
+    features = width - 2 - 3 * cfg.history - 2 * cfg.network
+    layout = ObservationLayout(features, cfg.history, True, cfg.network)
+    summary = {"algo": "crossq", "timesteps": int(model.num_timesteps), "envs": args.envs,
+               "seed": args.seed, "env": {**asdict(cfg), "energy": asdict(cfg.energy)},
+               "net_arch": model.policy_kwargs.get("net_arch"), "train_s": round(train_s, 1),
+               "steps_per_s": round(model.num_timesteps / train_s, 1), "parity_max_abs": worst}
+    onnx_path = out / "router_crossq.onnx"
+    onnx_path.write_bytes(data)
+    side = {"observation": layout.to_json(), "kind": "crossq", "band": cfg.band,
+            "training": summary}
+    onnx_path.with_suffix(".json").write_text(json.dumps(side, indent=1))
+    model.save(str(out / "router_crossq.zip"))
+    (out / "train.json").write_text(json.dumps(summary, indent=1))
+    if args.install:
+        install_crossq(args.models, out, layout, {"training": summary, "band": cfg.band})
+    return summary
+
+
 def train(args: argparse.Namespace) -> dict:
     import torch
     from stable_baselines3 import PPO
@@ -119,7 +165,7 @@ def train(args: argparse.Namespace) -> dict:
     )
     from onboard.routers import ObservationLayout
 
-    torch.set_num_threads(1)  # the learner's MLPs are tiny; the twins need the cores
+    torch.set_num_threads(2)  # updates run while the twins wait; rollouts use tiny MLPs
     cfg = env_config(args)
     out = Path(args.out)
     ckpt = out / "checkpoints"
@@ -199,6 +245,8 @@ def register(sub) -> None:
     p.add_argument("--profile", default=None,
                    help="car profile whose [energy] figures the reward and books use, and "
                         "whose cloud.measured_latency (calib network) the twin emulates")
+    p.add_argument("--algo", choices=["ppo", "crossq"], default="ppo",
+                   help="ppo: the paper's router; crossq: the warm start of on-car fine-tuning")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=20_000, metavar="STEPS")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
@@ -212,11 +260,11 @@ def register(sub) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     if args.envs < 1 or args.timesteps < 1:
         raise ValueError("--envs and --timesteps must be >= 1")
-    summary = train(args)
+    summary = train_crossq(args) if args.algo == "crossq" else train(args)
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"trained {summary['timesteps']} steps in {summary['train_s']} s "
-              f"({summary['steps_per_s']} steps/s); router.onnx parity "
+        print(f"trained {summary['algo']} {summary['timesteps']} steps in "
+              f"{summary['train_s']} s ({summary['steps_per_s']} steps/s); ONNX parity "
               f"{summary['parity_max_abs']:.1e}; wrote {args.out}/")
     return 0

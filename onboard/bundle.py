@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 
 FORMAT = "unilcd-bundle/1"
-MODEL_KINDS = ("local_head", "cloud_head", "cloud_raw", "router", "selective_query")
+MODEL_KINDS = ("local_head", "cloud_head", "cloud_raw", "router", "selective_query",
+               "router_crossq")
 DTYPES = ("float32", "float16", "int64")
 
 
@@ -160,6 +161,30 @@ def router_spec_from_file(path: str | Path) -> ModelSpec:
                           f"outputs {[(t.name, t.shape) for t in outs.values()]}")
     return ModelSpec("router", path, sha256_file(path), (TensorSpec("features", (-1,
                      feats.shape[1]), "float32"),), (TensorSpec("logits", (-1, 2), "float32"),))
+
+
+def gaussian_spec_from_file(path: str | Path) -> ModelSpec:
+    """The spec of a CrossQ actor ONNX: ``features [-1, W] -> mu [-1, 1], log_std [-1, 1]``."""
+    import onnx
+
+    path = Path(path)
+    if not path.is_file():
+        raise BundleError(f"router file {path} does not exist")
+    try:
+        graph = onnx.load(str(path), load_external_data=False).graph
+    except Exception as e:  # onnx raises DecodeError and friends
+        raise BundleError(f"router file {path} is not an ONNX model: {e}") from None
+    ins = {v.name: v for v in graph.input}
+    outs = {v.name for v in graph.output}
+    if "features" not in ins or not {"mu", "log_std"} <= outs:
+        raise BundleError(f"router file {path} must map 'features' to 'mu' and 'log_std' "
+                          f"(a CrossQ actor); it has {sorted(ins)} -> {sorted(outs)}")
+    dims = ins["features"].type.tensor_type.shape.dim
+    width = dims[1].dim_value if len(dims) == 2 else 0
+    return ModelSpec("router", path, sha256_file(path),
+                     (TensorSpec("features", (-1, width), "float32"),),
+                     (TensorSpec("mu", (-1, 1), "float32"), TensorSpec("log_std", (-1, 1),
+                                                                       "float32")))
 
 
 def sha256_file(path: Path) -> str:

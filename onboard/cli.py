@@ -17,6 +17,7 @@ COMMAND_MODULES = {
     "init": "onboard.profile.init",
     "drive": "onboard.drive",
     "reward-check": "onboard.reward_check",
+    "finetune": "onboard.finetune",
 }
 
 

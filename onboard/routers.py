@@ -220,6 +220,82 @@ class OnnxRouter:
         return bool(logits[1] > logits[0])
 
 
+class Hysteresis:
+    """A continuous router action a in [-1, 1] as a decision: cloud once a > band, local once
+    a < -band, and in between whatever was decided last, so a policy hovering around 0 does not
+    chatter between local and cloud every tick."""
+
+    def __init__(self, band: float = 0.1) -> None:
+        if not 0.0 <= band < 1.0:
+            raise ValueError(f"hysteresis band must be in [0, 1), got {band}")
+        self.band = band
+        self.cloud = False
+
+    def reset(self) -> None:
+        self.cloud = False
+
+    def __call__(self, a: float) -> bool:
+        if a > self.band:
+            self.cloud = True
+        elif a < -self.band:
+            self.cloud = False
+        return self.cloud
+
+
+class GaussianRouter:
+    """A CrossQ actor as a router: its ONNX gives (mu, log_std) of a tanh-squashed Gaussian over
+    a in [-1, 1]; exploring, a = tanh(mu + std * noise) is drawn here on the car (the learner
+    never runs in the loop), else a = tanh(mu); ``Hysteresis`` turns a into the decision. The
+    session can be swapped between ticks (``swap``: one reference assignment, atomic)."""
+
+    def __init__(self, model, layout: ObservationLayout, band: float = 0.1,
+                 explore: bool = False, seed: int = 0, name: str = "crossq") -> None:
+        self.model, self.layout = model, layout
+        self.hysteresis = Hysteresis(band)
+        self.explore = explore
+        self.rng = np.random.default_rng(seed)
+        self.name = name
+        self.last_action = 0.0  # what the learner is told this tick's action was
+        self.version = 0
+
+    @classmethod
+    def from_file(cls, path: str | Path, providers=("cpu",), threads: int = 1, **kw
+                  ) -> GaussianRouter:
+        import json
+
+        from onboard.bundle import BundleError, gaussian_spec_from_file
+        from onboard.inference import OnnxModel
+
+        spec = gaussian_spec_from_file(path)
+        side = Path(path).with_suffix(".json")
+        try:
+            doc = json.loads(side.read_text())
+            layout = ObservationLayout.from_json(doc["observation"])
+        except (OSError, KeyError, ValueError) as e:
+            raise BundleError(f"{side}: the router's layout is missing or malformed: {e}"
+                              ) from None
+        kw.setdefault("band", float(doc.get("band", 0.1)))
+        return cls(OnnxModel.load(spec, providers, threads), layout,
+                   name=f"crossq:{Path(path).stem}", **kw)
+
+    def swap(self, model) -> None:
+        self.model = model
+        self.version += 1
+
+    def reset(self) -> None:
+        self.hysteresis.reset()
+
+    def dist(self, x: RouterInput) -> tuple[float, float]:
+        out = self.model.run({"features": self.layout.vector(x)[None]})
+        return float(out["mu"][0, 0]), float(out["log_std"][0, 0])
+
+    def decide(self, x: RouterInput) -> bool:
+        mu, log_std = self.dist(x)
+        u = mu + np.exp(log_std) * self.rng.standard_normal() if self.explore else mu
+        self.last_action = float(np.tanh(u))
+        return self.hysteresis(self.last_action)
+
+
 class ExternalRouter:
     """Decides what it is told: a training environment or a fine-tuning learner sets
     ``choice`` before each tick."""
@@ -295,12 +371,25 @@ def make_router(kind: str, *, period: int = 5, lidar_threshold_m: float = 2.0, b
         return LidarProximityRouter(lidar_threshold_m)
     if kind == "onnx":
         if onnx_file is not None:
+            if _is_gaussian(onnx_file):
+                return GaussianRouter.from_file(onnx_file, providers, threads)
             return OnnxRouter.from_file(onnx_file, providers, threads)
         if bundle is None:
             raise ValueError("the onnx router needs a model bundle with a router model")
         return OnnxRouter(bundle.model("router"), bundle_router_layout(bundle), providers,
                           threads)
     raise ValueError(f"unknown router {kind!r}; choose local, cloud, periodic, lidar or onnx")
+
+
+def _is_gaussian(path: str | Path) -> bool:
+    """A CrossQ actor (outputs mu, log_std), by its sidecar's ``kind``."""
+    import json
+
+    side = Path(path).with_suffix(".json")
+    try:
+        return json.loads(side.read_text()).get("kind") == "crossq"
+    except (OSError, ValueError):
+        return False
 
 
 def bundle_router_layout(bundle) -> ObservationLayout:

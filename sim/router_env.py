@@ -12,7 +12,9 @@ the observation vector is ``onboard.routers.ObservationLayout.vector``, which th
   current local action, the last k (steering, speed, from-cloud) history entries (k = 0 is the
   no-history ablation) and, with ``network=True``, the smoothed round-trip time and
   deadline-miss rate the car has seen.
-- Action: Discrete(2). In blocking mode, ticks spent waiting for a reply ignore the action.
+- Action: Discrete(2); with ``continuous`` a Box(-1, 1, (1,)) through the car's hysteresis
+  (cloud above +band, local below -band: CrossQ needs a Box). In blocking mode, ticks spent
+  waiting for a reply ignore the action.
 - Reward: the paper's (or the additive ablation), from the twin's truth: distance to the route,
   the car's speed, the tick's energy (the car profile's figures; idle power while waiting), the
   executed steering, collision. Every term is in ``info["reward_terms"]``.
@@ -40,7 +42,7 @@ from onboard.energy import EnergyModel
 from onboard.inference import OnnxModel
 from onboard.metrics import episode_metrics
 from onboard.reward import step_reward
-from onboard.routers import ExternalRouter, ObservationLayout
+from onboard.routers import ExternalRouter, Hysteresis, ObservationLayout
 from onboard.safety import SafetySupervisor
 from sim.agent_policy import CommandSink, ObservationPorts
 from sim.conditions import condition
@@ -62,6 +64,8 @@ class RouterEnvConfig:
     network: bool = False
     reward: str = "paper"
     supervisor: bool = False  # as in the paper (and the eval suite): the router's own safety
+    continuous: bool = False  # Box(-1, 1, (1,)) actions through a hysteresis (CrossQ)
+    band: float = 0.1
     energy: EnergyModel = EnergyModel()
     max_steps: int = 1500
 
@@ -102,7 +106,9 @@ class RouterEnv(gym.Env):
         self.layout = ObservationLayout(features, cfg.history, True, cfg.network)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.layout.width,),
                                                 np.float32)
-        self.action_space = gym.spaces.Discrete(2)
+        self.action_space = (gym.spaces.Box(-1.0, 1.0, (1,), np.float32) if cfg.continuous
+                             else gym.spaces.Discrete(2))
+        self.hysteresis = Hysteresis(cfg.band)
         self.world = TwinWorld(replace(TwinConfig(), max_steps=cfg.max_steps))
         self.routes = load_routes(cfg.routes)
         wait = deadline_s if mode == "deadline" else self.agent.cfg.blocking_timeout_s
@@ -125,13 +131,17 @@ class RouterEnv(gym.Env):
         episode_seed = int(opts.get("seed", rng.integers(2**31 - 1)))
         self._obs = self.world.reset(episode_seed, route, peds)
         self.agent.reset(seed=episode_seed)
+        self.hysteresis.reset()
         self.loop.reset_episode()
         self._k = 0
         self._episode = {"route": route.name, "seed": episode_seed, "pedestrians": peds}
         return self._vector(), dict(self._episode)
 
     def step(self, action):
-        self.router.choice = bool(int(action))
+        if self.cfg.continuous:
+            self.router.choice = self.hysteresis(float(np.asarray(action).ravel()[0]))
+        else:
+            self.router.choice = bool(int(action))
         obs = self._obs
         self.ports.obs = obs
         out = self.loop.tick(self._k, obs.t)

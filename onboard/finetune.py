@@ -1,0 +1,380 @@
+"""``python -m onboard finetune``: fine-tune the router online with CrossQ, inside the car's loop.
+
+The car's own ``ControlLoop`` drives (the safety supervisor stays on); the router is a CrossQ
+actor (``GaussianRouter``: exploration drawn here, on the car, from its mu and log_std) whose
+ONNX session the learner thread (``onboard.learner``) replaces every few hundred updates. Each
+tick hands the learner one transition (observation, action, reward, next observation); the
+reward is the car's own (``--reward onboard``: LiDAR, odometry, its route and books; see
+``onboard.self_reward``) or, on the twin, the twin's truth (``--reward privileged``), the same
+formula either way. The loop never waits for the learner.
+
+A guard reverts to the previous router when the running reward of a new one drops by more than
+``--guard-margin`` over ``--guard-window`` ticks, and says so. The learner checkpoints the model
+and the replay buffer every ``--checkpoint-s`` seconds; after a crash or SIGKILL, ``--resume
+DIR`` continues from the last checkpoint.
+
+On the twin (lockstep), ``ens_before`` and ``ens_after`` are measured by this command on the
+same held-out episodes (seeds 90000 + i, exploration and learning off); between them it
+fine-tunes for ``--minutes`` of wall-clock time on other episodes, paced at ``--rate`` Hz (the
+car's rate, so the loop's jitter is measured as on the car). On a car there are no episodes to
+replay: it fine-tunes for ``--minutes`` at the profile's rate and reports the running reward.
+
+``--json`` prints ``{"ens_before", "ens_after", "steps", "updates", "swaps", "reverts",
+"wall_s"}`` and more (updates/s, loop jitter, the learner's last losses).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+HELD_OUT_SEED = 90000
+TRAIN_SEED = 100
+
+
+class SwapGuard:
+    """Revert a swap whose router earns clearly less than the one it replaced."""
+
+    def __init__(self, margin: float = 0.1, window: int = 200) -> None:
+        self.margin, self.window = margin, window
+        self.recent: deque[float] = deque(maxlen=window)
+        self.previous: tuple[object, float] | None = None  # (model, its mean reward)
+        self.since_swap = 0
+        self.reverts = 0
+
+    def swapped(self, old_model) -> None:
+        if len(self.recent) >= self.window // 2:
+            self.previous = (old_model, float(np.mean(self.recent)))
+        self.recent.clear()
+        self.since_swap = 0
+
+    def observe(self, reward: float):
+        """This tick's reward; returns the model to revert to, or None."""
+        self.recent.append(reward)
+        self.since_swap += 1
+        if self.previous is None or self.since_swap < self.window:
+            return None
+        old, old_mean = self.previous
+        self.previous = None
+        if float(np.mean(self.recent)) < old_mean - self.margin:
+            self.reverts += 1
+            self.recent.clear()
+            return old
+        return None
+
+
+class Finetune:
+    """The pieces of one run: loop, router, learner, guard, rewards, recorder."""
+
+    def __init__(self, parts, ports, args, out: Path) -> None:
+        from onboard.learner import Learner, LearnerConfig
+        from onboard.routers import GaussianRouter, ObservationLayout
+
+        self.parts, self.ports, self.args, self.out = parts, ports, args, out
+        agent = parts.agent
+        features = agent.bundle.model("local_head").output("router_features").shape[-1]
+        self.layout = ObservationLayout(features, agent.cfg.history, True, args.network)
+        width = self.layout.width
+        model = self._warm_start(width)
+        cfg = LearnerConfig(checkpoint_s=args.checkpoint_s, swap_every=args.swap_every)
+        self.router = GaussianRouter(None, self.layout, band=args.band, explore=True,
+                                     seed=args.seed)
+        self.learner = Learner(model, width, out / "learner", self._on_swap, cfg)
+        from onboard.learner import SessionModel, export_actor
+
+        data, worst = export_actor(model, width)
+        self.router.swap(SessionModel(data))
+        self.start_parity = worst
+        agent.swap_router(self.router)
+        self.guard = SwapGuard(args.guard_margin, args.guard_window)
+        self.recorder = parts.open_recorder(out / "run.mcap")
+        self.loop = parts.loop(ports, self.recorder)
+        self._lock = threading.Lock()
+        self._pending = None  # a swap the learner made, applied between ticks
+
+    def _warm_start(self, width: int):
+        from onboard.learner import Learner, load_crossq
+
+        a = self.args
+        if a.resume:
+            return Learner.resume(a.resume, width)
+        path = Path(a.warm_start) if a.warm_start else \
+            self.parts.agent.bundle.root / "checkpoints" / "router_crossq.zip"
+        if not path.is_file():
+            raise ValueError(f"no CrossQ router to start from at {path}: train one with "
+                             "`python -m offboard train-router --algo crossq --install`, or "
+                             "give --warm-start FILE")
+        return load_crossq(path, width)
+
+    def _on_swap(self, model, n: int) -> None:  # the learner thread
+        with self._lock:
+            self._pending = (model, n)
+
+    def apply_swap(self, t: float) -> None:
+        """Between ticks: the learner's newest router, or the guard's revert."""
+        with self._lock:
+            pending, self._pending = self._pending, None
+        if pending is not None:
+            self.guard.swapped(self.router.model)
+            self.router.swap(pending[0])
+            self.recorder.scalars("/events/swap", t, {"swap": pending[1],
+                                                      "updates": self.learner.stats.updates})
+
+    def observe_reward(self, t: float, reward: float) -> None:
+        back = self.guard.observe(reward)
+        if back is not None:
+            self.router.swap(back)
+            self.recorder.scalars("/events/revert", t, {"reverts": self.guard.reverts})
+            print(f"finetune: reverted to the previous router (its reward was higher by more "
+                  f"than {self.guard.margin})", file=sys.stderr, flush=True)
+
+    def vector(self, sensors) -> np.ndarray:
+        ri = self.parts.agent.observe(sensors.t, sensors.image.rgb, sensors.goal, sensors.scan)
+        return self.layout.vector(ri)
+
+    # -- the twin ------------------------------------------------------------------------------
+
+    def evaluate(self, plan) -> float:
+        """Mean ENS of the deterministic router on ``plan`` (no learning)."""
+        from onboard.episodes import drive_twin_episode
+        from onboard.metrics import episode_metrics
+
+        self.router.explore = False
+        scores = []
+        for route, seed in plan:
+            o = drive_twin_episode(self.loop, self.ports, route, seed, self.args.pedestrians)
+            scores.append(episode_metrics(o.stats).ENS)
+        self.router.explore = True
+        return float(np.mean(scores)) if scores else float("nan")
+
+    def train_on_twin(self, minutes: float) -> dict:
+        """Fine-tune on training episodes for ``minutes`` of wall-clock time, paced at
+        ``--rate``; returns the steps and the loop's jitter."""
+        from onboard.loop import RateLoop
+        from onboard.reward import step_reward
+        from onboard.route import Polyline
+        from onboard.self_reward import SelfReward
+
+        a, ports, loop = self.args, self.ports, self.loop
+        welcome = ports.link.welcome
+        energy = self.parts.energy
+        max_step_J = energy.max_step_J(self.parts.agent.cloud.bytes_per_request) + \
+            energy.wait_J(self.parts.profile.cloud.deadline_s)
+        steer_max = self.parts.agent.bundle.steering_max_rad
+        end = time.monotonic() + 60.0 * minutes
+        sched = RateLoop(a.rate) if a.rate > 0 else None
+        state = {"episode": 0, "steps": 0}
+        wait_sent = getattr(loop.vehicle, "wait_sent", None)
+
+        def new_episode():
+            routes = list(welcome.routes)
+            i = state["episode"]
+            route = routes[i % len(routes)]
+            s = ports.reset(TRAIN_SEED + i, route, a.pedestrians)
+            self.parts.agent.reset(TRAIN_SEED + i)
+            loop.reset_episode()
+            state.update(episode=i + 1, k=0, obs=self.vector(s),
+                         self_reward=SelfReward(Polyline(np.asarray(welcome.waypoints[route])),
+                                                max_step_J, self.parts.profile.car))
+
+        def step(k_global: int, now: float) -> bool:
+            self.apply_swap(now)
+            loop.tick(state["k"], ports.now)
+            action = self.router.last_action
+            if wait_sent is not None:
+                wait_sent(0.1)
+            s = ports.advance(loop.sent)
+            state["k"] += 1
+            state["steps"] += 1
+            cmd, steer = loop.sent, loop.sent.steering_rad / steer_max
+            if a.reward == "privileged":
+                hit = s.done and s.reason == "collision"
+                terms = step_reward("paper", s.progress.deviation_m, s.truth.speed_mps,
+                                    loop.energy_J, max_step_J, steer, cmd.speed_mps, hit)
+            else:
+                terms, _ = state["self_reward"].step(s.t, s.odom.pose, s.scan,
+                                                     s.odom.speed_mps, cmd.speed_mps, steer,
+                                                     loop.energy_J)
+            self.recorder.scalars("/reward", s.t, terms.as_dict())
+            nxt = self.vector(s)
+            terminated = s.done and s.reason != "timeout"
+            self.learner.offer(state["obs"], action, terms.reward, nxt, terminated,
+                               s.reason == "timeout")
+            self.observe_reward(s.t, terms.reward)
+            state["obs"] = nxt
+            if state["steps"] % 100 == 0:
+                self._record_learner(s.t)
+            if s.done:
+                new_episode()
+            return time.monotonic() < end
+
+        new_episode()
+        if sched is not None:
+            sched.run(step)
+            jitter = {k: round(v, 3) for k, v in sched.jitter_ms().items()}
+        else:
+            k = 0
+            while step(k, time.monotonic()):
+                k += 1
+            jitter = None
+        return {"steps": state["steps"], "episodes": state["episode"], "jitter_ms": jitter,
+                "overruns": sched.stats.overruns if sched else None}
+
+    # -- a car ---------------------------------------------------------------------------------
+
+    def train_on_car(self, minutes: float) -> dict:
+        """Fine-tune on the wall clock at the profile's rate until ``minutes`` pass, the route
+        ends or the run is stopped. A tick's reward is only known at the next tick, so each
+        transition is handed over one tick late."""
+        from onboard.loop import RateLoop
+        from onboard.self_reward import SelfReward
+
+        loop, agent, energy = self.loop, self.parts.agent, self.parts.energy
+        max_step_J = energy.max_step_J(agent.cloud.bytes_per_request) + energy.wait_J(
+            self.parts.profile.cloud.deadline_s)
+        sr = SelfReward(self.ports.tracker.line, max_step_J, self.parts.profile.car)
+        steer_max = agent.bundle.steering_max_rad
+        end = time.monotonic() + 60.0 * minutes
+        state = {"prev": None, "steps": 0, "rewards": []}
+
+        def step(k: int, now: float) -> bool:
+            self.apply_swap(now)
+            out = loop.tick(k, now)
+            snap = loop.snapshot
+            if out is None or snap is None:  # stale or failed: the car stopped; no transition
+                state["prev"] = None
+                return time.monotonic() < end
+            obs = self.layout.vector(agent.observe(now, snap.image.rgb, snap.goal, snap.scan))
+            if state["prev"] is not None:
+                p_obs, p_a, p_cmd, p_J = state["prev"]
+                terms, _ = sr.step(now, snap.pose, snap.scan, snap.speed_mps or 0.0,
+                                   p_cmd.speed_mps, p_cmd.steering_rad / steer_max, p_J)
+                self.learner.offer(p_obs, p_a, terms.reward, obs, snap.done, False)
+                self.observe_reward(now, terms.reward)
+                self.recorder.scalars("/reward", now, terms.as_dict())
+                state["rewards"].append(terms.reward)
+            state["prev"] = (obs, self.router.last_action, loop.sent, loop.energy_J)
+            state["steps"] += 1
+            if state["steps"] % 100 == 0:
+                self._record_learner(now)
+            return time.monotonic() < end and not snap.done
+
+        sched = RateLoop(self.parts.rate_hz)
+        sched.run(step)
+        r = state["rewards"]
+        third = max(len(r) // 3, 1)
+        return {"steps": state["steps"], "episodes": 1,
+                "jitter_ms": {k: round(v, 3) for k, v in sched.jitter_ms().items()},
+                "overruns": sched.stats.overruns,
+                "reward_first_third": float(np.mean(r[:third])) if r else None,
+                "reward_last_third": float(np.mean(r[-third:])) if r else None}
+
+    def _record_learner(self, t: float) -> None:
+        st = self.learner.stats
+        self.recorder.scalars("/learner", t, {"updates": st.updates, "swaps": st.swaps,
+                                              "transitions": st.transitions,
+                                              "dropped": st.dropped, **st.losses})
+
+
+def cmd_finetune(args: argparse.Namespace) -> int:
+    from onboard.assemble import assemble
+    from onboard.drive import STAMP_FORMAT, twin_run_profile
+    from onboard.episodes import episode_plan
+    from onboard.twin_protocol import DENSITIES
+
+    if args.pedestrians is None and args.density is not None:
+        args.pedestrians = DENSITIES[args.density]
+    # the agent needs its cloud client; its router is then replaced by the CrossQ one
+    profile = twin_run_profile(args, {"router.kind": "cloud"})
+    if profile.is_twin and not profile.twin.lockstep:
+        raise ValueError("finetune on the twin runs in lockstep (before/after on the same "
+                         "episodes): use a lockstep twin profile, or --twin")
+    out = Path(args.out or Path(profile.telemetry.dir) / ("finetune-" +
+                                                            time.strftime(STAMP_FORMAT)))
+    out.mkdir(parents=True, exist_ok=True)
+    parts = assemble(profile)
+    ports = parts.open_ports()
+    t0 = time.monotonic()
+    run = None
+    try:
+        parts.vehicle.connect()
+        parts.vehicle.arm()
+        run = Finetune(parts, ports, args, out)
+        if profile.is_twin:
+            held_out = list(episode_plan(list(ports.link.welcome.routes), args.eval_episodes,
+                                         HELD_OUT_SEED))
+            before = run.evaluate(held_out)
+            print(f"finetune: ENS before {before:.2f} on {len(held_out)} held-out episodes",
+                  file=sys.stderr, flush=True)
+            run.learner.start()
+            trained = run.train_on_twin(args.minutes)
+            run.learner.stop()
+            after = run.evaluate(held_out)
+            print(f"finetune: ENS after {after:.2f}", file=sys.stderr, flush=True)
+        else:  # a car: no episodes to replay, the running reward tells
+            before = after = float("nan")
+            run.learner.start()
+            trained = run.train_on_car(args.minutes)
+            run.learner.stop()
+    finally:
+        if run is not None:
+            if run.learner.is_alive():
+                run.learner.stop()
+            run.recorder.close()
+        parts.vehicle.close()
+        ports.close()
+    st = run.learner.stats
+    learn_s = 60.0 * args.minutes
+    result = {"ens_before": None if np.isnan(before) else round(before, 4),
+              "ens_after": None if np.isnan(after) else round(after, 4),
+              "steps": trained["steps"], "updates": st.updates, "swaps": st.swaps,
+              "reverts": run.guard.reverts, "wall_s": round(time.monotonic() - t0, 1),
+              "updates_per_s": round(st.rate(learn_s), 2), "episodes": trained["episodes"],
+              "jitter_ms": trained["jitter_ms"], "overruns": trained["overruns"],
+              "reward": args.reward, "dropped": st.dropped, "learner_error": st.error,
+              "losses": st.losses, "eval_episodes": args.eval_episodes, "out": str(out),
+              **{k: v for k, v in trained.items() if k.startswith("reward_")}}
+    (out / "finetune.json").write_text(json.dumps(result, indent=1))
+    print(json.dumps(result) if args.json else
+          f"ENS {result['ens_before']} -> {result['ens_after']}; {st.updates} updates, "
+          f"{st.swaps} swaps, {run.guard.reverts} reverts in {result['wall_s']} s; wrote {out}")
+    return 0
+
+
+def register(sub) -> None:
+    from onboard.drive import add_twin_args
+    from onboard.twin_protocol import DENSITIES
+
+    p = sub.add_parser("finetune", help="fine-tune the router online with CrossQ in the loop",
+                       description=__doc__.split("\n\n")[0])
+    add_twin_args(p)
+    p.add_argument("--minutes", type=float, default=5.0, help="wall-clock fine-tuning time")
+    p.add_argument("--reward", choices=["onboard", "privileged"], default="onboard")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue from the learner checkpoint in DIR (its learner/ folder)")
+    p.add_argument("--warm-start", default=None, metavar="FILE",
+                   help="CrossQ model to start from (default: the bundle's "
+                        "checkpoints/router_crossq.zip)")
+    p.add_argument("--out", default=None, help="run folder (default telemetry.dir/finetune-*)")
+    p.add_argument("--eval-episodes", type=int, default=6, help="held-out episodes, before "
+                                                                "and after")
+    p.add_argument("--rate", type=float, default=20.0,
+                   help="pace the lockstep loop at this rate, Hz (0: as fast as it goes)")
+    p.add_argument("--density", choices=list(DENSITIES), default=None)
+    p.add_argument("--pedestrians", type=int, default=None)
+    p.add_argument("--network", action="store_true", help="the router sees RTT and misses")
+    p.add_argument("--band", type=float, default=0.1, help="hysteresis band of the decision")
+    p.add_argument("--swap-every", type=int, default=500, metavar="UPDATES")
+    p.add_argument("--checkpoint-s", type=float, default=30.0)
+    p.add_argument("--guard-margin", type=float, default=0.1)
+    p.add_argument("--guard-window", type=int, default=200, metavar="TICKS")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_finetune)

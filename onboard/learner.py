@@ -1,0 +1,265 @@
+"""Online fine-tuning of the router with CrossQ, on the car, beside the control loop.
+
+The loop never waits for learning: it hands each transition to ``Learner.offer`` (a queue put)
+and reads the router's ONNX session by reference. Only the learner thread touches the torch
+model (sb3-contrib CrossQ: a train-mode forward on a batch of one poisons BatchRenorm's
+statistics, and a model shared across threads corrupts itself). The thread:
+
+1. moves queued transitions into the replay buffer (``replay_buffer.add``);
+2. runs ``train(gradient_steps, batch_size)`` once ``learning_starts`` transitions are in,
+   at most ``updates_per_step`` updates per transition received (so it cannot overfit a
+   stalled loop's data);
+3. every ``swap_every`` updates snapshots the actor (a fresh actor with the state dict loaded,
+   in eval mode), exports it to ONNX (features -> mu, log_std), checks the ONNX against the
+   torch snapshot on a replay batch, and hands the new session to ``on_swap`` (the router swaps
+   its reference between ticks);
+4. saves the model and the replay buffer every ``checkpoint_s`` seconds (``resume`` loads them).
+
+Sizes for a car: actor [64, 64], critic [256, 256], batch 64 (the default [256, 256] / [1024,
+1024] at batch 256 manages ~6 updates/s on one core here; these ~70, enough for 20 Hz).
+"""
+
+from __future__ import annotations
+
+import io
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+NET_ARCH = {"pi": [64, 64], "qf": [256, 256]}
+PARITY_TOL = 1e-5
+MODEL_FILE, BUFFER_FILE = "crossq.zip", "replay.pkl"
+
+
+@dataclass
+class LearnerConfig:
+    batch_size: int = 64
+    learning_starts: int = 256
+    updates_per_step: float = 2.0  # at most this many updates per transition received
+    swap_every: int = 500  # updates between router swaps
+    checkpoint_s: float = 30.0
+    learning_rate: float = 1e-3
+    gamma: float = 0.99
+
+
+@dataclass
+class LearnerStats:
+    transitions: int = 0
+    updates: int = 0
+    swaps: int = 0
+    dropped: int = 0  # transitions the queue could not take (the loop never blocks)
+    checkpoints: int = 0
+    last_swap_parity: float | None = None
+    losses: dict[str, float] = field(default_factory=dict)
+    error: str | None = None
+
+    def rate(self, seconds: float) -> float:
+        return self.updates / seconds if seconds > 0 else 0.0
+
+
+def spaces(width: int):
+    import gymnasium as gym
+
+    obs = gym.spaces.Box(-np.inf, np.inf, (width,), np.float32)
+    act = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    return obs, act
+
+
+class _SpacesEnv:
+    """The observation and action spaces CrossQ needs, without an environment to step."""
+
+    def __new__(cls, width: int):
+        import gymnasium as gym
+
+        class SpacesOnly(gym.Env):
+            def __init__(self):
+                self.observation_space, self.action_space = spaces(width)
+
+            def reset(self, *, seed=None, options=None):
+                return np.zeros(width, np.float32), {}
+
+            def step(self, action):  # pragma: no cover - never stepped
+                raise RuntimeError("the learner is fed transitions, it does not step")
+
+        return SpacesOnly()
+
+
+def make_crossq(width: int, seed: int = 0, config: LearnerConfig | None = None, env=None,
+                tensorboard_log: str | None = None):
+    """A CrossQ model sized for a car, over ``env`` or over bare spaces."""
+    from sb3_contrib import CrossQ
+
+    cfg = config or LearnerConfig()
+    return CrossQ("MlpPolicy", env if env is not None else _SpacesEnv(width),
+                  learning_rate=cfg.learning_rate, batch_size=cfg.batch_size,
+                  learning_starts=cfg.learning_starts, gamma=cfg.gamma, seed=seed, device="cpu",
+                  policy_kwargs={"net_arch": NET_ARCH}, tensorboard_log=tensorboard_log)
+
+
+def load_crossq(path: str | Path, width: int):
+    from sb3_contrib import CrossQ
+
+    return CrossQ.load(str(path), env=_SpacesEnv(width), device="cpu")
+
+
+def actor_module(model):
+    """An eval-mode snapshot of the actor returning (mu, log_std): safe to export and to run
+    beside training (it shares no tensors with the live actor)."""
+    import torch
+
+    snap = model.policy.make_actor()
+    snap.load_state_dict(model.actor.state_dict())
+    snap.eval()
+
+    class MuLogStd(torch.nn.Module):
+        def __init__(self, actor) -> None:
+            super().__init__()
+            self.actor = actor
+
+        def forward(self, features):
+            mu, log_std, _ = self.actor.get_action_dist_params(features)
+            return mu, log_std
+
+    return MuLogStd(snap).eval()
+
+
+def export_actor(model, width: int, check: np.ndarray | None = None) -> tuple[bytes, float]:
+    """The actor as ONNX bytes, and max |torch - onnxruntime| of (mu, log_std) on ``check``."""
+    import onnxruntime as ort
+    import torch
+
+    module = actor_module(model)
+    buf = io.BytesIO()
+    torch.onnx.export(module, (torch.zeros(1, width),), buf, input_names=["features"],
+                      output_names=["mu", "log_std"], dynamic_axes={
+                          "features": {0: "batch"}, "mu": {0: "batch"}, "log_std": {0: "batch"}},
+                      opset_version=17, dynamo=False)
+    data = buf.getvalue()
+    x = check if check is not None else np.zeros((4, width), np.float32)
+    with torch.no_grad():
+        want = [t.numpy() for t in module(torch.as_tensor(x, dtype=torch.float32))]
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    got = sess.run(["mu", "log_std"], {"features": x.astype(np.float32)})
+    return data, float(max(np.abs(g - w).max() for g, w in zip(got, want, strict=True)))
+
+
+class SessionModel:
+    """An in-memory ONNX actor with ``OnnxModel``'s ``run`` (what ``GaussianRouter`` calls)."""
+
+    def __init__(self, data: bytes) -> None:
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        self.session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+        self.data = data
+
+    def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        mu, log_std = self.session.run(["mu", "log_std"], feeds)
+        return {"mu": mu, "log_std": log_std}
+
+
+class Learner(threading.Thread):
+    """The one thread that trains; see the module docstring."""
+
+    def __init__(self, model, width: int, folder: str | Path, on_swap,
+                 config: LearnerConfig | None = None, queue_size: int = 4096) -> None:
+        super().__init__(name="crossq-learner", daemon=True)
+        from stable_baselines3.common.logger import Logger
+
+        self.model, self.width = model, width
+        self.cfg = config or LearnerConfig()
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.on_swap = on_swap
+        self.stats = LearnerStats()
+        self.inbox: queue.Queue = queue.Queue(queue_size)
+        self._halt = threading.Event()
+        self._since_swap = 0
+        self._last_ckpt = time.monotonic()
+        model.set_logger(Logger(folder=None, output_formats=[]))  # train() without learn()
+        model.policy.set_training_mode(False)
+
+    # -- the loop's side (never blocks) --------------------------------------------------------
+
+    def offer(self, obs: np.ndarray, action: float, reward: float, next_obs: np.ndarray,
+              terminated: bool, truncated: bool) -> None:
+        try:
+            self.inbox.put_nowait((obs, action, reward, next_obs, terminated, truncated))
+        except queue.Full:
+            self.stats.dropped += 1
+
+    def stop(self, timeout: float = 10.0) -> None:
+        self._halt.set()
+        self.join(timeout)
+
+    # -- the thread ------------------------------------------------------------------------------
+
+    def run(self) -> None:
+        try:
+            while not self._halt.is_set():
+                got = self._drain()
+                budget = self.stats.transitions * self.cfg.updates_per_step - self.stats.updates
+                if self.model.replay_buffer.size() >= self.cfg.learning_starts and budget >= 1:
+                    self._update()
+                elif not got:
+                    time.sleep(0.002)
+                if time.monotonic() - self._last_ckpt >= self.cfg.checkpoint_s:
+                    self.checkpoint()
+            self.checkpoint()
+        except Exception as e:  # the loop must go on with the router it has
+            self.stats.error = f"{type(e).__name__}: {e}"
+
+    def _drain(self) -> int:
+        n = 0
+        rb = self.model.replay_buffer
+        while True:
+            try:
+                obs, a, r, nxt, term, trunc = self.inbox.get_nowait()
+            except queue.Empty:
+                return n
+            rb.add(obs[None], nxt[None], np.array([[a]], np.float32), np.array([r]),
+                   np.array([term]), [{"TimeLimit.truncated": trunc}])
+            self.stats.transitions += 1
+            n += 1
+
+    def _update(self) -> None:
+        self.model.train(gradient_steps=1, batch_size=self.cfg.batch_size)
+        self.model.policy.set_training_mode(False)  # never leave BatchRenorm in train mode
+        self.stats.updates += 1
+        self._since_swap += 1
+        values = self.model.logger.name_to_value
+        self.stats.losses = {k.split("/")[-1]: float(v) for k, v in values.items()
+                             if k.startswith("train/")}
+        if self._since_swap >= self.cfg.swap_every:
+            self._swap()
+
+    def _swap(self) -> None:
+        batch = self.model.replay_buffer.sample(256).observations.cpu().numpy()
+        data, worst = export_actor(self.model, self.width, batch)
+        self.stats.last_swap_parity = worst
+        self._since_swap = 0
+        if worst > PARITY_TOL:  # keep driving with what we have
+            self.stats.error = f"exported actor differs by {worst:.2e}: not swapped"
+            return
+        self.stats.swaps += 1
+        self.on_swap(SessionModel(data), self.stats.swaps)
+
+    def checkpoint(self) -> None:
+        self.model.save(str(self.folder / MODEL_FILE))
+        self.model.save_replay_buffer(str(self.folder / BUFFER_FILE))
+        self._last_ckpt = time.monotonic()
+        self.stats.checkpoints += 1
+
+    @staticmethod
+    def resume(folder: str | Path, width: int) -> Any:
+        """The model saved in ``folder`` with its replay buffer."""
+        folder = Path(folder)
+        model = load_crossq(folder / MODEL_FILE, width)
+        model.load_replay_buffer(str(folder / BUFFER_FILE))
+        return model
