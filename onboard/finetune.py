@@ -87,6 +87,7 @@ class Finetune:
         self.router = GaussianRouter(None, self.layout, band=args.band, explore=True,
                                      seed=args.seed)
         self.learner = Learner(model, width, out / "learner", self._on_swap, cfg)
+        self.start_transitions = int(model.replay_buffer.size())
         from onboard.learner import SessionModel, export_actor
 
         data, worst = export_actor(model, width)
@@ -340,6 +341,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
               "jitter_ms": trained["jitter_ms"], "overruns": trained["overruns"],
               "reward": args.reward, "dropped": st.dropped, "learner_error": st.error,
               "losses": st.losses, "eval_episodes": args.eval_episodes, "out": str(out),
+              "resumed_from": args.resume, "start_transitions": run.start_transitions,
               **{k: v for k, v in trained.items() if k.startswith("reward_")}}
     (out / "finetune.json").write_text(json.dumps(result, indent=1))
     print(json.dumps(result) if args.json else

@@ -33,11 +33,12 @@ import numpy as np
 
 NET_ARCH = {"pi": [64, 64], "qf": [256, 256]}
 PARITY_TOL = 1e-5
-MODEL_FILE, BUFFER_FILE = "crossq.zip", "replay.pkl"
+MODEL_FILE, BUFFER_FILE, MARK_FILE = "crossq.zip", "replay.pkl", "checkpoint.json"
 
 
 @dataclass
 class LearnerConfig:
+    buffer_size: int = 50_000  # 40 min at 20 Hz; ~21 MB of observations for a 52-wide input
     batch_size: int = 64
     learning_starts: int = 256
     updates_per_step: float = 2.0  # at most this many updates per transition received
@@ -97,6 +98,7 @@ def make_crossq(width: int, seed: int = 0, config: LearnerConfig | None = None, 
     cfg = config or LearnerConfig()
     return CrossQ("MlpPolicy", env if env is not None else _SpacesEnv(width),
                   learning_rate=cfg.learning_rate, batch_size=cfg.batch_size,
+                  buffer_size=cfg.buffer_size,
                   learning_starts=cfg.learning_starts, gamma=cfg.gamma, seed=seed, device="cpu",
                   policy_kwargs={"net_arch": NET_ARCH}, tensorboard_log=tensorboard_log)
 
@@ -201,6 +203,7 @@ class Learner(threading.Thread):
     # -- the thread ------------------------------------------------------------------------------
 
     def run(self) -> None:
+        self._last_ckpt = time.monotonic()
         try:
             while not self._halt.is_set():
                 got = self._drain()
@@ -251,8 +254,20 @@ class Learner(threading.Thread):
         self.on_swap(SessionModel(data), self.stats.swaps)
 
     def checkpoint(self) -> None:
-        self.model.save(str(self.folder / MODEL_FILE))
-        self.model.save_replay_buffer(str(self.folder / BUFFER_FILE))
+        """Model and replay buffer, each written to a temporary file and renamed, then
+        ``checkpoint.json``: a SIGKILL at any moment leaves the previous checkpoint whole."""
+        import json
+        import os
+
+        f = self.folder
+        self.model.save(str(f / "crossq.tmp.zip"))
+        os.replace(f / "crossq.tmp.zip", f / MODEL_FILE)
+        self.model.save_replay_buffer(str(f / "replay.tmp.pkl"))
+        os.replace(f / "replay.tmp.pkl", f / BUFFER_FILE)
+        mark = {"transitions": int(self.model.replay_buffer.size()),
+                "updates": self.stats.updates, "swaps": self.stats.swaps, "time": time.time()}
+        (f / "checkpoint.tmp").write_text(json.dumps(mark))
+        os.replace(f / "checkpoint.tmp", f / MARK_FILE)
         self._last_ckpt = time.monotonic()
         self.stats.checkpoints += 1
 

@@ -1,0 +1,101 @@
+"""The learner thread and the car-side CrossQ router: never blocking the loop, swaps that match
+the trained actor, checkpoints that resume."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from onboard.learner import (
+    Learner,
+    LearnerConfig,
+    SessionModel,
+    actor_module,
+    export_actor,
+    make_crossq,
+)
+from onboard.routers import GaussianRouter, Hysteresis, ObservationLayout, RouterInput
+
+LAYOUT = ObservationLayout(6, history=1)
+WIDTH = LAYOUT.width
+
+
+def test_hysteresis_holds_its_decision_inside_the_band():
+    h = Hysteresis(0.1)
+    assert [h(a) for a in (0.05, 0.2, 0.05, -0.05, -0.2, 0.0)] == [False, True, True, True,
+                                                                   False, False]
+    with pytest.raises(ValueError):
+        Hysteresis(1.0)
+
+
+def feed(learner, n, rng):
+    obs = rng.normal(size=WIDTH).astype(np.float32)
+    for _ in range(n):
+        nxt = rng.normal(size=WIDTH).astype(np.float32)
+        a = float(np.tanh(rng.normal()))
+        learner.offer(obs, a, float(a > 0) - 0.5 * obs[0], nxt, False, False)
+        obs = nxt
+
+
+def test_the_learner_trains_swaps_checkpoints_and_resumes(tmp_path):
+    swaps = []
+    model = make_crossq(WIDTH, 0, LearnerConfig(learning_starts=64))
+    cfg = LearnerConfig(learning_starts=64, swap_every=40, checkpoint_s=0.5)
+    learner = Learner(model, WIDTH, tmp_path / "learner", lambda m, n: swaps.append(m), cfg)
+    learner.start()
+    rng = np.random.default_rng(0)
+    feed(learner, 400, rng)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (len(swaps) < 2 or learner.stats.checkpoints < 1):
+        time.sleep(0.05)
+    learner.stop()
+    st = learner.stats
+    assert st.error is None and st.transitions == 400 and st.updates >= 80
+    assert st.updates <= 2 * st.transitions  # never more updates than the data allows
+    assert len(swaps) >= 2 and st.last_swap_parity <= 1e-5
+    assert not model.policy.training  # BatchRenorm never left in training mode
+    # an exported actor is the trained one: tanh(mu) is the model's greedy action
+    x = rng.normal(size=(5, WIDTH)).astype(np.float32)
+    data, worst = export_actor(model, WIDTH, x)
+    mu = SessionModel(data).run({"features": x})["mu"][:, 0]
+    import torch
+
+    with torch.no_grad():
+        greedy = model.actor(torch.as_tensor(x), deterministic=True).numpy()[:, 0]
+    assert worst <= 1e-5 and np.allclose(np.tanh(mu), greedy, atol=1e-6)
+    resumed = Learner.resume(tmp_path / "learner", WIDTH)
+    assert resumed.replay_buffer.size() == 400
+
+
+def test_offer_never_blocks_the_loop(tmp_path):
+    learner = Learner(make_crossq(WIDTH), WIDTH, tmp_path, lambda m, n: None,
+                      queue_size=10)  # not started: nobody drains it
+    t0 = time.perf_counter()
+    feed(learner, 50, np.random.default_rng(1))
+    assert time.perf_counter() - t0 < 0.5 and learner.stats.dropped == 40
+
+
+def test_the_gaussian_router_explores_on_the_car_and_decides_greedily_otherwise():
+    model = make_crossq(WIDTH)
+    data, worst = export_actor(model, WIDTH, np.zeros((3, WIDTH), np.float32))
+    assert worst <= 1e-5
+    r = GaussianRouter(SessionModel(data), LAYOUT, band=0.0, explore=False)
+    x = RouterInput(0.0, np.ones(6, np.float32), np.zeros((1, 3), np.float32), None)
+    import torch
+
+    with torch.no_grad():
+        mu, _ = actor_module(model)(torch.as_tensor(LAYOUT.vector(x)[None]))
+    decision = r.decide(x)
+    assert r.last_action == pytest.approx(float(np.tanh(mu.item())), abs=1e-6)
+    assert decision == (r.last_action > 0)
+    r.explore = True
+    drawn = set()
+    for _ in range(50):
+        r.decide(x)
+        drawn.add(round(r.last_action, 6))
+    assert len(drawn) > 40  # each tick draws its own exploring action
+    before = r.version
+    r.swap(SessionModel(data))
+    assert r.version == before + 1
