@@ -5,7 +5,8 @@ PY := $(VENV)/bin/python
 DENSITY ?= high
 STAMP := $(VENV)/.installed
 
-.PHONY: demo demo-expert test lint models bench clean venv
+.PHONY: demo demo-expert test lint models router routers selective crossq paper-tables bench \
+	clean venv
 
 venv: $(STAMP)
 
@@ -39,6 +40,29 @@ models: $(STAMP)
 	$(PY) -m offboard export --checkpoints models/default --out models/default
 	$(PY) -m offboard verify-models models/default --json
 	$(PY) -m offboard evaluate-models models/default --episodes 20 --workers 2
+
+# The shipped router (docs/router.md): PPO in the twin through the car's loop, the paper's reward,
+# k = 4, High and Crowd, into models/default (router.onnx + manifest entry), then verified.
+router: $(STAMP)
+	$(PY) -m offboard train-router --models models/default --timesteps 400000 --envs 2 --density high,crowd --history 4 --out runs/router --install
+	$(PY) -m offboard verify-models models/default --json
+
+# What `make paper-tables` compares against (docs/results.md): the ablation routers, the
+# selective-query baseline, and the CrossQ warm start of on-car fine-tuning.
+routers: $(STAMP)
+	$(PY) -m offboard train-router --models models/default --timesteps 150000 --envs 2 --density high,crowd --history 0 --out runs/router-k0 --install --install-as unilcd
+	$(PY) -m offboard train-router --models models/default --timesteps 150000 --envs 2 --density high,crowd --reward additive --out runs/router-additive --install --install-as unilcd-additive
+	$(PY) -m offboard train-router --models models/default --timesteps 150000 --envs 2 --density high,crowd --condition wifi --network --out runs/router-network --install --install-as unilcd-network
+
+selective: $(STAMP)
+	$(PY) -m offboard train-selective-query --models models/default
+
+crossq: $(STAMP)
+	$(PY) -m offboard train-router --algo crossq --models models/default --timesteps 60000 --envs 1 --density high,crowd --out runs/router-crossq --install
+
+# docs/results.md and docs/results/*.png from the shipped bundle (sim/paper_tables.py)
+paper-tables: $(STAMP)
+	$(PY) -m sim paper-tables --models models/default --out docs/results.md --plots docs/results --episodes 10 --seeds 0,1 --workers 2
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -97,12 +97,17 @@ def parity(model, vecnorm, onnx_path: str | Path, features: np.ndarray) -> float
 
 
 def install_router(bundle_dir: str | Path, onnx_path: str | Path, layout: ObservationLayout,
-                   meta: dict[str, Any]) -> None:
+                   meta: dict[str, Any], name: str = "router") -> None:
     """Copy the router into a bundle and record it in the manifest (its layout, training
-    configuration and figures); the bundle is validated again."""
+    configuration and figures); the bundle is validated again. A ``name`` other than
+    ``router`` installs an extra router as routers/NAME.onnx (listed in the manifest's
+    ``routers`` section with its digest), for the evaluation suite's ablations."""
     import shutil
 
     bundle_dir = Path(bundle_dir)
+    if name != "router":
+        install_extra_router(bundle_dir, Path(onnx_path), name, meta)
+        return
     target = bundle_dir / "router.onnx"
     if Path(onnx_path).resolve() != target.resolve():
         shutil.copyfile(onnx_path, target)
@@ -133,3 +138,18 @@ def install_crossq(bundle_dir: str | Path, run: str | Path, layout: ObservationL
             [TensorSpec("mu", (-1, 1), "float32"), TensorSpec("log_std", (-1, 1), "float32")],
             {"observation": layout.to_json(), **meta})
     rewrite_manifest(bundle_dir, models={"router_crossq": spec})
+
+
+def install_extra_router(bundle_dir: Path, onnx_path: Path, name: str, meta: dict) -> None:
+    import shutil
+
+    from onboard.bundle import load_bundle, sha256_file
+
+    folder = bundle_dir / "routers"
+    folder.mkdir(exist_ok=True)
+    shutil.copyfile(onnx_path, folder / f"{name}.onnx")
+    shutil.copyfile(onnx_path.with_suffix(".json"), folder / f"{name}.json")
+    routers = dict(load_bundle(bundle_dir, check_hashes=False).manifest.get("routers", {}))
+    routers[name] = {"file": f"routers/{name}.onnx",
+                     "sha256": sha256_file(folder / f"{name}.onnx"), **meta}
+    rewrite_manifest(bundle_dir, sections={"routers": routers})

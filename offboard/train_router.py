@@ -212,7 +212,7 @@ def train(args: argparse.Namespace) -> dict:
     export_router(model, vecnorm, layout, onnx_path, {"training": summary})
     (out / "train.json").write_text(json.dumps(summary, indent=1))
     if args.install:
-        install_router(args.models, onnx_path, layout, {"training": summary})
+        install_router(args.models, onnx_path, layout, {"training": summary}, args.install_as)
     return summary
 
 
@@ -251,6 +251,9 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=int, default=20_000, metavar="STEPS")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
     p.add_argument("--install", action="store_true", help="put router.onnx into --models")
+    p.add_argument("--install-as", default="router", metavar="NAME",
+                   help="with --install: 'router' (the bundle's router, default) or a name "
+                        "for routers/NAME.onnx (ablations the evaluation suite runs)")
     p.add_argument("--out", default="runs/router", help="run folder")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true")

@@ -166,8 +166,7 @@ class Finetune:
         a, ports, loop = self.args, self.ports, self.loop
         welcome = ports.link.welcome
         energy = self.parts.energy
-        max_step_J = energy.max_step_J(self.parts.agent.cloud.bytes_per_request) + \
-            energy.wait_J(self.parts.profile.cloud.deadline_s)
+        max_step_J = energy.max_step_J(self.parts.agent.cloud.bytes_per_request)
         steer_max = self.parts.agent.bundle.steering_max_rad
         end = time.monotonic() + 60.0 * minutes
         sched = RateLoop(a.rate) if a.rate > 0 else None
@@ -238,8 +237,7 @@ class Finetune:
         from onboard.self_reward import SelfReward
 
         loop, agent, energy = self.loop, self.parts.agent, self.parts.energy
-        max_step_J = energy.max_step_J(agent.cloud.bytes_per_request) + energy.wait_J(
-            self.parts.profile.cloud.deadline_s)
+        max_step_J = energy.max_step_J(agent.cloud.bytes_per_request)
         sr = SelfReward(self.ports.tracker.line, max_step_J, self.parts.profile.car)
         steer_max = agent.bundle.steering_max_rad
         end = time.monotonic() + 60.0 * minutes

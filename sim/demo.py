@@ -23,7 +23,7 @@ from pathlib import Path
 
 from sim.args import non_negative_int
 
-DEMO_ROUTERS = ("local", "cloud", "periodic", "lidar")
+DEMO_ROUTERS = ("local", "cloud", "periodic", "lidar", "onnx")
 
 
 def free_port() -> int:
@@ -109,13 +109,16 @@ def start_twin(procs: Processes, vehicle: str, routes: str, density: str,
 
 
 def write_twin_profile(path: Path, vehicle: str, bus: str, link: str, models: str,
-                       cloud: str, lockstep: bool = True) -> Path:
-    """A twin car profile pointing at the processes just started."""
+                       cloud: str, lockstep: bool = True, supervisor: bool = True,
+                       deadline_ms: float = 50.0) -> Path:
+    """A twin car profile pointing at the processes just started (the cloud deadline is the
+    car's period, as in the evaluation's conditions)."""
     from onboard.profile import profile_from_dict, render_profile_toml, twin_profile_data
 
     data = twin_profile_data("mavlink" if vehicle == "mavlink" else "can", bus, link, lockstep)
     data["models"] = {"bundle": str(Path(models).resolve())}
-    data["cloud"] = {"address": cloud}
+    data["cloud"] = {"address": cloud, "deadline_ms": deadline_ms}
+    data["safety"] = {"enabled": supervisor}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(render_profile_toml(profile_from_dict(data), relative_to=path.parent))
     return path
@@ -124,7 +127,11 @@ def write_twin_profile(path: Path, vehicle: str, bus: str, link: str, models: st
 def run_demo(args: argparse.Namespace) -> int:
     from onboard.bundle import load_bundle
 
-    load_bundle(args.models)  # fail early, with the bundle's own message
+    bundle = load_bundle(args.models)  # fail early, with the bundle's own message
+    if "onnx" in args.routers and "router" not in bundle.models:
+        print(f"demo: {args.models} has no learned router (`make router`): leaving out onnx",
+              file=sys.stderr)
+        args.routers = [r for r in args.routers if r != "onnx"]
     out = Path(args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S"))
     procs = Processes()
     interrupted = False
@@ -140,7 +147,7 @@ def run_demo(args: argparse.Namespace) -> int:
         cloud = start_cloud(procs, args.models)
         bus, link = start_twin(procs, args.vehicle, args.routes, args.density)
         profile = write_twin_profile(out / "twin.toml", args.vehicle, bus, link, args.models,
-                                     cloud)
+                                     cloud, supervisor=not args.no_supervisor)
         print(f"demo: cloud server {cloud}, twin {bus}, sensor link {link}, profile {profile}",
               flush=True)
         for router in args.routers:
@@ -175,7 +182,8 @@ def write_results(out: Path, results: dict[str, dict], args: argparse.Namespace)
     (out / "summary.json").write_text(json.dumps(
         {"routers": {r: v["summary"] for r, v in results.items()},
          "config": {"models": args.models, "routes": args.routes, "density": args.density,
-                    "episodes": args.episodes, "seed": args.seed, "vehicle": args.vehicle}},
+                    "episodes": args.episodes, "seed": args.seed, "vehicle": args.vehicle,
+                    "supervisor": not args.no_supervisor}},
         indent=1))
     print(format_table({f"UniLCD agent, {r} router": v["summary"] for r, v in results.items()},
                        "wall clock"))
@@ -231,6 +239,8 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=non_negative_int, default=6,
                    help="episodes per router (default 6)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--no-supervisor", action="store_true",
+                   help="drive without the LiDAR safety supervisor (the paper's setting)")
     p.add_argument("--out", default=None,
                    help="output folder (default runs/<date-time>/): summary, plot, recordings")
     p.set_defaults(func=run_demo)

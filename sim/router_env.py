@@ -111,9 +111,9 @@ class RouterEnv(gym.Env):
         self.hysteresis = Hysteresis(cfg.band)
         self.world = TwinWorld(replace(TwinConfig(), max_steps=cfg.max_steps))
         self.routes = load_routes(cfg.routes)
-        wait = deadline_s if mode == "deadline" else self.agent.cfg.blocking_timeout_s
-        self.max_step_J = (cfg.energy.max_step_J(cloud.bytes_per_request)
-                           + cfg.energy.wait_J(wait))
+        # m_e: the most one step can cost under the paper's model, a cloud step (the metric's
+        # N_E per step too): a cloud step earns no energy reward, waiting cannot earn less
+        self.max_step_J = cfg.energy.max_step_J(cloud.bytes_per_request)
         self._obs = None
         self._k = 0
         if seed is not None:
