@@ -99,6 +99,7 @@ class TwinConfig:
     goal_tolerance_m: float = 0.75
     goal_lookahead_m: float = 2.0
     render: bool = True
+    lidar_scans: bool = True  # False: no ray casts, every beam "no return" (nothing reads it)
     randomize: bool = True  # lighting, colours and textures per episode (the paper's weather)
     car: CarConfig = field(default_factory=CarConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)

@@ -131,8 +131,14 @@ def missing_models(method: str, bundle) -> str | None:
 
 # -- one episode, in a worker -----------------------------------------------------------------
 
-_WORLD = None
+_WORLDS: dict = {}  # per worker: a twin with and one without LiDAR ray casts
 _POLICIES: dict = {}
+
+
+def needs_lidar(method: str, setting: Setting) -> bool:
+    """Only the supervisor and the LiDAR routers read the scan; without them the twin skips
+    its ray casts (the driving is unchanged: tests/sim/test_router_env.py)."""
+    return setting.supervisor or method.startswith("lidar")
 
 
 def _policy(method: str, setting: Setting):
@@ -157,20 +163,21 @@ def _policy(method: str, setting: Setting):
 
 def run_one(job: tuple[str, Setting, str, int]) -> dict:
     """Run one (method, setting, route, seed) episode; returns its stats as a dict."""
-    global _WORLD
-    from dataclasses import asdict
+    from dataclasses import asdict, replace
 
+    from sim.config import TwinConfig
     from sim.routes import load_routes
     from sim.runner import run_episode
     from sim.world import TwinWorld
 
     method, setting, route_name, seed = job
-    if _WORLD is None:
-        _WORLD = TwinWorld()
+    lidar = needs_lidar(method, setting)
+    if lidar not in _WORLDS:
+        _WORLDS[lidar] = TwinWorld(replace(TwinConfig(), lidar_scans=lidar))
     route = {r.name: r for r in load_routes(setting.routes)}[route_name]
     policy = _policy(method, setting)
     policy.seed_episodes(seed)
-    rec = run_episode(_WORLD, policy, route, seed, setting.pedestrians)
+    rec = run_episode(_WORLDS[lidar], policy, route, seed, setting.pedestrians)
     return {"method": method, "route": route_name, "seed": seed, "reason": rec.reason,
             **asdict(rec.stats)}
 

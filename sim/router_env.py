@@ -109,7 +109,10 @@ class RouterEnv(gym.Env):
         self.action_space = (gym.spaces.Box(-1.0, 1.0, (1,), np.float32) if cfg.continuous
                              else gym.spaces.Discrete(2))
         self.hysteresis = Hysteresis(cfg.band)
-        self.world = TwinWorld(replace(TwinConfig(), max_steps=cfg.max_steps))
+        # the LiDAR is read only by the supervisor here: without it, no ray casts (the driving
+        # is the same: nothing else the agent sees depends on the episode's random stream)
+        self.world = TwinWorld(replace(TwinConfig(), max_steps=cfg.max_steps,
+                                       lidar_scans=cfg.supervisor))
         self.routes = load_routes(cfg.routes)
         # m_e: the most one step can cost under the paper's model, a cloud step (the metric's
         # N_E per step too): a cloud step earns no energy reward, waiting cannot earn less

@@ -279,6 +279,14 @@ class Lidar:
         frac = np.array([h[2] if h[0] >= 0 else np.inf for h in hits])
         return frac * self.cfg.range_max_m
 
+    def blank(self, t: float) -> LaserScan:
+        """A scan with no returns, without casting or drawing noise: for runs in which nothing
+        reads the LiDAR (the episode's random stream is then not consumed by it)."""
+        cfg = self.cfg
+        return LaserScan(t=t, angle_min=float(self.angles[0]),
+                         angle_increment=float(2 * np.pi / cfg.beams), range_min=cfg.range_min_m,
+                         range_max=cfg.range_max_m, ranges=np.zeros(cfg.beams, np.float32))
+
     def scan(self, t: float, pos, orn, rng: np.random.Generator,
              scene: LidarScene | None = None) -> LaserScan:
         """One noisy scan; ``rng`` is drawn from identically whatever the caster."""

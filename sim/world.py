@@ -365,7 +365,10 @@ class TwinWorld:
         t0 = time.perf_counter()
         image = Image(t, self.camera.render(pos, orn)) if self.cfg.render else None
         t1 = time.perf_counter()
-        scan = self.lidar.scan(t, pos, orn, self.rng, self._lidar_scene())
+        if self.cfg.lidar_scans:
+            scan = self.lidar.scan(t, pos, orn, self.rng, self._lidar_scene())
+        else:
+            scan = self.lidar.blank(t)
         self.timings["render"] = t1 - t0
         self.timings["lidar"] = time.perf_counter() - t1
         x, y, yaw = self._odom_pose

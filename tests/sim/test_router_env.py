@@ -131,3 +131,26 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
 
     report, problems = verify_models(bundle, frames=4)
     assert report["router"]["loads"] and report["router"]["parity_max_abs"] <= 1e-5, problems
+
+
+def test_skipping_the_lidar_changes_nothing_the_router_or_the_metrics_see(exported_bundle):
+    """Without the supervisor nothing reads the scan: a twin without ray casts drives the same
+    episode (same trajectory, same metrics) in less time."""
+    from dataclasses import replace
+
+    from sim.agent_policy import AgentPolicy
+    from sim.config import TwinConfig
+    from sim.routes import load_routes
+    from sim.runner import run_episode
+    from sim.world import TwinWorld
+
+    route = load_routes("eval")[1]
+    runs = []
+    for lidar in (True, False):
+        world = TwinWorld(replace(TwinConfig(), lidar_scans=lidar, max_steps=150))
+        policy = AgentPolicy(exported_bundle, router="periodic", period=3, supervisor=False)
+        runs.append(run_episode(world, policy, route, 7, 30))
+        world.close()
+    with_lidar, without = runs
+    np.testing.assert_array_equal(with_lidar.trajectory, without.trajectory)
+    assert with_lidar.stats == without.stats
