@@ -276,10 +276,18 @@ class Finetune:
                 "reward_last_third": float(np.mean(r[-third:])) if r else None}
 
     def _record_learner(self, t: float) -> None:
+        """Learner figures: updates (and per second), losses, the entropy coefficient, and the
+        entropy of the router's Gaussian (before the tanh) on the last decision."""
         st = self.learner.stats
-        self.recorder.scalars("/learner", t, {"updates": st.updates, "swaps": st.swaps,
-                                              "transitions": st.transitions,
-                                              "dropped": st.dropped, **st.losses})
+        now = time.monotonic()
+        last = getattr(self, "_last_rec", None)
+        rate = (st.updates - last[1]) / (now - last[0]) if last and now > last[0] else 0.0
+        self._last_rec = (now, st.updates)
+        entropy = 0.5 * np.log(2 * np.pi * np.e) + self.router.last_log_std
+        self.recorder.scalars("/learner", t, {"updates": st.updates, "updates_per_s": rate,
+                                              "swaps": st.swaps, "transitions": st.transitions,
+                                              "dropped": st.dropped, "entropy": entropy,
+                                              **st.losses})
 
 
 def cmd_finetune(args: argparse.Namespace) -> int:

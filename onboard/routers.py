@@ -256,6 +256,7 @@ class GaussianRouter:
         self.rng = np.random.default_rng(seed)
         self.name = name
         self.last_action = 0.0  # what the learner is told this tick's action was
+        self.last_log_std = 0.0
         self.version = 0
 
     @classmethod
@@ -291,6 +292,7 @@ class GaussianRouter:
 
     def decide(self, x: RouterInput) -> bool:
         mu, log_std = self.dist(x)
+        self.last_log_std = log_std
         u = mu + np.exp(log_std) * self.rng.standard_normal() if self.explore else mu
         self.last_action = float(np.tanh(u))
         return self.hysteresis(self.last_action)
