@@ -306,6 +306,9 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     out = Path(args.out or Path(profile.telemetry.dir) / ("finetune-" +
                                                             time.strftime(STAMP_FORMAT)))
     out.mkdir(parents=True, exist_ok=True)
+    # the learner is a thread: let the loop take the interpreter back within 1 ms of waking
+    # (Python's default hand-off interval, 5 ms, would be the loop's jitter by itself)
+    sys.setswitchinterval(0.001)
     parts = assemble(profile)
     ports = parts.open_ports()
     t0 = time.monotonic()
