@@ -165,7 +165,7 @@ def train(args: argparse.Namespace) -> dict:
     )
     from onboard.routers import ObservationLayout
 
-    torch.set_num_threads(2)  # updates run while the twins wait; rollouts use tiny MLPs
+    torch.set_num_threads(1)  # a 2-thread pool costs 11x per rollout forward while the twins run
     cfg = env_config(args)
     out = Path(args.out)
     ckpt = out / "checkpoints"

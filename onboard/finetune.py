@@ -159,14 +159,14 @@ class Finetune:
         """Fine-tune on training episodes for ``minutes`` of wall-clock time, paced at
         ``--rate``; returns the steps and the loop's jitter."""
         from onboard.loop import RateLoop
-        from onboard.reward import step_reward
+        from onboard.reward import energy_cap_J, step_reward
         from onboard.route import Polyline
         from onboard.self_reward import SelfReward
 
         a, ports, loop = self.args, self.ports, self.loop
         welcome = ports.link.welcome
         energy = self.parts.energy
-        max_step_J = energy.max_step_J(self.parts.agent.cloud.bytes_per_request)
+        max_step_J = energy_cap_J(energy.max_step_J(self.parts.agent.cloud.bytes_per_request))
         steer_max = self.parts.agent.bundle.steering_max_rad
         end = time.monotonic() + 60.0 * minutes
         sched = RateLoop(a.rate) if a.rate > 0 else None
@@ -234,10 +234,11 @@ class Finetune:
         ends or the run is stopped. A tick's reward is only known at the next tick, so each
         transition is handed over one tick late."""
         from onboard.loop import RateLoop
+        from onboard.reward import energy_cap_J
         from onboard.self_reward import SelfReward
 
         loop, agent, energy = self.loop, self.parts.agent, self.parts.energy
-        max_step_J = energy.max_step_J(agent.cloud.bytes_per_request)
+        max_step_J = energy_cap_J(energy.max_step_J(agent.cloud.bytes_per_request))
         sr = SelfReward(self.ports.tracker.line, max_step_J, self.parts.profile.car)
         steer_max = agent.bundle.steering_max_rad
         end = time.monotonic() + 60.0 * minutes

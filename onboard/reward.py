@@ -3,7 +3,7 @@
 PAPER.md (Eq. 2-6): r = (r_geo * r_speed * r_energy * r_action)^(1/4) - r_collision, with
 - r_geo = 1 - tanh(d_geo), d_geo the distance from the car to the nearest point of the route;
 - r_speed = v / m_v, m_v = 1.5 m/s (the car's measured speed);
-- r_energy = 1 - e / m_e, e this step's energy and m_e the most one step can cost;
+- r_energy = 1 - e / m_e, e this step's energy and m_e "the maximum energy of one step";
 - r_action = 1(|v / m_v| < 0.97) * 1(|d / d_m| < 0.97): zero for saturated actions, with v and
   d the executed command's speed and steering (PAPER.md: the action's; the official code too),
   d_m the steering limit;
@@ -15,6 +15,14 @@ Decisions, documented (the paper leaves them open; notes/unilcd.md has the offic
   while keeping PPO's value targets on a scale its [256, 256] critic fits; the official code
   replaced the reward by -50 instead of subtracting. The penalty is subtracted, as the paper
   says, and the episode ends (the environment's job).
+- m_e follows the official code, which divides by 4.25 J while a cloud step costs 1.65 J
+  (notes/unilcd.md): ``energy_cap_J`` keeps that ratio to the metric's cloud step, so a car
+  profile's own energy figures scale it. With m_e equal to the cloud step itself (the metric's
+  N_E), every cloud step's product is 0 whatever it buys: measured in the twin at Crowd, a rule
+  that asks the cloud only when the local head stalls (ENS 1.3x local's) then earns about the same
+  return as local-only, and PPO learned nothing better than local. With the official ratio a
+  cloud step keeps (1 - 1.65/4.25)^(1/4) = 0.89 of a local step's reward, and the metric still
+  charges it in full.
 - r_action reads the command, not the measured speed: saturation is a property of the action,
   and the car knows its command exactly, so its own reward and the twin's agree on it.
 - Terms are clipped to [0, 1] before the product (a car reversing, or a step costing more than
@@ -37,6 +45,12 @@ ALPHA = 0.25
 COLLISION_PENALTY = 10.0
 ADDITIVE_WEIGHTS = (0.4, 0.3, 0.3, 10.0)  # geo, speed, energy, collision
 REWARDS = ("paper", "additive")
+ENERGY_CAP_RATIO = 4.25 / 1.65  # the official code's m_e over its cloud step's energy
+
+
+def energy_cap_J(cloud_step_J: float) -> float:
+    """The reward's m_e from the energy of one cloud step (``EnergyModel.max_step_J``)."""
+    return ENERGY_CAP_RATIO * cloud_step_J
 
 
 @dataclass(frozen=True)

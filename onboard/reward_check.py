@@ -84,6 +84,7 @@ def match(detected: list[int], truth: list[int]) -> tuple[int, int, list[int]]:
 def run_check(parts, ports, args) -> dict:
     from onboard.episodes import episode_plan
     from onboard.route import Polyline
+    from onboard.reward import energy_cap_J
     from onboard.self_reward import SelfReward
     from onboard.types import Command
 
@@ -91,7 +92,7 @@ def run_check(parts, ports, args) -> dict:
     welcome = ports.link.welcome
     steer_max = agent.bundle.steering_max_rad
     cloud_bytes = agent.cloud.bytes_per_request if agent.cloud else 1160
-    max_step_J = parts.energy.max_step_J(cloud_bytes)
+    max_step_J = energy_cap_J(parts.energy.max_step_J(cloud_bytes))
     loop = parts.loop(ports)
     pairs: list[RewardPair] = []
     routes = list(welcome.routes)

@@ -41,7 +41,7 @@ from onboard.cloud_link import EmulatedCloud
 from onboard.energy import EnergyModel
 from onboard.inference import OnnxModel
 from onboard.metrics import episode_metrics
-from onboard.reward import step_reward
+from onboard.reward import energy_cap_J, step_reward
 from onboard.routers import ExternalRouter, Hysteresis, ObservationLayout
 from onboard.safety import SafetySupervisor
 from sim.agent_policy import CommandSink, ObservationPorts
@@ -114,9 +114,8 @@ class RouterEnv(gym.Env):
         self.world = TwinWorld(replace(TwinConfig(), max_steps=cfg.max_steps,
                                        lidar_scans=cfg.supervisor))
         self.routes = load_routes(cfg.routes)
-        # m_e: the most one step can cost under the paper's model, a cloud step (the metric's
-        # N_E per step too): a cloud step earns no energy reward, waiting cannot earn less
-        self.max_step_J = cfg.energy.max_step_J(cloud.bytes_per_request)
+        # the reward's m_e (onboard/reward.py: the official code's ratio to a cloud step)
+        self.max_step_J = energy_cap_J(cfg.energy.max_step_J(cloud.bytes_per_request))
         self._obs = None
         self._k = 0
         if seed is not None:

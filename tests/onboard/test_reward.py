@@ -50,3 +50,13 @@ def test_the_additive_ablation():
     assert hit.reward == pytest.approx(r.reward - 10.0) and hit.collision == 10.0
     with pytest.raises(ValueError, match="unknown reward 'sum'"):
         step_reward("sum", 0, 0, 0, 1, 0, 0, False)
+
+
+def test_the_reward_energy_cap_keeps_the_official_codes_ratio_to_a_cloud_step():
+    from onboard.energy import EnergyModel
+    from onboard.reward import energy_cap_J
+    cap = energy_cap_J(EnergyModel().step_J(True, EnergyModel().reference_bytes))
+    assert cap == pytest.approx(4.25)  # the official code's m_e with the paper's constants
+    cloud = step_reward("paper", 0.0, 1.0, 1.65, cap, 0.0, 0.5, False)
+    local = step_reward("paper", 0.0, 1.0, 0.15, cap, 0.0, 0.5, False)
+    assert 0.0 < cloud.reward < local.reward  # a cloud step costs, but what it buys still counts
