@@ -74,6 +74,9 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
              "simulated time through the car's own control loop, so FPS is modelled (10 ms per "
              "local decision plus the emulated network delay). Methods and conditions: "
              "sim/eval_suite.py, sim/conditions.py.", ""]
+    if meta["not_run"]:
+        lines += ["Not run (the bundle lacks their models): " + "; ".join(
+            f"`{m}`: {why}" for m, why in meta["not_run"].items()) + ".", ""]
     lines += ["## Checks", ""]
     for c in checks(results):
         lines.append(f"- [{'PASS' if c['ok'] else 'FAIL'}] {c['check']}: {c['detail']}")
@@ -93,15 +96,27 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
 def cmd_tables(args: argparse.Namespace) -> int:
     from sim.conditions import condition
     from sim.config import DENSITIES
-    from sim.eval_suite import METHODS, Setting, evaluate, plan, plot
+    from onboard.bundle import load_bundle
+    from sim.eval_suite import METHODS, Setting, evaluate, missing_models, plan, plot
 
     t0 = time.monotonic()
     plots = Path(args.plots)
     plots.mkdir(parents=True, exist_ok=True)
     pairs = plan("eval", args.episodes, args.seeds)
     results, conds = {}, {}
-    jobs = [(c, d, list(METHODS)) for c in args.conditions for d in args.densities]
-    jobs += [(c, "high", PAPER_SUBSET) for c in args.paper_conditions]
+    chosen = args.methods or list(METHODS)
+    unknown = [m for m in chosen if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from "
+                         f"{', '.join(METHODS)}")
+    bundle = load_bundle(args.models)
+    not_run = {m: why for m in chosen if (why := missing_models(m, bundle))}
+    for m, why in not_run.items():
+        print(f"paper-tables: leaving out {m}: {why}", flush=True)
+    methods = [m for m in chosen if m not in not_run]
+    jobs = [(c, d, methods) for c in args.conditions for d in args.densities]
+    jobs += [(c, "high", [m for m in PAPER_SUBSET if m in methods])
+             for c in args.paper_conditions]
     for cond, dens, methods in jobs:
         c = condition(cond)
         setting = Setting(str(Path(args.models).resolve()), DENSITIES[dens], "eval", c.latency,
@@ -118,7 +133,7 @@ def cmd_tables(args: argparse.Namespace) -> int:
         (plots / f"{cond}-{dens}.json").write_text(json.dumps(
             {"condition": conds[(cond, dens)], "rows": rows}, indent=1))
     meta = {"models": args.models, "episodes": len(pairs), "per_seed": args.episodes,
-            "seeds": args.seeds, "workers": args.workers,
+            "seeds": args.seeds, "workers": args.workers, "not_run": not_run,
             "seconds": time.monotonic() - t0}
     write_results(Path(args.out), plots, results, conds, meta)
     print(f"wrote {args.out} and {plots}/ in {meta['seconds'] / 60:.1f} min")
@@ -143,6 +158,9 @@ def register(sub) -> None:
                    type=lambda s: [c for c in s.split(",") if c],
                    help="conditions run at High with the methods "
                         f"{', '.join(PAPER_SUBSET)} only (empty: none)")
+    p.add_argument("--methods", default=None, type=lambda s: [m for m in s.split(",") if m],
+                   help="comma-separated subset of the suite's methods (default: all; those "
+                        "whose models the bundle lacks are left out and listed)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_tables)

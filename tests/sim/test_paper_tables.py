@@ -1,0 +1,54 @@
+"""The issue's checks as paper-tables computes them from the rows, and what results.md lists."""
+
+from sim.paper_tables import checks, write_results
+
+
+def _row(method, ens, ns=50.0, cloud=0.2):
+    return {"method": method, "ENS": ens, "NS": ns, "SR": 0.0, "RC": ns,
+            "infractions_per_m": 0.0, "energy_J_per_m": 5.0, "fps": 100.0,
+            "cloud_fraction": cloud, "episodes": 2,
+            "ci95": {k: 0.0 for k in ("ENS", "NS", "SR", "RC", "infractions_per_m",
+                                      "energy_J_per_m", "fps", "cloud_fraction")}}
+
+
+def _by(result):
+    return {c["check"]: c for c in result}
+
+
+def test_the_learned_router_must_beat_the_best_baseline_and_1_2x_at_crowd():
+    rows = [_row("local", 40.0), _row("periodic5", 45.0), _row("random", 30.0, ns=60.0),
+            _row("unilcd", 50.0), _row("unilcd-history", 53.0, ns=71.0)]
+    got = _by(checks({("none", "crowd"): rows}))
+    assert got["none/crowd: UniLCD + history ENS above every baseline"]["ok"]
+    assert "periodic5 45.00" in got["none/crowd: UniLCD + history ENS above every baseline"][
+        "detail"]
+    assert not got["none/crowd: ENS >= 1.2x the best baseline's"]["ok"]  # 53 < 54
+    assert got["none/crowd: NS >= random's NS + 10 at its cloud fraction"]["ok"]  # 71 >= 70
+    assert got["none/crowd: k = 4 beats k = 0 (ENS)"]["ok"]
+    rows[-1] = _row("unilcd-history", 54.0, ns=69.9)
+    got = _by(checks({("none", "crowd"): rows}))
+    assert got["none/crowd: ENS >= 1.2x the best baseline's"]["ok"]
+    assert not got["none/crowd: NS >= random's NS + 10 at its cloud fraction"]["ok"]
+
+
+def test_checks_cover_only_none_and_wifi_and_need_the_learned_router():
+    rows = [_row("local", 40.0), _row("unilcd-history", 30.0)]
+    got = checks({("paper-sync", "high"): rows, ("wifi", "high"): rows,
+                  ("none", "high"): rows[:1]})
+    assert [c["check"] for c in got] == ["wifi/high: UniLCD + history ENS above every baseline"]
+    assert not got[0]["ok"]
+
+
+def test_results_md_lists_the_methods_left_out(tmp_path):
+    rows = [_row("local", 40.0), _row("unilcd-history", 44.0)]
+    cond = {"name": "none", "latency": None, "mode": "deadline", "deadline_ms": 50.0,
+            "density": "high", "pedestrians": 30, "episodes": 2}
+    out = tmp_path / "results.md"
+    write_results(out, tmp_path / "plots", {("none", "high"): rows}, {("none", "high"): cond},
+                  {"models": "models/default", "episodes": 2, "per_seed": 1, "seeds": [0, 1],
+                   "workers": 2, "seconds": 60.0,
+                   "not_run": {"unilcd": "the bundle has no routers/unilcd.onnx"}})
+    text = out.read_text()
+    assert "`unilcd`: the bundle has no routers/unilcd.onnx" in text
+    assert "[PASS] none/high: UniLCD + history ENS above every baseline: 44.00 vs best " \
+           "baseline local 40.00" in text
