@@ -104,15 +104,6 @@ def _pair(text: str) -> tuple[float, float]:
     return lo, hi
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
 
 def _points(text: str) -> int:
     if not text.isdigit() or int(text) < 5:
@@ -121,7 +112,7 @@ def _points(text: str) -> int:
 
 
 def register(sub) -> None:
-    from calib.cli import add_progress_flags
+    from calib.cli import add_progress_flags, positive_float
     from calib.common import summary
 
     p = sub.add_parser("actuators", help="steering, speed map and acceleration limits from "
@@ -136,22 +127,22 @@ def register(sub) -> None:
     p.add_argument("--record", type=Path, metavar="FILE", help="save the step tests as MCAP")
     p.add_argument("--poses", default="vehicle", metavar="SOURCE",
                    help="pose source: vehicle (the autopilot's, default) or udp:HOST:PORT")
-    p.add_argument("--max-speed", type=_positive, default=1.0,
+    p.add_argument("--max-speed", type=positive_float, default=1.0,
                    help="speed clamp during the tests, m/s (default 1.0)")
-    p.add_argument("--sweep-speed", type=_positive, default=0.4,
+    p.add_argument("--sweep-speed", type=positive_float, default=0.4,
                    help="speed of the steering sweep, m/s (default 0.4)")
     p.add_argument("--points", type=_points, default=11, help="steering positions (default 11)")
-    p.add_argument("--hold", type=_positive, default=2.0, metavar="S",
+    p.add_argument("--hold", type=positive_float, default=2.0, metavar="S",
                    help="seconds each command is held (default 2.0)")
-    p.add_argument("--settle", type=_positive, default=1.0, metavar="S",
+    p.add_argument("--settle", type=positive_float, default=1.0, metavar="S",
                    help="seconds of each hold not measured (default 1.0)")
-    p.add_argument("--brake", type=_positive, default=1.5, metavar="S",
+    p.add_argument("--brake", type=positive_float, default=1.5, metavar="S",
                    help="seconds standing still between speed steps (default 1.5)")
     p.add_argument("--servo-range", type=_pair, default=(0.1, 0.9), metavar="LO,HI",
                    help="VESC: servo positions swept (default 0.1,0.9)")
-    p.add_argument("--area-m", type=_positive, default=6.0, metavar="R",
+    p.add_argument("--area-m", type=positive_float, default=6.0, metavar="R",
                    help="e-stop when the car is farther than R m from its start (default 6)")
-    p.add_argument("--rate", type=_positive, default=50.0, metavar="HZ",
+    p.add_argument("--rate", type=positive_float, default=50.0, metavar="HZ",
                    help="command rate (default 50)")
     p.add_argument("--yes", action="store_true",
                    help="the area is clear: start without asking (needed without a terminal)")

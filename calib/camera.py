@@ -286,18 +286,9 @@ def parse_board(text: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
-
 
 def register(sub) -> None:
-    from calib.cli import add_progress_flags
+    from calib.cli import add_progress_flags, positive_float
     from calib.common import summary
 
     p = sub.add_parser("camera", help="intrinsics and distortion from views of a board",
@@ -309,19 +300,19 @@ def register(sub) -> None:
                      "a video file, a URL or a GStreamer pipeline")
     p.add_argument("--board", type=parse_board, required=True, metavar="COLSxROWS",
                    help="inner corners, as OpenCV counts them (10x7 squares -> 9x6)")
-    p.add_argument("--square-mm", type=_positive, required=True, metavar="S",
+    p.add_argument("--square-mm", type=positive_float, required=True, metavar="S",
                    help="side of one square, mm")
     p.add_argument("--profile", type=Path, required=True, metavar="FILE",
                    help="the car profile (car.toml or its folder) to write")
     p.add_argument("--pattern", choices=("chessboard", "charuco"), default="chessboard",
                    help="board type (default chessboard)")
-    p.add_argument("--marker-mm", type=_positive, metavar="M",
+    p.add_argument("--marker-mm", type=positive_float, metavar="M",
                    help="ChArUco marker side, mm (default 0.75 x square)")
     p.add_argument("--dictionary", default="DICT_4X4_50", help="ChArUco ArUco dictionary")
     p.add_argument("--dist-coeffs", type=int, choices=sorted(DIST_FLAGS), default=5,
                    help="distortion model: 4 (k1 k2 p1 p2), 5 (+k3, default), 8 (rational)")
     p.add_argument("--frames", type=int, default=20, help="--device: views to collect")
-    p.add_argument("--seconds", type=_positive, default=120.0,
+    p.add_argument("--seconds", type=positive_float, default=120.0,
                    help="--device: give up collecting after this long")
     p.add_argument("--interval", type=float, default=0.5, metavar="S",
                    help="--device: at least this long between kept views")

@@ -205,18 +205,9 @@ def schema_has_idle_W() -> bool:
         return False
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
 
 def register(sub) -> None:
-    from calib.cli import add_progress_flags
+    from calib.cli import add_progress_flags, positive_float
     from calib.common import summary
 
     p = sub.add_parser("energy", help="joules per local inference, per cloud request and byte; "
@@ -225,16 +216,16 @@ def register(sub) -> None:
                    help="the car profile (its models, cloud server; [energy] is written)")
     p.add_argument("--power-source", choices=SOURCES, default="ina3221",
                    help="ina3221 (Jetson rails in sysfs, default), tegrastats, or constant")
-    p.add_argument("--watts", type=_positive, metavar="W",
+    p.add_argument("--watts", type=positive_float, metavar="W",
                    help="--power-source constant: the board's power draw")
-    p.add_argument("--seconds", type=_positive, required=True, metavar="S",
+    p.add_argument("--seconds", type=positive_float, required=True, metavar="S",
                    help="length of each of the four phases")
     p.add_argument("--rails", help="rails to sum, comma-separated (default: the input rail)")
     p.add_argument("--sysfs", type=Path, default=Path("/sys"), metavar="DIR",
                    help="where sysfs is mounted (default /sys)")
     p.add_argument("--tegrastats", default="tegrastats", help="the tegrastats program")
     p.add_argument("--address", help="cloud server HOST:PORT (default: the profile's)")
-    p.add_argument("--timeout-ms", type=_positive, default=2000.0,
+    p.add_argument("--timeout-ms", type=positive_float, default=2000.0,
                    help="a cloud reply later than this is a failed request (default 2000)")
     p.add_argument("--skip-cloud", action="store_true",
                    help="measure idle and local only (cloud_J, per_byte_J left as they are)")

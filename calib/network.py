@@ -207,15 +207,6 @@ def write_trace(path: Path, m: Measurement, address: str) -> None:
 
 # -- command --------------------------------------------------------------------------------
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
 
 def _count(text: str) -> int:
     if not text.isdigit():
@@ -224,7 +215,7 @@ def _count(text: str) -> int:
 
 
 def register(sub) -> None:
-    from calib.cli import add_progress_flags
+    from calib.cli import add_progress_flags, positive_float
     from calib.common import summary
 
     p = sub.add_parser("network", help="round trips to the cloud; its latency profile",
@@ -235,9 +226,9 @@ def register(sub) -> None:
                    "the profile's)")
     p.add_argument("--tls-ca", type=Path, metavar="F", help="CA of the server (default: the "
                    "profile's)")
-    p.add_argument("--seconds", type=_positive, required=True,
+    p.add_argument("--seconds", type=positive_float, required=True,
                    help="how long to measure: SECONDS x HZ requests")
-    p.add_argument("--rate", type=_positive, required=True, metavar="HZ",
+    p.add_argument("--rate", type=positive_float, required=True, metavar="HZ",
                    help="requests per second (the car sends at its control rate)")
     p.add_argument("--out", type=Path, required=True, metavar="FILE",
                    help="the trace file to write (trace: format of onboard/netem.py)")
@@ -249,7 +240,7 @@ def register(sub) -> None:
                         "profile; on a car it would add emulated delay to the real link)")
     p.add_argument("--model", choices=MODELS, default="best",
                    help="what cloud.latency becomes (default best: the closer fit by KS)")
-    p.add_argument("--timeout-ms", type=_positive, default=2000.0,
+    p.add_argument("--timeout-ms", type=positive_float, default=2000.0,
                    help="a reply later than this counts as lost (default 2000)")
     p.add_argument("--warmup", type=_count, default=10, metavar="N",
                    help="requests sent first and not counted (default 10)")

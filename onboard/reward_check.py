@@ -83,8 +83,8 @@ def match(detected: list[int], truth: list[int]) -> tuple[int, int, list[int]]:
 
 def run_check(parts, ports, args) -> dict:
     from onboard.episodes import episode_plan
-    from onboard.route import Polyline
     from onboard.reward import energy_cap_J
+    from onboard.route import Polyline
     from onboard.self_reward import SelfReward
     from onboard.types import Command
 
