@@ -166,7 +166,8 @@ class Finetune:
         a, ports, loop = self.args, self.ports, self.loop
         welcome = ports.link.welcome
         energy = self.parts.energy
-        max_step_J = energy_cap_J(energy.max_step_J(self.parts.agent.cloud.bytes_per_request))
+        max_step_J = energy_cap_J(energy, self.parts.agent.cloud.bytes_per_request,
+                                  welcome.period_s)
         steer_max = self.parts.agent.bundle.steering_max_rad
         end = time.monotonic() + 60.0 * minutes
         sched = RateLoop(a.rate) if a.rate > 0 else None
@@ -238,7 +239,8 @@ class Finetune:
         from onboard.self_reward import SelfReward
 
         loop, agent, energy = self.loop, self.parts.agent, self.parts.energy
-        max_step_J = energy_cap_J(energy.max_step_J(agent.cloud.bytes_per_request))
+        max_step_J = energy_cap_J(energy, agent.cloud.bytes_per_request,
+                                  1.0 / self.parts.rate_hz)
         sr = SelfReward(self.ports.tracker.line, max_step_J, self.parts.profile.car)
         steer_max = agent.bundle.steering_max_rad
         end = time.monotonic() + 60.0 * minutes

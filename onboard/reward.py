@@ -15,14 +15,16 @@ Decisions, documented (the paper leaves them open; notes/unilcd.md has the offic
   while keeping PPO's value targets on a scale its [256, 256] critic fits; the official code
   replaced the reward by -50 instead of subtracting. The penalty is subtracted, as the paper
   says, and the episode ends (the environment's job).
-- m_e follows the official code, which divides by 4.25 J while a cloud step costs 1.65 J
-  (notes/unilcd.md): ``energy_cap_J`` keeps that ratio to the metric's cloud step, so a car
-  profile's own energy figures scale it. With m_e equal to the cloud step itself (the metric's
-  N_E), every cloud step's product is 0 whatever it buys: measured in the twin at Crowd, a rule
-  that asks the cloud only when the local head stalls (ENS 1.3x local's) then earns about the same
-  return as local-only, and PPO learned nothing better than local. With the official ratio a
-  cloud step keeps (1 - 1.65/4.25)^(1/4) = 0.89 of a local step's reward, and the metric still
-  charges it in full.
+- m_e, "the maximum energy of one step", is a cloud step whose reply comes at the end of the
+  control period: the cloud step's energy plus the idle power over one period
+  (``energy_cap_J``; 1.80 J with the paper's constants, 3 W idle and 20 Hz). A longer wait has
+  already lost its tick (r_energy clips at 0). Two other readings were measured and rejected
+  (docs/router.md): m_e = the cloud step itself zeroes every cloud step's product whatever it
+  buys, so a rule asking the cloud only while the local head stalls (ENS 2x local's at Crowd)
+  earned barely more than local-only; the official code's 4.25 J (2.6x a cloud step) lets a
+  cloud step keep 0.89 of a local step's reward, cloud-only then out-earns local-only, and PPO
+  drifted to sending most frames (ENS falling). The fourth root makes the reward that sensitive
+  to m_e.
 - r_action reads the command, not the measured speed: saturation is a property of the action,
   and the car knows its command exactly, so its own reward and the twin's agree on it.
 - Terms are clipped to [0, 1] before the product (a car reversing, or a step costing more than
@@ -45,12 +47,12 @@ ALPHA = 0.25
 COLLISION_PENALTY = 10.0
 ADDITIVE_WEIGHTS = (0.4, 0.3, 0.3, 10.0)  # geo, speed, energy, collision
 REWARDS = ("paper", "additive")
-ENERGY_CAP_RATIO = 4.25 / 1.65  # the official code's m_e over its cloud step's energy
 
 
-def energy_cap_J(cloud_step_J: float) -> float:
-    """The reward's m_e from the energy of one cloud step (``EnergyModel.max_step_J``)."""
-    return ENERGY_CAP_RATIO * cloud_step_J
+def energy_cap_J(energy, payload_bytes: int, period_s: float) -> float:
+    """The reward's m_e: a cloud step with this payload plus idle power over one period
+    (``energy`` an ``onboard.energy.EnergyModel``)."""
+    return energy.max_step_J(payload_bytes) + energy.wait_J(period_s)
 
 
 @dataclass(frozen=True)

@@ -92,7 +92,7 @@ def run_check(parts, ports, args) -> dict:
     welcome = ports.link.welcome
     steer_max = agent.bundle.steering_max_rad
     cloud_bytes = agent.cloud.bytes_per_request if agent.cloud else 1160
-    max_step_J = energy_cap_J(parts.energy.max_step_J(cloud_bytes))
+    max_step_J = energy_cap_J(parts.energy, cloud_bytes, welcome.period_s)
     loop = parts.loop(ports)
     pairs: list[RewardPair] = []
     routes = list(welcome.routes)

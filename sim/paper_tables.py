@@ -94,9 +94,9 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
 
 
 def cmd_tables(args: argparse.Namespace) -> int:
+    from onboard.bundle import load_bundle
     from sim.conditions import condition
     from sim.config import DENSITIES
-    from onboard.bundle import load_bundle
     from sim.eval_suite import METHODS, Setting, evaluate, missing_models, plan, plot
 
     t0 = time.monotonic()

@@ -114,8 +114,8 @@ class RouterEnv(gym.Env):
         self.world = TwinWorld(replace(TwinConfig(), max_steps=cfg.max_steps,
                                        lidar_scans=cfg.supervisor))
         self.routes = load_routes(cfg.routes)
-        # the reward's m_e (onboard/reward.py: the official code's ratio to a cloud step)
-        self.max_step_J = energy_cap_J(cfg.energy.max_step_J(cloud.bytes_per_request))
+        # the reward's m_e (onboard/reward.py)
+        self.max_step_J = energy_cap_J(cfg.energy, cloud.bytes_per_request, self.world.cfg.dt)
         self._obs = None
         self._k = 0
         if seed is not None:

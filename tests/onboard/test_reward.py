@@ -52,11 +52,18 @@ def test_the_additive_ablation():
         step_reward("sum", 0, 0, 0, 1, 0, 0, False)
 
 
-def test_the_reward_energy_cap_keeps_the_official_codes_ratio_to_a_cloud_step():
-    from onboard.energy import EnergyModel
+def test_the_reward_energy_cap_is_a_cloud_step_waiting_out_its_period():
+    from onboard.energy import EMBEDDING_BYTES_FP16, EnergyModel
     from onboard.reward import energy_cap_J
-    cap = energy_cap_J(EnergyModel().step_J(True, EnergyModel().reference_bytes))
-    assert cap == pytest.approx(4.25)  # the official code's m_e with the paper's constants
-    cloud = step_reward("paper", 0.0, 1.0, 1.65, cap, 0.0, 0.5, False)
+    e = EnergyModel(idle_W=3.0)
+    cap = energy_cap_J(e, EMBEDDING_BYTES_FP16, 0.05)
+    assert cap == pytest.approx(1.5 + 0.15 + 3.0 * 0.05)  # 1.80 J with the paper's constants
+    assert energy_cap_J(EnergyModel(idle_W=0.0), EMBEDDING_BYTES_FP16, 0.05) == \
+        pytest.approx(1.65)
+    cloud = step_reward("paper", 0.0, 1.0, e.step_J(True, EMBEDDING_BYTES_FP16), cap, 0.0, 0.5,
+                        False)
     local = step_reward("paper", 0.0, 1.0, 0.15, cap, 0.0, 0.5, False)
-    assert 0.0 < cloud.reward < local.reward  # a cloud step costs, but what it buys still counts
+    assert 0.0 < cloud.reward < 0.6 * local.reward  # a cloud step costs, what it buys counts
+    late = step_reward("paper", 0.0, 1.0, e.step_J(True, EMBEDDING_BYTES_FP16) + e.wait_J(0.05),
+                       cap, 0.0, 0.5, False)
+    assert late.energy == pytest.approx(0.0, abs=1e-12)  # waiting the whole period earns nothing
