@@ -44,7 +44,7 @@ models: $(STAMP)
 # The shipped router (docs/router.md): PPO in the twin through the car's loop, the paper's reward,
 # k = 4, High and Crowd, into models/default (router.onnx + manifest entry), then verified.
 router: $(STAMP)
-	$(PY) -m offboard train-router --models models/default --timesteps 400000 --envs 2 --density high,crowd --history 4 --out runs/router --install
+	$(PY) -m offboard train-router --models models/default --timesteps 300000 --envs 2 --density high,crowd --history 4 --out runs/router --install
 	$(PY) -m offboard verify-models models/default --json
 
 # What `make paper-tables` compares against (docs/results.md): the ablation routers, the

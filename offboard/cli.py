@@ -27,6 +27,7 @@ COMMAND_MODULES = {
     "evaluate-models": "offboard.evaluate",
     "train-router": "offboard.train_router",
     "train-selective-query": "offboard.train_selective",
+    "tune-router": "offboard.tune_router",
 }
 
 

@@ -213,6 +213,15 @@ def train(args: argparse.Namespace) -> dict:
     (out / "train.json").write_text(json.dumps(summary, indent=1))
     if args.install:
         install_router(args.models, onnx_path, layout, {"training": summary}, args.install_as)
+        if not args.no_tune:
+            from offboard.tune_router import DEFAULT_MARGINS, tune
+            from sim.eval_suite import LEARNED
+
+            method = "unilcd-history" if args.install_as == "router" else args.install_as
+            if method in LEARNED:
+                summary["decision"] = tune(args.models, method, list(DEFAULT_MARGINS),
+                                           list(args.density), 6, 7, args.envs,
+                                           not args.no_progress)
     return summary
 
 
@@ -254,6 +263,9 @@ def register(sub) -> None:
     p.add_argument("--install-as", default="router", metavar="NAME",
                    help="with --install: 'router' (the bundle's router, default) or a name "
                         "for routers/NAME.onnx (ablations the evaluation suite runs)")
+    p.add_argument("--no-tune", action="store_true",
+                   help="with --install: keep the policy's argmax instead of picking a decision "
+                        "margin by ENS on training routes (`offboard tune-router`)")
     p.add_argument("--out", default="runs/router", help="run folder")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true")

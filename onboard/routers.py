@@ -14,6 +14,7 @@ so a router sees on the car exactly what it was trained on.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -175,12 +176,17 @@ class LidarProximityRouter:
 
 class OnnxRouter:
     """A learned router: input ``features`` [-1, width] laid out by ``layout``, output
-    ``logits`` (local, cloud); cloud when the cloud logit is the larger."""
+    ``logits`` (local, cloud); cloud when the cloud logit exceeds the local one by more than
+    ``cloud_margin`` (0: the policy's own argmax; a margin picked by ENS on training routes is
+    stored with the router as ``decision.cloud_logit_margin``, see docs/router.md)."""
 
-    def __init__(self, spec, layout: ObservationLayout, providers=("cpu",), threads: int = 1
-                 ) -> None:
+    def __init__(self, spec, layout: ObservationLayout, providers=("cpu",), threads: int = 1,
+                 cloud_margin: float = 0.0) -> None:
         from onboard.inference import OnnxModel
 
+        if not math.isfinite(cloud_margin):
+            raise ValueError(f"router cloud margin must be finite, got {cloud_margin}")
+        self.cloud_margin = float(cloud_margin)
         self.model = OnnxModel.load(spec, providers, threads)
         self.width = spec.input("features").shape[-1]
         if self.width != layout.width:
@@ -201,13 +207,15 @@ class OnnxRouter:
         spec = router_spec_from_file(path)
         side = Path(path).with_suffix(".json")
         try:
-            layout = ObservationLayout.from_json(json.loads(side.read_text())["observation"])
+            meta = json.loads(side.read_text())
+            layout = ObservationLayout.from_json(meta["observation"])
+            margin = decision_margin(meta)
         except FileNotFoundError:
             raise BundleError(f"router file {path} has no {side.name} beside it (its input "
                               "layout, written by `offboard train-router`)") from None
-        except (KeyError, ValueError) as e:
+        except (KeyError, ValueError, TypeError) as e:
             raise BundleError(f"{side}: {e}") from None
-        return cls(spec, layout, providers, threads)
+        return cls(spec, layout, providers, threads, margin)
 
     def reset(self) -> None:
         pass
@@ -217,7 +225,15 @@ class OnnxRouter:
 
     def decide(self, x: RouterInput) -> bool:
         logits = self.logits(x)
-        return bool(logits[1] > logits[0])
+        return bool(logits[1] - logits[0] > self.cloud_margin)
+
+
+def decision_margin(meta: dict) -> float:
+    """A learned router's ``decision.cloud_logit_margin`` (0 when absent)."""
+    value = float((meta.get("decision") or {}).get("cloud_logit_margin", 0.0))
+    if not math.isfinite(value):
+        raise ValueError(f"decision.cloud_logit_margin must be finite, got {value}")
+    return value
 
 
 class Hysteresis:
@@ -378,8 +394,14 @@ def make_router(kind: str, *, period: int = 5, lidar_threshold_m: float = 2.0, b
             return OnnxRouter.from_file(onnx_file, providers, threads)
         if bundle is None:
             raise ValueError("the onnx router needs a model bundle with a router model")
+        entry = bundle.manifest.get("models", {}).get("router", {})
+        try:
+            margin = decision_margin(entry)
+        except (ValueError, TypeError) as e:
+            from onboard.bundle import BundleError
+            raise BundleError(f"bundle {bundle.root}: the router entry: {e}") from None
         return OnnxRouter(bundle.model("router"), bundle_router_layout(bundle), providers,
-                          threads)
+                          threads, margin)
     raise ValueError(f"unknown router {kind!r}; choose local, cloud, periodic, lidar or onnx")
 
 

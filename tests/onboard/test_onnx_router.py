@@ -77,3 +77,27 @@ def test_a_router_onnx_file_outside_a_bundle(tmp_path):
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
     with pytest.raises(BundleError, match="not an ONNX model"):
         make_router("onnx", onnx_file=tmp_path / "junk.onnx")
+
+
+def test_a_decision_margin_asks_for_a_clearer_cloud_preference(tmp_path):
+    import json
+
+    from onboard.bundle import BundleError
+
+    path = tmp_path / "router.onnx"
+    layout = ObservationLayout(4, history=0, local_action=True)
+    export_router(path, layout.width, layout)
+    x = lambda f0: RouterInput(0.0, np.array([f0, 0, 0, 0], np.float32),  # noqa: E731
+                               np.zeros((0, 3), np.float32), None)
+    plain = OnnxRouter.from_file(path)
+    assert plain.cloud_margin == 0.0 and plain.decide(x(1.0))  # logit gap 1.0 > 0
+    side = path.with_suffix(".json")
+    side.write_text(json.dumps({"observation": layout.to_json(),
+                                "decision": {"cloud_logit_margin": 1.5}}))
+    strict = OnnxRouter.from_file(path)
+    assert strict.cloud_margin == 1.5
+    assert not strict.decide(x(1.0)) and strict.decide(x(1.6))
+    side.write_text(json.dumps({"observation": layout.to_json(),
+                                "decision": {"cloud_logit_margin": "wide"}}))
+    with pytest.raises(BundleError, match="router.json"):
+        OnnxRouter.from_file(path)

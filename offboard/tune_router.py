@@ -1,0 +1,118 @@
+"""``python -m offboard tune-router``: pick a learned router's decision margin by ENS on training
+routes.
+
+PPO's router is trained on the paper's per-step reward, while the paper judges it by ENS, an
+episode-level product (ENS = P_E NS with P_E falling linearly in the cloud fraction): no per-step
+reward matches it exactly, and the trained policy's argmax sends more frames than ENS pays for
+(docs/router.md has the measurements). As the selective-query baseline picks its probability
+threshold by ENS on training episodes, the learned router picks a margin m: cloud when
+logit_cloud - logit_local > m (m = 0 is the policy's argmax). Candidates are evaluated with the
+evaluation suite on the *training* routes (never the evaluation routes the tables report), the
+same episodes for every candidate, and the one with the best mean ENS over the densities is
+written into the router's sidecar JSON and manifest entry as ``decision``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+DEFAULT_MARGINS = (0.0, 1.0, 2.0, 2.5, 3.0)
+
+
+def _sidecar(models: Path, method: str) -> Path:
+    from sim.eval_suite import LEARNED
+
+    if method not in LEARNED:
+        raise ValueError(f"unknown learned router {method!r}; choose from {', '.join(LEARNED)}")
+    return (models / LEARNED[method]).with_suffix(".json")
+
+
+def write_margin(models: Path, method: str, decision: dict) -> None:
+    """``decision`` into the router's sidecar and, for the bundle's router, its manifest entry."""
+    from onboard.bundle import rewrite_manifest
+
+    side = _sidecar(models, method)
+    meta = json.loads(side.read_text())
+    meta["decision"] = decision
+    tmp = side.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.replace(side)
+    if method == "unilcd-history":  # the bundle's own router: the agent reads the manifest
+        from onboard.bundle import load_bundle
+
+        b = load_bundle(models, check_hashes=False)
+        e = b.manifest["models"]["router"]
+        spec = b.model("router")
+        rewrite_manifest(models, models={"router": (
+            e["file"], list(spec.inputs), list(spec.outputs),
+            {**{k: v for k, v in e.items()
+                if k not in ("file", "sha256", "inputs", "outputs")}, "decision": decision})})
+
+
+def tune(models: str | Path, method: str, margins: list[float], densities: list[str],
+         episodes: int, seed: int, workers: int, progress: bool = True) -> dict:
+    """Evaluate each margin on the training routes; write and return the best."""
+    from sim.conditions import condition
+    from sim.config import DENSITIES
+    from sim.eval_suite import Setting, evaluate, plan
+
+    models = Path(models).resolve()
+    if not margins:
+        raise ValueError("--margins: give at least one margin")
+    pairs = plan("train", episodes, [seed])
+    c = condition("none")
+    scores: dict[float, dict[str, dict]] = {}
+    for m in margins:
+        write_margin(models, method, {"cloud_logit_margin": m})
+        scores[m] = {}
+        for d in densities:
+            s = Setting(str(models), DENSITIES[d], "train", c.latency, c.mode, c.deadline_s)
+            row = evaluate([method], s, pairs, workers, progress)[0]
+            scores[m][d] = {k: round(row[k], 3) for k in ("ENS", "NS", "cloud_fraction")}
+            print(f"tune-router: margin {m:g}, {d}: ENS {row['ENS']:.2f}, NS {row['NS']:.2f}, "
+                  f"cloud {row['cloud_fraction']:.1%}", flush=True)
+    best = max(margins, key=lambda m: sum(scores[m][d]["ENS"] for d in densities))
+    decision = {"cloud_logit_margin": best, "picked_by": "mean ENS on training routes",
+                "episodes_per_density": len(pairs), "seed": seed, "condition": "none",
+                "candidates": {f"{m:g}": scores[m] for m in margins}}
+    write_margin(models, method, decision)
+    return decision
+
+
+def register(sub) -> None:
+    from sim.config import DENSITIES
+
+    p = sub.add_parser("tune-router", help="pick a learned router's decision margin by ENS",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", default="models/default", help="bundle holding the router")
+    p.add_argument("--method", default="unilcd-history",
+                   help="which learned router (the eval suite's name; default the bundle's)")
+    p.add_argument("--margins", default=list(DEFAULT_MARGINS),
+                   type=lambda s: [float(v) for v in s.split(",") if v],
+                   help="comma-separated cloud-logit margins to try (default %(default)s)")
+    p.add_argument("--density", default=["high", "crowd"],
+                   type=lambda s: [d for d in s.split(",") if d],
+                   help=f"comma-separated densities ({', '.join(DENSITIES)})")
+    p.add_argument("--episodes", type=int, default=6, help="training-route episodes per density")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_tune)
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from sim.config import DENSITIES
+
+    bad = [d for d in args.density if d not in DENSITIES]
+    if bad:
+        raise ValueError(f"unknown density {', '.join(bad)}; choose from {', '.join(DENSITIES)}")
+    if args.episodes < 1:
+        raise ValueError("--episodes must be >= 1")
+    decision = tune(args.models, args.method, args.margins, args.density, args.episodes,
+                    args.seed, args.workers, not args.no_progress)
+    print(json.dumps(decision) if args.json else
+          f"tune-router: margin {decision['cloud_logit_margin']:g} written to {args.models}")
+    return 0
