@@ -93,7 +93,8 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "offboard", "train-router", "--models", str(bundle),
                         "--timesteps", "256", "--envs", "1", "--density", "low", "--routes",
-                        "eval", "--out", str(out), "--install", "--no-progress", "--json",
+                        "eval", "--out", str(out), "--install", "--no-tune", "--no-progress",
+                        "--json",
                         "--checkpoint-every", "256"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
