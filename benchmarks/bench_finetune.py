@@ -43,11 +43,11 @@ def main() -> None:
         cloud = start_cloud(procs, args.models)
         bus, link = start_twin(procs, "mavlink", "eval", args.density)
         profile = write_twin_profile(out / "twin.toml", "mavlink", bus, link, args.models, cloud,
-                                     deadline_ms=args.deadline_ms)
+                                     deadline_ms=args.deadline_ms, latency=args.latency)
         for reward in args.rewards.split(","):
             r = subprocess.run(
                 [sys.executable, "-m", "onboard", "finetune", "--profile", str(profile),
-                 "--latency", args.latency, "--minutes", str(args.minutes), "--reward", reward,
+                 "--minutes", str(args.minutes), "--reward", reward,
                  "--eval-episodes", str(args.eval_episodes), "--out", str(out / reward),
                  "--json"], capture_output=True, text=True, cwd=ROOT)
             if r.returncode != 0:

@@ -75,6 +75,7 @@ class Finetune:
 
     def __init__(self, parts, ports, args, out: Path) -> None:
         from onboard.learner import Learner, LearnerConfig
+        from onboard.loop import LoopSlack
         from onboard.routers import GaussianRouter, ObservationLayout
 
         self.parts, self.ports, self.args, self.out = parts, ports, args, out
@@ -86,7 +87,11 @@ class Finetune:
         cfg = LearnerConfig(checkpoint_s=args.checkpoint_s, swap_every=args.swap_every)
         self.router = GaussianRouter(None, self.layout, band=args.band, explore=True,
                                      seed=args.seed)
-        self.learner = Learner(model, width, out / "learner", self._on_swap, cfg)
+        # the learner updates between ticks; unpaced (--rate 0 on the twin) there is no slack
+        paced = not parts.profile.is_twin or args.rate > 0
+        self.slack = LoopSlack() if paced else None
+        self.learner = Learner(model, width, out / "learner", self._on_swap, cfg,
+                               slack=self.slack)
         self.start_transitions = int(model.replay_buffer.size())
         from onboard.learner import SessionModel, export_actor
 
@@ -170,7 +175,7 @@ class Finetune:
                                   welcome.period_s)
         steer_max = self.parts.agent.bundle.steering_max_rad
         end = time.monotonic() + 60.0 * minutes
-        sched = RateLoop(a.rate) if a.rate > 0 else None
+        sched = RateLoop(a.rate, slack=self.slack) if a.rate > 0 else None
         state = {"episode": 0, "steps": 0}
         wait_sent = getattr(loop.vehicle, "wait_sent", None)
 
@@ -268,7 +273,7 @@ class Finetune:
                 self._record_learner(now)
             return time.monotonic() < end and not snap.done
 
-        sched = RateLoop(self.parts.rate_hz)
+        sched = RateLoop(self.parts.rate_hz, slack=self.slack)
         sched.run(step)
         r = state["rewards"]
         third = max(len(r) // 3, 1)

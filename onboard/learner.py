@@ -46,6 +46,10 @@ class LearnerConfig:
     checkpoint_s: float = 30.0
     learning_rate: float = 1e-3
     gamma: float = 0.99
+    # torch's intra-op pool is the process's: more than one thread here takes the cores the
+    # control loop (and, on the twin, the simulator) needs; measured on 2 cores: loop p99 jitter
+    # 10.5 ms with torch's default of 2
+    torch_threads: int = 1
 
 
 @dataclass
@@ -170,7 +174,8 @@ class Learner(threading.Thread):
     """The one thread that trains; see the module docstring."""
 
     def __init__(self, model, width: int, folder: str | Path, on_swap,
-                 config: LearnerConfig | None = None, queue_size: int = 4096) -> None:
+                 config: LearnerConfig | None = None, queue_size: int = 4096,
+                 slack=None) -> None:
         super().__init__(name="crossq-learner", daemon=True)
         from stable_baselines3.common.logger import Logger
 
@@ -182,6 +187,8 @@ class Learner(threading.Thread):
         self.stats = LearnerStats()
         self.inbox: queue.Queue = queue.Queue(queue_size)
         self._halt = threading.Event()
+        self.slack = slack  # an onboard.loop.LoopSlack: update only between the loop's ticks
+        self._update_s = 0.005  # running estimate of one update's duration
         self._since_swap = 0
         self._last_ckpt = time.monotonic()
         model.set_logger(Logger(folder=None, output_formats=[]))  # train() without learn()
@@ -203,13 +210,22 @@ class Learner(threading.Thread):
     # -- the thread ------------------------------------------------------------------------------
 
     def run(self) -> None:
+        import torch
+
+        torch.set_num_threads(self.cfg.torch_threads)
         self._last_ckpt = time.monotonic()
         try:
             while not self._halt.is_set():
                 got = self._drain()
                 budget = self.stats.transitions * self.cfg.updates_per_step - self.stats.updates
                 if self.model.replay_buffer.size() >= self.cfg.learning_starts and budget >= 1:
+                    # between ticks only; after 0.25 s without room (ticks longer than their
+                    # period), update anyway rather than stop learning
+                    if self.slack is not None:
+                        self.slack.wait(1.2 * self._update_s, 0.25)
+                    t0 = time.monotonic()
                     self._update()
+                    self._update_s = 0.9 * self._update_s + 0.1 * (time.monotonic() - t0)
                 elif not got:
                     time.sleep(0.002)
                 if time.monotonic() - self._last_ckpt >= self.cfg.checkpoint_s:

@@ -110,14 +110,15 @@ def start_twin(procs: Processes, vehicle: str, routes: str, density: str,
 
 def write_twin_profile(path: Path, vehicle: str, bus: str, link: str, models: str,
                        cloud: str, lockstep: bool = True, supervisor: bool = True,
-                       deadline_ms: float = 50.0) -> Path:
+                       deadline_ms: float = 50.0, latency: str = "none") -> Path:
     """A twin car profile pointing at the processes just started (the cloud deadline is the
-    car's period, as in the evaluation's conditions)."""
+    car's period, as in the evaluation's conditions; ``latency`` is emulated on the car's real
+    link, wall clock)."""
     from onboard.profile import profile_from_dict, render_profile_toml, twin_profile_data
 
     data = twin_profile_data("mavlink" if vehicle == "mavlink" else "can", bus, link, lockstep)
     data["models"] = {"bundle": str(Path(models).resolve())}
-    data["cloud"] = {"address": cloud, "deadline_ms": deadline_ms}
+    data["cloud"] = {"address": cloud, "deadline_ms": deadline_ms, "latency": latency}
     data["safety"] = {"enabled": supervisor}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(render_profile_toml(profile_from_dict(data), relative_to=path.parent))
