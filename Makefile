@@ -2,7 +2,7 @@
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
-DENSITY ?= high
+DENSITY ?= crowd
 STAMP := $(VENV)/.installed
 
 .PHONY: demo demo-expert test lint models router routers selective crossq paper-tables bench \

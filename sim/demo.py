@@ -24,6 +24,9 @@ from pathlib import Path
 from sim.args import non_negative_int
 
 DEMO_ROUTERS = ("local", "cloud", "periodic", "lidar", "onnx")
+# Crowd, where the routers differ (at High the local head alone reaches nearly every goal); the
+# LiDAR router is left to --routers so that the default runs within 10 minutes here
+DEFAULT_ROUTERS = ("local", "cloud", "periodic", "onnx")
 
 
 def free_port() -> int:
@@ -128,6 +131,10 @@ def write_twin_profile(path: Path, vehicle: str, bus: str, link: str, models: st
 def run_demo(args: argparse.Namespace) -> int:
     from onboard.bundle import load_bundle
 
+    unknown = [r for r in args.routers if r not in DEMO_ROUTERS]
+    if unknown:
+        raise ValueError(f"--routers: unknown {', '.join(unknown)}; choose from "
+                         f"{', '.join(DEMO_ROUTERS)}")
     bundle = load_bundle(args.models)  # fail early, with the bundle's own message
     if "onnx" in args.routers and "router" not in bundle.models:
         print(f"demo: {args.models} has no learned router (`make router`): leaving out onnx",
@@ -229,13 +236,13 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="cloud server + twin + the car's agent on loopback, every "
                                     "router, one table")
     p.add_argument("--models", default="models/default", help="model bundle (default %(default)s)")
-    p.add_argument("--routers", default=",".join(DEMO_ROUTERS),
+    p.add_argument("--routers", default=",".join(DEFAULT_ROUTERS),
                    type=lambda s: [r for r in s.split(",") if r],
                    help="comma-separated routers to run, one after another (default %(default)s)")
     p.add_argument("--vehicle", choices=("mavlink", "can"), default="mavlink",
                    help="the bus: an ArduPilot Rover on MAVLink or a VESC on CAN")
     p.add_argument("--routes", default="eval", help="route set (train, eval) or a route JSON file")
-    p.add_argument("--density", default="high", choices=list(DENSITIES),
+    p.add_argument("--density", default="crowd", choices=list(DENSITIES),
                    help="pedestrian density (default %(default)s)")
     p.add_argument("--episodes", type=non_negative_int, default=6,
                    help="episodes per router (default 6)")
