@@ -46,7 +46,11 @@ def test_actions_route_the_tick_and_the_reward_charges_the_cloud(env):
         rewards.append((a, r, info["reward_terms"]["r_energy"]))
         assert not term
     assert sources == ["local", "cloud"] * 10
-    assert all(e == 0.0 for a, _, e in rewards if a == 1)  # a cloud step costs m_e
+    # m_e is a cloud step waiting out its period: a cloud step with no wait keeps that wait's share
+    cloud_J = env.cfg.energy.step_J(True, env.agent.cloud.bytes_per_request)
+    assert env.max_step_J == pytest.approx(cloud_J + env.cfg.energy.idle_W * env.world.cfg.dt)
+    assert all(e == pytest.approx(1 - cloud_J / env.max_step_J) for a, _, e in rewards if a == 1)
+    assert all(e < 0.1 for a, _, e in rewards if a == 1)
     assert all(e > 0.9 for a, _, e in rewards if a == 0)
 
 
