@@ -223,9 +223,23 @@ class SafeVehicle:
 
     # --- internals -----------------------------------------------------------------------------
 
+    def _note_outage(self, st) -> None:
+        """An outage seen now, or one the sampling missed (silence longer than the timeout,
+        then back between two looks: the backend counts them as they end), needs a re-arm.
+        Called with the lock held, by the sender's tick and by every command, so a command
+        that arrives just after the link returns cannot slip in before the tick notices."""
+        outage = not st.link_ok or st.outages != self._outages_seen
+        self._outages_seen = st.outages
+        if outage and self._link_was_ok:
+            log.warning("link to %s lost: neutral, and re-arm required", self.link.url)
+            self._needs_arm = True
+            self._target = self._target_t = None
+            self._link_was_ok = False
+
     def _not_ready(self) -> str | None:
         if self._closed:
             return "the bridge is closed"
+        self._note_outage(self.link.state())
         if self._estop:
             return "e-stop is latched: call clear_estop(), then arm()"
         if self._needs_arm:
@@ -275,13 +289,7 @@ class SafeVehicle:
         with self._lock:
             # an outage the sampling missed (silence longer than the timeout, then back between
             # two ticks) is still an outage: the backend counts them as they end
-            outage = not st.link_ok or st.outages != self._outages_seen
-            self._outages_seen = st.outages
-            if outage and self._link_was_ok:
-                log.warning("link to %s lost: neutral, and re-arm required", self.link.url)
-                self._needs_arm = True
-                self._target = self._target_t = None
-                self._link_was_ok = False
+            self._note_outage(st)
             if st.link_ok and not self._link_was_ok:
                 self._link_was_ok = True
                 if st.armed:
