@@ -287,8 +287,6 @@ class SafeVehicle:
         st = self.link.state()
         disarm = False
         with self._lock:
-            # an outage the sampling missed (silence longer than the timeout, then back between
-            # two ticks) is still an outage: the backend counts them as they end
             self._note_outage(st)
             if st.link_ok and not self._link_was_ok:
                 self._link_was_ok = True

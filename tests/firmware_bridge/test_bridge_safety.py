@@ -78,6 +78,7 @@ class FakeLink:
         self.events: list[str] = []
         self.armed = False
         self.link_ok = True
+        self.outages = 0  # silences that have ended, as a backend counts them
         self.fail_send = False
         self.lock = threading.Lock()
 
@@ -104,7 +105,7 @@ class FakeLink:
         return None if self.armed and self.link_ok else "fake not ready"
 
     def state(self):
-        return LinkState("fake", self.link_ok, 0.0, self.armed, "FAKE")
+        return LinkState("fake", self.link_ok, 0.0, self.armed, "FAKE", outages=self.outages)
 
     def close(self):
         self.events.append("close")
@@ -194,6 +195,22 @@ def test_link_loss_requires_rearm(fake):
         v.command(0.0, 1.0)
     time.sleep(0.05)
     assert link.last() == NEUTRAL
+
+
+def test_a_command_right_after_an_unseen_outage_needs_a_rearm():
+    """The sender ticks at 5 Hz here: an outage that began and ended since its last look is
+    caught by the command itself, not only by the next tick."""
+    link = FakeLink()
+    v = SafeVehicle(link, BridgeConfig(rate_hz=5))
+    v.connect()
+    try:
+        v.arm()
+        v.command(0.0, 1.0)
+        link.outages += 1  # silence, then back, between two looks of the sender
+        with pytest.raises(NotReadyError, match="arm"):
+            v.command(0.0, 1.0)
+    finally:
+        v.close()
 
 
 def test_sender_exception_forces_neutral_and_rearm(fake):
