@@ -214,14 +214,14 @@ def train(args: argparse.Namespace) -> dict:
     if args.install:
         install_router(args.models, onnx_path, layout, {"training": summary}, args.install_as)
         if not args.no_tune:
-            from offboard.tune_router import DEFAULT_MARGINS, tune
+            from offboard.tune_router import DEFAULT_EPISODES, DEFAULT_MARGINS, DEFAULT_SEED, tune
             from sim.eval_suite import LEARNED
 
             method = "unilcd-history" if args.install_as == "router" else args.install_as
             if method in LEARNED:
                 summary["decision"] = tune(args.models, method, list(DEFAULT_MARGINS),
-                                           list(args.density), 6, 7, args.envs,
-                                           not args.no_progress)
+                                           list(args.density), DEFAULT_EPISODES, DEFAULT_SEED,
+                                           args.envs, not args.no_progress)
     return summary
 
 

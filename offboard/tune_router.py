@@ -19,6 +19,8 @@ import json
 from pathlib import Path
 
 DEFAULT_MARGINS = (0.0, 1.0, 2.0, 2.5, 3.0)
+DEFAULT_EPISODES = 6  # training-route episodes per density and candidate
+DEFAULT_SEED = 7
 
 
 def _sidecar(models: Path, method: str) -> Path:
@@ -40,15 +42,7 @@ def write_margin(models: Path, method: str, decision: dict) -> None:
     tmp.write_text(json.dumps(meta, indent=1))
     tmp.replace(side)
     if method == "unilcd-history":  # the bundle's own router: the agent reads the manifest
-        from onboard.bundle import load_bundle
-
-        b = load_bundle(models, check_hashes=False)
-        e = b.manifest["models"]["router"]
-        spec = b.model("router")
-        rewrite_manifest(models, models={"router": (
-            e["file"], list(spec.inputs), list(spec.outputs),
-            {**{k: v for k, v in e.items()
-                if k not in ("file", "sha256", "inputs", "outputs")}, "decision": decision})})
+        rewrite_manifest(models, model_meta={"router": {"decision": decision}})
 
 
 def tune(models: str | Path, method: str, margins: list[float], densities: list[str],
@@ -63,16 +57,24 @@ def tune(models: str | Path, method: str, margins: list[float], densities: list[
         raise ValueError("--margins: give at least one margin")
     pairs = plan("train", episodes, [seed])
     c = condition("none")
+    # each candidate is written where the suite's workers read it; an interrupted search puts
+    # back what the router had, so the bundle never keeps a half-searched margin
+    before = json.loads(_sidecar(models, method).read_text()).get("decision") or \
+        {"cloud_logit_margin": 0.0}
     scores: dict[float, dict[str, dict]] = {}
-    for m in margins:
-        write_margin(models, method, {"cloud_logit_margin": m})
-        scores[m] = {}
-        for d in densities:
-            s = Setting(str(models), DENSITIES[d], "train", c.latency, c.mode, c.deadline_s)
-            row = evaluate([method], s, pairs, workers, progress)[0]
-            scores[m][d] = {k: round(row[k], 3) for k in ("ENS", "NS", "cloud_fraction")}
-            print(f"tune-router: margin {m:g}, {d}: ENS {row['ENS']:.2f}, NS {row['NS']:.2f}, "
-                  f"cloud {row['cloud_fraction']:.1%}", flush=True)
+    try:
+        for m in margins:
+            write_margin(models, method, {"cloud_logit_margin": m})
+            scores[m] = {}
+            for d in densities:
+                s = Setting(str(models), DENSITIES[d], "train", c.latency, c.mode, c.deadline_s)
+                row = evaluate([method], s, pairs, workers, progress)[0]
+                scores[m][d] = {k: round(row[k], 3) for k in ("ENS", "NS", "cloud_fraction")}
+                print(f"tune-router: margin {m:g}, {d}: ENS {row['ENS']:.2f}, NS "
+                      f"{row['NS']:.2f}, cloud {row['cloud_fraction']:.1%}", flush=True)
+    except BaseException:
+        write_margin(models, method, before)
+        raise
     best = max(margins, key=lambda m: sum(scores[m][d]["ENS"] for d in densities))
     decision = {"cloud_logit_margin": best, "picked_by": "mean ENS on training routes",
                 "episodes_per_density": len(pairs), "seed": seed, "condition": "none",
@@ -95,8 +97,9 @@ def register(sub) -> None:
     p.add_argument("--density", default=["high", "crowd"],
                    type=lambda s: [d for d in s.split(",") if d],
                    help=f"comma-separated densities ({', '.join(DENSITIES)})")
-    p.add_argument("--episodes", type=int, default=6, help="training-route episodes per density")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
+                   help="training-route episodes per density (default %(default)s)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true")

@@ -228,9 +228,11 @@ def write_manifest(root: str | Path, *, name: str, preprocessing: Preprocessing,
 
 
 def rewrite_manifest(root: str | Path, *, models: dict[str, tuple] | None = None,
-                     sections: dict[str, Any] | None = None) -> Bundle:
+                     sections: dict[str, Any] | None = None,
+                     model_meta: dict[str, dict[str, Any]] | None = None) -> Bundle:
     """Rewrite a bundle's manifest with some model entries (kind -> (file, inputs, outputs,
-    meta)) and top-level sections replaced, everything else kept; digests are recomputed and the
+    meta)) and top-level sections replaced, and keys of existing entries' meta set
+    (``model_meta``: kind -> {key: value}), everything else kept; digests are recomputed and the
     bundle is validated again."""
     bundle = load_bundle(root, check_hashes=False)
     m = bundle.manifest
@@ -238,9 +240,14 @@ def rewrite_manifest(root: str | Path, *, models: dict[str, tuple] | None = None
     def specs(entry: dict, key: str) -> list[TensorSpec]:
         return [TensorSpec(t["name"], tuple(t["shape"]), t["dtype"]) for t in entry[key]]
 
+    meta_updates = model_meta or {}
+    missing = set(meta_updates) - set(m["models"])
+    if missing:
+        raise BundleError(f"bundle {root}: no {', '.join(sorted(missing))} entry to update")
     kept = {kind: (e["file"], specs(e, "inputs"), specs(e, "outputs"),
-                   {k: v for k, v in e.items() if k not in ("file", "sha256", "inputs",
-                                                            "outputs")})
+                   {**{k: v for k, v in e.items() if k not in ("file", "sha256", "inputs",
+                                                               "outputs")},
+                    **meta_updates.get(kind, {})})
             for kind, e in m["models"].items()}
     extra = {k: v for k, v in m.items()
              if k not in ("format", "name", "preprocessing", "action", "models")}

@@ -93,6 +93,7 @@ class Finetune:
         self.learner = Learner(model, width, out / "learner", self._on_swap, cfg,
                                slack=self.slack)
         self.start_transitions = int(model.replay_buffer.size())
+        self._last_rec: tuple[float, int] | None = None  # (time, updates) at the last record
         from onboard.learner import SessionModel, export_actor
 
         data, worst = export_actor(model, width)
@@ -288,7 +289,7 @@ class Finetune:
         entropy of the router's Gaussian (before the tanh) on the last decision."""
         st = self.learner.stats
         now = time.monotonic()
-        last = getattr(self, "_last_rec", None)
+        last = self._last_rec
         rate = (st.updates - last[1]) / (now - last[0]) if last and now > last[0] else 0.0
         self._last_rec = (now, st.updates)
         entropy = 0.5 * np.log(2 * np.pi * np.e) + self.router.last_log_std

@@ -394,14 +394,8 @@ def make_router(kind: str, *, period: int = 5, lidar_threshold_m: float = 2.0, b
             return OnnxRouter.from_file(onnx_file, providers, threads)
         if bundle is None:
             raise ValueError("the onnx router needs a model bundle with a router model")
-        entry = bundle.manifest.get("models", {}).get("router", {})
-        try:
-            margin = decision_margin(entry)
-        except (ValueError, TypeError) as e:
-            from onboard.bundle import BundleError
-            raise BundleError(f"bundle {bundle.root}: the router entry: {e}") from None
         return OnnxRouter(bundle.model("router"), bundle_router_layout(bundle), providers,
-                          threads, margin)
+                          threads, bundle_router_margin(bundle))
     raise ValueError(f"unknown router {kind!r}; choose local, cloud, periodic, lidar or onnx")
 
 
@@ -428,6 +422,16 @@ def bundle_router_layout(bundle) -> ObservationLayout:
                           "layout (re-export it with `offboard train-router`)") from None
     except ValueError as e:
         raise BundleError(f"bundle {bundle.root}: {e}") from None
+
+
+def bundle_router_margin(bundle) -> float:
+    """The decision margin of a bundle's router, from its manifest entry (0 when absent)."""
+    from onboard.bundle import BundleError
+
+    try:
+        return decision_margin(bundle.manifest.get("models", {}).get("router", {}))
+    except (ValueError, TypeError) as e:
+        raise BundleError(f"bundle {bundle.root}: the router entry: {e}") from None
 
 
 ROUTERS = ("local", "cloud", "periodic", "lidar", "onnx")
