@@ -191,35 +191,42 @@ class Finetune:
                          self_reward=SelfReward(Polyline(np.asarray(welcome.waypoints[route])),
                                                 max_step_J, self.parts.profile.car))
 
-        def step(k_global: int, now: float) -> bool:
-            self.apply_swap(now)
-            loop.tick(state["k"], ports.now)
-            action = self.router.last_action
-            if wait_sent is not None:
-                wait_sent(0.1)
-            s = ports.advance(loop.sent)
-            state["k"] += 1
-            state["steps"] += 1
-            cmd, steer = loop.sent, loop.sent.steering_rad / steer_max
+        def settle(last: bool = False) -> None:
+            """The twin's answer to the last tick's command completes that tick's transition."""
+            s = ports.receive()
+            obs, action, cmd, energy_J = state.pop("prev")
+            steer = cmd.steering_rad / steer_max
             if a.reward == "privileged":
                 hit = s.done and s.reason == "collision"
                 terms = step_reward("paper", s.progress.deviation_m, s.truth.speed_mps,
-                                    loop.energy_J, max_step_J, steer, cmd.speed_mps, hit)
+                                    energy_J, max_step_J, steer, cmd.speed_mps, hit)
             else:
                 terms, _ = state["self_reward"].step(s.t, s.odom.pose, s.scan,
                                                      s.odom.speed_mps, cmd.speed_mps, steer,
-                                                     loop.energy_J)
+                                                     energy_J)
             self.recorder.scalars("/reward", s.t, terms.as_dict())
             nxt = self.vector(s)
             terminated = s.done and s.reason != "timeout"
-            self.learner.offer(state["obs"], action, terms.reward, nxt, terminated,
-                               s.reason == "timeout")
+            self.learner.offer(obs, action, terms.reward, nxt, terminated, s.reason == "timeout")
             self.observe_reward(s.t, terms.reward)
             state["obs"] = nxt
-            if state["steps"] % 100 == 0:
-                self._record_learner(s.t)
-            if s.done:
+            if s.done and not last:
                 new_episode()
+
+        def step(k_global: int, now: float) -> bool:
+            if "prev" in state:
+                settle()
+            self.apply_swap(now)
+            loop.tick(state["k"], ports.now)
+            if wait_sent is not None:
+                wait_sent(0.1)
+            # the twin simulates this period while the learner has the slack
+            ports.request(loop.sent)
+            state["prev"] = (state["obs"], self.router.last_action, loop.sent, loop.energy_J)
+            state["k"] += 1
+            state["steps"] += 1
+            if state["steps"] % 100 == 0:
+                self._record_learner(ports.now)
             return time.monotonic() < end
 
         new_episode()
@@ -231,6 +238,7 @@ class Finetune:
             while step(k, time.monotonic()):
                 k += 1
             jitter = None
+        settle(last=True)
         return {"steps": state["steps"], "episodes": state["episode"], "jitter_ms": jitter,
                 "overruns": sched.stats.overruns if sched else None}
 
@@ -357,7 +365,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
               "reverts": run.guard.reverts, "wall_s": round(time.monotonic() - t0, 1),
               "updates_per_s": round(st.rate(learn_s), 2), "episodes": trained["episodes"],
               "jitter_ms": trained["jitter_ms"], "overruns": trained["overruns"],
-              "reward": args.reward, "dropped": st.dropped, "learner_error": st.error,
+              "reward": args.reward, "transitions": st.transitions, "dropped": st.dropped, "learner_error": st.error,
               "losses": st.losses, "eval_episodes": args.eval_episodes, "out": str(out),
               "resumed_from": args.resume, "start_transitions": run.start_transitions,
               **{k: v for k, v in trained.items() if k.startswith("reward_")}}

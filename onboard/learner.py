@@ -22,7 +22,9 @@ Sizes for a car: actor [64, 64], critic [256, 256], batch 64 (the default [256, 
 from __future__ import annotations
 
 import io
+import os
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -50,6 +52,9 @@ class LearnerConfig:
     # control loop (and, on the twin, the simulator) needs; measured on 2 cores: loop p99 jitter
     # 10.5 ms with torch's default of 2
     torch_threads: int = 1
+    # the learner thread's niceness: the scheduler then gives a shared core to the control loop
+    # (and, on the twin, the simulator) first, and the learner the rest
+    nice: int = 10
 
 
 @dataclass
@@ -170,6 +175,14 @@ class SessionModel:
         return {"mu": mu, "log_std": log_std}
 
 
+def lower_thread_priority(nice: int) -> None:
+    """Raise the calling thread's niceness by ``nice`` (Linux schedules threads one by one;
+    elsewhere this is a no-op, as is 0)."""
+    if nice > 0 and sys.platform.startswith("linux"):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                       min(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + nice, 19))
+
+
 class Learner(threading.Thread):
     """The one thread that trains; see the module docstring."""
 
@@ -213,6 +226,7 @@ class Learner(threading.Thread):
         import torch
 
         torch.set_num_threads(self.cfg.torch_threads)
+        lower_thread_priority(self.cfg.nice)
         self._last_ckpt = time.monotonic()
         try:
             while not self._halt.is_set():
@@ -230,6 +244,7 @@ class Learner(threading.Thread):
                     time.sleep(0.002)
                 if time.monotonic() - self._last_ckpt >= self.cfg.checkpoint_s:
                     self.checkpoint()
+            self._drain()  # what the loop handed over before the stop is kept too
             self.checkpoint()
         except Exception as e:  # the loop must go on with the router it has
             self.stats.error = f"{type(e).__name__}: {e}"

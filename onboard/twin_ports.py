@@ -4,7 +4,8 @@ A car's loop reads camera, LiDAR and odometry from their drivers (``onboard.car.
 runs on the wall clock. Against ``sim serve`` the same ``ControlLoop`` reads them from the twin
 link (``onboard.twin_protocol``) while its commands go over the real bus, and:
 - in lockstep, time is the twin's simulated time: ``now`` is the stamp of the newest sensors,
-  and ``advance(command)`` asks the twin for the next period once that command is on the bus;
+  and ``advance(command)`` asks the twin for the next period once that command is on the bus
+  (or ``request`` now and ``receive`` later, so the twin steps while the car's process works);
 - in real time the twin paces itself; a reading is stamped with the local time at which its
   tick was first seen, so a twin that stops ticking goes stale like a dead sensor.
 """
@@ -47,6 +48,7 @@ class TwinLink:
                             "with `python -m sim serve --link HOST:PORT ...`)") from None
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.address = address
+        self._awaiting = False  # a request is out and its answer not yet read
         welcome = self._call(Hello())
         if not isinstance(welcome, Welcome) or welcome.protocol != PROTOCOL:
             self.sock.close()
@@ -55,14 +57,27 @@ class TwinLink:
         self.welcome = welcome
 
     def _call(self, msg: Message) -> Message:
+        self._send(msg)
+        return self._reply()
+
+    def _send(self, msg: Message) -> None:
+        if self._awaiting:
+            raise LinkError(f"{type(msg).__name__} sent before the twin's answer to the last "
+                            "step was collected")
         send(self.sock, msg)
+        self._awaiting = True
+
+    def _reply(self) -> Message:
+        if not self._awaiting:
+            raise LinkError("nothing was asked of the twin: no answer to collect")
         reply = recv(self.sock)
+        self._awaiting = False
         if isinstance(reply, Error):
             raise LinkError(f"twin: {reply.message}")
         return reply
 
-    def _sensors(self, msg: Message) -> Sensors:
-        reply = self._call(msg)
+    def _sensors(self, msg: Message | None = None) -> Sensors:
+        reply = self._call(msg) if msg is not None else self._reply()
         if not isinstance(reply, Sensors):
             raise LinkError(f"twin answered {type(reply).__name__} where sensors were due")
         return reply
@@ -73,6 +88,14 @@ class TwinLink:
 
     def step(self, command: Command) -> Sensors:
         return self._sensors(Step(command))
+
+    def step_request(self, command: Command) -> None:
+        """Ask for the next period without waiting: the twin steps while the caller works."""
+        self._send(Step(command))
+
+    def step_reply(self) -> Sensors:
+        """The answer to the last ``step_request``."""
+        return self._sensors()
 
     def latest(self) -> Sensors:
         return self._sensors(Latest())
@@ -119,6 +142,15 @@ class TwinPorts:
     def advance(self, command: Command) -> Sensors:
         """Lockstep: one period, once the twin's device holds ``command``."""
         self.sensors = self.link.step(command)
+        return self.sensors
+
+    def request(self, command: Command) -> None:
+        """``advance`` in two halves: the twin simulates the period while this process works
+        (a real world does not wait for the car's computer), and ``receive`` collects it."""
+        self.link.step_request(command)
+
+    def receive(self) -> Sensors:
+        self.sensors = self.link.step_reply()
         return self.sensors
 
     def read(self, now: float) -> Snapshot:

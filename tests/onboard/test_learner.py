@@ -3,6 +3,9 @@ the trained actor, checkpoints that resume."""
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
 import time
 
 import numpy as np
@@ -67,6 +70,23 @@ def test_the_learner_trains_swaps_checkpoints_and_resumes(tmp_path):
     assert worst <= 1e-5 and np.allclose(np.tanh(mu), greedy, atol=1e-6)
     resumed = Learner.resume(tmp_path / "learner", WIDTH)
     assert resumed.replay_buffer.size() == 400
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_the_learner_thread_alone_yields_the_cpu(tmp_path):
+    me = threading.get_native_id()
+    mine = os.getpriority(os.PRIO_PROCESS, me)
+    learner = Learner(make_crossq(WIDTH), WIDTH, tmp_path, lambda m, n: None,
+                      LearnerConfig(nice=7))
+    learner.start()
+    deadline = time.monotonic() + 10
+    while learner.native_id is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.2)
+    theirs = os.getpriority(os.PRIO_PROCESS, learner.native_id)
+    learner.stop()
+    assert theirs == min(mine + 7, 19)  # the scheduler serves the loop's thread first
+    assert os.getpriority(os.PRIO_PROCESS, me) == mine  # and the loop's own is untouched
 
 
 def test_offer_never_blocks_the_loop(tmp_path):

@@ -56,6 +56,7 @@ def test_finetune_learns_in_the_loop_and_reports(twin_profile, tmp_path):
         assert key in got
     assert got["steps"] > 100 and got["updates"] > 20 and got["swaps"] >= 1
     assert got["learner_error"] is None and got["dropped"] == 0
+    assert got["transitions"] == got["steps"]  # every tick's transition, the last one too
     assert 0 <= got["ens_before"] <= 100 and 0 <= got["ens_after"] <= 100
     from mcap.reader import make_reader
 

@@ -156,6 +156,26 @@ def test_each_step_carries_exactly_the_command_just_sent(rig):
     assert rig.ports.sensors.barrier_timeouts == 0
 
 
+def test_a_requested_step_runs_while_the_caller_works_and_must_be_collected(rig):
+    rig.ports.reset(0, "test_straight")
+    cmd = Command(0.1, 0.7)
+    rig.vehicle.command(cmd.steering_rad, cmd.speed_mps)
+    assert rig.vehicle.wait_sent(0.5)
+    rig.ports.request(cmd)
+    with pytest.raises(LinkError, match="before the twin's answer to the last step"):
+        rig.ports.reset(1, "test_straight")
+    deadline = time.monotonic() + 2.0
+    while not rig.commands and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert len(rig.commands) == 1  # the twin stepped before anyone waited for it
+    after = rig.ports.receive()
+    assert after.k == 1 and rig.ports.now == after.t and after.barrier_timeouts == 0
+    assert rig.commands[0].speed_mps == pytest.approx(cmd.speed_mps, abs=1e-3)
+    with pytest.raises(LinkError, match="nothing was asked of the twin"):
+        rig.ports.receive()
+    assert rig.ports.reset(1, "test_straight").k == 0  # the session goes on
+
+
 def test_a_command_that_never_arrives_is_a_counted_barrier_timeout(rig):
     rig.ports.reset(0, "test_straight")
     t0 = time.monotonic()
