@@ -60,9 +60,12 @@ selective: $(STAMP)
 crossq: $(STAMP)
 	$(PY) -m offboard train-router --algo crossq --models models/default --timesteps 60000 --envs 1 --density high,crowd --out runs/router-crossq --install
 
-# docs/results.md and docs/results/*.png from the shipped bundle (sim/paper_tables.py)
+# docs/results.md and docs/results/*.png from the shipped bundle (sim/paper_tables.py); the
+# issue's figures use 10 episodes x 2 seeds per density (`make paper-tables EPISODES=5` halves it)
+EPISODES ?= 10
+SEEDS ?= 0,1
 paper-tables: $(STAMP)
-	$(PY) -m sim paper-tables --models models/default --out docs/results.md --plots docs/results --episodes 10 --seeds 0,1 --workers 2
+	$(PY) -m sim paper-tables --models models/default --out docs/results.md --plots docs/results --episodes $(EPISODES) --seeds $(SEEDS) --workers 2
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

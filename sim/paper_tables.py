@@ -74,6 +74,10 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
              "simulated time through the car's own control loop, so FPS is modelled (10 ms per "
              "local decision plus the emulated network delay). Methods and conditions: "
              "sim/eval_suite.py, sim/conditions.py.", ""]
+    if meta.get("pending"):
+        lines += ["**Partial: " + f"{len(results)} of {len(results) + len(meta['pending'])} "
+                  "tables; still to run (or interrupted): " + ", ".join(meta["pending"]) +
+                  ".**", ""]
     if meta["not_run"]:
         lines += ["Not run (the bundle lacks their models): " + "; ".join(
             f"`{m}`: {why}" for m, why in meta["not_run"].items()) + ".", ""]
@@ -132,11 +136,14 @@ def cmd_tables(args: argparse.Namespace) -> int:
              f"{cond}, {dens} ({DENSITIES[dens]} pedestrians), {len(pairs)} episodes")
         (plots / f"{cond}-{dens}.json").write_text(json.dumps(
             {"condition": conds[(cond, dens)], "rows": rows}, indent=1))
-    meta = {"models": args.models, "episodes": len(pairs), "per_seed": args.episodes,
-            "seeds": args.seeds, "workers": args.workers, "not_run": not_run,
-            "seconds": time.monotonic() - t0}
-    write_results(Path(args.out), plots, results, conds, meta)
-    print(f"wrote {args.out} and {plots}/ in {meta['seconds'] / 60:.1f} min")
+        # after every table, so an interrupted run keeps (and says) what it finished
+        done = len(results)
+        meta = {"models": args.models, "episodes": len(pairs), "per_seed": args.episodes,
+                "seeds": args.seeds, "workers": args.workers, "not_run": not_run,
+                "seconds": time.monotonic() - t0,
+                "pending": [f"{c} / {d}" for c, d, _ in jobs[done:]]}
+        write_results(Path(args.out), plots, results, conds, meta)
+    print(f"wrote {args.out} and {plots}/ in {(time.monotonic() - t0) / 60:.1f} min")
     return 0
 
 

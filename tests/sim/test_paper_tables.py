@@ -52,3 +52,39 @@ def test_results_md_lists_the_methods_left_out(tmp_path):
     assert "`unilcd`: the bundle has no routers/unilcd.onnx" in text
     assert "[PASS] none/high: UniLCD + history ENS above every baseline: 44.00 vs best " \
            "baseline local 40.00" in text
+
+
+def test_a_partial_run_says_which_tables_are_missing(tmp_path):
+    rows = [_row("local", 40.0), _row("unilcd-history", 44.0)]
+    cond = {"name": "none", "latency": None, "mode": "deadline", "deadline_ms": 50.0,
+            "density": "high", "pedestrians": 30, "episodes": 2}
+    out = tmp_path / "results.md"
+    meta = {"models": "m", "episodes": 2, "per_seed": 1, "seeds": [0, 1], "workers": 2,
+            "seconds": 60.0, "not_run": {}, "pending": ["wifi / high", "wifi / crowd"]}
+    write_results(out, tmp_path / "plots", {("none", "high"): rows}, {("none", "high"): cond},
+                  meta)
+    assert "Partial: 1 of 3 tables; still to run (or interrupted): wifi / high, wifi / crowd" \
+        in out.read_text()
+    write_results(out, tmp_path / "plots", {("none", "high"): rows}, {("none", "high"): cond},
+                  {**meta, "pending": []})
+    assert "Partial" not in out.read_text()
+
+
+def test_paper_tables_end_to_end_writes_tables_plots_and_rows(exported_bundle, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    out, plots = tmp_path / "results.md", tmp_path / "plots"
+    r = subprocess.run([sys.executable, "-m", "sim", "paper-tables", "--models",
+                        str(exported_bundle), "--out", str(out), "--plots", str(plots),
+                        "--episodes", "1", "--seeds", "0", "--densities", "low", "--conditions",
+                        "none", "--paper-conditions", "", "--methods", "local,periodic2",
+                        "--workers", "1", "--no-progress"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    text = out.read_text()
+    assert "## none, low" in text and "Partial" not in text and "1 episodes per" in text
+    doc = json.loads((plots / "none-low.json").read_text())
+    assert [x["method"] for x in doc["rows"]] == ["local", "periodic2"]
+    assert (plots / "none-low.png").stat().st_size > 10_000
