@@ -365,7 +365,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
               "reverts": run.guard.reverts, "wall_s": round(time.monotonic() - t0, 1),
               "updates_per_s": round(st.rate(learn_s), 2), "episodes": trained["episodes"],
               "jitter_ms": trained["jitter_ms"], "overruns": trained["overruns"],
-              "reward": args.reward, "transitions": st.transitions, "dropped": st.dropped, "learner_error": st.error,
+              "reward": args.reward, "transitions": st.transitions, "dropped": st.dropped,
+              "learner_error": st.error,
               "losses": st.losses, "eval_episodes": args.eval_episodes, "out": str(out),
               "resumed_from": args.resume, "start_transitions": run.start_transitions,
               **{k: v for k, v in trained.items() if k.startswith("reward_")}}
