@@ -47,7 +47,7 @@ def env_config(args: argparse.Namespace):
     kw: dict[str, Any] = {"models": str(args.models), "densities": tuple(args.density),
                           "routes": args.routes, "condition": args.condition,
                           "history": args.history, "network": args.network,
-                          "reward": args.reward}
+                          "reward": args.reward, "energy_cap": args.energy_cap}
     if args.latency is not None:
         kw["latency"] = args.latency
     if args.cloud_mode is not None:
@@ -149,6 +149,29 @@ def train_crossq(args: argparse.Namespace) -> dict:
     return summary
 
 
+def warm_start(model, vecnorm, cfg, args: argparse.Namespace) -> dict:
+    """Imitate ``--warm-start``'s rule for ``--warm-start-steps`` transitions (offboard/
+    warm_start.py); its figures."""
+    from offboard.warm_start import collect, imitate, teacher
+    from onboard.routers import ObservationLayout
+
+    width = model.observation_space.shape[0]
+    layout = ObservationLayout(width - 2 - 3 * cfg.history - 2 * cfg.network, cfg.history,
+                               True, cfg.network)
+    t0 = time.monotonic()
+    demos = collect(vecnorm, teacher(args.warm_start), layout, args.warm_start_steps,
+                    PPO_PARAMS["gamma"], not args.no_progress)
+    collect_s = time.monotonic() - t0
+    figures = imitate(model, demos, seed=args.seed, progress=not args.no_progress)
+    return {"teacher": args.warm_start, "collect_s": round(collect_s, 1), **figures}
+
+
+def _previous_warm_start(out: Path) -> dict | None:
+    """A resumed run's warm start, as its first leg recorded it."""
+    f = out / "warm_start.json"
+    return json.loads(f.read_text()) if f.is_file() else None
+
+
 def train(args: argparse.Namespace) -> dict:
     import torch
     from stable_baselines3 import PPO
@@ -168,12 +191,14 @@ def train(args: argparse.Namespace) -> dict:
     torch.set_num_threads(1)  # a 2-thread pool costs 11x per rollout forward while the twins run
     cfg = env_config(args)
     out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoints"
     venv = make_vec_env(cfg, args.envs, args.seed)
     resumed = newest_checkpoint(ckpt) if args.resume else None
     if args.resume and resumed is None:
         raise ValueError(f"--resume: no checkpoint in {ckpt}")
     t0 = time.monotonic()
+    warm = None
     if resumed:
         vecnorm = VecNormalize.load(str(resumed[1]), venv)
         model = PPO.load(str(resumed[0]), env=vecnorm, tensorboard_log=str(out / "tb"))
@@ -183,6 +208,12 @@ def train(args: argparse.Namespace) -> dict:
         model = PPO("MlpPolicy", vecnorm, seed=args.seed, verbose=0,
                     tensorboard_log=str(out / "tb"), policy_kwargs={"net_arch": NET_ARCH},
                     **PPO_PARAMS)
+        if args.warm_start:
+            warm = warm_start(model, vecnorm, cfg, args)
+            (out / "warm_start.json").write_text(json.dumps(warm, indent=1))
+            ckpt.mkdir(parents=True, exist_ok=True)  # --resume goes on from the imitation
+            model.save(str(ckpt / "router_0_steps.zip"))
+            vecnorm.save(str(ckpt / "router_vecnormalize_0_steps.pkl"))
     callbacks = CallbackList([
         CheckpointCallback(max(args.checkpoint_every // args.envs, 1), str(ckpt), "router",
                            save_vecnormalize=True),
@@ -208,7 +239,8 @@ def train(args: argparse.Namespace) -> dict:
                "seed": args.seed, "env": {**asdict(cfg), "energy": asdict(cfg.energy)},
                "ppo": PPO_PARAMS, "net_arch": NET_ARCH, "train_s": round(train_s, 1),
                "steps_per_s": round(max(left, 0) / train_s, 1) if train_s > 0 else None,
-               "parity_max_abs": worst, "resumed_from": str(resumed[0]) if resumed else None}
+               "parity_max_abs": worst, "resumed_from": str(resumed[0]) if resumed else None,
+               "warm_start": warm or _previous_warm_start(out)}
     export_router(model, vecnorm, layout, onnx_path, {"training": summary})
     (out / "train.json").write_text(json.dumps(summary, indent=1))
     if args.install:
@@ -226,7 +258,8 @@ def train(args: argparse.Namespace) -> dict:
 
 
 def register(sub) -> None:
-    from onboard.reward import REWARDS
+    from offboard.warm_start import TEACHERS
+    from onboard.reward import ENERGY_CAPS, REWARDS
     from sim.conditions import CONDITIONS
     from sim.config import DENSITIES
 
@@ -251,11 +284,18 @@ def register(sub) -> None:
     p.add_argument("--network", action="store_true",
                    help="the network-aware variant: also observe RTT and deadline misses")
     p.add_argument("--reward", default="paper", choices=REWARDS)
+    p.add_argument("--energy-cap", default="period", choices=ENERGY_CAPS,
+                   help="the reward's m_e: a cloud step + one period of idle power (period), "
+                        "or the cloud step alone (step; docs/router.md)")
     p.add_argument("--profile", default=None,
                    help="car profile whose [energy] figures the reward and books use, and "
                         "whose cloud.measured_latency (calib network) the twin emulates")
     p.add_argument("--algo", choices=["ppo", "crossq"], default="ppo",
                    help="ppo: the paper's router; crossq: the warm start of on-car fine-tuning")
+    p.add_argument("--warm-start", default=None, choices=TEACHERS,
+                   help="before PPO, imitate this rule router (offboard/warm_start.py)")
+    p.add_argument("--warm-start-steps", type=int, default=20_000, metavar="STEPS",
+                   help="transitions the teacher drives for the warm start")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=20_000, metavar="STEPS")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
@@ -275,6 +315,8 @@ def register(sub) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     if args.envs < 1 or args.timesteps < 1:
         raise ValueError("--envs and --timesteps must be >= 1")
+    if args.warm_start and (args.algo != "ppo" or args.warm_start_steps < 1):
+        raise ValueError("--warm-start needs --algo ppo and --warm-start-steps >= 1")
     summary = train_crossq(args) if args.algo == "crossq" else train(args)
     if args.json:
         print(json.dumps(summary))

@@ -49,6 +49,9 @@ ADDITIVE_WEIGHTS = (0.4, 0.3, 0.3, 10.0)  # geo, speed, energy, collision
 REWARDS = ("paper", "additive")
 
 
+ENERGY_CAPS = ("period", "step")  # readings of m_e a router can be trained with (period: default)
+
+
 def energy_cap_J(energy, payload_bytes: int, period_s: float) -> float:
     """The reward's m_e: a cloud step with this payload plus idle power over one period
     (``energy`` an ``onboard.energy.EnergyModel``)."""

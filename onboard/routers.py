@@ -66,6 +66,19 @@ class ObservationLayout:
                              f"{x.history.shape[0]})")
         return v
 
+    def unpack(self, v: np.ndarray) -> RouterInput:
+        """The router input a vector was built from (no scan, embedding or time): what a rule
+        router needs to decide on a learned router's observation (the warm start's teacher)."""
+        v = np.asarray(v, np.float32).ravel()
+        if v.size != self.width:
+            raise ValueError(f"a router vector of {v.size} values, the layout {self} wants "
+                             f"{self.width}")
+        f, a = self.features, 2 * self.local_action
+        h = v[f + a:f + a + 3 * self.history].reshape(self.history, 3)
+        net = v[f + a + 3 * self.history:] if self.network else np.zeros(2, np.float32)
+        local = v[f:f + 2] if self.local_action else np.zeros(2, np.float32)
+        return RouterInput(0.0, v[:f], h, None, local, net)
+
     def to_json(self) -> dict:
         return {"features": self.features, "history": self.history,
                 "local_action": self.local_action, "network": self.network,
@@ -172,6 +185,30 @@ class LidarProximityRouter:
         angles = s.angle_min + np.arange(len(s.ranges)) * s.angle_increment
         front = (np.abs(angles) <= self.half_fov_rad) & (s.ranges > 0)
         return bool(front.any() and s.ranges[front].min() < self.threshold_m)
+
+
+class StallProbeRouter:
+    """A hand rule: while the local head says stop (normalised speed below ``threshold``), probe
+    the cloud once every k + 1 ticks, and keep asking while the cloud says go. It buys the cloud
+    only where the local head stalls in a crowd (its ENS is about 2x local-only's at Crowd,
+    docs/router.md); ``train-router --warm-start stall-probe`` imitates it before PPO."""
+
+    def __init__(self, threshold: float = 0.3) -> None:
+        self.threshold = threshold
+        self.name = f"stall-probe{threshold:g}"
+
+    def reset(self) -> None:
+        pass
+
+    def decide(self, x: RouterInput) -> bool:
+        if x.local_action[1] >= self.threshold:
+            return False
+        h = x.history  # (k, 3): steering, speed, from-cloud; oldest first
+        if not len(h):
+            return True
+        if h[-1, 2] > 0.5 and h[-1, 1] >= self.threshold:  # the cloud said go: keep asking
+            return True
+        return bool(h[:, 2].max() < 0.5)  # probe when the last k were local
 
 
 class OnnxRouter:

@@ -19,6 +19,9 @@ Methods (``--methods`` picks a subset):
   baseline;
 - ``oracle``: knows that difference (it runs the cloud head on every frame to decide): a
   ceiling, not a baseline;
+- ``stall-probe``: a hand rule (probe the cloud while the local head says stop, keep asking
+  while the cloud says go; ``onboard.routers.StallProbeRouter``), the teacher of the learned
+  router's warm start: a reference, not one of the paper's baselines;
 - ``unilcd`` (k = 0, no history), ``unilcd-history`` (k = 4: the shipped router),
   ``unilcd-additive`` (the additive reward), ``unilcd-network`` (sees RTT and misses): learned
   routers, the bundle's ``router.onnx`` and ``routers/<name>.onnx``.
@@ -41,7 +44,8 @@ import numpy as np
 from sim.args import non_negative_int
 
 METHODS = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10", "random",
-           "lidar1.5m", "lidar3m", "selective-query", "oracle", "unilcd", "unilcd-history",
+           "lidar1.5m", "lidar3m", "selective-query", "oracle", "stall-probe", "unilcd",
+           "unilcd-history",
            "unilcd-additive", "unilcd-network")
 BASELINES = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10", "random",
              "lidar1.5m", "lidar3m", "selective-query")
@@ -95,6 +99,7 @@ def make_router(method: str, bundle, cloud_model, setting: Setting):
         PeriodicRouter,
         RandomRouter,
         SelectiveQueryRouter,
+        StallProbeRouter,
     )
 
     if method in ("local",):
@@ -112,6 +117,8 @@ def make_router(method: str, bundle, cloud_model, setting: Setting):
         return SelectiveQueryRouter(bundle.model("selective_query"), entry.get("threshold", 0.5))
     if method == "oracle":
         return OracleRouter(cloud_model)
+    if method == "stall-probe":
+        return StallProbeRouter()
     if method in LEARNED:
         path = bundle.root / LEARNED[method]
         return OnnxRouter.from_file(path)

@@ -97,6 +97,12 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
     path.write_text("\n".join(lines) + "\n")
 
 
+def shown_latency(profile: str) -> str:
+    """A latency profile as the tables print it: a trace of this checkout by its repo path."""
+    root = str(Path(__file__).resolve().parent.parent) + "/"
+    return profile.replace(root, "")
+
+
 def cmd_tables(args: argparse.Namespace) -> int:
     from onboard.bundle import load_bundle
     from sim.conditions import condition
@@ -129,7 +135,7 @@ def cmd_tables(args: argparse.Namespace) -> int:
               flush=True)
         rows = evaluate(methods, setting, pairs, args.workers, not args.no_progress)
         results[(cond, dens)] = rows
-        conds[(cond, dens)] = {"name": cond, "latency": c.latency, "mode": c.mode,
+        conds[(cond, dens)] = {"name": cond, "latency": shown_latency(c.latency), "mode": c.mode,
                                "deadline_ms": c.deadline_s * 1000, "density": dens,
                                "pedestrians": DENSITIES[dens], "episodes": len(pairs)}
         plot(rows, plots / f"{cond}-{dens}.png",

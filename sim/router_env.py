@@ -41,7 +41,7 @@ from onboard.cloud_link import EmulatedCloud
 from onboard.energy import EnergyModel
 from onboard.inference import OnnxModel
 from onboard.metrics import episode_metrics
-from onboard.reward import energy_cap_J, step_reward
+from onboard.reward import ENERGY_CAPS, energy_cap_J, step_reward
 from onboard.routers import ExternalRouter, Hysteresis, ObservationLayout
 from onboard.safety import SafetySupervisor
 from sim.agent_policy import CommandSink, ObservationPorts
@@ -67,6 +67,9 @@ class RouterEnvConfig:
     continuous: bool = False  # Box(-1, 1, (1,)) actions through a hysteresis (CrossQ)
     band: float = 0.1
     energy: EnergyModel = EnergyModel()
+    # the reward's m_e: "period" a cloud step + idle power over one period (onboard/reward.py),
+    # "step" the cloud step alone (the metric's N_E per step: a cloud step earns 0 by itself)
+    energy_cap: str = "period"
     max_steps: int = 1500
 
     def __post_init__(self) -> None:
@@ -77,6 +80,9 @@ class RouterEnvConfig:
         if self.history < 0:
             raise ValueError(f"history must be >= 0, got {self.history}")
         condition(self.condition)
+        if self.energy_cap not in ENERGY_CAPS:
+            raise ValueError(f"energy_cap must be one of {', '.join(ENERGY_CAPS)}, got "
+                             f"{self.energy_cap!r}")
 
     @property
     def network_setting(self) -> tuple[str, str, float]:
@@ -115,7 +121,8 @@ class RouterEnv(gym.Env):
                                        lidar_scans=cfg.supervisor))
         self.routes = load_routes(cfg.routes)
         # the reward's m_e (onboard/reward.py)
-        self.max_step_J = energy_cap_J(cfg.energy, cloud.bytes_per_request, self.world.cfg.dt)
+        self.max_step_J = energy_cap_J(cfg.energy, cloud.bytes_per_request,
+                                       self.world.cfg.dt if cfg.energy_cap == "period" else 0.0)
         self._obs = None
         self._k = 0
         if seed is not None:

@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -98,13 +99,16 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     r = subprocess.run([sys.executable, "-m", "offboard", "train-router", "--models", str(bundle),
                         "--timesteps", "256", "--envs", "1", "--density", "low", "--routes",
                         "eval", "--out", str(out), "--install", "--no-tune", "--no-progress",
-                        "--json",
+                        "--json", "--warm-start", "stall-probe", "--warm-start-steps", "64",
                         "--checkpoint-every", "256"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["parity_max_abs"] <= 1e-5 and summary["timesteps"] >= 256
     assert (out / "checkpoints").is_dir() and list((out / "tb").iterdir())
+    warm = summary["warm_start"]  # the imitation ran first, and --resume would go on from it
+    assert warm["teacher"] == "stall-probe" and warm["transitions"] == 64
+    assert (out / "checkpoints" / "router_0_steps.zip").is_file()
 
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -159,3 +163,21 @@ def test_skipping_the_lidar_changes_nothing_the_router_or_the_metrics_see(export
     with_lidar, without = runs
     np.testing.assert_array_equal(with_lidar.trajectory, without.trajectory)
     assert with_lidar.stats == without.stats
+
+
+def test_the_energy_cap_is_a_cloud_step_with_or_without_a_period_of_idle_power(exported_bundle):
+    cfg = RouterEnvConfig(models=str(exported_bundle), densities=("low",), routes="eval",
+                          max_steps=20)
+    period, step = (RouterEnv(replace(cfg, energy_cap=c)) for c in ("period", "step"))
+    try:
+        e, payload = cfg.energy, period.agent.cloud.bytes_per_request
+        assert step.max_step_J == pytest.approx(e.max_step_J(payload))
+        assert period.max_step_J == pytest.approx(e.max_step_J(payload) + e.idle_W * 0.05)
+        step.reset(seed=0, options={"route": 0, "seed": 5})
+        _, _, _, _, info = step.step(1)  # with m_e = the cloud step, a cloud step earns 0
+        assert info["reward_terms"]["r_energy"] == pytest.approx(0.0, abs=1e-6)
+    finally:
+        period.close()
+        step.close()
+    with pytest.raises(ValueError, match="energy_cap"):
+        replace(cfg, energy_cap="official")
