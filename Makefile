@@ -41,16 +41,19 @@ models: $(STAMP)
 	$(PY) -m offboard verify-models models/default --json
 	$(PY) -m offboard evaluate-models models/default --episodes 20 --workers 2
 
-# The shipped router (docs/router.md): PPO in the twin through the car's loop, the paper's reward,
-# k = 4, High and Crowd, into models/default (router.onnx + manifest entry), then verified.
+# The shipped router (docs/router.md): in the twin through the car's loop, k = 4, High and Crowd:
+# the stall-probe rule imitated (30k teacher steps); PPO from there with the paper's reward
+# lowered ENS on the training routes at every length tried, so it ships with 0 PPO steps
+# (ROUTER_PPO_STEPS=100000 makes the PPO fine-tune); into models/default, margin picked, verified.
+ROUTER_PPO_STEPS ?= 0
 router: $(STAMP)
-	$(PY) -m offboard train-router --models models/default --timesteps 300000 --envs 2 --density high,crowd --history 4 --out runs/router --install
+	$(PY) -m offboard train-router --models models/default --warm-start stall-probe --warm-start-steps 30000 --timesteps $(ROUTER_PPO_STEPS) --envs 2 --density high,crowd --history 4 --out runs/router --install
 	$(PY) -m offboard verify-models models/default --json
 
 # What `make paper-tables` compares against (docs/results.md): the ablation routers, the
 # selective-query baseline, and the CrossQ warm start of on-car fine-tuning.
 routers: $(STAMP)
-	$(PY) -m offboard train-router --models models/default --timesteps 150000 --envs 2 --density high,crowd --history 0 --out runs/router-k0 --install --install-as unilcd
+	$(PY) -m offboard train-router --models models/default --warm-start stall-probe --warm-start-steps 30000 --timesteps $(ROUTER_PPO_STEPS) --envs 2 --density high,crowd --history 0 --out runs/router-k0 --install --install-as unilcd
 	$(PY) -m offboard train-router --models models/default --timesteps 150000 --envs 2 --density high,crowd --reward additive --out runs/router-additive --install --install-as unilcd-additive
 	$(PY) -m offboard train-router --models models/default --timesteps 150000 --envs 2 --density high,crowd --condition wifi --network --out runs/router-network --install --install-as unilcd-network
 

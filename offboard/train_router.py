@@ -235,7 +235,8 @@ def train(args: argparse.Namespace) -> dict:
     if worst > PARITY_TOL:
         raise RuntimeError(f"router.onnx disagrees with the trained policy by {worst:.2e} "
                            f"(> {PARITY_TOL:g})")
-    summary = {"algo": "ppo", "timesteps": int(model.num_timesteps), "envs": args.envs,
+    algo = "ppo" if model.num_timesteps else "imitation"  # --warm-start, --timesteps 0
+    summary = {"algo": algo, "timesteps": int(model.num_timesteps), "envs": args.envs,
                "seed": args.seed, "env": {**asdict(cfg), "energy": asdict(cfg.energy)},
                "ppo": PPO_PARAMS, "net_arch": NET_ARCH, "train_s": round(train_s, 1),
                "steps_per_s": round(max(left, 0) / train_s, 1) if train_s > 0 else None,
@@ -268,7 +269,8 @@ def register(sub) -> None:
     p.add_argument("--models", default="models/default", help="model bundle (local and cloud "
                                                               "heads; --install puts the router "
                                                               "here)")
-    p.add_argument("--timesteps", type=int, default=200_000, help="environment steps in all")
+    p.add_argument("--timesteps", type=int, default=200_000,
+                   help="PPO environment steps in all (0 with --warm-start: imitation only)")
     p.add_argument("--envs", type=int, default=2, help="twins in parallel processes")
     p.add_argument("--density", default=["high", "crowd"],
                    type=lambda s: [d for d in s.split(",") if d],
@@ -313,8 +315,9 @@ def register(sub) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    if args.envs < 1 or args.timesteps < 1:
-        raise ValueError("--envs and --timesteps must be >= 1")
+    if args.envs < 1 or args.timesteps < (0 if args.warm_start else 1):
+        raise ValueError("--envs must be >= 1 and --timesteps >= 1 (>= 0 with --warm-start: "
+                         "the imitation alone)")
     if args.warm_start and (args.algo != "ppo" or args.warm_start_steps < 1):
         raise ValueError("--warm-start needs --algo ppo and --warm-start-steps >= 1")
     summary = train_crossq(args) if args.algo == "crossq" else train(args)

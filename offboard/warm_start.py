@@ -43,23 +43,24 @@ def collect(vecnorm, rule, layout, steps: int, gamma: float, progress: bool = Tr
             ) -> Demonstrations:
     """Drive the vectorised twins with ``rule`` for ``steps`` transitions in all."""
     n_envs = vecnorm.num_envs
-    obs_n, acts, rews, dones = [], [], [], []
-    norm = vecnorm.reset()
+    obs_raw, acts, rews, dones = [], [], [], []
+    vecnorm.reset()
     raw = vecnorm.get_original_obs()
     bar = _bar(steps, "warm start: teacher", progress)
     for _ in range(max(steps // n_envs, 1)):
         a = np.array([int(rule.decide(layout.unpack(v))) for v in raw])
-        obs_n.append(norm.copy())
+        obs_raw.append(raw.copy())
         acts.append(a)
-        norm, r, done, _ = vecnorm.step(a)
+        _, r, done, _ = vecnorm.step(a)
         raw = vecnorm.get_original_obs()
         rews.append(r)
         dones.append(done)
         bar.update(n_envs)
     bar.close()
     rets = discounted_returns(np.array(rews), np.array(dones), gamma)
-    return Demonstrations(np.concatenate(obs_n).astype(np.float32),
-                          np.concatenate(acts), rets.reshape(-1))
+    # normalised with the final statistics: those the exported router and PPO go on with
+    obs = vecnorm.normalize_obs(np.concatenate(obs_raw)).astype(np.float32)
+    return Demonstrations(obs, np.concatenate(acts), rets.reshape(-1))
 
 
 def discounted_returns(rewards: np.ndarray, dones: np.ndarray, gamma: float) -> np.ndarray:
