@@ -162,6 +162,8 @@ def verify_models(root: str | Path, data: str | Path | None = None, frames: int 
         problems.append(f"torch vs onnxruntime differ by {worst:.3g} (> {PARITY_TOL:g})")
     if "router" in bundle.models:
         report["router"] = verify_router(bundle, problems, seed)
+    if bundle.manifest.get("routers"):
+        report["routers"] = verify_extra_routers(bundle, problems, seed)
     report["ok"] = not problems
     return report, problems
 
@@ -196,6 +198,39 @@ def verify_router(bundle: Bundle, problems: list[str], seed: int) -> dict[str, A
     if not out["parity_max_abs"] <= ROUTER_TOL:
         problems.append(f"router.onnx vs the trained policy differ by "
                         f"{out['parity_max_abs']:.3g} (> {ROUTER_TOL:g})")
+    return out
+
+
+def verify_extra_routers(bundle: Bundle, problems: list[str], seed: int) -> dict[str, Any]:
+    """The evaluation suite's extra routers (manifest ``routers``: routers/NAME.onnx): each file
+    is the one recorded (sha256), loads as an ``onnx`` router with its layout and gives finite
+    logits for both actions. (Their trained policies stay in their run folders: no parity.)"""
+    from onboard.bundle import sha256_file
+    from onboard.routers import OnnxRouter
+
+    out: dict[str, Any] = {}
+    rng = np.random.default_rng(seed)
+    for name, entry in bundle.manifest["routers"].items():
+        path = bundle.root / str(entry.get("file", ""))
+        row: dict[str, Any] = {"loads": False, "sha256_ok": False}
+        out[name] = row
+        if not path.is_file():
+            problems.append(f"router {name}: {path} is missing")
+            continue
+        row["sha256_ok"] = sha256_file(path) == entry.get("sha256")
+        if not row["sha256_ok"]:
+            problems.append(f"router {name}: {path.name} does not match its manifest sha256")
+        try:
+            router = OnnxRouter.from_file(path)
+            logits = router.model.run({"features": rng.normal(
+                size=(16, router.layout.width)).astype(np.float32)})["logits"]
+        except Exception as e:  # any load or run failure is the finding
+            problems.append(f"router {name}: does not load or run: {e}")
+            continue
+        row["loads"], row["layout"] = True, router.layout.to_json()
+        if logits.shape != (16, 2) or not np.isfinite(logits).all():
+            problems.append(f"router {name}: logits of shape {logits.shape}, finite "
+                            f"{bool(np.isfinite(logits).all())} (want (N, 2), finite)")
     return out
 
 

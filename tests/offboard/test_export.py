@@ -189,3 +189,18 @@ def test_local_head_with_its_own_sizes_on_the_cloud_extractor(bundle_copy: Path,
                     other, pre)
     with pytest.raises(CheckpointError, match="another model config"):
         load_models(bundle_copy / "checkpoints")
+
+
+def test_verify_checks_the_evaluation_suites_extra_routers(bundle_copy: Path) -> None:
+    from offboard.router_export import install_extra_router
+
+    shipped = Path(__file__).resolve().parents[2] / "models" / "default" / "routers"
+    install_extra_router(bundle_copy, shipped / "unilcd.onnx", "unilcd", {"training": {}})
+    report, problems = verify_models(bundle_copy, frames=2)
+    assert report["routers"]["unilcd"]["loads"] and report["routers"]["unilcd"]["sha256_ok"]
+    assert not [p for p in problems if "router unilcd" in p]
+    (bundle_copy / "routers" / "unilcd.onnx").write_bytes(b"not a model")
+    report, problems = verify_models(bundle_copy, frames=2)
+    found = [p for p in problems if "router unilcd" in p]
+    assert not report["ok"] and not report["routers"]["unilcd"]["loads"]
+    assert any("sha256" in p for p in found) and any("does not load" in p for p in found)

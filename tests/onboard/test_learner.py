@@ -89,6 +89,19 @@ def test_the_learner_thread_alone_yields_the_cpu(tmp_path):
     assert os.getpriority(os.PRIO_PROCESS, me) == mine  # and the loop's own is untouched
 
 
+def test_a_stopped_learner_keeps_what_was_queued_before_the_stop(tmp_path):
+    import json
+
+    learner = Learner(make_crossq(WIDTH), WIDTH, tmp_path, lambda m, n: None)
+    feed(learner, 7, np.random.default_rng(2))  # queued, nothing drained yet
+    learner._halt.set()  # stopped before its loop runs once: only the final drain is left
+    learner.start()
+    learner.join(30)
+    assert learner.stats.error is None and learner.stats.transitions == 7
+    assert json.loads((tmp_path / "checkpoint.json").read_text())["transitions"] == 7
+    assert Learner.resume(tmp_path, WIDTH).replay_buffer.size() == 7
+
+
 def test_offer_never_blocks_the_loop(tmp_path):
     learner = Learner(make_crossq(WIDTH), WIDTH, tmp_path, lambda m, n: None,
                       queue_size=10)  # not started: nobody drains it
