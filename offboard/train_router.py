@@ -59,6 +59,15 @@ def env_config(args: argparse.Namespace):
     return RouterEnvConfig(**kw)
 
 
+def observation_layout(width: int, cfg):
+    """The router input layout of an environment config whose observations are ``width`` wide
+    (the envs run in other processes: the features count is what the width leaves)."""
+    from onboard.routers import ObservationLayout
+
+    features = width - 2 - 3 * cfg.history - 2 * cfg.network
+    return ObservationLayout(features, cfg.history, True, cfg.network)
+
+
 def make_vec_env(cfg, n: int, seed: int):
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
@@ -112,7 +121,6 @@ def train_crossq(args: argparse.Namespace) -> dict:
 
     from offboard.router_export import install_crossq
     from onboard.learner import LearnerConfig, export_actor, make_crossq
-    from onboard.routers import ObservationLayout
 
     torch.set_num_threads(1)
     cfg = replace(env_config(args), continuous=True)
@@ -131,8 +139,7 @@ def train_crossq(args: argparse.Namespace) -> dict:
     data, worst = export_actor(model, width, batch)
     if worst > 1e-5:
         raise RuntimeError(f"the exported CrossQ actor differs by {worst:.2e} (> 1e-5)")
-    features = width - 2 - 3 * cfg.history - 2 * cfg.network
-    layout = ObservationLayout(features, cfg.history, True, cfg.network)
+    layout = observation_layout(width, cfg)
     summary = {"algo": "crossq", "timesteps": int(model.num_timesteps), "envs": args.envs,
                "seed": args.seed, "env": {**asdict(cfg), "energy": asdict(cfg.energy)},
                "net_arch": model.policy_kwargs.get("net_arch"), "train_s": round(train_s, 1),
@@ -153,11 +160,8 @@ def warm_start(model, vecnorm, cfg, args: argparse.Namespace) -> dict:
     """Imitate ``--warm-start``'s rule for ``--warm-start-steps`` transitions (offboard/
     warm_start.py); its figures."""
     from offboard.warm_start import collect, imitate, teacher
-    from onboard.routers import ObservationLayout
 
-    width = model.observation_space.shape[0]
-    layout = ObservationLayout(width - 2 - 3 * cfg.history - 2 * cfg.network, cfg.history,
-                               True, cfg.network)
+    layout = observation_layout(model.observation_space.shape[0], cfg)
     t0 = time.monotonic()
     demos = collect(vecnorm, teacher(args.warm_start), layout, args.warm_start_steps,
                     PPO_PARAMS["gamma"], not args.no_progress)
@@ -186,7 +190,6 @@ def train(args: argparse.Namespace) -> dict:
         install_router,
         parity,
     )
-    from onboard.routers import ObservationLayout
 
     torch.set_num_threads(1)  # a 2-thread pool costs 11x per rollout forward while the twins run
     cfg = env_config(args)
@@ -228,8 +231,7 @@ def train(args: argparse.Namespace) -> dict:
     obs = np.concatenate([vecnorm.get_original_obs()] + [venv.reset()
                                                          for _ in range(2)]).astype(np.float32)
     venv.close()
-    features = model.observation_space.shape[0] - 2 - 3 * cfg.history - 2 * cfg.network
-    layout = ObservationLayout(features, cfg.history, True, cfg.network)
+    layout = observation_layout(model.observation_space.shape[0], cfg)
     onnx_path = export_router(model, vecnorm, layout, out / "router.onnx")
     worst = parity(model, vecnorm, onnx_path, obs)
     if worst > PARITY_TOL:

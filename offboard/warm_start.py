@@ -46,7 +46,7 @@ def collect(vecnorm, rule, layout, steps: int, gamma: float, progress: bool = Tr
     obs_raw, acts, rews, dones = [], [], [], []
     vecnorm.reset()
     raw = vecnorm.get_original_obs()
-    bar = _bar(steps, "warm start: teacher", progress)
+    bar = _bar(steps, "warm start: teacher", "step", progress)
     for _ in range(max(steps // n_envs, 1)):
         a = np.array([int(rule.decide(layout.unpack(v))) for v in raw])
         obs_raw.append(raw.copy())
@@ -94,7 +94,7 @@ def imitate(model, demos: Demonstrations, epochs: int = 20, batch: int = 256, lr
                              dtype=torch.float32)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
     t0 = time.monotonic()
-    bar = _bar(epochs, "warm start: imitation (epochs)", progress)
+    bar = _bar(epochs, "warm start: imitation", "epoch", progress)
     policy.set_training_mode(True)
     for _ in range(epochs):
         for i in range(0, len(fit), batch):
@@ -122,8 +122,7 @@ def imitate(model, demos: Demonstrations, epochs: int = 20, batch: int = 256, lr
             "epochs": epochs, "imitation_s": round(time.monotonic() - t0, 1)}
 
 
-def _bar(total: int, desc: str, on: bool):
+def _bar(total: int, desc: str, unit: str, on: bool):
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, disable=not on, unit="step" if "epochs" not in desc
-                else "epoch")
+    return tqdm(total=total, desc=desc, unit=unit, disable=not on)
