@@ -47,6 +47,7 @@ def env_config(args: argparse.Namespace):
     kw: dict[str, Any] = {"models": str(args.models), "densities": tuple(args.density),
                           "routes": args.routes, "condition": args.condition,
                           "history": args.history, "network": args.network,
+                          "stall": args.stall_clock,
                           "reward": args.reward, "energy_cap": args.energy_cap}
     if args.latency is not None:
         kw["latency"] = args.latency
@@ -64,8 +65,8 @@ def observation_layout(width: int, cfg):
     (the envs run in other processes: the features count is what the width leaves)."""
     from onboard.routers import ObservationLayout
 
-    features = width - 2 - 3 * cfg.history - 2 * cfg.network
-    return ObservationLayout(features, cfg.history, True, cfg.network)
+    features = width - 2 - 3 * cfg.history - 2 * cfg.stall - 2 * cfg.network
+    return ObservationLayout(features, cfg.history, True, cfg.network, cfg.stall)
 
 
 def make_vec_env(cfg, n: int, seed: int):
@@ -287,6 +288,9 @@ def register(sub) -> None:
     p.add_argument("--history", type=int, default=4, help="k past actions (0: no history)")
     p.add_argument("--network", action="store_true",
                    help="the network-aware variant: also observe RTT and deadline misses")
+    p.add_argument("--stall-clock", action="store_true",
+                   help="also observe how long and how often the local head has said stop "
+                        "(onboard.routers.StallClock; the patient-probe teacher needs it)")
     p.add_argument("--reward", default="paper", choices=REWARDS)
     p.add_argument("--energy-cap", default="period", choices=ENERGY_CAPS,
                    help="the reward's m_e: a cloud step + one period of idle power (period), "
@@ -322,6 +326,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                          "the imitation alone)")
     if args.warm_start and (args.algo != "ppo" or args.warm_start_steps < 1):
         raise ValueError("--warm-start needs --algo ppo and --warm-start-steps >= 1")
+    if args.warm_start == "patient-probe" and not args.stall_clock:
+        raise ValueError("--warm-start patient-probe decides on the stall clock: add "
+                         "--stall-clock")
     summary = train_crossq(args) if args.algo == "crossq" else train(args)
     if args.json:
         print(json.dumps(summary))

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TEACHERS = ("stall-probe",)
+TEACHERS = ("stall-probe", "patient-probe")
 
 
 @dataclass
@@ -32,10 +32,12 @@ class Demonstrations:
 
 
 def teacher(name: str):
-    from onboard.routers import StallProbeRouter
+    from onboard.routers import StallProbeRouter, patient_probe
 
     if name == "stall-probe":
         return StallProbeRouter()
+    if name == "patient-probe":  # decides on the stall clock: the layout must carry it
+        return patient_probe()
     raise ValueError(f"unknown warm-start teacher {name!r}; choose from {', '.join(TEACHERS)}")
 
 

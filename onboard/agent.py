@@ -34,7 +34,7 @@ from onboard.bundle import Bundle, preprocess
 from onboard.cloud_link import CloudLink
 from onboard.inference import OnnxModel
 from onboard.metrics import NOMINAL_LOCAL_S, Decision
-from onboard.routers import History, Router, RouterInput
+from onboard.routers import History, Router, RouterInput, StallClock
 from onboard.safety import SafetySupervisor, Verdict
 from onboard.types import NEUTRAL, Command, LaserScan
 
@@ -135,6 +135,7 @@ class Agent:
         self.cfg = config or AgentConfig()
         self.local = local or OnnxModel.load(bundle.model("local_head"), providers, threads)
         self.history = History(self.cfg.history)
+        self.stall = StallClock()
         self.network = NetworkStats()
         self.counters = AgentCounters()
         self._check_router(router)
@@ -143,6 +144,7 @@ class Agent:
     def reset(self, seed: int | None = None) -> None:
         self.router.reset()
         self.history.reset()
+        self.stall.reset()
         if self.cloud is not None:
             self.cloud.reset(seed)
         self._waiting: tuple[int, float, np.ndarray] | None = None  # (seq, sent_t, local action)
@@ -181,7 +183,7 @@ class Agent:
         loc = self._local_outputs(t, rgb, goal)
         return RouterInput(t, loc.out["router_features"][0], self.history.array(), scan,
                            loc.out["action"][0], self.network.vector(), loc.out["embedding"],
-                           loc.goal)
+                           loc.goal, self.stall.vector())
 
     def _local_outputs(self, t: float, rgb: np.ndarray, goal: np.ndarray) -> LocalOutputs:
         c = self._local
@@ -278,6 +280,7 @@ class Agent:
         self._previous = cmd
         from_cloud = source == "cloud"
         self.history.push(float(action[0]), float(action[1]), from_cloud)
+        self.stall.push(float(a_local[1]))
         if from_cloud:
             self.counters.cloud += 1
         elif new:

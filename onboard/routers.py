@@ -4,8 +4,9 @@ All routers share one interface, so a learned router from a bundle (ONNX) and th
 baselines are interchangeable in the loop, and a new router can be hot-swapped between ticks.
 The router sees the local head's router features, the current local action, the history of the
 last k (action, source) pairs (H_t in the paper: the paper appends the current local action to
-H_t before deciding), what the car has seen of the network (round-trip time and deadline
-misses, smoothed), and the LiDAR scan (for the proximity rule).
+H_t before deciding), how long the local head has been saying stop (``StallClock``), what the
+car has seen of the network (round-trip time and deadline misses, smoothed), and the LiDAR scan
+(for the proximity rule).
 
 A learned router's input is one flat float32 vector laid out by ``ObservationLayout``: the same
 function builds it for training in the twin (sim/router_env.py) and on the car (``OnnxRouter``),
@@ -35,28 +36,34 @@ class RouterInput:
     network: np.ndarray = field(default_factory=lambda: np.zeros(2, np.float32))  # rtt s, miss
     embedding: np.ndarray | None = None  # the local head's embedding (what the cloud gets)
     goal: np.ndarray | None = None  # (1, 2), the goal input of both heads
+    stall: np.ndarray = field(default_factory=lambda: np.zeros(2, np.float32))  # StallClock.vector
 
 
 @dataclass(frozen=True)
 class ObservationLayout:
     """What a learned router's input vector holds, in order: the local head's router features,
-    the current local action (if ``local_action``), the flattened history (k x 3), and (if
-    ``network``) the smoothed round-trip time (s) and deadline-miss rate."""
+    the current local action (if ``local_action``), the flattened history (k x 3), (if
+    ``stall``) the ``StallClock``'s two values, and (if ``network``) the smoothed round-trip
+    time (s) and deadline-miss rate."""
 
     features: int
     history: int = 4
     local_action: bool = True
     network: bool = False
+    stall: bool = False
 
     @property
     def width(self) -> int:
-        return self.features + 2 * self.local_action + 3 * self.history + 2 * self.network
+        return (self.features + 2 * self.local_action + 3 * self.history + 2 * self.stall
+                + 2 * self.network)
 
     def vector(self, x: RouterInput) -> np.ndarray:
         parts = [x.features.ravel()]
         if self.local_action:
             parts.append(np.asarray(x.local_action, np.float32).ravel())
         parts.append(x.history.ravel())
+        if self.stall:
+            parts.append(np.asarray(x.stall, np.float32).ravel())
         if self.network:
             parts.append(np.asarray(x.network, np.float32).ravel())
         v = np.concatenate(parts).astype(np.float32)
@@ -74,21 +81,23 @@ class ObservationLayout:
             raise ValueError(f"a router vector of {v.size} values, the layout {self} wants "
                              f"{self.width}")
         f, a = self.features, 2 * self.local_action
-        h = v[f + a:f + a + 3 * self.history].reshape(self.history, 3)
-        net = v[f + a + 3 * self.history:] if self.network else np.zeros(2, np.float32)
+        h_end = f + a + 3 * self.history
+        h = v[f + a:h_end].reshape(self.history, 3)
+        stall = v[h_end:h_end + 2] if self.stall else np.zeros(2, np.float32)
+        net = v[h_end + 2 * self.stall:] if self.network else np.zeros(2, np.float32)
         local = v[f:f + 2] if self.local_action else np.zeros(2, np.float32)
-        return RouterInput(0.0, v[:f], h, None, local, net)
+        return RouterInput(0.0, v[:f], h, None, local, net, stall=stall)
 
     def to_json(self) -> dict:
         return {"features": self.features, "history": self.history,
                 "local_action": self.local_action, "network": self.network,
-                "width": self.width}
+                "stall": self.stall, "width": self.width}
 
     @classmethod
     def from_json(cls, doc: dict) -> ObservationLayout:
-        try:
+        try:  # "stall" came later: a layout without it has no stall clock
             layout = cls(int(doc["features"]), int(doc["history"]), bool(doc["local_action"]),
-                         bool(doc["network"]))
+                         bool(doc["network"]), bool(doc.get("stall", False)))
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"router observation layout {doc!r} is malformed: {e}") from None
         if "width" in doc and int(doc["width"]) != layout.width:
@@ -125,6 +134,37 @@ class History:
 
     def array(self) -> np.ndarray:
         return np.asarray(list(self._items), dtype=np.float32).reshape(self.k, 3)
+
+
+STALL_SPEED = 0.3  # the local head "says stop" below this normalised speed
+
+
+class StallClock:
+    """How the local head's stops have gone, as two router inputs: the length of the current
+    stall (consecutive ticks whose local speed was below ``STALL_SPEED``, over ``cap`` ticks,
+    clipped at 1) and the stop rate (an exponential average of that indicator over about
+    ``window`` ticks). A stall that outlasts the ones the local head clears by itself is a
+    deadlock worth a cloud probe, and a high stop rate says the scene is a crowd where waiting
+    does not pay; k = 4 history entries cannot tell either (docs/router.md). Both count ticks
+    before the current one: the current local action is an input of its own."""
+
+    def __init__(self, cap: int = 100, window: float = 200.0) -> None:
+        if cap < 1 or window < 1:
+            raise ValueError(f"stall clock cap and window must be >= 1, got {cap}, {window}")
+        self.cap, self.window = cap, window
+        self.reset()
+
+    def reset(self) -> None:
+        self.ticks = 0
+        self.rate = 0.0
+
+    def push(self, local_speed_norm: float) -> None:
+        stop = float(local_speed_norm) < STALL_SPEED
+        self.ticks = self.ticks + 1 if stop else 0
+        self.rate += (float(stop) - self.rate) / self.window
+
+    def vector(self) -> np.ndarray:
+        return np.array([min(self.ticks, self.cap) / self.cap, self.rate], np.float32)
 
 
 class LocalRouter:
@@ -188,27 +228,55 @@ class LidarProximityRouter:
 
 
 class StallProbeRouter:
-    """A hand rule: while the local head says stop (normalised speed below ``threshold``), probe
-    the cloud once every k + 1 ticks, and keep asking while the cloud says go. It buys the cloud
-    only where the local head stalls in a crowd (its ENS is about 2x local-only's at Crowd,
-    docs/router.md); ``train-router --warm-start stall-probe`` imitates it before PPO."""
+    """A hand rule: while the local head says stop (normalised speed below ``STALL_SPEED``),
+    probe the cloud once every k + 1 ticks, and keep asking while the cloud says go. It buys the
+    cloud only where the local head stalls (its ENS is about 1.4x local-only's at Crowd,
+    docs/router.md); ``train-router --warm-start stall-probe`` imitates it.
 
-    def __init__(self, threshold: float = 0.3) -> None:
-        self.threshold = threshold
-        self.name = f"stall-probe{threshold:g}"
+    With a ``patience`` (ticks) it first lets the local head try to clear a stall by itself,
+    from the ``StallClock`` input: the stall must have lasted ``patience`` ticks, or
+    ``busy_patience`` ticks once the stop rate reaches ``busy_rate`` (a crowd, where stalls
+    rarely clear). At High most stalls are a pedestrian crossing, which waiting clears for
+    free; ``patient-probe`` is this rule with the figures picked on training routes."""
+
+    def __init__(self, patience: int = 0, busy_patience: int = 0, busy_rate: float = 1.0,
+                 clock_cap: int = 100) -> None:
+        if min(patience, busy_patience) < 0 or patience > clock_cap or busy_patience > clock_cap:
+            raise ValueError(f"stall-probe patience must be in [0, {clock_cap}] ticks, got "
+                             f"{patience}, {busy_patience}")
+        self.patience, self.busy_patience, self.busy_rate = patience, busy_patience, busy_rate
+        self.clock_cap = clock_cap
+        self.name = "stall-probe" if patience == busy_patience == 0 else \
+            f"stall-probe-p{patience}-b{busy_patience}@{busy_rate:g}"
 
     def reset(self) -> None:
         pass
 
     def decide(self, x: RouterInput) -> bool:
-        if x.local_action[1] >= self.threshold:
+        if x.local_action[1] >= STALL_SPEED:
+            return False
+        ticks = round(float(x.stall[0]) * self.clock_cap) + 1  # this tick included
+        wait = self.busy_patience if float(x.stall[1]) >= self.busy_rate else self.patience
+        if ticks < wait:
             return False
         h = x.history  # (k, 3): steering, speed, from-cloud; oldest first
         if not len(h):
             return True
-        if h[-1, 2] > 0.5 and h[-1, 1] >= self.threshold:  # the cloud said go: keep asking
+        if h[-1, 2] > 0.5 and h[-1, 1] >= STALL_SPEED:  # the cloud said go: keep asking
             return True
         return bool(h[:, 2].max() < 0.5)  # probe when the last k were local
+
+
+# picked by ENS on training routes (seed bases 7 and 8, High and Crowd; docs/router.md)
+PATIENT_PROBE = {"patience": 60, "busy_patience": 0, "busy_rate": 0.7}
+
+
+def patient_probe() -> StallProbeRouter:
+    """The stall probe that waits out the stalls the local head clears by itself (the
+    shipped router's teacher)."""
+    r = StallProbeRouter(**PATIENT_PROBE)
+    r.name = "patient-probe"
+    return r
 
 
 class OnnxRouter:

@@ -20,9 +20,11 @@ Methods (``--methods`` picks a subset):
 - ``oracle``: knows that difference (it runs the cloud head on every frame to decide): a
   ceiling, not a baseline;
 - ``stall-probe``: a hand rule (probe the cloud while the local head says stop, keep asking
-  while the cloud says go; ``onboard.routers.StallProbeRouter``), the teacher of the learned
-  router's warm start: a reference, not one of the paper's baselines;
-- ``unilcd`` (k = 0, no history), ``unilcd-history`` (k = 4: the shipped router),
+  while the cloud says go; ``onboard.routers.StallProbeRouter``), the k = 0 ablation's teacher;
+  ``patient-probe``: the same once a stall has outlasted those the local head clears by itself
+  (60 ticks, none in a busy scene), the shipped router's teacher; references, not baselines;
+- ``unilcd`` (k = 0, no history), ``unilcd-history`` (k = 4 + the stall clock: the shipped
+  router),
   ``unilcd-additive`` (the additive reward), ``unilcd-network`` (sees RTT and misses): learned
   routers, the bundle's ``router.onnx`` and ``routers/<name>.onnx``.
 """
@@ -44,7 +46,8 @@ import numpy as np
 from sim.args import non_negative_int
 
 METHODS = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10", "random",
-           "lidar1.5m", "lidar3m", "selective-query", "oracle", "stall-probe", "unilcd",
+           "lidar1.5m", "lidar3m", "selective-query", "oracle", "stall-probe", "patient-probe",
+           "unilcd",
            "unilcd-history",
            "unilcd-additive", "unilcd-network")
 BASELINES = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10", "random",
@@ -100,6 +103,7 @@ def make_router(method: str, bundle, cloud_model, setting: Setting):
         RandomRouter,
         SelectiveQueryRouter,
         StallProbeRouter,
+        patient_probe,
     )
 
     if method in ("local",):
@@ -119,6 +123,8 @@ def make_router(method: str, bundle, cloud_model, setting: Setting):
         return OracleRouter(cloud_model)
     if method == "stall-probe":
         return StallProbeRouter()
+    if method == "patient-probe":
+        return patient_probe()
     if method in LEARNED:
         path = bundle.root / LEARNED[method]
         return OnnxRouter.from_file(path)

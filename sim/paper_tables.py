@@ -3,13 +3,21 @@
 Runs the paper's evaluation suite (sim/eval_suite.py) for each condition and density, writes one
 table per (condition, density) with 95 % intervals, the NS-vs-cloud-fraction and NS-vs-J/m plots,
 the paper's Table 2 rows beside ours for comparison, and the issue's checks computed from the
-rows (PASS/FAIL, with the gap when one fails). Every figure in the file comes from this run.
+rows (PASS/FAIL, with the gap when one fails). Every figure in the file comes from this run,
+or, with ``--reuse``, from an earlier run of it that read exactly the same bundle files: each row
+records its run (date, commit) and the sha256 of every file its episodes read, and a row is
+kept only when the current bundle's files, the condition and the episode plan match. So after
+retraining the router only its rows (and ``random``, which runs at its cloud fraction) are run
+again. ``--reuse`` trusts that the code a kept row ran is unchanged: run without it after
+changing the twin, the loop or the metrics.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import subprocess
 import time
 from pathlib import Path
 
@@ -70,7 +78,9 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
              f"bundle `{meta['models']}`; do not edit by hand. {meta['episodes']} episodes per "
              f"density and condition ({meta['per_seed']} per seed, seeds {meta['seeds']}), the "
              "same episodes for every method, on the evaluation routes (never trained on); "
-             f"{meta['seconds'] / 60:.0f} min on {meta['workers']} workers. Everything runs in "
+             f"{meta['seconds'] / 60:.0f} min on {meta['workers']} workers"
+             + (f" ({meta['kept']} rows kept from earlier runs by `--reuse`, each table says "
+                "which)" if meta.get("kept") else "") + ". Everything runs in "
              "simulated time through the car's own control loop, so FPS is modelled (10 ms per "
              "local decision plus the emulated network delay). Methods and conditions: "
              "sim/eval_suite.py, sim/conditions.py.", ""]
@@ -86,7 +96,7 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
         lines.append(f"- [{'PASS' if c['ok'] else 'FAIL'}] {c['check']}: {c['detail']}")
     for (cond, dens), rows in results.items():
         lines += ["", f"## {cond}, {dens}", "",
-                  markdown(rows, conds[(cond, dens)]), "",
+                  markdown(rows, conds[(cond, dens)]), "", provenance(rows), "",
                   f"![NS against cloud fraction and J/m]({plots.name}/{cond}-{dens}.png)"]
     lines += ["", "## The paper's Table 2 (High, CARLA), for comparison", "",
               "| method | ENS | NS | SR | RC | infr/m | J/m | FPS |", "|---|---|---|---|---|---|---|---|"]
@@ -95,6 +105,82 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
     lines += ["", "The paper's CARLA ran synchronously: its latency costs frames, not position "
                   "(our `paper-sync`). Its FPS is wall-clock on its hardware; ours is modelled."]
     path.write_text("\n".join(lines) + "\n")
+
+
+def method_inputs(method: str, bundle) -> dict[str, str]:
+    """What a method's episodes read beyond the code: bundle files by sha256, and the rule
+    parameters a file does not hold. A row made from other inputs is not kept by --reuse."""
+    from onboard.routers import PATIENT_PROBE
+    from sim.eval_suite import LEARNED, ORACLE_MARGIN
+
+    if method == "random":  # it runs at the learned router's cloud fraction
+        return {"random_p_from": "unilcd-history", **method_inputs("unilcd-history", bundle)}
+    files = ["local_head.onnx", "cloud_head.onnx"]
+    extra: dict[str, str] = {}
+    if method == "cloud-raw":
+        files.append("cloud_raw.onnx")
+    elif method == "selective-query":
+        files.append("selective_query.onnx")
+        entry = bundle.manifest["models"].get("selective_query", {})
+        extra["selective_query_threshold"] = str(entry.get("threshold", 0.5))
+    elif method == "oracle":
+        extra["oracle_margin"] = str(ORACLE_MARGIN)
+    elif method == "patient-probe":
+        extra["patient_probe"] = json.dumps(PATIENT_PROBE, sort_keys=True)
+    elif method in LEARNED:
+        files += [LEARNED[method], str(Path(LEARNED[method]).with_suffix(".json"))]
+    out = {}
+    for f in files:
+        path = bundle.root / f
+        out[f] = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else "missing"
+    return {**out, **extra}
+
+
+def code_version(root: Path) -> str:
+    """The checkout's commit (+ "-dirty" when its code differs from it), or "unknown"."""
+    def git(*a: str) -> str:
+        return subprocess.run(["git", "-C", str(root), *a], capture_output=True, text=True,
+                              timeout=30, check=True).stdout.strip()
+
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", "onboard", "sim",
+                    "offboard", "firmware_bridge", "calib")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
+
+
+def kept_rows(path: Path, condition: dict, plan: dict, methods: list[str], bundle
+              ) -> dict[str, dict]:
+    """The rows of an earlier table at ``path`` that --reuse may keep (same condition, same
+    episode plan, same inputs), by method."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if doc.get("condition") != condition or doc.get("plan") != plan:
+        return {}
+    out = {}
+    for r in doc.get("rows", []):
+        m = r.get("method")
+        if m in methods and r.get("run", {}).get("inputs") == method_inputs(m, bundle):
+            out[m] = r
+    return out
+
+
+def provenance(rows: list[dict]) -> str:
+    """Which run each row of a table comes from."""
+    groups: dict[str, list[str]] = {}
+    for r in rows:
+        run = r.get("run", {})
+        groups.setdefault(f"{run.get('date', '?')} at commit {run.get('commit', '?')}",
+                          []).append(r["method"])
+    if len(groups) == 1:
+        return f"All rows from the run of {next(iter(groups))}."
+    return "Rows from the run of " + "; of ".join(
+        f"{when}: {', '.join(ms)}" for when, ms in groups.items()) + \
+        " (kept rows read the same bundle files: sha256 in the JSON)."
 
 
 def shown_latency(profile: str) -> str:
@@ -127,26 +213,39 @@ def cmd_tables(args: argparse.Namespace) -> int:
     jobs = [(c, d, methods) for c in args.conditions for d in args.densities]
     jobs += [(c, "high", [m for m in PAPER_SUBSET if m in methods])
              for c in args.paper_conditions]
+    run = {"date": time.strftime("%Y-%m-%d"), "commit": code_version(Path(__file__).parent)}
+    plan_doc = {"episodes_per_seed": args.episodes, "seeds": args.seeds, "routes": "eval"}
+    kept_count = 0
     for cond, dens, methods in jobs:
         c = condition(cond)
-        setting = Setting(str(Path(args.models).resolve()), DENSITIES[dens], "eval", c.latency,
-                          c.mode, c.deadline_s)
-        print(f"paper-tables: {cond} / {dens}: {len(methods)} methods x {len(pairs)} episodes",
-              flush=True)
-        rows = evaluate(methods, setting, pairs, args.workers, not args.no_progress)
-        results[(cond, dens)] = rows
         conds[(cond, dens)] = {"name": cond, "latency": shown_latency(c.latency), "mode": c.mode,
                                "deadline_ms": c.deadline_s * 1000, "density": dens,
                                "pedestrians": DENSITIES[dens], "episodes": len(pairs)}
+        table = plots / f"{cond}-{dens}.json"
+        kept = kept_rows(table, conds[(cond, dens)], plan_doc, methods, bundle) \
+            if args.reuse else {}
+        todo = [m for m in methods if m not in kept]
+        random_p = kept["unilcd-history"]["cloud_fraction"] if "unilcd-history" in kept else 0.0
+        setting = Setting(str(Path(args.models).resolve()), DENSITIES[dens], "eval", c.latency,
+                          c.mode, c.deadline_s, random_p=round(random_p, 4))
+        print(f"paper-tables: {cond} / {dens}: {len(todo)} methods x {len(pairs)} episodes"
+              + (f" ({len(kept)} rows kept: {', '.join(kept)})" if kept else ""), flush=True)
+        fresh = evaluate(todo, setting, pairs, args.workers, not args.no_progress) if todo else []
+        for r in fresh:
+            r["run"] = {**run, "inputs": method_inputs(r["method"], bundle)}
+        kept_count += len(kept)
+        order = {m: i for i, m in enumerate(METHODS)}
+        rows = sorted(fresh + list(kept.values()), key=lambda r: order[r["method"]])
+        results[(cond, dens)] = rows
         plot(rows, plots / f"{cond}-{dens}.png",
              f"{cond}, {dens} ({DENSITIES[dens]} pedestrians), {len(pairs)} episodes")
-        (plots / f"{cond}-{dens}.json").write_text(json.dumps(
-            {"condition": conds[(cond, dens)], "rows": rows}, indent=1))
+        table.write_text(json.dumps(
+            {"condition": conds[(cond, dens)], "plan": plan_doc, "rows": rows}, indent=1))
         # after every table, so an interrupted run keeps (and says) what it finished
         done = len(results)
         meta = {"models": args.models, "episodes": len(pairs), "per_seed": args.episodes,
                 "seeds": args.seeds, "workers": args.workers, "not_run": not_run,
-                "seconds": time.monotonic() - t0,
+                "seconds": time.monotonic() - t0, "kept": kept_count,
                 "pending": [f"{c} / {d}" for c, d, _ in jobs[done:]]}
         write_results(Path(args.out), plots, results, conds, meta)
     print(f"wrote {args.out} and {plots}/ in {(time.monotonic() - t0) / 60:.1f} min")
@@ -175,5 +274,8 @@ def register(sub) -> None:
                    help="comma-separated subset of the suite's methods (default: all; those "
                         "whose models the bundle lacks are left out and listed)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--reuse", action="store_true",
+                   help="keep the rows of the existing tables whose bundle files, condition and "
+                        "episodes are unchanged (each row records them); run the rest")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_tables)

@@ -10,7 +10,8 @@ the observation vector is ``onboard.routers.ObservationLayout.vector``, which th
 
 - Observation: Box float32 = router features (the bundle manifest's layout: 38 today), the
   current local action, the last k (steering, speed, from-cloud) history entries (k = 0 is the
-  no-history ablation) and, with ``network=True``, the smoothed round-trip time and
+  no-history ablation), with ``stall=True`` the car's ``StallClock`` (how long and how often the
+  local head has said stop), and with ``network=True`` the smoothed round-trip time and
   deadline-miss rate the car has seen.
 - Action: Discrete(2); with ``continuous`` a Box(-1, 1, (1,)) through the car's hysteresis
   (cloud above +band, local below -band: CrossQ needs a Box). In blocking mode, ticks spent
@@ -62,6 +63,7 @@ class RouterEnvConfig:
     deadline_s: float | None = None
     history: int = 4
     network: bool = False
+    stall: bool = False  # also observe the StallClock (onboard/routers.py)
     reward: str = "paper"
     supervisor: bool = False  # as in the paper (and the eval suite): the router's own safety
     continuous: bool = False  # Box(-1, 1, (1,)) actions through a hysteresis (CrossQ)
@@ -109,7 +111,7 @@ class RouterEnv(gym.Env):
         self.ports, self.vehicle = ObservationPorts(), CommandSink()
         self.loop = ControlLoop(self.agent, self.ports, self.vehicle, energy=cfg.energy)
         features = self.bundle.model("local_head").output("router_features").shape[-1]
-        self.layout = ObservationLayout(features, cfg.history, True, cfg.network)
+        self.layout = ObservationLayout(features, cfg.history, True, cfg.network, cfg.stall)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.layout.width,),
                                                 np.float32)
         self.action_space = (gym.spaces.Box(-1.0, 1.0, (1,), np.float32) if cfg.continuous

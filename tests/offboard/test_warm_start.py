@@ -7,16 +7,24 @@ import numpy as np
 import pytest
 
 from offboard.warm_start import Demonstrations, discounted_returns, imitate
-from onboard.routers import ObservationLayout, RouterInput, StallProbeRouter
+from onboard.routers import (
+    ObservationLayout,
+    RouterInput,
+    StallClock,
+    StallProbeRouter,
+    patient_probe,
+)
 
 
-def _input(local_speed: float, history: list[tuple[float, float, float]]) -> RouterInput:
+def _input(local_speed: float, history: list[tuple[float, float, float]],
+           stall: tuple[float, float] = (0.0, 0.0)) -> RouterInput:
     return RouterInput(0.0, np.zeros(3, np.float32), np.asarray(history, np.float32).reshape(-1, 3),
-                       None, np.array([0.0, local_speed], np.float32))
+                       None, np.array([0.0, local_speed], np.float32),
+                       stall=np.asarray(stall, np.float32))
 
 
 def test_stall_probe_asks_only_while_the_local_head_stops():
-    r = StallProbeRouter(0.3)
+    r = StallProbeRouter()
     local = [(0.0, 0.5, 0.0)] * 4
     assert not r.decide(_input(0.8, local))  # the local head drives: local
     assert r.decide(_input(0.1, local))  # it stops after k local ticks: probe the cloud
@@ -27,17 +35,51 @@ def test_stall_probe_asks_only_while_the_local_head_stops():
     assert not r.decide(_input(0.5, go))  # the local head drives again
 
 
+def test_the_stall_clock_counts_the_current_stall_and_the_stop_rate():
+    c = StallClock(cap=4, window=2.0)
+    for speed in (0.1, 0.2, 0.0):  # three ticks below STALL_SPEED
+        c.push(speed)
+    np.testing.assert_allclose(c.vector(), [3 / 4, 0.875])  # rate 0 -> .5 -> .75 -> .875
+    c.push(0.1)
+    c.push(0.1)
+    assert c.vector()[0] == 1.0  # clipped at the cap
+    c.push(0.9)  # the local head drives: the stall is over, the rate decays
+    np.testing.assert_allclose(c.vector(), [0.0, 0.96875 / 2])
+    c.reset()
+    np.testing.assert_array_equal(c.vector(), [0.0, 0.0])
+
+
+def test_patience_waits_out_short_stalls_unless_the_scene_is_busy():
+    r = StallProbeRouter(patience=3, busy_patience=1, busy_rate=0.8, clock_cap=10)
+    local = [(0.0, 0.5, 0.0)] * 4
+    assert not r.decide(_input(0.1, local, (0.0, 0.0)))  # first stalled tick: wait
+    assert not r.decide(_input(0.1, local, (0.1, 0.5)))  # second
+    assert r.decide(_input(0.1, local, (0.2, 0.5)))  # third: the stall outlasted the patience
+    assert r.decide(_input(0.1, local, (0.0, 0.8)))  # a busy scene: probe at once
+    assert not r.decide(_input(0.5, local, (0.5, 0.9)))  # the local head drives: local
+    with pytest.raises(ValueError, match="patience"):
+        StallProbeRouter(patience=11, clock_cap=10)
+    p = patient_probe()
+    assert p.name == "patient-probe" and p.patience > p.busy_patience
+
+
 def test_unpack_inverts_the_layout_vector():
-    layout = ObservationLayout(5, 2, True, True)
+    layout = ObservationLayout(5, 2, True, True, True)
     x = RouterInput(0.0, np.arange(5, dtype=np.float32), np.arange(6, dtype=np.float32)
                     .reshape(2, 3) + 10, None, np.array([0.2, 0.7], np.float32),
-                    np.array([0.05, 0.3], np.float32))
-    back = layout.unpack(layout.vector(x))
+                    np.array([0.05, 0.3], np.float32), stall=np.array([0.4, 0.6], np.float32))
+    v = layout.vector(x)
+    np.testing.assert_allclose(v[-4:], [0.4, 0.6, 0.05, 0.3], rtol=1e-6)  # stall, then network
+    back = layout.unpack(v)
     for a, b in [(back.features, x.features), (back.history, x.history),
-                 (back.local_action, x.local_action), (back.network, x.network)]:
+                 (back.local_action, x.local_action), (back.network, x.network),
+                 (back.stall, x.stall)]:
         np.testing.assert_array_equal(a, b)
-    with pytest.raises(ValueError, match="wants 15"):
-        layout.unpack(np.zeros(14))
+    with pytest.raises(ValueError, match="wants 17"):
+        layout.unpack(np.zeros(16))
+    assert ObservationLayout.from_json(layout.to_json()) == layout
+    old = {k: v for k, v in ObservationLayout(5, 2).to_json().items() if k != "stall"}
+    assert ObservationLayout.from_json(old) == ObservationLayout(5, 2)  # older sidecars
 
 
 def test_discounted_returns_stop_at_episode_ends():

@@ -88,3 +88,56 @@ def test_paper_tables_end_to_end_writes_tables_plots_and_rows(exported_bundle, t
     doc = json.loads((plots / "none-low.json").read_text())
     assert [x["method"] for x in doc["rows"]] == ["local", "periodic2"]
     assert (plots / "none-low.png").stat().st_size > 10_000
+    assert doc["rows"][0]["run"]["inputs"]["local_head.onnx"] == sha256(exported_bundle)
+
+    # --reuse keeps both rows (same files, condition and episodes) and runs only the new one
+    r = subprocess.run([sys.executable, "-m", "sim", "paper-tables", "--models",
+                        str(exported_bundle), "--out", str(out), "--plots", str(plots),
+                        "--episodes", "1", "--seeds", "0", "--densities", "low", "--conditions",
+                        "none", "--paper-conditions", "", "--methods", "local,periodic2,periodic5",
+                        "--workers", "1", "--no-progress", "--reuse"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "1 methods x 1 episodes (2 rows kept: local, periodic2)" in r.stdout
+    again = json.loads((plots / "none-low.json").read_text())
+    assert again["rows"][:2] == doc["rows"] and again["rows"][2]["method"] == "periodic5"
+    assert "All rows from the run of" in out.read_text()
+
+
+def sha256(bundle) -> str:
+    import hashlib
+
+    return hashlib.sha256((bundle / "local_head.onnx").read_bytes()).hexdigest()
+
+
+def test_reuse_keeps_a_row_only_when_its_inputs_condition_and_plan_match(exported_bundle,
+                                                                         tmp_path):
+    import json
+
+    from onboard.bundle import load_bundle
+    from sim.paper_tables import kept_rows, method_inputs, provenance
+
+    bundle = load_bundle(exported_bundle)
+    cond, plan = {"name": "none", "density": "high"}, {"episodes_per_seed": 2, "seeds": [0]}
+    row = {"method": "local", "run": {"date": "d1", "commit": "c1",
+                                      "inputs": method_inputs("local", bundle)}}
+    path = tmp_path / "t.json"
+
+    def kept(rows, c=cond, p=plan, methods=("local", "cloud")):
+        path.write_text(json.dumps({"condition": c, "plan": p, "rows": rows}))
+        return kept_rows(path, cond, plan, list(methods), bundle)
+
+    assert list(kept([row])) == ["local"]
+    assert kept([row], c={**cond, "density": "crowd"}) == {}
+    assert kept([row], p={**plan, "seeds": [0, 1]}) == {}
+    assert kept([row], methods=("cloud",)) == {}
+    stale = {**row, "run": {**row["run"], "inputs": {**row["run"]["inputs"],
+                                                     "cloud_head.onnx": "0" * 64}}}
+    assert kept([stale]) == {}  # another cloud head made it
+    assert kept([{"method": "local"}]) == {}  # no provenance: never kept
+    assert method_inputs("random", bundle)["random_p_from"] == "unilcd-history"
+    assert "router.onnx" in method_inputs("unilcd-history", bundle)
+    fresh = {"method": "cloud", "run": {"date": "d2", "commit": "c2"}}
+    assert provenance([row, fresh]) == ("Rows from the run of d1 at commit c1: local; of d2 at "
+                                        "commit c2: cloud (kept rows read the same bundle files: "
+                                        "sha256 in the JSON).")

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from onboard.routers import STALL_SPEED
 from sim.router_env import RouterEnv, RouterEnvConfig
 
 
@@ -79,6 +80,23 @@ def test_history_zero_and_network_inputs_change_the_layout(exported_bundle):
         e.close()
 
 
+def test_the_stall_clock_input_is_the_agents(exported_bundle):
+    e = RouterEnv(RouterEnvConfig(models=str(exported_bundle), densities=("low",), stall=True,
+                                  network=True, max_steps=30), seed=0)
+    try:
+        obs, _ = e.reset(seed=0)
+        features = e.bundle.model("local_head").output("router_features").shape[-1]
+        assert obs.shape == (features + 2 + 12 + 2 + 2,) and e.layout.stall
+        stops = 0
+        for _ in range(25):
+            np.testing.assert_array_equal(obs[-4:-2], e.agent.stall.vector())
+            stops = stops + 1 if obs[features + 1] < STALL_SPEED else 0  # the local speed
+            obs, *_ = e.step(0)
+            assert obs[-4] == pytest.approx(min(stops, 100) / 100)  # its consecutive stops
+    finally:
+        e.close()
+
+
 def test_sync_mode_waits_for_the_reply_in_simulated_time(exported_bundle):
     e = RouterEnv(RouterEnvConfig(models=str(exported_bundle), densities=("low",),
                                   latency="const:0.4", cloud_mode="sync", max_steps=20), seed=0)
@@ -99,7 +117,8 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     r = subprocess.run([sys.executable, "-m", "offboard", "train-router", "--models", str(bundle),
                         "--timesteps", "256", "--envs", "1", "--density", "low", "--routes",
                         "eval", "--out", str(out), "--install", "--no-tune", "--no-progress",
-                        "--json", "--warm-start", "stall-probe", "--warm-start-steps", "64",
+                        "--json", "--warm-start", "patient-probe", "--stall-clock",
+                        "--warm-start-steps", "64",
                         "--checkpoint-every", "256"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -107,7 +126,7 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     assert summary["parity_max_abs"] <= 1e-5 and summary["timesteps"] >= 256
     assert (out / "checkpoints").is_dir() and list((out / "tb").iterdir())
     warm = summary["warm_start"]  # the imitation ran first, and --resume would go on from it
-    assert warm["teacher"] == "stall-probe" and warm["transitions"] == 64
+    assert warm["teacher"] == "patient-probe" and warm["transitions"] == 64
     assert (out / "checkpoints" / "router_0_steps.zip").is_file()
 
     from stable_baselines3 import PPO
@@ -120,7 +139,9 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     router = make_router("onnx", bundle=loaded)  # the agent's onnx router loads it
     assert router.layout.width == loaded.manifest["models"]["router"]["observation"]["width"]
     zip_path, norm_path = out / "router_model.zip", out / "router_vecnormalize.pkl"
-    cfg = RouterEnvConfig(models=str(bundle), densities=("low",), routes="eval", max_steps=80)
+    assert router.layout.stall  # the car builds the stall clock input it was trained on
+    cfg = RouterEnvConfig(models=str(bundle), densities=("low",), routes="eval", max_steps=80,
+                          stall=True)
     env = RouterEnv(cfg, seed=4)
     vec = VecNormalize.load(str(norm_path), DummyVecEnv([lambda: RouterEnv(cfg, seed=4)]))
     model = PPO.load(str(zip_path))
