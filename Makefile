@@ -65,11 +65,14 @@ crossq: $(STAMP)
 	$(PY) -m offboard train-router --algo crossq --models models/default --timesteps 60000 --envs 1 --density high,crowd --out runs/router-crossq --install
 
 # docs/results.md and docs/results/*.png from the shipped bundle (sim/paper_tables.py); the
-# issue's figures use 10 episodes x 2 seeds per density (`make paper-tables EPISODES=5` halves it)
+# issue's figures use 10 episodes x 2 seeds per density (`make paper-tables EPISODES=5` halves it);
+# `make paper-tables REUSE=1` keeps the rows whose bundle files are unchanged (after `make router`:
+# only the router's rows and random's run again)
 EPISODES ?= 10
 SEEDS ?= 0,1
+REUSE ?= 0
 paper-tables: $(STAMP)
-	$(PY) -m sim paper-tables --models models/default --out docs/results.md --plots docs/results --episodes $(EPISODES) --seeds $(SEEDS) --workers 2
+	$(PY) -m sim paper-tables --models models/default --out docs/results.md --plots docs/results --episodes $(EPISODES) --seeds $(SEEDS) --workers 2 $(if $(filter 1,$(REUSE)),--reuse)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
