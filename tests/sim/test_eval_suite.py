@@ -65,3 +65,18 @@ def test_a_method_the_bundle_cannot_run_is_one_clear_line(exported_bundle):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no selective_query model" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_the_rule_references_are_the_routers_their_names_say(exported_bundle):
+    from onboard.bundle import load_bundle
+    from onboard.routers import PATIENT_PROBE, StallProbeRouter
+    from sim.eval_suite import Setting, make_router
+
+    s = Setting(str(exported_bundle), 30, "eval", "none", "deadline", 0.05)
+    b = load_bundle(exported_bundle)
+    plain, patient = (make_router(m, b, None, s) for m in ("stall-probe", "patient-probe"))
+    assert isinstance(plain, StallProbeRouter) and plain.patience == plain.busy_patience == 0
+    assert (patient.patience, patient.busy_patience, patient.busy_rate) == \
+        tuple(PATIENT_PROBE[k] for k in ("patience", "busy_patience", "busy_rate"))
+    with pytest.raises(ValueError, match="unknown method"):
+        make_router("patient", b, None, s)

@@ -141,3 +141,14 @@ def test_reuse_keeps_a_row_only_when_its_inputs_condition_and_plan_match(exporte
     assert provenance([row, fresh]) == ("Rows from the run of d1 at commit c1: local; of d2 at "
                                         "commit c2: cloud (kept rows read the same bundle files: "
                                         "sha256 in the JSON).")
+
+
+def test_a_trace_of_this_checkout_is_shown_by_its_repo_path():
+    from pathlib import Path
+
+    import sim
+    from sim.paper_tables import shown_latency
+
+    root = Path(sim.__file__).resolve().parent.parent
+    assert shown_latency(f"trace:{root}/sim/data/wifi.csv") == "trace:sim/data/wifi.csv"
+    assert shown_latency("gaussian:0.5,0.1") == "gaussian:0.5,0.1"
