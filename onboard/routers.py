@@ -148,10 +148,11 @@ class StallClock:
     does not pay; k = 4 history entries cannot tell either (docs/router.md). Both count ticks
     before the current one: the current local action is an input of its own."""
 
-    def __init__(self, cap: int = 100, window: float = 200.0) -> None:
+    def __init__(self, cap: int = 100, window: float = 200.0, stop_below: float = STALL_SPEED
+                 ) -> None:
         if cap < 1 or window < 1:
             raise ValueError(f"stall clock cap and window must be >= 1, got {cap}, {window}")
-        self.cap, self.window = cap, window
+        self.cap, self.window, self.stop_below = cap, window, stop_below
         self.reset()
 
     def reset(self) -> None:
@@ -159,7 +160,7 @@ class StallClock:
         self.rate = 0.0
 
     def push(self, local_speed_norm: float) -> None:
-        stop = float(local_speed_norm) < STALL_SPEED
+        stop = float(local_speed_norm) < self.stop_below
         self.ticks = self.ticks + 1 if stop else 0
         self.rate += (float(stop) - self.rate) / self.window
 

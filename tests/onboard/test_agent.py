@@ -7,7 +7,7 @@ from onboard.agent import NOMINAL_LOCAL_S, Agent, AgentConfig
 from onboard.bundle import load_bundle
 from onboard.cloud_link import EmulatedCloud
 from onboard.inference import OnnxModel
-from onboard.routers import CloudRouter, LocalRouter, PeriodicRouter
+from onboard.routers import CloudRouter, LocalRouter, PeriodicRouter, StallClock
 from onboard.safety import SafetySupervisor
 from onboard.types import LaserScan
 
@@ -104,3 +104,14 @@ def test_router_hot_swap_between_ticks(bundle):
 def test_bad_mode_is_refused():
     with pytest.raises(ValueError, match="cloud mode"):
         AgentConfig(mode="sometimes")
+
+
+def test_the_router_sees_the_stall_clock_the_agent_keeps(bundle):
+    agent = make_agent(bundle, LocalRouter())
+    agent.stall = StallClock(cap=10, window=2.0, stop_below=1.01)  # every local action a stop
+    for i in range(3):
+        assert agent.observe(float(i), FRAME, GOAL, None).stall[0] == pytest.approx(i / 10)
+        agent.tick(float(i), FRAME, GOAL, None, 0.0)
+    np.testing.assert_allclose(agent.observe(3.0, FRAME, GOAL, None).stall, [0.3, 0.875])
+    agent.reset()
+    np.testing.assert_array_equal(agent.observe(4.0, FRAME, GOAL, None).stall, [0.0, 0.0])
