@@ -8,9 +8,12 @@ end the same way at the same step, and the episode's random stream must be left 
 (the next draw is compared). Models in models/default were trained on these images.
 
 The digests depend on the PyBullet build and numpy's random streams, so they are checked only with
-the versions they were recorded with (RECORDED_WITH); to re-record them, copy this file into a
-checkout of the pre-speed-up commit and run ``python tests/sim/test_twin_speed_equivalence.py``
-from its root (it prints GOLDEN as JSON). The other tests here compare each fast path with its
+the versions they were recorded with (RECORDED_WITH), and on the CPU: the same wheels give other
+floating-point results on another processor (libm's and numpy's per-CPU code paths; the poses
+differ from the 7th digit, images and scans with them). So there is one set per machine kind
+seen (GOLDEN_SETS), and an episode must match one set exactly; a change to the twin matches
+none. To record a set, copy this file into a checkout of the pre-speed-up commit and run
+``python tests/sim/test_twin_speed_equivalence.py`` from its root (it prints the set as JSON). The other tests here compare each fast path with its
 reference path live and need no golden values.
 """
 
@@ -111,7 +114,7 @@ def record(world: TwinWorld, run: Callable) -> dict:
             "state": state.hexdigest()[:24], "next_draw": float(world.rng.random()), **end}
 
 
-GOLDEN: dict[str, dict] = {  # recorded at commit 0c2c6a3 (before the speed-ups)
+GOLDEN: dict[str, dict] = {  # recorded at commit 0c2c6a3 (before the speed-ups), 2026-12-15
     "scripted_high": {
         "images": "04c32c6e7ab76192974c8962", "scans": "29e305d8297fbb3346648f69",
         "state": "41a8cf2105cbd23ce2f95fca", "next_draw": 0.8763445899578114,
@@ -164,6 +167,62 @@ GOLDEN: dict[str, dict] = {  # recorded at commit 0c2c6a3 (before the speed-ups)
 }
 
 
+GOLDEN_EPYC: dict[str, dict] = {  # the same episodes on an AMD EPYC machine (2026-12-17)
+    "scripted_high": {
+        "images": "cc064381f11ffbfbe54aa8b6", "scans": "dba5dd9eb9bae4122bf709c4",
+        "state": "f66ff58b86c224255f5d5e6b", "next_draw": 0.8763445899578114,
+        "steps": 60, "done": False, "reason": None, "collided_with": None,
+        "pose": [3.439602055138636, 0.29244467994604595, 0.015322150637071942],
+        "progress": [3.439602055138636, 3.4583493214546652, 0.29244467994604595, 0],
+    },
+    "scripted_crowd": {
+        "images": "7152c2be23d793efe956ae56", "scans": "fb777cdd914ccfc490292b1d",
+        "state": "f274562ac31c32086f71b73f", "next_draw": 0.8169411843704713,
+        "steps": 60, "done": False, "reason": None, "collided_with": None,
+        "pose": [2.84911336871264, 0.40469692772008026, 0.2286096043888814],
+        "progress": [2.84911336871264, 2.89477926637612, 0.40469692772008026, 0],
+    },
+    "scripted_low": {
+        "images": "42ab0015c71b631c5ad66ff5", "scans": "5e5b93d9c4b58051e9cef4ba",
+        "state": "0ae86b525c34471fb8d79a61", "next_draw": 0.39563763180604705,
+        "steps": 40, "done": False, "reason": None, "collided_with": None,
+        "pose": [2.5824893183879465, 0.01910799040655322, 0.5284455159385779],
+        "progress": [2.5824893183879465, 2.6658043241066793, 0.272764271480373, 0],
+    },
+    "into_pedestrian": {
+        "images": "f6bc827699c5e4e654ca51b4", "scans": "df624a6a58f982de88b79e50",
+        "state": "78b40ad98da56b9ba031bdad", "next_draw": 0.6605769464704668,
+        "steps": 30, "done": True, "reason": "collision", "collided_with": "pedestrian",
+        "pose": [1.89522138742752, -0.0035137245564775092, -0.007499788778503712],
+        "progress": [1.89522138742752, 1.8952398048694574, 0.0035137245564775092, 1],
+    },
+    "into_pole": {
+        "images": "768968b1b06db71356ade872", "scans": "6435664ed72998913df0e333",
+        "state": "391ac43972daee21ccf84b6a", "next_draw": 0.33164791447126485,
+        "steps": 37, "done": True, "reason": "collision", "collided_with": "obstacle",
+        "pose": [2.4724274054910658, -0.007986464342361116, -0.010120970065577724],
+        "progress": [2.4724274054910658, 2.4724571045081873, 0.007986464342361116, 1],
+    },
+    "expert_high": {
+        "images": "39b6ce9bfa38cb63526b3efc", "scans": "82d830febf97a6ff38147f98",
+        "state": "7a82080fefd4c0068baf0d27", "next_draw": 0.9502772678928053,
+        "steps": 733, "done": True, "reason": "goal", "collided_with": None,
+        "pose": [35.279967836044506, -0.002963464961186105, -0.006138465796221958],
+        "progress": [36.0, 35.28047305736526, 0.006155814648689907, 0],
+    },
+    "expert_crowd": {
+        "images": "dbfb031208345f435b01ff7e", "scans": "51a8b2a0e87ee8e6923a75ba",
+        "state": "b0df79a17695db2674fbb4bc", "next_draw": 0.462474571301943,
+        "steps": 946, "done": True, "reason": "goal", "collided_with": None,
+        "pose": [16.660064260600947, 16.755542811283494, 1.557816380674319],
+        "progress": [32.89998368844774, 32.16695856974429, 0.0782716060110035, 0],
+    },
+}
+
+# recorded at commit 0c2c6a3 on each machine kind the project has run on
+GOLDEN_SETS = {"2026-12-15 machine": GOLDEN, "AMD EPYC, 2026-12-17": GOLDEN_EPYC}
+
+
 def _versions_match() -> bool:
     return all(importlib.metadata.version(k) == v for k, v in RECORDED_WITH.items())
 
@@ -178,14 +237,17 @@ def twin():
 @pytest.mark.skipif(not _versions_match(), reason=f"golden digests recorded with {RECORDED_WITH}")
 @pytest.mark.parametrize("name", list(GOLDEN))
 def test_episode_matches_the_pre_speed_up_twin(twin, name):
-    got, want = record(twin, episodes()[name]), GOLDEN[name]
-    assert (got["steps"], got["reason"], got["collided_with"]) == (
-        want["steps"], want["reason"], want["collided_with"])
-    np.testing.assert_allclose(got["pose"], want["pose"], rtol=0, atol=1e-9)
-    assert got["images"] == want["images"], "camera images differ"
-    assert got["scans"] == want["scans"], "LiDAR scans differ"
-    assert got["state"] == want["state"], "poses, odometry or pedestrians differ"
-    assert got == want
+    got = record(twin, episodes()[name])
+    if any(got == golden[name] for golden in GOLDEN_SETS.values()):
+        return
+    for machine, golden in GOLDEN_SETS.items():  # say how it differs from each machine's set
+        want = golden[name]
+        differ = [k for k in ("steps", "reason", "collided_with", "pose", "images", "scans",
+                              "state", "next_draw", "progress") if got[k] != want[k]]
+        print(f"{name} vs the {machine} set: {', '.join(differ)} differ")
+    pytest.fail(f"{name}: the episode matches no recorded set {list(GOLDEN_SETS)} (camera "
+                "images, LiDAR scans, poses, odometry, pedestrians, the end and the random "
+                "stream must all match one; the output above says what differs)")
 
 
 # --- live checks of each speed-up against its reference path ----------------------------------
