@@ -5,8 +5,9 @@ table per (condition, density) with 95 % intervals, the NS-vs-cloud-fraction and
 the paper's Table 2 rows beside ours for comparison, and the issue's checks computed from the
 rows (PASS/FAIL, with the gap when one fails). Every figure in the file comes from this run,
 or, with ``--reuse``, from an earlier run of it that read exactly the same bundle files: each row
-records its run (date, commit) and the sha256 of every file its episodes read, and a row is
-kept only when the current bundle's files, the condition and the episode plan match. So after
+records its run (date, commit, machine) and the sha256 of every file its episodes read, and a
+row is kept only when the current bundle's files, the condition, the episode plan and the kind
+of machine match. So after
 retraining the router only its rows (and ``random``, which runs at its cloud fraction) are run
 again. ``--reuse`` trusts that the code a kept row ran is unchanged: run without it after
 changing the twin, the loop or the metrics.
@@ -136,6 +137,25 @@ def method_inputs(method: str, bundle) -> dict[str, str]:
     return {**out, **extra}
 
 
+def machine_kind() -> str:
+    """The CPU a run's episodes ran on: the same wheels give other floating-point results (twin
+    images, poses) on another processor (tests/sim/test_twin_speed_equivalence.py), so --reuse
+    keeps only rows from this kind of machine."""
+    import platform
+
+    model, flags = "", ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and not model:
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = hashlib.sha256(" ".join(sorted(value.split())).encode()).hexdigest()[:8]
+    except OSError:
+        pass
+    return f"{model or platform.machine()} (cpu flags {flags or 'unknown'})"
+
+
 def code_version(root: Path) -> str:
     """The checkout's commit (+ "-dirty" when its code differs from it), or "unknown"."""
     def git(*a: str) -> str:
@@ -154,7 +174,7 @@ def code_version(root: Path) -> str:
 def kept_rows(path: Path, condition: dict, plan: dict, methods: list[str], bundle
               ) -> dict[str, dict]:
     """The rows of an earlier table at ``path`` that --reuse may keep (same condition, same
-    episode plan, same inputs), by method."""
+    episode plan, same inputs, same kind of machine), by method."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -164,7 +184,9 @@ def kept_rows(path: Path, condition: dict, plan: dict, methods: list[str], bundl
     out = {}
     for r in doc.get("rows", []):
         m = r.get("method")
-        if m in methods and r.get("run", {}).get("inputs") == method_inputs(m, bundle):
+        run = r.get("run", {})
+        if m in methods and run.get("machine") == machine_kind() and \
+                run.get("inputs") == method_inputs(m, bundle):
             out[m] = r
     return out
 
@@ -174,7 +196,8 @@ def provenance(rows: list[dict]) -> str:
     groups: dict[str, list[str]] = {}
     for r in rows:
         run = r.get("run", {})
-        groups.setdefault(f"{run.get('date', '?')} at commit {run.get('commit', '?')}",
+        where = f" on {run['machine']}" if run.get("machine") else ""
+        groups.setdefault(f"{run.get('date', '?')} at commit {run.get('commit', '?')}{where}",
                           []).append(r["method"])
     if len(groups) == 1:
         return f"All rows from the run of {next(iter(groups))}."
@@ -213,7 +236,8 @@ def cmd_tables(args: argparse.Namespace) -> int:
     jobs = [(c, d, methods) for c in args.conditions for d in args.densities]
     jobs += [(c, "high", [m for m in PAPER_SUBSET if m in methods])
              for c in args.paper_conditions]
-    run = {"date": time.strftime("%Y-%m-%d"), "commit": code_version(Path(__file__).parent)}
+    run = {"date": time.strftime("%Y-%m-%d"), "commit": code_version(Path(__file__).parent),
+           "machine": machine_kind()}
     plan_doc = {"episodes_per_seed": args.episodes, "seeds": args.seeds, "routes": "eval"}
     kept_count = 0
     for cond, dens, methods in jobs:

@@ -115,11 +115,11 @@ def test_reuse_keeps_a_row_only_when_its_inputs_condition_and_plan_match(exporte
     import json
 
     from onboard.bundle import load_bundle
-    from sim.paper_tables import kept_rows, method_inputs, provenance
+    from sim.paper_tables import kept_rows, machine_kind, method_inputs, provenance
 
     bundle = load_bundle(exported_bundle)
     cond, plan = {"name": "none", "density": "high"}, {"episodes_per_seed": 2, "seeds": [0]}
-    row = {"method": "local", "run": {"date": "d1", "commit": "c1",
+    row = {"method": "local", "run": {"date": "d1", "commit": "c1", "machine": machine_kind(),
                                       "inputs": method_inputs("local", bundle)}}
     path = tmp_path / "t.json"
 
@@ -135,12 +135,14 @@ def test_reuse_keeps_a_row_only_when_its_inputs_condition_and_plan_match(exporte
                                                      "cloud_head.onnx": "0" * 64}}}
     assert kept([stale]) == {}  # another cloud head made it
     assert kept([{"method": "local"}]) == {}  # no provenance: never kept
+    elsewhere = {**row, "run": {**row["run"], "machine": "another CPU"}}
+    assert kept([elsewhere]) == {}  # other floating-point results: not the same episodes
     assert method_inputs("random", bundle)["random_p_from"] == "unilcd-history"
     assert "router.onnx" in method_inputs("unilcd-history", bundle)
     fresh = {"method": "cloud", "run": {"date": "d2", "commit": "c2"}}
-    assert provenance([row, fresh]) == ("Rows from the run of d1 at commit c1: local; of d2 at "
-                                        "commit c2: cloud (kept rows read the same bundle files: "
-                                        "sha256 in the JSON).")
+    assert provenance([row, fresh]) == (f"Rows from the run of d1 at commit c1 on {machine_kind()}: "
+                                        "local; of d2 at commit c2: cloud (kept rows read the same "
+                                        "bundle files: sha256 in the JSON).")
 
 
 def test_a_trace_of_this_checkout_is_shown_by_its_repo_path():
