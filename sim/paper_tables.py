@@ -171,10 +171,10 @@ def code_version(root: Path) -> str:
     return head + ("-dirty" if dirty else "")
 
 
-def kept_rows(path: Path, condition: dict, plan: dict, methods: list[str], bundle
+def kept_rows(path: Path, condition: dict, plan: dict, inputs: dict[str, dict], machine: str
               ) -> dict[str, dict]:
     """The rows of an earlier table at ``path`` that --reuse may keep (same condition, same
-    episode plan, same inputs, same kind of machine), by method."""
+    episode plan, same ``inputs`` of their method, same kind of ``machine``), by method."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -185,8 +185,7 @@ def kept_rows(path: Path, condition: dict, plan: dict, methods: list[str], bundl
     for r in doc.get("rows", []):
         m = r.get("method")
         run = r.get("run", {})
-        if m in methods and run.get("machine") == machine_kind() and \
-                run.get("inputs") == method_inputs(m, bundle):
+        if m in inputs and run.get("machine") == machine and run.get("inputs") == inputs[m]:
             out[m] = r
     return out
 
@@ -239,6 +238,8 @@ def cmd_tables(args: argparse.Namespace) -> int:
     run = {"date": time.strftime("%Y-%m-%d"), "commit": code_version(Path(__file__).parent),
            "machine": machine_kind()}
     plan_doc = {"episodes_per_seed": args.episodes, "seeds": args.seeds, "routes": "eval"}
+    inputs = {m: method_inputs(m, bundle) for m in methods}  # hashed once for every table
+    order = {m: i for i, m in enumerate(METHODS)}
     kept_count = 0
     for cond, dens, methods in jobs:
         c = condition(cond)
@@ -246,8 +247,8 @@ def cmd_tables(args: argparse.Namespace) -> int:
                                "deadline_ms": c.deadline_s * 1000, "density": dens,
                                "pedestrians": DENSITIES[dens], "episodes": len(pairs)}
         table = plots / f"{cond}-{dens}.json"
-        kept = kept_rows(table, conds[(cond, dens)], plan_doc, methods, bundle) \
-            if args.reuse else {}
+        kept = kept_rows(table, conds[(cond, dens)], plan_doc,
+                         {m: inputs[m] for m in methods}, run["machine"]) if args.reuse else {}
         todo = [m for m in methods if m not in kept]
         random_p = kept["unilcd-history"]["cloud_fraction"] if "unilcd-history" in kept else 0.0
         setting = Setting(str(Path(args.models).resolve()), DENSITIES[dens], "eval", c.latency,
@@ -256,9 +257,8 @@ def cmd_tables(args: argparse.Namespace) -> int:
               + (f" ({len(kept)} rows kept: {', '.join(kept)})" if kept else ""), flush=True)
         fresh = evaluate(todo, setting, pairs, args.workers, not args.no_progress) if todo else []
         for r in fresh:
-            r["run"] = {**run, "inputs": method_inputs(r["method"], bundle)}
+            r["run"] = {**run, "inputs": inputs[r["method"]]}
         kept_count += len(kept)
-        order = {m: i for i, m in enumerate(METHODS)}
         rows = sorted(fresh + list(kept.values()), key=lambda r: order[r["method"]])
         results[(cond, dens)] = rows
         plot(rows, plots / f"{cond}-{dens}.png",

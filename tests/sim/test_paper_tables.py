@@ -125,7 +125,8 @@ def test_reuse_keeps_a_row_only_when_its_inputs_condition_and_plan_match(exporte
 
     def kept(rows, c=cond, p=plan, methods=("local", "cloud")):
         path.write_text(json.dumps({"condition": c, "plan": p, "rows": rows}))
-        return kept_rows(path, cond, plan, list(methods), bundle)
+        return kept_rows(path, cond, plan, {m: method_inputs(m, bundle) for m in methods},
+                         machine_kind())
 
     assert list(kept([row])) == ["local"]
     assert kept([row], c={**cond, "density": "crowd"}) == {}
