@@ -160,15 +160,27 @@ def train_crossq(args: argparse.Namespace) -> dict:
 def warm_start(model, vecnorm, cfg, args: argparse.Namespace) -> dict:
     """Imitate ``--warm-start``'s rule for ``--warm-start-steps`` transitions (offboard/
     warm_start.py); its figures."""
-    from offboard.warm_start import collect, imitate, teacher
+    from offboard.warm_start import collect, imitate, merge, teacher
 
     layout = observation_layout(model.observation_space.shape[0], cfg)
+    rule, show = teacher(args.warm_start), not args.no_progress
     t0 = time.monotonic()
-    demos = collect(vecnorm, teacher(args.warm_start), layout, args.warm_start_steps,
-                    PPO_PARAMS["gamma"], not args.no_progress)
+    demos = collect(vecnorm, rule, layout, args.warm_start_steps, PPO_PARAMS["gamma"], show)
     collect_s = time.monotonic() - t0
-    figures = imitate(model, demos, seed=args.seed, progress=not args.no_progress)
-    return {"teacher": args.warm_start, "collect_s": round(collect_s, 1), **figures}
+    figures = imitate(model, demos, seed=args.seed, progress=show)
+    rounds = []
+    for _ in range(args.dagger_rounds):  # the router drives, the teacher labels what it meets
+        more = collect(vecnorm, rule, layout, args.warm_start_steps, PPO_PARAMS["gamma"], show,
+                       driver=model)
+        rounds.append(more.agreement())
+        demos = merge(demos, more, vecnorm)
+        figures = imitate(model, demos, seed=args.seed, progress=show)
+        print(f"warm start: DAgger round {len(rounds)}: the router drove "
+              f"{rounds[-1]['driver_cloud_fraction']:.1%} cloud (teacher "
+              f"{rounds[-1]['teacher_cloud_fraction']:.1%}), agreed {rounds[-1]['agreement']:.1%}",
+              flush=True)
+    return {"teacher": args.warm_start, "collect_s": round(collect_s, 1),
+            "dagger": rounds, **figures}
 
 
 def _previous_warm_start(out: Path) -> dict | None:
@@ -304,6 +316,9 @@ def register(sub) -> None:
                    help="before PPO, imitate this rule router (offboard/warm_start.py)")
     p.add_argument("--warm-start-steps", type=int, default=20_000, metavar="STEPS",
                    help="transitions the teacher drives for the warm start")
+    p.add_argument("--dagger-rounds", type=int, default=0, metavar="N",
+                   help="after the warm start, N rounds in which the router drives "
+                        "--warm-start-steps transitions and the teacher labels them (DAgger)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=20_000, metavar="STEPS")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
@@ -326,8 +341,10 @@ def cmd_train(args: argparse.Namespace) -> int:
                          "the imitation alone)")
     if args.warm_start and (args.algo != "ppo" or args.warm_start_steps < 1):
         raise ValueError("--warm-start needs --algo ppo and --warm-start-steps >= 1")
-    if args.warm_start == "patient-probe" and not args.stall_clock:
-        raise ValueError("--warm-start patient-probe decides on the stall clock: add "
+    if args.dagger_rounds < 0 or (args.dagger_rounds and not args.warm_start):
+        raise ValueError("--dagger-rounds must be >= 0, and needs a --warm-start teacher")
+    if args.warm_start in ("patient-probe", "patient-go") and not args.stall_clock:
+        raise ValueError(f"--warm-start {args.warm_start} decides on the stall clock: add "
                          "--stall-clock")
     summary = train_crossq(args) if args.algo == "crossq" else train(args)
     if args.json:

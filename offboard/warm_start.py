@@ -21,14 +21,64 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TEACHERS = ("stall-probe", "patient-probe")
+TEACHERS = ("stall-probe", "patient-probe", "patient-go")
+
+
+# "the cloud would say go": its speed beats the stalled local head's by this much (normalised);
+# with "its speed is above STALL_SPEED" instead, the teacher loses the slow creeps out of a stall
+# that a probe buys, and ENS at High (training routes, seed base 7: 87.4 vs 84.3)
+GO_MARGIN = 0.1
+
+
+class PatientGoTeacher:
+    """A privileged teacher (the twin only): at a stall the patient probe would probe, ask the
+    cloud exactly when the cloud would say go (faster than the local head by ``GO_MARGIN``; it
+    reads the cloud head's answer first, as the ``oracle`` method does). The patient probe buys
+    the cloud blind: at Crowd four in five of its probes hear "stop", and about as many ticks
+    where the cloud would have said go pass unasked as it buys (docs/router.md). The router that
+    imitates this teacher learns from what it sees when the cloud is likely to say go: a
+    selective query for stalls, its decision margin the threshold."""
+
+    name = "patient-go"
+    privileged = True
+
+    def __init__(self) -> None:
+        from onboard.routers import patient_probe
+
+        self.schedule = patient_probe()
+
+    def reset(self) -> None:
+        pass
+
+    def decide(self, x, cloud_action: np.ndarray) -> bool:
+        return self.schedule.waited(x) and \
+            float(cloud_action[1] - x.local_action[1]) >= GO_MARGIN
 
 
 @dataclass
 class Demonstrations:
     obs: np.ndarray  # (n, W) normalised as the policy sees them
-    actions: np.ndarray  # (n,) 0 local, 1 cloud
+    actions: np.ndarray  # (n,) 0 local, 1 cloud: the teacher's
     returns: np.ndarray  # (n,) discounted returns-to-go of the normalised rewards
+    raw: np.ndarray | None = None  # (n, W) before normalisation (to merge rounds)
+    driver_actions: np.ndarray | None = None  # (n,) what drove, when not the teacher
+
+    def agreement(self) -> dict:
+        """How the driver's decisions compare with the teacher's labels (a DAgger round)."""
+        if self.driver_actions is None:
+            return {}
+        d, t = self.driver_actions, self.actions
+        return {"transitions": int(len(t)), "driver_cloud_fraction": round(float(d.mean()), 4),
+                "teacher_cloud_fraction": round(float(t.mean()), 4),
+                "agreement": round(float((d == t).mean()), 4)}
+
+
+def merge(a: Demonstrations, b: Demonstrations, vecnorm) -> Demonstrations:
+    """Both data sets, normalised again with ``vecnorm``'s current statistics."""
+    raw = np.concatenate([a.raw, b.raw])
+    return Demonstrations(vecnorm.normalize_obs(raw).astype(np.float32),
+                          np.concatenate([a.actions, b.actions]),
+                          np.concatenate([a.returns, b.returns]), raw)
 
 
 def teacher(name: str):
@@ -38,21 +88,33 @@ def teacher(name: str):
         return StallProbeRouter()
     if name == "patient-probe":  # decides on the stall clock: the layout must carry it
         return patient_probe()
+    if name == "patient-go":  # the stall clock, and the cloud head's answer
+        return PatientGoTeacher()
     raise ValueError(f"unknown warm-start teacher {name!r}; choose from {', '.join(TEACHERS)}")
 
 
-def collect(vecnorm, rule, layout, steps: int, gamma: float, progress: bool = True
-            ) -> Demonstrations:
-    """Drive the vectorised twins with ``rule`` for ``steps`` transitions in all."""
+def collect(vecnorm, rule, layout, steps: int, gamma: float, progress: bool = True,
+            driver=None) -> Demonstrations:
+    """Drive the vectorised twins for ``steps`` transitions in all, labelled by ``rule``:
+    ``rule`` drives too, or (a DAgger round) ``driver``, a policy, does."""
     n_envs = vecnorm.num_envs
-    obs_raw, acts, rews, dones = [], [], [], []
+    obs_raw, acts, driven, rews, dones = [], [], [], [], []
     vecnorm.reset()
     raw = vecnorm.get_original_obs()
-    bar = _bar(steps, "warm start: teacher", "step", progress)
+    bar = _bar(steps, "warm start: " + ("teacher" if driver is None else "DAgger"), "step",
+               progress)
     for _ in range(max(steps // n_envs, 1)):
-        a = np.array([int(rule.decide(layout.unpack(v))) for v in raw])
+        if getattr(rule, "privileged", False):
+            answers = vecnorm.env_method("cloud_action")
+            a = np.array([int(rule.decide(layout.unpack(v), c))
+                          for v, c in zip(raw, answers, strict=True)])
+        else:
+            a = np.array([int(rule.decide(layout.unpack(v))) for v in raw])
         obs_raw.append(raw.copy())
         acts.append(a)
+        if driver is not None:
+            a = driver.predict(vecnorm.normalize_obs(raw), deterministic=True)[0].astype(int)
+            driven.append(a)
         _, r, done, _ = vecnorm.step(a)
         raw = vecnorm.get_original_obs()
         rews.append(r)
@@ -61,8 +123,10 @@ def collect(vecnorm, rule, layout, steps: int, gamma: float, progress: bool = Tr
     bar.close()
     rets = discounted_returns(np.array(rews), np.array(dones), gamma)
     # normalised with the final statistics: those the exported router and PPO go on with
-    obs = vecnorm.normalize_obs(np.concatenate(obs_raw)).astype(np.float32)
-    return Demonstrations(obs, np.concatenate(acts), rets.reshape(-1))
+    raw_all = np.concatenate(obs_raw)
+    obs = vecnorm.normalize_obs(raw_all).astype(np.float32)
+    return Demonstrations(obs, np.concatenate(acts), rets.reshape(-1), raw_all,
+                          np.concatenate(driven) if driven else None)
 
 
 def discounted_returns(rewards: np.ndarray, dones: np.ndarray, gamma: float) -> np.ndarray:

@@ -253,12 +253,16 @@ class StallProbeRouter:
     def reset(self) -> None:
         pass
 
-    def decide(self, x: RouterInput) -> bool:
+    def waited(self, x: RouterInput) -> bool:
+        """The local head says stop and the stall has lasted the patience for this scene."""
         if x.local_action[1] >= STALL_SPEED:
             return False
         ticks = round(float(x.stall[0]) * self.clock_cap) + 1  # this tick included
         wait = self.busy_patience if float(x.stall[1]) >= self.busy_rate else self.patience
-        if ticks < wait:
+        return ticks >= wait
+
+    def decide(self, x: RouterInput) -> bool:
+        if not self.waited(x):
             return False
         h = x.history  # (k, 3): steering, speed, from-cloud; oldest first
         if not len(h):

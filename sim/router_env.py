@@ -177,6 +177,13 @@ class RouterEnv(gym.Env):
     def close(self) -> None:
         self.world.close()
 
+    def cloud_action(self) -> np.ndarray:
+        """What the cloud head would answer for the current observation (the embedding as it
+        crosses the wire): privileged, for a teacher's labels."""
+        o = self._obs
+        x = self.agent.observe(o.t, o.image.rgb, o.goal, o.scan)
+        return self.agent.cloud.answer(x.embedding, x.goal)
+
     # -- helpers -----------------------------------------------------------------------------
 
     def _vector(self) -> np.ndarray:

@@ -6,7 +6,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from offboard.warm_start import Demonstrations, discounted_returns, imitate
+from offboard.warm_start import (
+    Demonstrations,
+    PatientGoTeacher,
+    collect,
+    discounted_returns,
+    imitate,
+)
 from onboard.routers import (
     ObservationLayout,
     RouterInput,
@@ -115,3 +121,80 @@ def test_imitation_learns_a_rare_rule_and_the_returns():
     assert fig["held_out_value_rmse"] < 0.5  # returns spread with std 2
     pred, _ = model.predict(obs[:200], deterministic=True)
     assert (pred == actions[:200]).mean() > 0.95
+
+
+def test_patient_go_asks_where_the_patient_probe_would_and_the_cloud_would_say_go():
+    t = PatientGoTeacher()
+    local = [(0.0, 0.5, 0.0)] * 4
+    go, stop = np.array([0.0, 0.6]), np.array([0.0, 0.1])
+    busy = (0.0, 0.9)  # a crowd: the patient probe asks at once
+    assert t.decide(_input(0.1, local, busy), go)
+    assert not t.decide(_input(0.1, local, busy), stop)  # the cloud would say stop too
+    assert not t.decide(_input(0.1, local, (0.0, 0.0)), go)  # a fresh stall in a quiet scene
+    assert t.decide(_input(0.1, local, (0.6, 0.0)), go)  # ... outlasted the patience
+    assert not t.decide(_input(0.8, local, busy), go)  # the local head drives
+    assert t.decide(_input(0.2, local, busy), np.array([0.0, 0.35]))  # a creep beats a stop
+    assert not t.decide(_input(0.25, local, busy), np.array([0.0, 0.3]))  # ... a slow one does not
+
+
+class _Answering(gym.Env):
+    """A twin stand-in whose cloud answers go on odd ticks; the observation is a layout's."""
+
+    observation_space = gym.spaces.Box(-5, 5, (ObservationLayout(1, 4, True, False, True).width,),
+                                       np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def _obs(self):
+        v = np.zeros(self.observation_space.shape, np.float32)
+        v[2] = 0.1  # the local head stops
+        v[-1] = 0.9  # in a busy scene
+        return v
+
+    def reset(self, *, seed=None, options=None):
+        self.k = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.k += 1
+        return self._obs(), 0.0, False, self.k >= 50, {}
+
+    def cloud_action(self):
+        return np.array([0.0, 0.6 if self.k % 2 else 0.1], np.float32)
+
+
+def test_a_privileged_teacher_hears_each_twins_cloud_before_it_decides():
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    venv = VecNormalize(DummyVecEnv([_Answering, _Answering]))
+    demos = collect(venv, PatientGoTeacher(), ObservationLayout(1, 4, True, False, True), 40,
+                    0.99, progress=False)
+    assert demos.actions.tolist() == [0, 0, 1, 1] * 10  # cloud on the ticks it answers go
+
+
+class _Cautious:
+    """A driver policy that never asks the cloud, and counts what it was shown."""
+
+    def __init__(self) -> None:
+        self.seen = 0
+
+    def predict(self, obs, deterministic=True):
+        self.seen += len(obs)
+        return np.zeros(len(obs), np.int64), None
+
+
+def test_a_dagger_round_lets_the_router_drive_and_the_teacher_label():
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from offboard.warm_start import merge
+
+    venv = VecNormalize(DummyVecEnv([_Answering, _Answering]))
+    layout = ObservationLayout(1, 4, True, False, True)
+    first = collect(venv, PatientGoTeacher(), layout, 20, 0.99, progress=False)
+    driver = _Cautious()
+    more = collect(venv, PatientGoTeacher(), layout, 20, 0.99, progress=False, driver=driver)
+    assert driver.seen == 20 and more.driver_actions.tolist() == [0] * 20
+    assert more.actions.tolist() == [0, 0, 1, 1] * 5  # still the teacher's labels
+    assert more.agreement()["agreement"] == 0.5 and first.agreement() == {}
+    both = merge(first, more, venv)
+    assert len(both.actions) == 40
+    np.testing.assert_allclose(both.obs, venv.normalize_obs(both.raw), rtol=1e-6)

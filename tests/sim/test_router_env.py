@@ -56,6 +56,14 @@ def test_actions_route_the_tick_and_the_reward_charges_the_cloud(env):
     assert all(e > 0.9 for a, _, e in rewards if a == 0)
 
 
+def test_cloud_action_is_what_the_cloud_answers_this_tick(env):
+    env.reset(seed=0, options={"route": 0, "seed": 5})
+    for _ in range(5):
+        answer = env.cloud_action()  # asked before the tick, as a teacher does
+        env.step(1)  # no latency: the reply acts in its tick
+        assert env.vehicle.last == env.agent.to_command(answer)
+
+
 def test_episodes_end_as_in_the_paper_and_report_their_metrics(env):
     env.reset(seed=0, options={"route": 0, "seed": 1})
     for _ in range(200):
@@ -117,8 +125,8 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     r = subprocess.run([sys.executable, "-m", "offboard", "train-router", "--models", str(bundle),
                         "--timesteps", "256", "--envs", "1", "--density", "low", "--routes",
                         "eval", "--out", str(out), "--install", "--no-tune", "--no-progress",
-                        "--json", "--warm-start", "patient-probe", "--stall-clock",
-                        "--warm-start-steps", "64",
+                        "--json", "--warm-start", "patient-go", "--stall-clock",
+                        "--warm-start-steps", "64", "--dagger-rounds", "1",
                         "--checkpoint-every", "256"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -126,7 +134,8 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     assert summary["parity_max_abs"] <= 1e-5 and summary["timesteps"] >= 256
     assert (out / "checkpoints").is_dir() and list((out / "tb").iterdir())
     warm = summary["warm_start"]  # the imitation ran first, and --resume would go on from it
-    assert warm["teacher"] == "patient-probe" and warm["transitions"] == 64
+    assert warm["teacher"] == "patient-go" and warm["transitions"] == 128  # + 1 DAgger round
+    assert len(warm["dagger"]) == 1 and warm["dagger"][0]["transitions"] == 64
     assert (out / "checkpoints" / "router_0_steps.zip").is_file()
 
     from stable_baselines3 import PPO
