@@ -42,13 +42,14 @@ models: $(STAMP)
 	$(PY) -m offboard evaluate-models models/default --episodes 20 --workers 2
 
 # The shipped router (docs/router.md): in the twin through the car's loop, k = 4 plus the stall
-# clock, High and Crowd: the patient-probe rule imitated (40k teacher steps); PPO from there with
-# the paper's reward lowered ENS on the training routes at every length tried, so it ships with
-# 0 PPO steps (ROUTER_PPO_STEPS=100000 makes the PPO fine-tune); into models/default, margin
-# picked, verified.
+# clock, High and Crowd: imitation of the patient-go teacher (the patient probe's schedule, asking
+# only where the cloud would say go: privileged, the twin only), 40k teacher steps and 2 DAgger
+# rounds of 40k in which the router drives; PPO from there with the paper's reward lowered ENS
+# on the training routes at every length tried, so it ships with 0 PPO steps
+# (ROUTER_PPO_STEPS=100000 makes the PPO fine-tune); into models/default, margin picked, verified.
 ROUTER_PPO_STEPS ?= 0
 router: $(STAMP)
-	$(PY) -m offboard train-router --models models/default --warm-start patient-probe --stall-clock --warm-start-steps 40000 --timesteps $(ROUTER_PPO_STEPS) --envs 2 --density high,crowd --history 4 --out runs/router --install
+	$(PY) -m offboard train-router --models models/default --warm-start patient-go --stall-clock --warm-start-steps 40000 --dagger-rounds 2 --timesteps $(ROUTER_PPO_STEPS) --envs 2 --density high,crowd --history 4 --out runs/router --install
 	$(PY) -m offboard verify-models models/default --json
 
 # What `make paper-tables` compares against (docs/results.md): the ablation routers, the

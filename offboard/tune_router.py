@@ -18,7 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-DEFAULT_MARGINS = (0.0, 1.0, 2.0, 2.5, 3.0)
+DEFAULT_MARGINS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0)
 DEFAULT_EPISODES = 6  # training-route episodes per density and candidate
 DEFAULT_SEED = 7
 
