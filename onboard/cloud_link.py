@@ -30,11 +30,6 @@ class CloudLink(Protocol):
 
     def request(self, t: float, x: np.ndarray, goal: np.ndarray, deadline_s: float) -> int: ...
 
-    def answer(self, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """The cloud head's action for this payload as it crosses the wire (no network)."""
-        wire = x.astype(self.wire_dtype).astype(np.float32) if self.payload == "embedding" else x
-        return self.model.run({self._input: wire, "goal": goal.reshape(1, 2)})["action"][0]
-
     def reply(self, seq: int, elapsed_s: float, wait_s: float) -> np.ndarray | None: ...
 
     def latency(self, seq: int) -> float | None: ...
