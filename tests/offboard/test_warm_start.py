@@ -156,6 +156,7 @@ class _Answering(gym.Env):
 
     def step(self, action):
         self.k += 1
+        self.taken = [*getattr(self, "taken", []), int(action)]
         return self._obs(), 0.0, False, self.k >= 50, {}
 
     def cloud_action(self):
@@ -191,8 +192,10 @@ def test_a_dagger_round_lets_the_router_drive_and_the_teacher_label():
     layout = ObservationLayout(1, 4, True, False, True)
     first = collect(venv, PatientGoTeacher(), layout, 20, 0.99, progress=False)
     driver = _Cautious()
+    before = [len(e.taken) for e in venv.venv.envs]
     more = collect(venv, PatientGoTeacher(), layout, 20, 0.99, progress=False, driver=driver)
     assert driver.seen == 20 and more.driver_actions.tolist() == [0] * 20
+    assert all(set(e.taken[n:]) == {0} for e, n in zip(venv.venv.envs, before, strict=True))
     assert more.actions.tolist() == [0, 0, 1, 1] * 5  # still the teacher's labels
     assert more.agreement()["agreement"] == 0.5 and first.agreement() == {}
     both = merge(first, more, venv)
