@@ -29,7 +29,6 @@ def collect(models: str, episodes: int, densities: tuple[str, ...], cloud_p: flo
     from sim.router_env import RouterEnv, RouterEnvConfig
 
     env = RouterEnv(RouterEnvConfig(models=models, densities=densities), seed=seed)
-    cloud = env.agent.cloud.model
     rng = np.random.default_rng(seed)
     xs, diffs = [], []
     try:
@@ -39,8 +38,7 @@ def collect(models: str, episodes: int, densities: tuple[str, ...], cloud_p: flo
             while not done:
                 o = env._obs
                 ri = env.agent.observe(o.t, o.image.rgb, o.goal, o.scan)
-                wire = ri.embedding.astype(np.float16).astype(np.float32)
-                a_cloud = cloud.run({"embedding": wire, "goal": ri.goal})["action"][0]
+                a_cloud = env.agent.cloud.answer(ri.embedding, ri.goal)
                 xs.append(np.concatenate([ri.features, ri.local_action]))
                 diffs.append(float(np.abs(a_cloud - ri.local_action).sum()))
                 _, _, term, trunc, _ = env.step(int(rng.random() < cloud_p))

@@ -55,7 +55,7 @@ class CommandSink:
 
 class AgentPolicy:
     """``router`` is a router name (``onboard.routers.make_router``) or a router object, or a
-    callable ``(bundle, cloud_model) -> router`` for routers that need the bundle's models."""
+    callable ``(bundle, cloud) -> router`` for routers that need the bundle or the cloud link."""
 
     def __init__(self, bundle_dir: str | Path, router="local", payload: str = "embedding",
                  supervisor: bool = True, latency: str = "none", mode: str = "blocking",
@@ -73,7 +73,7 @@ class AgentPolicy:
             router = make_router(router, period=period, lidar_threshold_m=lidar_threshold_m,
                                  bundle=self.bundle)
         elif callable(router) and not hasattr(router, "decide"):
-            router = router(self.bundle, cloud.model if cloud else None)
+            router = router(self.bundle, cloud)
         self.agent = Agent(
             self.bundle, router, cloud,
             SafetySupervisor(supervisor_config) if supervisor else None,

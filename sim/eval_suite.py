@@ -80,20 +80,19 @@ class OracleRouter:
     """Cloud exactly when the cloud's action differs from the local one by more than
     ``margin`` (it asks the cloud head first: privileged, a ceiling for any router)."""
 
-    def __init__(self, cloud_model, margin: float = ORACLE_MARGIN) -> None:
-        self.model, self.margin = cloud_model, margin
+    def __init__(self, cloud, margin: float = ORACLE_MARGIN) -> None:
+        self.cloud, self.margin = cloud, margin  # the agent's EmulatedCloud
         self.name = f"oracle{margin:g}"
 
     def reset(self) -> None:
         pass
 
     def decide(self, x) -> bool:
-        wire = x.embedding.astype(np.float16).astype(np.float32)  # as the cloud would get it
-        a_cloud = self.model.run({"embedding": wire, "goal": x.goal})["action"][0]
+        a_cloud = self.cloud.answer(x.embedding, x.goal)  # as the cloud would get it
         return float(np.abs(a_cloud - x.local_action).sum()) > self.margin
 
 
-def make_router(method: str, bundle, cloud_model, setting: Setting):
+def make_router(method: str, bundle, cloud, setting: Setting):
     from onboard.routers import (
         CloudRouter,
         LidarProximityRouter,
@@ -120,7 +119,7 @@ def make_router(method: str, bundle, cloud_model, setting: Setting):
         entry = bundle.manifest["models"]["selective_query"]
         return SelectiveQueryRouter(bundle.model("selective_query"), entry.get("threshold", 0.5))
     if method == "oracle":
-        return OracleRouter(cloud_model)
+        return OracleRouter(cloud)
     if method == "stall-probe":
         return StallProbeRouter()
     if method == "patient-probe":
