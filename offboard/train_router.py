@@ -336,6 +336,8 @@ def register(sub) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from offboard.warm_start import STALL_CLOCK_TEACHERS
+
     if args.envs < 1 or args.timesteps < (0 if args.warm_start else 1):
         raise ValueError("--envs must be >= 1 and --timesteps >= 1 (>= 0 with --warm-start: "
                          "the imitation alone)")
@@ -343,7 +345,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ValueError("--warm-start needs --algo ppo and --warm-start-steps >= 1")
     if args.dagger_rounds < 0 or (args.dagger_rounds and not args.warm_start):
         raise ValueError("--dagger-rounds must be >= 0, and needs a --warm-start teacher")
-    if args.warm_start in ("patient-probe", "patient-go") and not args.stall_clock:
+    if args.warm_start in STALL_CLOCK_TEACHERS and not args.stall_clock:
         raise ValueError(f"--warm-start {args.warm_start} decides on the stall clock: add "
                          "--stall-clock")
     summary = train_crossq(args) if args.algo == "crossq" else train(args)

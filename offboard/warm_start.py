@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 TEACHERS = ("stall-probe", "patient-probe", "patient-go")
+STALL_CLOCK_TEACHERS = ("patient-probe", "patient-go")  # they read the StallClock input
 
 
 # "the cloud would say go": its speed beats the stalled local head's by this much (normalised);

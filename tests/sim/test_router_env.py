@@ -118,6 +118,17 @@ def test_sync_mode_waits_for_the_reply_in_simulated_time(exported_bundle):
         e.close()
 
 
+@pytest.mark.parametrize("flags, message", [
+    (["--dagger-rounds", "1", "--timesteps", "10"], "needs a --warm-start teacher"),
+    (["--warm-start", "patient-go", "--timesteps", "0"], "patient-go decides on the stall clock"),
+])
+def test_train_router_refuses_a_recipe_it_cannot_run(flags, message, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "offboard", "train-router", "--models",
+                        str(tmp_path / "none"), *flags], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and message in r.stderr
+
+
 def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     bundle = tmp_path / "bundle"
     shutil.copytree(exported_bundle, bundle)
