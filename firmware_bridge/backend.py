@@ -36,6 +36,7 @@ class Link(Protocol):
     """One low-level backend. Methods may block for at most their configured timeouts."""
 
     url: str
+    warnings: list[str]  # what connect() found worth telling the operator (one line each)
 
     def connect(self) -> None:
         """Open the link and wait for the vehicle to speak; raise UrlError/SilentVehicleError."""

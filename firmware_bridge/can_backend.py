@@ -66,6 +66,7 @@ class VescCanLink:
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.cfg = cfg or VescConfig()
         self.url = self.cfg.url
+        self.warnings: list[str] = []
         self._clock = clock
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None

@@ -12,13 +12,16 @@ import contextlib
 import json
 import sys
 import time
+from typing import get_args
 
-from firmware_bridge.config import BridgeConfig, load_config
+from firmware_bridge.config import BridgeConfig, CommandStyle, load_config
 from firmware_bridge.connect import LINKS, make_link, open_vehicle
 from firmware_bridge.errors import BridgeError, NotReadyError
-from firmware_bridge.safety import sigterm_to_exit
+from firmware_bridge.mavlink_backend import MavlinkLink
+from firmware_bridge.safety import last_trip, sigterm_to_exit
 
-PROBE_KEYS = ("vehicle_type", "mode", "armed", "speed_mps", "battery_V", "link_ok")
+PROBE_KEYS = ("vehicle_type", "mode", "armed", "speed_mps", "battery_V", "link_ok", "failsafes",
+              "gcs_sysid", "deadman", "overspeed_guard", "last_trip")
 URL_HELP = ("mavlink: udpout:HOST:PORT (vehicle listens, e.g. `python -m sim serve`), "
             "udpin:HOST:PORT, tcp:HOST:PORT, /dev/ttyACM0,115200; can: can:INTERFACE:CHANNEL, "
             "e.g. can:socketcan:can0, can:virtual:vesc0, can:udp_multicast:239.74.163.2")
@@ -28,8 +31,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--link", choices=LINKS, default="mavlink", help="backend (default mavlink)")
     p.add_argument("--url", help=f"link URL; default from the config. {URL_HELP}")
     p.add_argument("--config", help="bridge config TOML ([limits], [mavlink], [vesc] tables)")
-    p.add_argument("--style", choices=("attitude", "rc_override", "manual_control"),
-                   help="MAVLink command style (default from the config: attitude)")
+    p.add_argument("--style", choices=get_args(CommandStyle),
+                   help="MAVLink command style (default from the config: velocity, the "
+                        "firmware's speed loop in GUIDED; rc_override/manual_control are open-loop "
+                        "MANUAL throttle, capped until `calib actuators` has run)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,12 +68,12 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
 
 def probe(args: argparse.Namespace) -> int:
     cfg = _config(args)
-    if cfg.link == "mavlink":  # passive: leave the vehicle's timeouts alone
-        data = cfg.model_dump()
-        data["mavlink"]["firmware_timeout_s"] = None
-        cfg = BridgeConfig.model_validate(data)
     link = make_link(cfg)
-    link.connect()
+    passive = isinstance(link, MavlinkLink)
+    if passive:  # read the vehicle's failsafes, write nothing
+        link.connect(configure=False)
+    else:
+        link.connect()
     try:
         deadline = time.monotonic() + max(args.wait, 0.0)
         while time.monotonic() < deadline:
@@ -77,10 +82,13 @@ def probe(args: argparse.Namespace) -> int:
                 break
             time.sleep(0.02)
         st = link.state()
+        extra = link.describe() if passive else \
+            {"failsafes": None, "gcs_sysid": None, "deadman": None}  # the VESC has none
     finally:
         link.close()
     report = {"vehicle_type": st.vehicle_type, "mode": st.mode, "armed": st.armed,
-              "speed_mps": st.speed_mps, "battery_V": st.battery_V, "link_ok": st.link_ok}
+              "speed_mps": st.speed_mps, "battery_V": st.battery_V, "link_ok": st.link_ok,
+              **extra, "overspeed_guard": cfg.overspeed.model_dump(), "last_trip": last_trip()}
     if args.json:
         print(json.dumps(report))
     else:
@@ -104,13 +112,21 @@ def drive(args: argparse.Namespace) -> int:
     vehicle = open_vehicle(config=_config(args))
     period = 1.0 / max(args.rate, 1.0)
     with vehicle:
+        for w in vehicle.link.warnings:
+            print(f"warning: {w}", file=sys.stderr, flush=True)
         vehicle.arm()
         if args.keyboard:
             return _keyboard(vehicle, period, args.quiet)
         end = time.monotonic() + args.seconds
         next_t = next_print = time.monotonic()
         while time.monotonic() < end:
-            vehicle.command(args.steering, args.speed)
+            try:
+                vehicle.command(args.steering, args.speed)
+            except NotReadyError:
+                t = vehicle.telemetry()
+                if t.estop:
+                    raise BridgeError(f"e-stop latched: {t.estop_reason}") from None
+                raise
             if not args.quiet and time.monotonic() >= next_print:
                 print(_line(vehicle), flush=True)
                 next_print += 0.5

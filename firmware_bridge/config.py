@@ -19,7 +19,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
-CommandStyle = Literal["attitude", "rc_override", "manual_control"]
+CommandStyle = Literal["velocity", "attitude", "rc_override", "manual_control"]
+#: the styles in which the firmware closes the speed loop (GUIDED); the others are open-loop throttle
+CLOSED_LOOP_STYLES = ("velocity", "attitude")
 MotorMode = Literal["rpm", "duty", "current"]
 
 
@@ -60,22 +62,50 @@ class RcChannel(_Model):
         return self
 
 
+class Failsafes(_Model):
+    """What the autopilot does by itself when the bridge goes silent: set at connect, read back.
+
+    Rover's GCS failsafe fires FS_GCS_TIMEOUT after the last heartbeat from MAV_GCS_SYSID, waits
+    FS_TIMEOUT more, then runs FS_ACTION (Hold) and clears RC overrides. Both timeouts have
+    firmware minimums (2 s and 1 s), so this is the slow floor under the bridge's own watchdog
+    and under the deadman script (``firmware_bridge install-deadman``).
+    """
+
+    configure: bool = Field(
+        True,
+        description="set FS_GCS_ENABLE/FS_GCS_TIMEOUT/FS_TIMEOUT/FS_ACTION at connect and refuse "
+                    "to drive unless the vehicle echoes them")
+    gcs_timeout_s: float = Field(
+        2.0, ge=2.0, le=120.0,
+        description="FS_GCS_TIMEOUT: heartbeat silence before the GCS failsafe condition, s")
+    timeout_s: float = Field(
+        1.0, ge=1.0, le=100.0,
+        description="FS_TIMEOUT: how long the condition must last before FS_ACTION, s")
+
+    @property
+    def stop_after_s(self) -> float:
+        """When the firmware switches to Hold after the last heartbeat."""
+        return self.gcs_timeout_s + self.timeout_s
+
+
 class MavlinkConfig(_Model):
-    """ArduPilot Rover over MAVLink: the bridge is a GCS (sysid 255 = Rover's SYSID_MYGCS)."""
+    """ArduPilot Rover over MAVLink: the bridge is a GCS (sysid 255 = Rover's MAV_GCS_SYSID)."""
 
     url: str = "udpout:127.0.0.1:14550"
     command_style: CommandStyle = Field(
-        "attitude",
-        description='"attitude" (SET_ATTITUDE_TARGET), "rc_override" or "manual_control"')
+        "velocity",
+        description='"velocity" (GUIDED, SET_POSITION_TARGET_LOCAL_NED: the firmware holds the '
+                    'speed), "attitude" (GUIDED, SET_ATTITUDE_TARGET), or the open-loop MANUAL '
+                    'styles "rc_override" and "manual_control"')
     source_system: int = Field(
         255, ge=1, le=255,
-        description="our MAVLink system id (Rover's SYSID_MYGCS, usually 255)")
+        description="our MAVLink system id (Rover's MAV_GCS_SYSID, usually 255)")
     source_component: int = Field(
         190, ge=0, le=255,
         description="our MAVLink component id (190 = mission planner)")
     wp_speed_mps: float = Field(
         2.0, gt=0,
-        description="Rover WP_SPEED, m/s: the speed of SET_ATTITUDE_TARGET thrust 1")
+        description="Rover WP_SPEED, m/s: the GUIDED speed ceiling (attitude: thrust 1)")
     read_wp_speed: bool = Field(True, description="read WP_SPEED from the vehicle when connecting")
     steering_channel: int = Field(
         1, ge=1, le=8,
@@ -92,17 +122,29 @@ class MavlinkConfig(_Model):
     rc_full_steering_rad: float = Field(
         0.45, gt=0,
         description="wheel angle at full steering stick, rad")
-    rc_full_throttle_mps: float = Field(1.5, gt=0, description="speed at full throttle stick, m/s")
+    rc_full_throttle_mps: float | None = Field(
+        None, gt=0,
+        description="speed at full throttle stick, m/s, as measured by `calib actuators`; "
+                    "none = uncalibrated: throttle is capped at uncalibrated_throttle_max")
+    uncalibrated_throttle_max: float = Field(
+        0.1, gt=0, le=0.5,
+        description="open-loop styles before calibration: the throttle stick fraction that the "
+                    "speed limit maps to (MANUAL is open loop: 67 % drove SITL to 9.7 m/s)")
     connect_timeout_s: float = Field(
         5.0, gt=0,
         description="wait this long for the first HEARTBEAT, s")
+    heartbeat_hz: float = Field(
+        10.0, ge=1.0, le=50.0,
+        description="our HEARTBEAT rate, Hz: the deadman script watches it (silence 0.5 s)")
     heartbeat_timeout_s: float = Field(
         3.0, gt=0,
         description="HEARTBEAT silence that means the link is lost, s")
     ack_timeout_s: float = Field(1.5, gt=0, description="wait this long for a COMMAND_ACK, s")
-    firmware_timeout_s: float | None = Field(
-        1.0, gt=0,
-        description="pushed as GUID_TIMEOUT / RC_OVERRIDE_TIME, s (must exceed watchdog_s)")
+    rc_override_time_s: float | None = Field(
+        0.5, gt=0,
+        description="RC_OVERRIDE_TIME pushed for the rc_override/manual_control styles, s (must "
+                    "exceed watchdog_s); none leaves the autopilot's value")
+    failsafes: Failsafes = Field(Failsafes(), description="the autopilot's GCS failsafe")
     telemetry_hz: float = Field(
         10.0, gt=0, le=50,
         description="telemetry stream rate asked of the autopilot, Hz")
@@ -115,6 +157,19 @@ class MavlinkConfig(_Model):
         if self.steering_channel == self.throttle_channel:
             raise ValueError("steering_channel and throttle_channel must differ")
         return self
+
+    @property
+    def closed_loop(self) -> bool:
+        return self.command_style in CLOSED_LOOP_STYLES
+
+    def throttle_stick(self, speed_mps: float, speed_max_mps: float) -> float:
+        """-1..1 throttle stick for a speed in the open-loop styles: linear in the calibrated
+        full-stick speed, or, uncalibrated, the speed limit at ``uncalibrated_throttle_max``."""
+        if self.rc_full_throttle_mps is not None:
+            n = speed_mps / self.rc_full_throttle_mps
+        else:
+            n = speed_mps / speed_max_mps * self.uncalibrated_throttle_max
+        return min(max(n, -1.0), 1.0)
 
 
 class VescConfig(_Model):
@@ -165,6 +220,27 @@ class VescConfig(_Model):
         return self
 
 
+class OverspeedGuard(_Model):
+    """Trip the e-stop when the measured speed runs away from what the bridge allows or asked.
+
+    Open-loop throttle, a wrong calibration or a failing speed loop all show as the same thing:
+    the telemetry speed above the limit, or above every command of the last ``window_s``
+    (braking from a higher command is not a runaway), by ``margin_mps`` for ``time_s``.
+    """
+
+    enabled: bool = Field(True, description="watch the measured speed")
+    margin_mps: float = Field(
+        0.5, gt=0,
+        description="allowed excess over the limit and over the recent commands, m/s")
+    time_s: float = Field(0.3, gt=0, le=2.0, description="how long the excess must last, s")
+    window_s: float = Field(
+        3.0, gt=0,
+        description="the commands of this past window bound the speed (coasting/braking), s")
+    stale_s: float = Field(
+        0.5, gt=0,
+        description="a speed reading older than this is not judged, s")
+
+
 class BridgeConfig(_Model):
     """The whole bridge: which link, the limits and watchdog shared by both backends."""
 
@@ -178,6 +254,9 @@ class BridgeConfig(_Model):
     rate_hz: float = Field(
         50.0, ge=5, le=200,
         description="command send rate to the vehicle, Hz (a VESC wants ~50)")
+    overspeed: OverspeedGuard = Field(
+        OverspeedGuard(),
+        description="e-stop on a measured speed above the limit or the commands")
     mavlink: MavlinkConfig = Field(
         MavlinkConfig(),
         description='ArduPilot Rover settings (used when backend = "mavlink")')
@@ -185,9 +264,9 @@ class BridgeConfig(_Model):
 
     @model_validator(mode="after")
     def _layered(self) -> BridgeConfig:
-        fw = self.mavlink.firmware_timeout_s
+        fw = self.mavlink.rc_override_time_s
         if fw is not None and fw <= self.watchdog_s:
-            raise ValueError(f"mavlink.firmware_timeout_s ({fw}) must exceed watchdog_s "
+            raise ValueError(f"mavlink.rc_override_time_s ({fw}) must exceed watchdog_s "
                              f"({self.watchdog_s}): the bridge must stop the car first")
         return self
 

@@ -8,13 +8,20 @@ as COMMAND_ACK with pre-arm reasons as STATUSTEXT; telemetry rates are set per m
 MAV_CMD_SET_MESSAGE_INTERVAL (511).
 
 Command styles (``MavlinkConfig.command_style``):
-- ``attitude``: SET_ATTITUDE_TARGET in GUIDED: thrust = speed / WP_SPEED, body yaw rate from the
-  bicycle model (yaw_rate = v tan(steer) / L). Needs GUIDED and armed; expires after GUID_TIMEOUT.
+- ``velocity`` (default): SET_POSITION_TARGET_LOCAL_NED in GUIDED, body frame, forward speed and
+  the bicycle model's yaw rate (yaw_rate = v tan(steer) / L): Rover's turn-rate-and-speed target,
+  so the firmware closes the speed loop. Needs GUIDED (a position estimate) and armed; a target
+  expires after Rover's fixed 3 s, then the firmware brakes to a stop.
+- ``attitude``: SET_ATTITUDE_TARGET in GUIDED: thrust = speed / WP_SPEED, the same yaw rate.
 - ``rc_override``: RC_CHANNELS_OVERRIDE in MANUAL: steering and throttle PWM from RCn_MIN/TRIM/MAX.
-  Needs MANUAL and armed; expires after RC_OVERRIDE_TIME.
+  Open-loop throttle (capped until ``calib actuators`` has measured it); expires after
+  RC_OVERRIDE_TIME, after which MANUAL coasts.
 - ``manual_control``: MANUAL_CONTROL in MANUAL: y = steering, z = throttle, -1000..1000 across the
   RC range (Rover ``handle_manual_control_axes``). Same needs and timeout as rc_override.
-ArduPilot steers positive to the right (NED); the bridge's steering is positive to the left.
+On connect the GCS failsafe is configured (FS_GCS_ENABLE, FS_GCS_TIMEOUT, FS_TIMEOUT, FS_ACTION
+= Hold) and, for the RC styles, RC_OVERRIDE_TIME; each is read back, and only parameters the
+firmware has are written. ArduPilot steers positive to the right (NED); the bridge's steering is
+positive to the left.
 """
 
 from __future__ import annotations
@@ -49,11 +56,19 @@ from firmware_bridge.vehicle import Pose, Setpoint  # noqa: E402
 mavlink = mavutil.mavlink
 MODE_NAMES: dict[int, str] = dict(mavutil.mode_mapping_rover)  # number -> name
 ROVER_MODES: dict[str, int] = {v: k for k, v in MODE_NAMES.items()}
-STYLE_MODE = {"attitude": "GUIDED", "rc_override": "MANUAL", "manual_control": "MANUAL"}
-STYLE_MESSAGE = {"attitude": "SET_ATTITUDE_TARGET", "rc_override": "RC_CHANNELS_OVERRIDE",
-                 "manual_control": "MANUAL_CONTROL"}
-STYLE_TIMEOUT_PARAM = {"attitude": "GUID_TIMEOUT", "rc_override": "RC_OVERRIDE_TIME",
-                       "manual_control": "RC_OVERRIDE_TIME"}
+STYLE_MODE = {"velocity": "GUIDED", "attitude": "GUIDED", "rc_override": "MANUAL",
+              "manual_control": "MANUAL"}
+STYLE_MESSAGE = {"velocity": "SET_POSITION_TARGET_LOCAL_NED", "attitude": "SET_ATTITUDE_TARGET",
+                 "rc_override": "RC_CHANNELS_OVERRIDE", "manual_control": "MANUAL_CONTROL"}
+#: Rover's GUIDED target timeout: fixed in Rover/mode_guided.cpp (GUID_TIMEOUT is Copter's)
+GUIDED_TARGET_TIMEOUT_S = 3.0
+FS_ACTION_HOLD = 2.0
+GCS_SYSID_PARAMS = ("MAV_GCS_SYSID", "SYSID_MYGCS")  # ArduPilot 4.7 name, then the older one
+FAILSAFE_PARAMS = ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "FS_TIMEOUT", "FS_ACTION", "RC_OVERRIDE_TIME",
+                   "SCR_ENABLE")
+#: NAMED_VALUE_FLOAT the deadman script sends at 1 Hz (firmware_bridge/deadman.lua)
+DEADMAN_VALUE = "DEADMAN"
+DEADMAN_STATES = {0.0: "disarmed", 1.0: "watching", 2.0: "tripped"}
 ROVER_TYPES = {mavlink.MAV_TYPE_GROUND_ROVER: "rover", mavlink.MAV_TYPE_SURFACE_BOAT: "boat"}
 FORCE_MAGIC = 21196
 # roll rate, pitch rate and attitude ignored: body yaw rate and thrust are used (Rover reads
@@ -61,6 +76,15 @@ FORCE_MAGIC = 21196
 ATTITUDE_TYPE_MASK = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
                       | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
                       | mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+#: SET_POSITION_TARGET_LOCAL_NED: position, acceleration and yaw ignored -> velocity and yaw
+#: rate, which Rover reads as a turn-rate-and-speed target (acceleration must be ignored)
+VELOCITY_TYPE_MASK = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+                      | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                      | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+                      | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                      | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                      | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                      | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
 UINT16_MAX = 65535
 _URL = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):([^:\s]+):(\d{1,5})$")
 _SERIAL = re.compile(r"^(/dev/[^,\s]+|COM\d+)(,\d+)?$")
@@ -131,6 +155,7 @@ class MavlinkLink:
         self.target_system = 0
         self.target_component = 0
         self.wp_speed = self.cfg.wp_speed_mps
+        self.failsafes: dict[str, float] = {}  # what the vehicle confirmed at connect
         self.warnings: list[str] = []
         self.rx_bad = 0
         self.outages = 0
@@ -149,10 +174,13 @@ class MavlinkLink:
         self._battery: float | None = None
         self._battery_t: float | None = None
         self._texts: deque[tuple[float, str]] = deque(maxlen=64)
+        self._deadman: tuple[float, float] | None = None  # (received, state) from the script
 
     # --- connection ----------------------------------------------------------------------------
 
-    def connect(self) -> None:
+    def connect(self, configure: bool = True) -> None:
+        """Open, wait for the vehicle, stream telemetry; ``configure`` (not for a passive
+        probe) also writes and verifies the failsafe parameters."""
         check_url(self.url)
         try:
             self._conn = mavutil.mavlink_connection(
@@ -183,25 +211,63 @@ class MavlinkLink:
                 f"with {a.name if a else self._hb_autopilot}; this backend drives ArduPilot Rover")
         self.vehicle_type = kind
         self._request_streams()
-        if self.cfg.read_wp_speed and self.cfg.command_style == "attitude":
-            wp = self.get_param("WP_SPEED")
+        if not configure:
+            return
+        try:
+            self._configure()
+        except BridgeError:
+            self.close()
+            raise
+
+    def _configure(self) -> None:
+        """WP_SPEED, our GCS sysid, the failsafes: read what exists, write, read back."""
+        cfg, style = self.cfg, self.cfg.command_style
+        if cfg.read_wp_speed and cfg.closed_loop:
+            wp = self.read_params(["WP_SPEED"])["WP_SPEED"]
             if wp is not None and wp > 0:
                 self.wp_speed = wp
-        if self.cfg.command_style == "attitude" and self.limits.speed_max_mps > self.wp_speed:
-            self.close()
+        if cfg.closed_loop and self.limits.speed_max_mps > self.wp_speed:
             raise BridgeError(
                 f"limits.speed_max_mps {self.limits.speed_max_mps} exceeds WP_SPEED "
-                f"{self.wp_speed}: SET_ATTITUDE_TARGET thrust is a fraction of WP_SPEED; raise "
+                f"{self.wp_speed}: GUIDED caps speed (and attitude thrust) at WP_SPEED; raise "
                 "WP_SPEED on the autopilot or lower the limit")
-        fw = self.cfg.firmware_timeout_s
-        if fw is not None:
-            name = STYLE_TIMEOUT_PARAM[self.cfg.command_style]
-            got = self.set_param(name, fw)
-            if got is None or abs(got - fw) > 1e-3:
-                self.close()
+        gcs = {k: v for k, v in self.read_params(list(GCS_SYSID_PARAMS)).items() if v is not None}
+        for name, sysid in gcs.items():
+            if int(sysid) != cfg.source_system:
                 raise CommandRefusedError(
-                    f"vehicle did not confirm {name}={fw:g} (got {got}); set it on the "
-                    "autopilot, or set mavlink.firmware_timeout_s = none to leave it")
+                    f"{name} is {int(sysid)} but the bridge is sysid {cfg.source_system}: the "
+                    "autopilot would ignore its RC overrides and its heartbeats would not keep "
+                    f"the GCS failsafe quiet; set mavlink.source_system = {int(sysid)} or {name}")
+        wanted: dict[str, float] = {}
+        if cfg.failsafes.configure:
+            fs = cfg.failsafes
+            wanted |= {"FS_GCS_ENABLE": 1.0, "FS_GCS_TIMEOUT": fs.gcs_timeout_s,
+                       "FS_TIMEOUT": fs.timeout_s, "FS_ACTION": FS_ACTION_HOLD}
+        if not cfg.closed_loop and cfg.rc_override_time_s is not None:
+            wanted["RC_OVERRIDE_TIME"] = cfg.rc_override_time_s
+        optional = {"FS_GCS_TIMEOUT"}  # older Rover: a fixed 2 s
+        have = self.read_params(list(wanted))
+        for name, value in wanted.items():
+            if have[name] is None:
+                if name in optional:
+                    self.warnings.append(f"{name} does not exist on this firmware: left alone")
+                    continue
+                raise CommandRefusedError(
+                    f"the vehicle has no parameter {name} (no PARAM_VALUE): cannot configure "
+                    "its failsafe; update the firmware, or set mavlink.failsafes.configure = "
+                    "false / mavlink.rc_override_time_s = none to drive without it")
+            got = have[name] if abs(have[name] - value) <= 1e-3 else self.set_param(name, value)
+            if got is None or abs(got - value) > 1e-3:
+                raise CommandRefusedError(
+                    f"vehicle did not confirm {name}={value:g} (got {got}); set it on the "
+                    "autopilot, or turn the setting off in [vehicle.mavlink]")
+            self.failsafes[name] = got
+        if cfg.closed_loop:
+            self.failsafes["guided_target_timeout_s"] = GUIDED_TARGET_TIMEOUT_S
+        elif cfg.rc_full_throttle_mps is None:
+            self.warnings.append(
+                f"the {style} style is open-loop throttle and uncalibrated: throttle capped at "
+                f"{cfg.uncalibrated_throttle_max:.0%}; run `calib actuators` to measure it")
 
     def close(self) -> None:
         self._stop.set()
@@ -219,7 +285,7 @@ class MavlinkLink:
         while not self._stop.is_set():
             self._send(lambda mav: mav.heartbeat_send(
                 mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE))
-            self._stop.wait(1.0)
+            self._stop.wait(1.0 / self.cfg.heartbeat_hz)
 
     def _reader(self) -> None:
         while not self._stop.is_set():
@@ -266,6 +332,10 @@ class MavlinkLink:
             with self._ack_cond:
                 self._acks[msg.command] = msg.result
                 self._ack_cond.notify_all()
+        elif kind == "NAMED_VALUE_FLOAT":
+            if str(msg.name).rstrip("\x00") == DEADMAN_VALUE:
+                with self._lock:
+                    self._deadman = (now, float(msg.value))
         elif kind == "STATUSTEXT":
             with self._lock:
                 self._texts.append((now, str(msg.text).rstrip("\x00").strip()))
@@ -351,8 +421,32 @@ class MavlinkLink:
             self._mode = number
 
     def get_param(self, name: str) -> float | None:
-        return self._param_exchange(name, lambda mav: mav.param_request_read_send(
-            self.target_system, self.target_component, name.encode(), -1))
+        return self.read_params([name])[name]
+
+    def read_params(self, names: list[str], tries: int = 2) -> dict[str, float | None]:
+        """Each name's value, or None when the vehicle has no such parameter: the firmware
+        sends no PARAM_VALUE for an unknown name, so silence after ``tries`` asks means none."""
+        got: dict[str, float | None] = dict.fromkeys(names)
+        for _ in range(tries):
+            missing = [n for n in names if got[n] is None]
+            if not missing:
+                break
+            with self._ack_cond:
+                for n in missing:
+                    self._params.pop(n, None)
+            for n in missing:
+                self._send(lambda mav, n=n: mav.param_request_read_send(
+                    self.target_system, self.target_component, n.encode(), -1))
+            deadline = self._clock() + self.cfg.ack_timeout_s
+            with self._ack_cond:
+                while any(n not in self._params for n in missing):
+                    left = deadline - self._clock()
+                    if left <= 0:
+                        break
+                    self._ack_cond.wait(left)
+                for n in missing:
+                    got[n] = self._params.get(n)
+        return got
 
     def set_param(self, name: str, value: float) -> float | None:
         """PARAM_SET and return the value the vehicle echoes (None: no PARAM_VALUE came)."""
@@ -423,6 +517,15 @@ class MavlinkLink:
 
     def send(self, sp: Setpoint) -> None:
         style = self.cfg.command_style
+        if style == "velocity":
+            speed = min(max(sp.speed_mps, -self.wp_speed), self.wp_speed)
+            yaw_rate_ned = -self.geometry.yaw_rate(speed, sp.steering_rad)
+            ms = int(1e3 * (self._clock() - self._t0)) & 0xFFFFFFFF
+            self._send(lambda mav: mav.set_position_target_local_ned_send(
+                ms, self.target_system, self.target_component, mavlink.MAV_FRAME_BODY_NED,
+                VELOCITY_TYPE_MASK, 0.0, 0.0, 0.0, speed, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                yaw_rate_ned))
+            return
         if style == "attitude":
             thrust = min(max(sp.speed_mps / self.wp_speed, -1.0), 1.0)
             speed = thrust * self.wp_speed
@@ -434,7 +537,7 @@ class MavlinkLink:
             return
         c = self.cfg
         steer_pwm = rc_pwm(-sp.steering_rad / c.rc_full_steering_rad, c.rc_steering)
-        thr_pwm = rc_pwm(sp.speed_mps / c.rc_full_throttle_mps, c.rc_throttle)
+        thr_pwm = rc_pwm(c.throttle_stick(sp.speed_mps, self.limits.speed_max_mps), c.rc_throttle)
         if style == "rc_override":
             chans = [UINT16_MAX] * 8
             chans[c.steering_channel - 1] = steer_pwm
@@ -445,6 +548,20 @@ class MavlinkLink:
             y = manual_control_value(steer_pwm, c.rc_steering)
             z = manual_control_value(thr_pwm, c.rc_throttle)
             self._send(lambda mav: mav.manual_control_send(self.target_system, 0, y, z, 0, 0))
+
+    def describe(self) -> dict:
+        """What a passive probe reports beyond the link state: the failsafe parameters as the
+        vehicle holds them, our GCS sysid as it knows it, and the deadman script if it runs."""
+        params = self.read_params(list(FAILSAFE_PARAMS) + list(GCS_SYSID_PARAMS))
+        with self._lock:
+            dm = self._deadman
+        fresh = dm is not None and self._clock() - dm[0] <= 2.5
+        return {
+            "failsafes": {k: params[k] for k in FAILSAFE_PARAMS},
+            "gcs_sysid": next((params[k] for k in GCS_SYSID_PARAMS if params[k] is not None),
+                              None),
+            "deadman": DEADMAN_STATES.get(dm[1], str(dm[1])) if fresh else None,
+        }
 
     def ready(self) -> str | None:
         st = self.state()

@@ -1,25 +1,30 @@
 """The safety layer shared by both backends: the last software line between an agent and a motor.
 
 Layered dead-man timers, each shorter than the one below it (docs/bridge.md):
-the bridge's command watchdog (``watchdog_s``, 0.25 s) stops the car when the agent hangs; the
-firmware's own timeout (GUID_TIMEOUT / RC_OVERRIDE_TIME / VESC app timeout) stops it when the
-bridge process dies. On top: clamps and slew limits, a latched e-stop, neutral-then-disarm on
-close / SIGTERM / exception / link loss, and no motion after any of those without an explicit
-``arm()`` followed by a fresh command.
+the bridge's command watchdog (``watchdog_s``, 0.25 s) stops the car when the agent hangs; when
+the bridge process dies, the deadman script on the autopilot (0.5 s), the firmware's own timeouts
+(Rover's fixed 3 s GUIDED target timeout, RC_OVERRIDE_TIME, the VESC app timeout) and the GCS
+failsafe stop it. On top: clamps and slew limits, an overspeed guard on the measured speed, a
+latched e-stop, neutral-then-disarm on close / SIGTERM / exception / link loss, and no motion
+after any of those without an explicit ``arm()`` followed by a fresh command.
 """
 
 from __future__ import annotations
 
 import atexit
+import json
 import logging
 import math
+import os
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
+from pathlib import Path
 
 from firmware_bridge.backend import Link
-from firmware_bridge.config import BridgeConfig, Limits
+from firmware_bridge.config import BridgeConfig, Limits, OverspeedGuard
 from firmware_bridge.errors import ArmRefusedError, NotReadyError
 from firmware_bridge.vehicle import NEUTRAL, Setpoint, Telemetry
 
@@ -65,6 +70,87 @@ class SlewLimiter:
         return self.output
 
 
+class OverspeedMonitor:
+    """Decides, from timestamped speed readings and the commands sent, when a car runs away.
+
+    Pure and clock-free (times are passed in), so sequences of readings can be tested. The bound
+    is the lower of the speed limit and the highest command of the last ``window_s``, plus the
+    margin: braking or coasting down from a recent command is not a runaway, open-loop throttle
+    that overshoots every command is.
+    """
+
+    def __init__(self, guard: OverspeedGuard, limits: Limits) -> None:
+        self.guard = guard
+        self.limit_mps = max(limits.speed_max_mps, -limits.speed_min_mps)
+        self._commands: deque[tuple[float, float]] = deque()
+        self._over_since: float | None = None
+
+    def bound(self, now: float) -> float:
+        while self._commands and now - self._commands[0][0] > self.guard.window_s:
+            self._commands.popleft()
+        recent = max((v for _, v in self._commands), default=0.0)
+        return min(self.limit_mps, recent) + self.guard.margin_mps
+
+    def update(self, now: float, command_mps: float, speed_mps: float | None,
+               speed_t: float | None) -> str | None:
+        """Feed one sender tick; returns the reason to trip, or None."""
+        self._commands.append((now, abs(command_mps)))
+        bound = self.bound(now)
+        fresh = speed_mps is not None and speed_t is not None and \
+            now - speed_t <= self.guard.stale_s
+        if not self.guard.enabled or not fresh or abs(speed_mps) <= bound:
+            self._over_since = None
+            return None
+        if self._over_since is None:
+            self._over_since = now
+        held = now - self._over_since
+        if held < self.guard.time_s:
+            return None
+        what = "the limit" if bound == self.limit_mps + self.guard.margin_mps else "the commands"
+        return (f"overspeed: measured {abs(speed_mps):.2f} m/s for {held:.2f} s, above "
+                f"{what} + margin ({bound:.2f} m/s)")
+
+    def reset(self) -> None:
+        self._commands.clear()
+        self._over_since = None
+
+
+def trip_log_path() -> Path:
+    """Where e-stop trips are appended (one JSON line each), for ``probe`` to report."""
+    base = os.environ.get("UNILCD_STATE_DIR") or os.path.join(
+        os.environ.get("XDG_STATE_HOME") or os.path.expanduser("~/.local/state"), "unilcd-rc")
+    return Path(base) / "bridge-trips.jsonl"
+
+
+def record_trip(reason: str, url: str, path: Path | None = None) -> None:
+    """Append a trip; a failed write is logged, never raised (the stop has already happened)."""
+    path = path or trip_log_path()
+    line = json.dumps({"time": time.time(), "url": url, "reason": reason})
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a") as f:
+            f.write(line + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        log.warning("could not record the trip in %s: %s", path, e)
+
+
+def last_trip(path: Path | None = None) -> dict | None:
+    """The newest recorded trip, or None (a torn last line is skipped)."""
+    path = path or trip_log_path()
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        try:
+            return json.loads(line)
+        except ValueError:
+            continue
+    return None
+
+
 class SafeVehicle:
     """``vehicle.Vehicle`` over any ``backend.Link``; owns a sender thread at ``rate_hz``.
 
@@ -79,6 +165,8 @@ class SafeVehicle:
         self.cfg = config or BridgeConfig()
         self._clock = clock
         self._limiter = SlewLimiter(self.cfg.limits)
+        self._overspeed = OverspeedMonitor(self.cfg.overspeed, self.cfg.limits)
+        self.estop_reason: str | None = None
         self._lock = threading.RLock()
         self._target: Setpoint | None = None
         self._target_t: float | None = None
@@ -174,14 +262,16 @@ class SafeVehicle:
                 last_heartbeat_age=st.last_rx_age, armed=st.armed, mode=st.mode,
                 speed_mps=st.speed_mps, speed_t=st.speed_t, pose=st.pose,
                 battery_V=st.battery_V, battery_t=st.battery_t, estop=self._estop,
+                estop_reason=self.estop_reason if self._estop else None,
                 watchdog_tripped=self._watchdog_tripped, needs_arm=self._needs_arm,
                 command=self._limiter.output, command_t=self._target_t,
                 status_text=st.status_text, status_text_t=st.status_text_t)
 
-    def estop(self) -> None:
+    def estop(self, reason: str = "operator") -> None:
         """Never raises: latch first, then try to stop the car through whatever link is left."""
         with self._lock:
             self._estop = True
+            self.estop_reason = reason
             self._needs_arm = True
             self._disarm_pending = True
             self._disarm_sent_t = self._clock()
@@ -189,11 +279,12 @@ class SafeVehicle:
             self._limiter.reset()
         self._best_effort(lambda: self.link.send(NEUTRAL), "estop neutral")
         self._best_effort(lambda: self.link.disarm(force=True, wait=False), "estop disarm")
-        log.warning("E-STOP latched")
+        log.warning("E-STOP latched (%s)", reason)
 
     def clear_estop(self) -> None:
         with self._lock:
             self._estop = False  # _needs_arm stays set: arm() and a fresh command are required
+            self._overspeed.reset()
 
     def close(self) -> None:
         with self._lock:
@@ -316,6 +407,14 @@ class SafeVehicle:
                 self._watchdog_tripped = False
                 sp = self._limiter.step(self._target, dt)
             seq = self._target_seq
+            driving = st.armed or not self._needs_arm  # not a car carried about disarmed
+            trip = None if self._estop or not driving else self._overspeed.update(
+                now, sp.speed_mps, st.speed_mps, st.speed_t)
+        if trip is not None:
+            log.error("OVERSPEED on %s: %s: e-stop latched", self.link.url, trip)
+            self.estop(trip)
+            record_trip(trip, self.link.url)
+            return
         self.link.send(sp)
         with self._sent:
             self._sent_seq = seq

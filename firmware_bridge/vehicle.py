@@ -59,6 +59,7 @@ class Telemetry:
     command_t: float | None  # when the agent's last command arrived
     status_text: str | None = None  # the vehicle's last STATUSTEXT, if any
     status_text_t: float | None = None
+    estop_reason: str | None = None  # why the latched e-stop fired ("operator", "overspeed: ...")
 
 
 @runtime_checkable
@@ -80,7 +81,7 @@ class Vehicle(Protocol):
     def telemetry(self) -> Telemetry:
         """The latest timestamped state; never blocks on the link."""
 
-    def estop(self) -> None:
+    def estop(self, reason: str = "operator") -> None:
         """Latched emergency stop: neutral and disarm now; only clear_estop() releases it."""
 
     def clear_estop(self) -> None:

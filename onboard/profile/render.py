@@ -28,7 +28,8 @@ _EXAMPLES: dict[str, Any] = {
     "CloudConfig.tls_ca": "ca.pem",
     "RouterConfig.onnx": "router.onnx",
     "ControlConfig.route": "route.json",
-    "MavlinkConfig.firmware_timeout_s": 1.0,
+    "MavlinkConfig.rc_override_time_s": 0.5,
+    "MavlinkConfig.rc_full_throttle_mps": 3.0,
     "VescConfig.bitrate": 500000,
     "VescConfig.arm_min_battery_V": 10.5,
 }

@@ -189,7 +189,10 @@ def test_probe_against_sim_serve_vesc():
         rep = json.loads(r.stdout)
         assert tuple(rep) == PROBE_KEYS
         assert rep == {"vehicle_type": "vesc", "mode": "rpm", "armed": False, "speed_mps": 0.0,
-                       "battery_V": 8.0, "link_ok": True}
+                       "battery_V": 8.0, "link_ok": True, "failsafes": None, "gcs_sysid": None,
+                       "deadman": None, "overspeed_guard": rep["overspeed_guard"],
+                       "last_trip": None}
+        assert rep["overspeed_guard"]["margin_mps"] == 0.5
     finally:
         proc.terminate()
         proc.wait(10)

@@ -256,9 +256,11 @@ def test_probe_against_sim_serve_reports_rover_mode_arming_speed():
         assert r.returncode == 0, r.stderr
         rep = json.loads(r.stdout)
         assert tuple(rep) == PROBE_KEYS
-        assert rep == {"vehicle_type": "rover", "mode": "MANUAL", "armed": False,
-                       "speed_mps": pytest.approx(0.0, abs=0.02), "battery_V": 8.0,
-                       "link_ok": True}
+        link_keys = ("vehicle_type", "mode", "armed", "speed_mps", "battery_V", "link_ok")
+        assert {k: rep[k] for k in link_keys} == {
+            "vehicle_type": "rover", "mode": "MANUAL", "armed": False,
+            "speed_mps": pytest.approx(0.0, abs=0.02), "battery_V": 8.0, "link_ok": True}
+        assert rep["gcs_sysid"] == 255 and rep["deadman"] is None and rep["last_trip"] is None
         drive = start_cli("drive", "--url", url, "--speed", "1.0", "--seconds", "20", "--quiet")
         deadline = time.monotonic() + 15
         while time.monotonic() < deadline:
@@ -271,6 +273,10 @@ def test_probe_against_sim_serve_reports_rover_mode_arming_speed():
         assert drive.wait(10) == 143
         rep = json.loads(run_cli("probe", "--url", url, "--json").stdout)
         assert rep["armed"] is False and rep["mode"] == "GUIDED"
+        # the drive configured the GCS failsafe, and the probe reads it back unchanged
+        assert rep["failsafes"] | {"RC_OVERRIDE_TIME": None, "SCR_ENABLE": None} == {
+            "FS_GCS_ENABLE": 1.0, "FS_GCS_TIMEOUT": 2.0, "FS_TIMEOUT": 1.0, "FS_ACTION": 2.0,
+            "RC_OVERRIDE_TIME": None, "SCR_ENABLE": None}
     finally:
         if drive is not None:
             drive.kill()

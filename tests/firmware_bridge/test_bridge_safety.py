@@ -48,9 +48,9 @@ def test_direction_change_brakes_through_zero():
 def test_config_defaults_and_validation(tmp_path):
     cfg = BridgeConfig()
     assert cfg.watchdog_s == 0.25 and cfg.limits.steering_max_rad == 0.45
-    assert cfg.mavlink.source_system == 255 and cfg.mavlink.command_style == "attitude"
-    with pytest.raises(ConfigError, match="firmware_timeout_s"):
-        config_from_dict({"watchdog_s": 0.5, "mavlink": {"firmware_timeout_s": 0.4}})
+    assert cfg.mavlink.source_system == 255 and cfg.mavlink.command_style == "velocity"
+    with pytest.raises(ConfigError, match="rc_override_time_s"):
+        config_from_dict({"watchdog_s": 0.5, "mavlink": {"rc_override_time_s": 0.4}})
     with pytest.raises(ConfigError, match=r"limits\.speed_max_mps"):
         config_from_dict({"limits": {"speed_max_mps": -1}})
     with pytest.raises(ConfigError, match="bogus"):

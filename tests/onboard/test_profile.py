@@ -170,7 +170,7 @@ def test_twin_profile_and_bridge_config():
     ('[vehicle]\nlink = "can"\n', "vehicle.link: unknown key"),
     ('[vehicle.limits]\nspeed_max_mps = -1\n', "vehicle.limits.speed_max_mps = -1: should be "
                                                "greater than 0"),
-    ('[vehicle]\nwatchdog_s = 1.5\n', "vehicle: mavlink.firmware_timeout_s (1.0) must exceed "
+    ('[vehicle]\nwatchdog_s = 1.5\n', "vehicle: mavlink.rc_override_time_s (0.5) must exceed "
                                       "watchdog_s (1.5)"),
     ('[vehicle.mavlink]\nurl = "udpout:1.2.3.4:5"\n', "vehicle: vehicle.mavlink.url is not used"),
     ('[vehicle]\nurl = "ttyACM0"\n', "vehicle: vehicle.url 'ttyACM0' is not a MAVLink URL"),
