@@ -1,8 +1,9 @@
-"""``python -m firmware_bridge {probe,drive}`` (console script ``unilcd-bridge``).
+"""``python -m firmware_bridge {probe,drive,install-deadman}`` (console script ``unilcd-bridge``).
 
-probe: connect passively (no arming, no motion commands), print what the vehicle reports.
+probe: connect passively (no arming, no motion commands, no parameter writes), print what the
+vehicle reports, its failsafe parameters, the deadman script's state and the last e-stop trip.
 drive: a manual test drive through the full safety layer: a fixed command for N seconds, or the
-keyboard. Errors a user can cause print one line ``error: <Type>: <message>`` and exit 1.
+keyboard. install-deadman: the autopilot-side deadman (firmware_bridge/deadman.lua). Errors a user can cause print one line ``error: <Type>: <message>`` and exit 1.
 """
 
 from __future__ import annotations
@@ -54,6 +55,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--keyboard", action="store_true", help="teleoperate (w/a/s/d, space, e, r, q)")
     d.add_argument("--rate", type=float, default=20.0, help="agent command rate, Hz (default 20)")
     d.add_argument("--quiet", action="store_true", help="no telemetry lines")
+    i = sub.add_parser(
+        "install-deadman",
+        help="put the deadman Lua script on an ArduPilot autopilot (stops the car when this "
+             "computer's heartbeat is silent, even if the bridge is killed)")
+    i.add_argument("--url", required=True, help=f"MAVLink URL of the autopilot. {URL_HELP}")
+    i.add_argument("--silence-ms", type=int, default=500,
+                   help="companion heartbeat silence that stops the car, ms (default 500; the "
+                        "bridge sends 10 heartbeats/s)")
+    i.add_argument("--dir", default="auto",
+                   help="scripts folder on the autopilot (default auto: APM/scripts on a flight "
+                        "controller, scripts in SITL)")
+    i.add_argument("--no-reboot", action="store_true",
+                   help="if SCR_ENABLE had to be turned on, do not reboot the autopilot")
+    i.add_argument("--json", action="store_true", help="print the result as one JSON object")
     return ap
 
 
@@ -160,10 +175,23 @@ def _keyboard(vehicle, period: float, quiet: bool) -> int:
                 next_print += 0.5
 
 
+def install_deadman(args: argparse.Namespace) -> int:
+    from firmware_bridge.deadman import DeadmanSettings, install
+
+    result = install(args.url, DeadmanSettings(silence_ms=args.silence_ms), folder=args.dir,
+                     reboot=not args.no_reboot)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(" ".join(f"{k}={v}" for k, v in result.items()))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    commands = {"probe": probe, "drive": drive, "install-deadman": install_deadman}
     try:
-        return probe(args) if args.cmd == "probe" else drive(args)
+        return commands[args.cmd](args)
     except BridgeError as e:
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1

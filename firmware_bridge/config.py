@@ -68,7 +68,9 @@ class Failsafes(_Model):
     Rover's GCS failsafe fires FS_GCS_TIMEOUT after the last heartbeat from MAV_GCS_SYSID, waits
     FS_TIMEOUT more, then runs FS_ACTION (Hold) and clears RC overrides. Both timeouts have
     firmware minimums (2 s and 1 s), so this is the slow floor under the bridge's own watchdog
-    and under the deadman script (``firmware_bridge install-deadman``).
+    and under the deadman script (``firmware_bridge install-deadman``). Hold only coasts, so the
+    default 3 + 1 s lets GUIDED's own 3 s target timeout brake the car first (measured on SITL:
+    2 + 1 s switched to Hold in the middle of that braking).
     """
 
     configure: bool = Field(
@@ -76,7 +78,7 @@ class Failsafes(_Model):
         description="set FS_GCS_ENABLE/FS_GCS_TIMEOUT/FS_TIMEOUT/FS_ACTION at connect and refuse "
                     "to drive unless the vehicle echoes them")
     gcs_timeout_s: float = Field(
-        2.0, ge=2.0, le=120.0,
+        3.0, ge=2.0, le=120.0,
         description="FS_GCS_TIMEOUT: heartbeat silence before the GCS failsafe condition, s")
     timeout_s: float = Field(
         1.0, ge=1.0, le=100.0,
@@ -127,9 +129,10 @@ class MavlinkConfig(_Model):
         description="speed at full throttle stick, m/s, as measured by `calib actuators`; "
                     "none = uncalibrated: throttle is capped at uncalibrated_throttle_max")
     uncalibrated_throttle_max: float = Field(
-        0.1, gt=0, le=0.5,
+        0.15, gt=0, le=0.5,
         description="open-loop styles before calibration: the throttle stick fraction that the "
-                    "speed limit maps to (MANUAL is open loop: 67 % drove SITL to 9.7 m/s)")
+                    "speed limit maps to (MANUAL is open loop: on SITL 15 % held 1.8 m/s, 30 % "
+                    "4.9 m/s, 67 % 9.7 m/s)")
     connect_timeout_s: float = Field(
         5.0, gt=0,
         description="wait this long for the first HEARTBEAT, s")
@@ -145,6 +148,11 @@ class MavlinkConfig(_Model):
         description="RC_OVERRIDE_TIME pushed for the rc_override/manual_control styles, s (must "
                     "exceed watchdog_s); none leaves the autopilot's value")
     failsafes: Failsafes = Field(Failsafes(), description="the autopilot's GCS failsafe")
+    set_firmware_decel: bool = Field(
+        True,
+        description="GUIDED styles: write ATC_DECEL_MAX = limits.decel_mps2 at connect, so the "
+                    "firmware brakes a stopped or expired target as hard as the limits allow "
+                    "(ArduPilot's 0 means ATC_ACCEL_MAX, 1 m/s^2: 4 s to stop after a SIGKILL)")
     telemetry_hz: float = Field(
         10.0, gt=0, le=50,
         description="telemetry stream rate asked of the autopilot, Hz")

@@ -65,7 +65,7 @@ GUIDED_TARGET_TIMEOUT_S = 3.0
 FS_ACTION_HOLD = 2.0
 GCS_SYSID_PARAMS = ("MAV_GCS_SYSID", "SYSID_MYGCS")  # ArduPilot 4.7 name, then the older one
 FAILSAFE_PARAMS = ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "FS_TIMEOUT", "FS_ACTION", "RC_OVERRIDE_TIME",
-                   "SCR_ENABLE")
+                   "ATC_DECEL_MAX", "SCR_ENABLE")
 #: NAMED_VALUE_FLOAT the deadman script sends at 1 Hz (firmware_bridge/deadman.lua)
 DEADMAN_VALUE = "DEADMAN"
 DEADMAN_STATES = {0.0: "disarmed", 1.0: "watching", 2.0: "tripped"}
@@ -219,34 +219,39 @@ class MavlinkLink:
             self.close()
             raise
 
+    def _wanted(self) -> dict[str, float]:
+        """The parameters this style needs on the autopilot, with their values."""
+        cfg, wanted = self.cfg, {}
+        if cfg.failsafes.configure:
+            fs = cfg.failsafes
+            wanted |= {"FS_GCS_ENABLE": 1.0, "FS_GCS_TIMEOUT": fs.gcs_timeout_s,
+                       "FS_TIMEOUT": fs.timeout_s, "FS_ACTION": FS_ACTION_HOLD}
+        if cfg.closed_loop and cfg.set_firmware_decel:
+            wanted["ATC_DECEL_MAX"] = self.limits.decel_mps2
+        if not cfg.closed_loop and cfg.rc_override_time_s is not None:
+            wanted["RC_OVERRIDE_TIME"] = cfg.rc_override_time_s
+        return wanted
+
     def _configure(self) -> None:
-        """WP_SPEED, our GCS sysid, the failsafes: read what exists, write, read back."""
-        cfg, style = self.cfg, self.cfg.command_style
-        if cfg.read_wp_speed and cfg.closed_loop:
-            wp = self.read_params(["WP_SPEED"])["WP_SPEED"]
-            if wp is not None and wp > 0:
-                self.wp_speed = wp
+        """WP_SPEED, our GCS sysid, the failsafes: read what exists (one batch: a missing
+        name costs one ack timeout), write what differs, and accept only what is echoed."""
+        cfg, style, wanted = self.cfg, self.cfg.command_style, self._wanted()
+        optional = {"WP_SPEED", "FS_GCS_TIMEOUT", *GCS_SYSID_PARAMS}  # FS_GCS_TIMEOUT: old Rover
+        have = self.read_params(["WP_SPEED", *GCS_SYSID_PARAMS, *wanted], tries=1)
+        have |= self.read_params([n for n, v in have.items() if v is None and n not in optional])
+        if cfg.read_wp_speed and cfg.closed_loop and (have["WP_SPEED"] or 0) > 0:
+            self.wp_speed = have["WP_SPEED"]
         if cfg.closed_loop and self.limits.speed_max_mps > self.wp_speed:
             raise BridgeError(
                 f"limits.speed_max_mps {self.limits.speed_max_mps} exceeds WP_SPEED "
                 f"{self.wp_speed}: GUIDED caps speed (and attitude thrust) at WP_SPEED; raise "
                 "WP_SPEED on the autopilot or lower the limit")
-        gcs = {k: v for k, v in self.read_params(list(GCS_SYSID_PARAMS)).items() if v is not None}
-        for name, sysid in gcs.items():
-            if int(sysid) != cfg.source_system:
+        for name in GCS_SYSID_PARAMS:
+            if have[name] is not None and int(have[name]) != cfg.source_system:
                 raise CommandRefusedError(
-                    f"{name} is {int(sysid)} but the bridge is sysid {cfg.source_system}: the "
-                    "autopilot would ignore its RC overrides and its heartbeats would not keep "
-                    f"the GCS failsafe quiet; set mavlink.source_system = {int(sysid)} or {name}")
-        wanted: dict[str, float] = {}
-        if cfg.failsafes.configure:
-            fs = cfg.failsafes
-            wanted |= {"FS_GCS_ENABLE": 1.0, "FS_GCS_TIMEOUT": fs.gcs_timeout_s,
-                       "FS_TIMEOUT": fs.timeout_s, "FS_ACTION": FS_ACTION_HOLD}
-        if not cfg.closed_loop and cfg.rc_override_time_s is not None:
-            wanted["RC_OVERRIDE_TIME"] = cfg.rc_override_time_s
-        optional = {"FS_GCS_TIMEOUT"}  # older Rover: a fixed 2 s
-        have = self.read_params(list(wanted))
+                    f"{name} is {int(have[name])} but the bridge is sysid {cfg.source_system}: "
+                    "the autopilot would ignore its RC overrides and its heartbeats would not "
+                    f"keep the GCS failsafe quiet; set mavlink.source_system or {name}")
         for name, value in wanted.items():
             if have[name] is None:
                 if name in optional:
@@ -254,8 +259,9 @@ class MavlinkLink:
                     continue
                 raise CommandRefusedError(
                     f"the vehicle has no parameter {name} (no PARAM_VALUE): cannot configure "
-                    "its failsafe; update the firmware, or set mavlink.failsafes.configure = "
-                    "false / mavlink.rc_override_time_s = none to drive without it")
+                    "its failsafe; update the firmware, or turn the setting off in "
+                    "[vehicle.mavlink] (failsafes.configure, set_firmware_decel, "
+                    "rc_override_time_s) to drive without it")
             got = have[name] if abs(have[name] - value) <= 1e-3 else self.set_param(name, value)
             if got is None or abs(got - value) > 1e-3:
                 raise CommandRefusedError(
@@ -558,7 +564,7 @@ class MavlinkLink:
         fresh = dm is not None and self._clock() - dm[0] <= 2.5
         return {
             "failsafes": {k: params[k] for k in FAILSAFE_PARAMS},
-            "gcs_sysid": next((params[k] for k in GCS_SYSID_PARAMS if params[k] is not None),
+            "gcs_sysid": next((int(params[k]) for k in GCS_SYSID_PARAMS if params[k] is not None),
                               None),
             "deadman": DEADMAN_STATES.get(dm[1], str(dm[1])) if fresh else None,
         }
