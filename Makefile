@@ -5,8 +5,8 @@ PY := $(VENV)/bin/python
 DENSITY ?= crowd
 STAMP := $(VENV)/.installed
 
-.PHONY: demo demo-expert test lint models router routers selective crossq paper-tables bench \
-	clean venv
+.PHONY: demo demo-expert test test-sitl lint models router routers selective crossq paper-tables \
+	bench clean venv
 
 venv: $(STAMP)
 
@@ -26,6 +26,12 @@ demo-expert: $(STAMP)
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q -p no:cacheprovider
+
+# The bridge against real ArduPilot Rover firmware (SITL in ../shared/peers/ardupilot-sitl, or
+# UNILCD_SITL_DIR): each test skips with the reason when it is absent. About 8 min (two SITLs boot
+# in parallel, ~45 s; the rest is driving in real time).
+test-sitl: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider -m sitl tests/sitl -s
 
 # Reproduce models/default from scratch (docs/models.md): expert data from the twin, imitation
 # learning (round 1, exported to runs/round1), one DAgger round (round 1's cloud policy drives,

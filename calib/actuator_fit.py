@@ -395,22 +395,16 @@ def rc_norm(pwm: float, ch: RcChannel, trim: float | None = None) -> float:
     return max(-1.0, min(1.0, n))
 
 
-def rc_pulse(norm: float, ch: RcChannel) -> int:
-    """The bridge's pulse for a -1..1 stick (firmware_bridge.mavlink_backend.rc_pwm)."""
-    n = min(max(norm, -1.0), 1.0)
-    return int(round(ch.trim + n * ((ch.max - ch.trim) if n >= 0 else (ch.trim - ch.min))))
-
-
 def steering_pulse(cfg: BridgeConfig, steering_cmd: float) -> int:
     lim, m = cfg.limits, cfg.mavlink
     steer = min(max(steering_cmd, -lim.steering_max_rad), lim.steering_max_rad)
-    return rc_pulse(-steer / m.rc_full_steering_rad, m.rc_steering)
+    return m.rc_steering.pulse(-steer / m.rc_full_steering_rad)
 
 
 def throttle_norm(cfg: BridgeConfig, speed_cmd: float) -> float:
     m = cfg.mavlink
-    pwm = rc_pulse(clamped_speed(cfg, speed_cmd) / m.rc_full_throttle_mps, m.rc_throttle)
-    return rc_norm(pwm, m.rc_throttle)
+    stick = m.throttle_stick(clamped_speed(cfg, speed_cmd), cfg.limits.speed_max_mps)
+    return rc_norm(m.rc_throttle.pulse(stick), m.rc_throttle)
 
 
 def fit_trim(pwm: np.ndarray, delta: np.ndarray, ch: RcChannel) -> tuple[int, float, float]:

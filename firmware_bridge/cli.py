@@ -18,7 +18,6 @@ from typing import get_args
 from firmware_bridge.config import BridgeConfig, CommandStyle, load_config
 from firmware_bridge.connect import LINKS, make_link, open_vehicle
 from firmware_bridge.errors import BridgeError, NotReadyError
-from firmware_bridge.mavlink_backend import MavlinkLink
 from firmware_bridge.safety import last_trip, sigterm_to_exit
 
 PROBE_KEYS = ("vehicle_type", "mode", "armed", "speed_mps", "battery_V", "link_ok", "failsafes",
@@ -84,7 +83,7 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
 def probe(args: argparse.Namespace) -> int:
     cfg = _config(args)
     link = make_link(cfg)
-    passive = isinstance(link, MavlinkLink)
+    passive = cfg.link == "mavlink"
     if passive:  # read the vehicle's failsafes, write nothing
         link.connect(configure=False)
     else:

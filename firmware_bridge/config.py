@@ -61,6 +61,12 @@ class RcChannel(_Model):
             raise ValueError(f"need min < trim < max, got {self.min}/{self.trim}/{self.max}")
         return self
 
+    def pulse(self, norm: float) -> int:
+        """-1..1 to PWM around trim (ArduPilot's RC_Channel normalisation, inverted)."""
+        n = min(max(norm, -1.0), 1.0)
+        return int(round(self.trim + n * ((self.max - self.trim) if n >= 0
+                                          else (self.trim - self.min))))
+
 
 class Failsafes(_Model):
     """What the autopilot does by itself when the bridge goes silent: set at connect, read back.
@@ -240,7 +246,7 @@ class OverspeedGuard(_Model):
     margin_mps: float = Field(
         0.5, gt=0,
         description="allowed excess over the limit and over the recent commands, m/s")
-    time_s: float = Field(0.3, gt=0, le=2.0, description="how long the excess must last, s")
+    time_s: float = Field(0.2, gt=0, le=2.0, description="how long the excess must last, s")
     window_s: float = Field(
         3.0, gt=0,
         description="the commands of this past window bound the speed (coasting/braking), s")

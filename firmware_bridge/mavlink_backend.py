@@ -114,12 +114,6 @@ def check_url(url: str) -> None:
                    "like /dev/ttyACM0,115200")
 
 
-def rc_pwm(norm: float, ch: RcChannel) -> int:
-    """-1..1 to PWM around trim (ArduPilot's RC_Channel normalisation, inverted)."""
-    n = min(max(norm, -1.0), 1.0)
-    return int(round(ch.trim + n * ((ch.max - ch.trim) if n >= 0 else (ch.trim - ch.min))))
-
-
 def manual_control_value(pwm: int, ch: RcChannel) -> int:
     """PWM to MANUAL_CONTROL's -1000..1000 (inverse of GCS_MAVLINK::manual_override)."""
     v = (pwm - ch.min) * 2000.0 / (ch.max - ch.min) - 1000.0
@@ -542,8 +536,8 @@ class MavlinkLink:
                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, yaw_rate_ned, thrust))
             return
         c = self.cfg
-        steer_pwm = rc_pwm(-sp.steering_rad / c.rc_full_steering_rad, c.rc_steering)
-        thr_pwm = rc_pwm(c.throttle_stick(sp.speed_mps, self.limits.speed_max_mps), c.rc_throttle)
+        steer_pwm = c.rc_steering.pulse(-sp.steering_rad / c.rc_full_steering_rad)
+        thr_pwm = c.rc_throttle.pulse(c.throttle_stick(sp.speed_mps, self.limits.speed_max_mps))
         if style == "rc_override":
             chans = [UINT16_MAX] * 8
             chans[c.steering_channel - 1] = steer_pwm

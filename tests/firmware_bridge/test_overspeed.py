@@ -13,7 +13,7 @@ from firmware_bridge.errors import NotReadyError
 from firmware_bridge.safety import OverspeedMonitor, SafeVehicle, last_trip
 from firmware_bridge.vehicle import NEUTRAL
 
-GUARD = OverspeedGuard()  # margin 0.5 m/s, 0.3 s, window 3 s
+GUARD = OverspeedGuard()  # margin 0.5 m/s, 0.2 s, window 3 s
 LIMITS = Limits(speed_max_mps=1.5)
 DT = 0.02  # the sender's 50 Hz
 
