@@ -4,7 +4,8 @@ It binds a UDP socket (``udpin`` semantics, like SITL's ``--out``-less serial po
 that sends it a datagram is a ground station it replies to, so the bridge connects with
 ``udpout:HOST:PORT`` and MAVProxy with ``mavproxy.py --master=udpout:HOST:PORT`` at the same time.
 
-What it reproduces from ArduPilot Rover (sources in docs/bridge.md and shared/notes/bridge.md):
+What it reproduces from ArduPilot Rover 4.7 (checked against Rover SITL 4.7.0-dev,
+shared/peers/ardupilot-sitl; sources in docs/bridge.md and shared/notes/bridge.md):
 
 - HEARTBEAT at 1 Hz as MAV_TYPE_GROUND_ROVER / MAV_AUTOPILOT_ARDUPILOTMEGA, Rover custom modes
   (pymavlink ``mode_mapping_rover``), the SAFETY_ARMED flag in base_mode;
@@ -12,18 +13,30 @@ What it reproduces from ArduPilot Rover (sources in docs/bridge.md and shared/no
   with pre-arm refusals as STATUSTEXT "PreArm: ..." then COMMAND_ACK DENIED;
 - MAV_CMD_SET_MESSAGE_INTERVAL / MAV_CMD_REQUEST_MESSAGE / REQUEST_DATA_STREAM for VFR_HUD,
   LOCAL_POSITION_NED, ATTITUDE, SYS_STATUS and BATTERY_STATUS, computed from the twin's state;
-- PARAM_REQUEST_READ / PARAM_REQUEST_LIST / PARAM_SET for the parameters in ``DEFAULT_PARAMS``;
-- RC_CHANNELS_OVERRIDE and MANUAL_CONTROL in MANUAL/ACRO/STEERING, only from SYSID_MYGCS, expiring
-  after RC_OVERRIDE_TIME; SET_ATTITUDE_TARGET in GUIDED (thrust x WP_SPEED, body yaw rate),
-  expiring after GUID_TIMEOUT ("target not received last N secs, stopping");
-- the GCS failsafe (``Rover::gcs_failsafe_check`` + ``failsafe_trigger``): once SYSID_MYGCS has
-  been heard, FS_GCS_TIMEOUT of heartbeat silence raises it, FS_TIMEOUT later the action runs
-  (RC overrides cleared, HOLD). Enabled by default here (FS_GCS_ENABLE=1; ArduPilot ships 0).
+- PARAM_REQUEST_READ / PARAM_REQUEST_LIST / PARAM_SET for the parameters in ``DEFAULT_PARAMS``
+  (4.7 names); a name Rover does not have gets no PARAM_VALUE at all, as on the firmware;
+- MANUAL/ACRO/STEERING are open-loop throttle: RC_CHANNELS_OVERRIDE and MANUAL_CONTROL (only from
+  MAV_GCS_SYSID, which also counts as the GCS being seen; lapsing after RC_OVERRIDE_TIME; RCn_DZ
+  dead zones) set the throttle, and the car's speed follows it with a lag and coasts at neutral
+  (``RoverConfig.full_throttle_mps`` and ``throttle_tau_s``, fitted to SITL);
+- GUIDED closes the speed loop: SET_POSITION_TARGET_LOCAL_NED velocity (with yaw rate: turn rate
+  and speed; alone: heading and speed; speed clamped to WP_SPEED) and SET_ATTITUDE_TARGET
+  (thrust x WP_SPEED, body yaw rate or heading) are driven as given; a target expires after the
+  fixed 3 s ("target not received last 3secs, stopping"), and the car then brakes at
+  ATC_DECEL_MAX (0: ATC_ACCEL_MAX), as it does on entering GUIDED;
+- HOLD and disarmed: throttle 0, no braking: the car coasts;
+- the GCS failsafe (``Rover::gcs_failsafe_check`` + ``failsafe_trigger``): once MAV_GCS_SYSID has
+  been heard, FS_GCS_TIMEOUT of silence raises it, FS_TIMEOUT later the action runs (RC overrides
+  cleared, HOLD). Enabled by default here (FS_GCS_ENABLE=1; ArduPilot ships 0).
+
+Two clocks: the firmware's timers (target and override expiry, failsafe) run on ``now_s``; the
+car's dynamics (throttle lag, coasting, braking) run on the twin's clock (``VehicleState.t`` of the
+published states), so that in lockstep the world moves the same whatever the wall-clock rate.
 
 Garbage bytes, bad CRCs and truncated packets are dropped and counted in ``counters``.
 Conventions: ArduPilot steers positive right and reports NED; ``sim.types`` is ENU with steering
-positive left. The twin simulates MANUAL, ACRO and STEERING alike (sticks -> wheel angle and speed),
-HOLD and GUIDED; other modes are refused.
+positive left. The twin simulates MANUAL, ACRO and STEERING alike (sticks -> wheel angle and
+throttle), HOLD and GUIDED; other modes are refused.
 """
 
 from __future__ import annotations
@@ -51,25 +64,39 @@ FORCE_MAGIC = 21196
 UINT16_MAX = 65535
 INT16_MAX = 32767
 
-#: Parameters the twin exposes (PARAM_* protocol and ``MavlinkRover.set_param``), ArduPilot names.
+GUIDED_TIMEOUT_S = 3.0  # Rover/mode_guided.cpp: fixed (GUID_TIMEOUT is Copter's parameter)
+GUIDED_TIMEOUT_TEXT = "target not received last 3secs, stopping"
+
+#: The parameters the twin models (PARAM_* protocol and ``MavlinkRover.set_param``), with Rover
+#: 4.7's names and defaults (checked against the SITL's parameter list) unless said otherwise.
 DEFAULT_PARAMS: dict[str, float] = {
-    "SYSID_THISMAV": 1.0,
-    "SYSID_MYGCS": 255.0,  # RC overrides / failsafe heartbeats only from this sysid
+    "MAV_SYSID": 1.0,  # this vehicle (4.7's name for SYSID_THISMAV; RoverConfig.sysid answers)
+    "MAV_GCS_SYSID": 255.0,  # 4.7's SYSID_MYGCS: RC overrides / failsafe heartbeats from it only
     "INITIAL_MODE": 0.0,  # MANUAL, like Rover
-    "GUID_TIMEOUT": 3.0,  # s; GUIDED velocity/turn-rate targets expire (min 0.1)
     "RC_OVERRIDE_TIME": 3.0,  # s; RC overrides expire; < 0 never
     "FS_GCS_ENABLE": 1.0,  # ArduPilot default 0 (disabled); the twin enables it
-    "FS_GCS_TIMEOUT": 5.0,  # s of GCS heartbeat silence before the failsafe condition
+    "FS_GCS_TIMEOUT": 5.0,  # s of GCS silence before the failsafe condition
     "FS_TIMEOUT": 1.5,  # s the condition must persist before FS_ACTION
     "FS_ACTION": 2.0,  # 0 nothing, else Hold (the twin has no RTL/SmartRTL)
-    "WP_SPEED": 2.0,  # m/s; SET_ATTITUDE_TARGET thrust 1.0
+    "WP_SPEED": 2.0,  # m/s; GUIDED speed limit, SET_ATTITUDE_TARGET thrust 1.0 (rover.parm: 5)
+    "ATC_ACCEL_MAX": 1.0,  # m/s/s; GUIDED's braking to a stop when ATC_DECEL_MAX is 0
+    "ATC_DECEL_MAX": 0.0,  # m/s/s; 0: ATC_ACCEL_MAX (both 0: no limit)
     "ARMING_CHECK": 1.0,  # 0 skips the pre-arm checks
     "BATT_ARM_VOLT": 0.0,  # V; refuse to arm below it (0 = off)
     "RCMAP_ROLL": 1.0,  # steering channel
     "RCMAP_THROTTLE": 3.0,
     **{f"RC{n}_{k}": v for n in (1, 2, 3, 4) for k, v in (("MIN", 1100.0), ("TRIM", 1500.0),
                                                            ("MAX", 1900.0))},
+    # dead zone around trim, us (Rover's defaults: 30 on steering, throttle and yaw channels)
+    **{f"RC{n}_DZ": dz for n, dz in ((1, 30.0), (2, 0.0), (3, 30.0), (4, 30.0))},
 }
+
+TARGET_FRAMES = {mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+                 mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED}
+BODY_FRAMES = {mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED}
+POS_TARGET_IGNORE = (  # SET_POSITION_TARGET_LOCAL_NED type_mask groups: pos, vel, acc, yaw, rate
+    0b111, 0b111 << 3, 0b111 << 6, mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE,
+    mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
 
 STREAMS = {  # message id -> name, the telemetry the twin can stream
     mavlink.MAVLINK_MSG_ID_VFR_HUD: "VFR_HUD",
@@ -95,7 +122,13 @@ class RoverConfig:
     sysid: int = 1
     compid: int = 1
     steering_max_rad: float = 0.45  # wheel angle at full steering stick
-    speed_max_mps: float = 1.5  # speed at full throttle in the manual modes
+    # Open-loop throttle (MANUAL, HOLD, disarmed): the speed relaxes toward throttle x
+    # full_throttle_mps with time constant throttle_tau_s, so neutral throttle coasts. Fitted to
+    # Rover SITL 4.7 (its SIM_Rover: max_speed 20 m/s, max_accel 10 m/s/s): throttle outputs of
+    # 25 % and 57 % settled at 4.99 and 11.37 m/s, and coasting from 11.0 m/s fell to 2.45 m/s in
+    # 3.0 s and to 0.24 m/s in 7.8 s (tau 2.0 s). 0 s: the speed follows the throttle at once.
+    full_throttle_mps: float = 20.0
+    throttle_tau_s: float = 2.0
     geometry: CarGeometry = DEFAULT_GEOMETRY  # bicycle model for GUIDED turn rates
     heading_kp: float = 2.0  # wheel angle per radian of heading error (GUIDED heading target)
     has_position: bool = True  # EKF position estimate: GUIDED needs it
@@ -111,9 +144,9 @@ class Counters:
     bad_packets: int = 0  # garbage, bad CRC, truncated
     bad_bytes: int = 0
     not_for_us: int = 0  # addressed to another system
-    foreign_sysid: int = 0  # RC_CHANNELS_OVERRIDE / MANUAL_CONTROL not from SYSID_MYGCS
-    wrong_mode: int = 0  # SET_ATTITUDE_TARGET outside GUIDED
-    unsupported: int = 0
+    foreign_sysid: int = 0  # RC_CHANNELS_OVERRIDE / MANUAL_CONTROL not from MAV_GCS_SYSID
+    wrong_mode: int = 0  # SET_ATTITUDE_TARGET / SET_POSITION_TARGET_LOCAL_NED outside GUIDED
+    unsupported: int = 0  # commands, frames and type masks Rover ignores
 
 
 @dataclass
@@ -144,7 +177,7 @@ class MavlinkRover:
     def __init__(self, address: tuple[str, int] | str = ("127.0.0.1", 0),
                  params: dict[str, float] | None = None, config: RoverConfig | None = None) -> None:
         self.cfg = config or RoverConfig()
-        self.params = dict(DEFAULT_PARAMS)
+        self.params = dict(DEFAULT_PARAMS, MAV_SYSID=float(self.cfg.sysid))
         for k, v in (params or {}).items():
             self.set_param(k, v)
         host, port = parse_address(address)
@@ -159,21 +192,25 @@ class MavlinkRover:
         self.armed = False
         self._overrides: dict[int, tuple[int, float]] = {}  # channel -> (pwm, time)
         self._guided: _Guided | None = None
-        self._gcs_hb_t: float | None = None
+        self._gcs_seen_t: float | None = None  # MAV_GCS_SYSID's last heartbeat or override
         self._fs = _Failsafe()
         self._boot: float | None = None
         self._now = 0.0
         self._state: VehicleState | None = None
+        self._prev_t: float | None = None  # twin time of the state before ``_state``
         self._heartbeat = Every(1.0)
         self._streams = {mid: Every(0.0) for mid in STREAMS}
         self.last_output: Command = NEUTRAL
+        self.throttle = 0.0  # -1..1, the motor output (VFR_HUD.throttle); GUIDED: feed-forward
         self.texts: list[tuple[float, str]] = []  # every STATUSTEXT sent, for tests and logs
+        self._text_id = 0  # the id of the last STATUSTEXT sent in chunks
 
     # --- parameters ----------------------------------------------------------------------------
 
     def set_param(self, name: str, value: float) -> None:
         if name not in self.params:
-            raise KeyError(f"unknown twin parameter {name!r}; known: {', '.join(self.params)}")
+            raise KeyError(f"unknown twin parameter {name!r} (Rover 4.7 has no such parameter, "
+                           f"or the twin does not model it); known: {', '.join(self.params)}")
         self.params[name] = float(value)
 
     @property
@@ -202,6 +239,8 @@ class MavlinkRover:
 
     def publish(self, now_s: float, state: VehicleState) -> None:
         self._clock(now_s)
+        if self._state is None or state.t != self._state.t:  # a new twin step, not a re-publish
+            self._prev_t = None if self._state is None else self._state.t
         self._state = state
         stale = [a for a, p in self._peers.items() if now_s - p.last_seen > self.cfg.peer_timeout_s]
         for a in stale:
@@ -260,8 +299,14 @@ class MavlinkRover:
         self.counters.not_for_us += 1
         return False
 
-    def _from_gcs(self, m) -> bool:
-        if m.get_srcSystem() == int(self.params["SYSID_MYGCS"]):
+    def _is_gcs(self, m) -> bool:
+        return m.get_srcSystem() == int(self.params["MAV_GCS_SYSID"])
+
+    def _from_gcs(self, m, now: float) -> bool:
+        """RC control is taken from MAV_GCS_SYSID only, and counts as the GCS being seen
+        (``GCS::sysid_mygcs_seen`` in GCS_MAVLINK::handle_rc_channels_override)."""
+        if self._is_gcs(m):
+            self._gcs_seen_t = now
             return True
         self.counters.foreign_sysid += 1
         return False
@@ -269,8 +314,8 @@ class MavlinkRover:
     def _handle(self, m, addr: tuple[str, int], now: float) -> None:
         kind = m.get_type()
         if kind == "HEARTBEAT":
-            if m.get_srcSystem() == int(self.params["SYSID_MYGCS"]):
-                self._gcs_hb_t = now
+            if self._is_gcs(m):
+                self._gcs_seen_t = now
             return
         handler = self._HANDLERS.get(kind)
         target = getattr(m, "target", None) if kind == "MANUAL_CONTROL" else \
@@ -303,15 +348,26 @@ class MavlinkRover:
             self._streams[mid].set_rate(rate, now)
 
     def _on_rc_override(self, m, addr, now) -> None:
-        if self._from_gcs(m):
+        if self._from_gcs(m, now):
             self._rc_override(m, now)
 
     def _on_manual_control(self, m, addr, now) -> None:
-        if self._from_gcs(m):
+        if self._from_gcs(m, now):
             self._manual_control(m, now)
 
     def _on_attitude_target(self, m, addr, now) -> None:
-        self._attitude_target(m, now)
+        if self._in_guided():
+            self._attitude_target(m, now)
+
+    def _on_position_target(self, m, addr, now) -> None:
+        if self._in_guided():
+            self._position_target(m, now)
+
+    def _in_guided(self) -> bool:
+        if self.mode == MODES["GUIDED"]:
+            return True
+        self.counters.wrong_mode += 1
+        return False
 
     def _command(self, m, addr: tuple[str, int], now: float) -> int:
         cmd = m.command
@@ -405,11 +461,10 @@ class MavlinkRover:
             self._overrides[ch] = (int(lo + (hi - lo) * (value + 1000) / 2000), now)
 
     def _attitude_target(self, m, now: float) -> None:
-        if self.mode != MODES["GUIDED"]:
-            self.counters.wrong_mode += 1
-            return
+        """GCS_MAVLINK_Rover::handle_set_attitude_target: thrust is a fraction of WP_SPEED."""
         mask = m.type_mask
         if mask & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
+            self.counters.unsupported += 1
             return  # Rover needs the throttle
         speed = max(-1.0, min(1.0, m.thrust)) * self.params["WP_SPEED"]
         if not mask & mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE:
@@ -417,7 +472,40 @@ class MavlinkRover:
         elif not mask & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
             w, x, y, z = m.q
             yaw_ned = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-            self._guided = _Guided(speed, now, yaw=math.atan2(math.cos(yaw_ned), math.sin(yaw_ned)))
+            self._guided = _Guided(speed, now, yaw=enu_from_ned_yaw(yaw_ned))
+
+    def _position_target(self, m, now: float) -> None:
+        """GCS_MAVLINK_Rover::handle_set_position_target_local_ned: velocity gives the speed
+        (its length, clamped to WP_SPEED) and, alone, the heading (its direction); with a yaw
+        rate (NED, + right) it is turn rate and speed. Masks Rover has no branch for
+        (velocity with position, yaw with yaw rate) are ignored without a word, as on the
+        firmware, and acceleration with a STATUSTEXT; position targets need navigation, which
+        the twin does not model."""
+        if m.coordinate_frame not in TARGET_FRAMES:
+            self.counters.unsupported += 1
+            return
+        pos_i, vel_i, acc_i, yaw_i, rate_i = (m.type_mask & bits == bits
+                                              for bits in POS_TARGET_IGNORE)
+        if not acc_i:  # said once per message, as Rover SITL 4.7 does
+            self.counters.unsupported += 1
+            self._text(mavlink.MAV_SEVERITY_WARNING,
+                       "Ignoring SET_POSITION_TARGET_LOCAL_NED; set ACC_IGNORE in mask")
+            return
+        if not pos_i or (yaw_i and rate_i and vel_i) or not (yaw_i or rate_i):
+            self.counters.unsupported += 1  # a position, nothing, or both yaw and yaw rate
+            return
+        own_yaw_ned = 0.0 if self._state is None else ned_from_enu_yaw(self._state.pose.yaw)
+        offset = own_yaw_ned if m.coordinate_frame in BODY_FRAMES else 0.0
+        speed_max = self.params["WP_SPEED"]
+        speed = 0.0 if vel_i else max(-speed_max, min(speed_max, math.hypot(m.vx, m.vy)))
+        if not (yaw_i and rate_i) and m.vx < 0:
+            speed = -speed  # with a yaw or yaw rate, vx's sign says forward or reverse
+        if not rate_i:  # turn rate and speed (speed 0 without velocity)
+            self._guided = _Guided(speed, now, yaw_rate=-m.yaw_rate)
+            return
+        # heading and speed: the heading given, else velocity's direction (driving forward)
+        heading = (m.yaw if not yaw_i else math.atan2(m.vy, m.vx)) + offset
+        self._guided = _Guided(speed, now, yaw=enu_from_ned_yaw(heading))
 
     # --- firmware behaviour --------------------------------------------------------------------
 
@@ -427,32 +515,81 @@ class MavlinkRover:
                 p.get(f"RC{ch}_MAX", 1900.0))
 
     def channel_norm(self, ch: int, now: float) -> float:
-        """-1..1 of a channel, from its live override (else trim: the twin has no radio)."""
+        """-1..1 of a channel from its live override (else trim: the twin has no radio), with
+        RCn_DZ's dead zone around trim (RC_Channel::pwm_to_range_dz / pwm_to_angle_dz)."""
         ov = self._overrides.get(ch)
         timeout = self.params["RC_OVERRIDE_TIME"]
         if ov is None or (timeout >= 0 and now - ov[1] >= timeout):
             return 0.0
         lo, trim, hi = self._rc(ch)
+        dz = self.params.get(f"RC{ch}_DZ", 0.0)
         pwm = ov[0]
-        n = (pwm - trim) / (hi - trim) if pwm >= trim else (pwm - trim) / (trim - lo)
+        if abs(pwm - trim) <= dz:
+            return 0.0
+        if pwm > trim:
+            n = (pwm - trim - dz) / (hi - trim - dz)
+        else:
+            n = (pwm - trim + dz) / (trim - lo - dz)
         return max(-1.0, min(1.0, n))
 
     def _output(self, now: float) -> Command:
-        if not self.armed or self.mode == MODES["HOLD"]:
-            return NEUTRAL
-        cfg = self.cfg
-        if self.mode in MANUAL_MODES:
-            steer = -self.channel_norm(int(self.params["RCMAP_ROLL"]), now) * cfg.steering_max_rad
-            speed = self.channel_norm(int(self.params["RCMAP_THROTTLE"]), now) * cfg.speed_max_mps
-            return Command(steer, speed)
-        g = self._guided  # GUIDED
-        timeout = max(self.params["GUID_TIMEOUT"], 0.1)
-        if g is not None and now - g.t > timeout:
-            self._text(mavlink.MAV_SEVERITY_WARNING,
-                       f"target not received last {timeout:.1f} secs, stopping")
+        v, dt = self._motion()
+        if self.armed and self.mode in MANUAL_MODES:
+            self.throttle = self.channel_norm(int(self.params["RCMAP_THROTTLE"]), now)
+            steer = -self.channel_norm(int(self.params["RCMAP_ROLL"]), now) * \
+                self.cfg.steering_max_rad
+            return Command(steer, self._open_loop(v, dt))
+        if self.armed and self.mode == MODES["GUIDED"]:
+            g = self._guided_target(now)
+            if g is not None:
+                self.throttle = self._feed_forward(g.speed)
+                return Command(self._guided_steering(g), g.speed)
+            speed = self._brake(v, dt)  # Mode::stop_vehicle
+            self.throttle = self._feed_forward(speed)
+            return Command(0.0, speed)
+        self.throttle = 0.0  # HOLD (ModeHold::update) and disarmed: throttle 0, wheels straight
+        return Command(0.0, self._open_loop(v, dt))
+
+    def _motion(self) -> tuple[float, float]:
+        """The car's speed now and the twin time its last step took (0 before two states, or
+        when the twin restarted): the car's dynamics run on the twin's clock."""
+        s = self._state
+        if s is None:
+            return 0.0, 0.0
+        dt = 0.0 if self._prev_t is None else max(0.0, s.t - self._prev_t)
+        return s.speed_mps, dt
+
+    def _open_loop(self, v: float, dt: float) -> float:
+        """The speed one step on under open-loop throttle (RoverConfig's fit to SITL): first
+        order toward throttle x full_throttle_mps, so that neutral throttle coasts."""
+        target = self.throttle * self.cfg.full_throttle_mps
+        tau = self.cfg.throttle_tau_s
+        if tau <= 0:
+            return target
+        return v + (target - v) * (1.0 - math.exp(-dt / tau))
+
+    def _brake(self, v: float, dt: float) -> float:
+        """Active braking to a stop at ATC_DECEL_MAX (0: ATC_ACCEL_MAX; both 0: at once)."""
+        decel = self.params["ATC_DECEL_MAX"] or self.params["ATC_ACCEL_MAX"]
+        if decel <= 0:
+            return 0.0
+        return math.copysign(max(0.0, abs(v) - decel * dt), v)
+
+    def _feed_forward(self, speed: float) -> float:
+        full = self.cfg.full_throttle_mps
+        return 0.0 if full <= 0 else max(-1.0, min(1.0, speed / full))
+
+    def _guided_target(self, now: float) -> _Guided | None:
+        """The live GUIDED target; after the fixed 3 s without one, the firmware says so once
+        and stops (ModeGuided::update)."""
+        g = self._guided
+        if g is not None and now - g.t > GUIDED_TIMEOUT_S:
+            self._text(mavlink.MAV_SEVERITY_WARNING, GUIDED_TIMEOUT_TEXT)
             self._guided = g = None
-        if g is None:
-            return NEUTRAL
+        return g
+
+    def _guided_steering(self, g: _Guided) -> float:
+        cfg = self.cfg
         if g.yaw_rate is not None:
             steer = cfg.geometry.steering(g.yaw_rate, g.speed)
         else:
@@ -460,14 +597,14 @@ class MavlinkRover:
             err = math.atan2(math.sin(g.yaw - yaw), math.cos(g.yaw - yaw))
             steer = cfg.heading_kp * err * (1.0 if g.speed >= 0 else -1.0)
         lim = cfg.steering_max_rad
-        return Command(max(-lim, min(lim, steer)), g.speed)
+        return max(-lim, min(lim, steer))
 
     def _update_failsafe(self, now: float) -> None:
         p, fs = self.params, self._fs
-        on = (p["FS_GCS_ENABLE"] != 0 and self._gcs_hb_t is not None
-              and now - self._gcs_hb_t >= p["FS_GCS_TIMEOUT"])
+        on = (p["FS_GCS_ENABLE"] != 0 and self._gcs_seen_t is not None
+              and now - self._gcs_seen_t >= p["FS_GCS_TIMEOUT"])
         if on and not fs.on:  # started when the silence reached FS_GCS_TIMEOUT, not when seen
-            fs.on, fs.start = True, self._gcs_hb_t + p["FS_GCS_TIMEOUT"]
+            fs.on, fs.start = True, self._gcs_seen_t + p["FS_GCS_TIMEOUT"]
         elif not on and fs.on:
             if fs.triggered:
                 self._text(mavlink.MAV_SEVERITY_INFO, "GCS Failsafe Cleared")
@@ -503,8 +640,16 @@ class MavlinkRover:
         self._mav.seq = (self._mav.seq + 1) % 256
 
     def _text(self, severity: int, text: str) -> None:
+        """STATUSTEXT; over 50 bytes in chunks sharing an id (MAVLink 2), as ArduPilot does."""
         self.texts.append((self._now, text))
-        self._send(self._mav.statustext_encode(severity, text.encode()[:50]))
+        raw = text.encode()
+        chunks = [raw[i:i + 50] for i in range(0, len(raw), 50)] or [b""]
+        msg_id = 0
+        if len(chunks) > 1:
+            self._text_id = self._text_id % UINT16_MAX + 1
+            msg_id = self._text_id
+        for seq, chunk in enumerate(chunks):
+            self._send(self._mav.statustext_encode(severity, chunk, msg_id, seq))
 
     def _heartbeat_msg(self):
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
@@ -529,9 +674,8 @@ class MavlinkRover:
         v, ms = s.speed_mps, self._ms(now)
         mav = self._mav
         if mid == mavlink.MAVLINK_MSG_ID_VFR_HUD:
-            thr = 0.0 if self.cfg.speed_max_mps <= 0 else self.last_output.speed_mps / self.cfg.speed_max_mps
             return mav.vfr_hud_encode(abs(v), abs(v), int(math.degrees(yaw_ned)) % 360,
-                                      int(round(100 * max(-1.0, min(1.0, thr)))), 0.0, 0.0)
+                                      int(round(100 * self.throttle)), 0.0, 0.0)
         if mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             return mav.local_position_ned_encode(ms, s.pose.y, s.pose.x, 0.0,
                                                  v * math.cos(yaw_ned), v * math.sin(yaw_ned), 0.0)
@@ -556,7 +700,16 @@ class MavlinkRover:
         "RC_CHANNELS_OVERRIDE": _on_rc_override,
         "MANUAL_CONTROL": _on_manual_control,
         "SET_ATTITUDE_TARGET": _on_attitude_target,
+        "SET_POSITION_TARGET_LOCAL_NED": _on_position_target,
     }
+
+
+def enu_from_ned_yaw(yaw_ned: float) -> float:
+    """Heading: NED (clockwise from north) -> ENU (counter-clockwise from east), wrapped."""
+    return math.atan2(math.cos(yaw_ned), math.sin(yaw_ned))
+
+
+ned_from_enu_yaw = enu_from_ned_yaw  # the same reflection about 45 degrees, both ways
 
 
 def parse_address(address: tuple[str, int] | str) -> tuple[str, int]:

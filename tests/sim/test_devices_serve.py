@@ -39,6 +39,8 @@ def test_kinematic_twin_follows_the_bicycle_model():
 
 
 def test_lockstep_moves_the_world_in_simulated_time_and_the_device_on_the_wall_clock():
+    """The firmware's timers run on the devices' (wall) clock, the car's dynamics (here the
+    braking after the GUIDED timeout) on the twin's simulated clock."""
     dev = MavlinkRover(("127.0.0.1", 0))
     wall = [100.0]
     try:
@@ -50,11 +52,17 @@ def test_lockstep_moves_the_world_in_simulated_time_and_the_device_on_the_wall_c
             wall[0] += 0.01
             speeds.append(server.tick().speed_mps)
         assert server.sim_t == pytest.approx(4.0) and server.device_t == pytest.approx(0.8)
-        assert min(speeds[20:]) > 0.9  # GUID_TIMEOUT (3 s) has not passed on the wall clock
+        assert min(speeds[20:]) > 0.99  # the 3 s GUIDED timeout has not passed on the wall clock
         wall[0] += 2.5  # the agent hangs: 3.3 s since the target on the wall clock
         server.idle()
-        assert server.tick().speed_mps < 0.9 and server.last_command == Command(0.0, 0.0)
-        assert any("target not received" in t for _, t in dev.texts)
+        assert server.tick().speed_mps < 1.0 and server.last_command.steering_rad == 0.0
+        assert [t for _, t in dev.texts] == ["target not received last 3secs, stopping"]
+        braking = []
+        for _ in range(10):  # 0.5 s of simulated time in 0.05 s of wall time
+            wall[0] += 0.005
+            braking.append(server.tick().speed_mps)
+        # ATC_ACCEL_MAX = 1 m/s/s in simulated time: 0.5 s brakes 0.5 m/s, not the wall's 0.05
+        assert speeds[-1] - braking[-1] == pytest.approx(0.55, abs=0.01)
     finally:
         dev.close()
 
