@@ -9,6 +9,9 @@ Each control tick the loop calls, with one clock (wall or simulated seconds):
 
 Devices never sleep and never read the wall clock themselves, so the same code runs in real time
 (hardware in the loop) and in lockstep (training) and their timeouts follow whichever clock runs.
+Dynamics a device models for the car behind it (a motor's lag, coasting, braking) run on the
+twin's clock, the ``t`` of the states passed to ``publish``, so that in lockstep (the devices on
+the wall clock, the world faster) the car moves as it would in real time.
 """
 
 from __future__ import annotations

@@ -12,7 +12,8 @@ shared/peers/ardupilot-sitl; sources in docs/bridge.md and shared/notes/bridge.m
 - mode changes (MAV_CMD_DO_SET_MODE, SET_MODE), arming (MAV_CMD_COMPONENT_ARM_DISARM; 21196 forces)
   with pre-arm refusals as STATUSTEXT "PreArm: ..." then COMMAND_ACK DENIED;
 - MAV_CMD_SET_MESSAGE_INTERVAL / MAV_CMD_REQUEST_MESSAGE / REQUEST_DATA_STREAM for VFR_HUD,
-  LOCAL_POSITION_NED, ATTITUDE, SYS_STATUS and BATTERY_STATUS, computed from the twin's state;
+  LOCAL_POSITION_NED, ATTITUDE, SYS_STATUS and BATTERY_STATUS, computed from the twin's state
+  (SET_MESSAGE_INTERVAL also sets the HEARTBEAT rate, as SITL allows);
 - PARAM_REQUEST_READ / PARAM_REQUEST_LIST / PARAM_SET for the parameters in ``DEFAULT_PARAMS``
   (4.7 names); a name Rover does not have gets no PARAM_VALUE at all, as on the firmware;
 - MANUAL/ACRO/STEERING are open-loop throttle: RC_CHANNELS_OVERRIDE and MANUAL_CONTROL (only from
@@ -382,6 +383,10 @@ class MavlinkRover:
             return mavlink.MAV_RESULT_ACCEPTED
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, interval_us = int(m.param1), m.param2
+            if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:  # SITL takes it (0: the default 1 Hz)
+                rate = 1.0 if interval_us == 0 else 0.0 if interval_us < 0 else 1e6 / interval_us
+                self._heartbeat.set_rate(rate, now)
+                return mavlink.MAV_RESULT_ACCEPTED
             if mid not in STREAMS:
                 return mavlink.MAV_RESULT_FAILED
             self._streams[mid].set_rate(0.0 if interval_us <= 0 else 1e6 / interval_us, now)

@@ -8,8 +8,8 @@ FS_GCS_ENABLE=1, FS_GCS_TIMEOUT=2, FS_TIMEOUT=1 and checks each PARAM_VALUE echo
 velocity target (SET_POSITION_TARGET_LOCAL_NED, type_mask 1479) at 10 Hz, then falls silent:
 no targets and no heartbeats. A listener on its own link (sysid 254; it sends no heartbeats, which
 would not count for the failsafe anyway, only a command asking for telemetry every 2 s) records
-``(t, mode, armed, groundspeed)`` from VFR_HUD and HEARTBEAT, t in seconds since the commander
-fell silent, until the vehicle has been in HOLD and slower than 0.2 m/s for a moment.
+``(t, mode, armed, groundspeed)`` from VFR_HUD and HEARTBEAT (both asked for at 10 Hz), t in
+seconds since the commander fell silent, until the vehicle has been in HOLD and slower than 0.2 m/s for a moment.
 
 ``start_sitl`` starts one SITL (``start-sitl.sh PORT INSTANCE`` with ``SITL_SERIAL1=tcp:PORT2``:
 one TCP client per serial port, so the listener needs the second one). ``sitl_dir`` finds it:
@@ -80,9 +80,11 @@ class _Listener(threading.Thread):
         self._halt = threading.Event()
 
     def ask_for_telemetry(self) -> None:
-        """VFR_HUD at 10 Hz (a command: it also tells a UDP device where we are)."""
-        self.conn.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                        M.MAVLINK_MSG_ID_VFR_HUD, 100_000, 0, 0, 0, 0, 0)
+        """VFR_HUD and HEARTBEAT (the mode) at 10 Hz; commands, which also tell a UDP device
+        where we are."""
+        for mid in (M.MAVLINK_MSG_ID_VFR_HUD, M.MAVLINK_MSG_ID_HEARTBEAT):
+            self.conn.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
+                                            100_000, 0, 0, 0, 0, 0)
 
     def run(self) -> None:
         asked = 0.0

@@ -608,6 +608,27 @@ def test_message_intervals_and_telemetry_content(dev, gcs):
             assert msg.yaw == pytest.approx(math.radians(60), abs=1e-5)
 
 
+def test_the_heartbeat_rate_can_be_set_like_on_sitl(dev, gcs):
+    d = dev()
+    g = gcs(d)
+    assert g.recv("HEARTBEAT") is not None  # the answer to our first packet
+
+    def count(t0):
+        for k in range(100):  # 1 s at 100 Hz
+            d.publish(t0 + 0.01 * k, STATE)
+        n = 0
+        while g.recv("HEARTBEAT", timeout=0.2) is not None:
+            n += 1
+        return n
+
+    assert count(0.0) == 1  # 1 Hz by default
+    assert g.command(1.0, m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_HEARTBEAT,
+                     100000) == m.MAV_RESULT_ACCEPTED
+    assert count(1.0) == 10
+    g.command(2.0, m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_HEARTBEAT, 0)
+    assert count(2.0) == 1  # 0: back to the default
+
+
 def test_commands_for_another_system_are_ignored(dev, gcs):
     d = dev()
     g = gcs(d)

@@ -1,6 +1,6 @@
 """The same failsafe script (tests/sim/rover_script.py) against the mock Rover and, opt-in
 (``-m sitl``, ``make test-sitl``), against ArduPilot Rover SITL 4.7: the same mode changes at the
-same times, within tolerances set by the 1 Hz heartbeat that carries the mode."""
+same times, within tolerances (the mode travels in HEARTBEAT, asked for at 10 Hz)."""
 
 from __future__ import annotations
 
@@ -40,8 +40,8 @@ def check_failsafe_timeline(tl: Timeline) -> dict[str, float]:
     assert all(abs(v - 1.0) < 0.2 for v in tl.speeds(0.3, 2.5)), tl.speeds(0.3, 2.5)
     assert tl.modes_after(0.0) == ["GUIDED", "HOLD"], tl.modes_after(0.0)
     hold = tl.first(lambda mode, armed, v: mode == "HOLD")
-    # FS_GCS_TIMEOUT 2 + FS_TIMEOUT 1 after the last heartbeat; the mode travels at 1 Hz
-    assert 2.9 <= hold <= 4.3, hold
+    # FS_GCS_TIMEOUT 2 + FS_TIMEOUT 1 after the last heartbeat (the mode seen at 10 Hz)
+    assert 2.95 <= hold <= 3.5, hold
     assert all(armed for t, _, armed, _ in tl.rows if t >= 0)  # HOLD does not disarm
     # HOLD does not brake: ~1 m/s coasts below 0.2 m/s in ~3.2 s (tau 2 s)
     stopped = tl.first(lambda mode, armed, v: v < 0.2)
@@ -53,14 +53,18 @@ def check_failsafe_timeline(tl: Timeline) -> dict[str, float]:
 
 
 def run_on_mock() -> Timeline:
+    """The script against the mock in real time (the twin's 20 Hz, light enough for a loaded
+    machine: a late serve loop slows the twin's clock, and with it the car's coasting)."""
     rover = MavlinkRover(("127.0.0.1", 0))
-    rig = Rig(rover, twin=KinematicTwin(period_s=0.02)).start()
+    rig = Rig(rover, twin=KinematicTwin(period_s=0.05), io_rate_hz=100.0).start()
     host, port = rover.address
     try:
-        return run_failsafe_script(f"udpout:{host}:{port}", f"udpout:{host}:{port}",
-                                   ready_timeout_s=10.0)
+        timeline = run_failsafe_script(f"udpout:{host}:{port}", f"udpout:{host}:{port}",
+                                       ready_timeout_s=10.0)
     finally:
         rig.close()
+    print(f"mock: {rig.server.overruns} late ticks of {rig.server.ticks}")
+    return timeline
 
 
 def test_the_failsafe_script_on_the_mock():
@@ -131,4 +135,4 @@ def test_the_failsafe_script_on_sitl_matches_the_mock(sitl):
     mock_times = check_failsafe_timeline(run_on_mock())
     print(f"SITL {real_times}, mock {mock_times}")
     for key in ("hold", "stopped"):
-        assert abs(real_times[key] - mock_times[key]) < 1.2, (key, real_times, mock_times)
+        assert abs(real_times[key] - mock_times[key]) < 0.6, (key, real_times, mock_times)
