@@ -164,9 +164,18 @@ def test_logs_without_poses_or_commands_are_refused(can_profile, tmp_path, capsy
 def test_rover_step_tests_recover_trim_full_stick_throttle_and_wp_speed(rover_profile,
                                                                         tmp_path, capsys):
     device = MavlinkRover(("127.0.0.1", 0), params={"RC1_TRIM": TRUE_ROVER["trim"],
-                                                     "WP_SPEED": TRUE_ROVER["wp_speed"]},
+                                                     "WP_SPEED": TRUE_ROVER["wp_speed"],
+                                                     "RC1_DZ": 0, "RC3_DZ": 0},  # no dead zone
                           config=RoverConfig(steering_max_rad=TRUE_ROVER["steering"],
-                                             speed_max_mps=TRUE_ROVER["throttle"]))
+                                             full_throttle_mps=TRUE_ROVER["throttle"],
+                                             throttle_tau_s=0.0))
+    # a slow car (1.8 m/s at full stick): its owner lets the uncalibrated limit reach half stick;
+    # the attitude style, whose thrust is a fraction of WP_SPEED, has WP_SPEED measured too
+    text = rover_profile.read_text()
+    assert "uncalibrated_throttle_max = 0.15" in text and 'command_style = "velocity"' in text
+    rover_profile.write_text(text.replace("uncalibrated_throttle_max = 0.15",
+                                          "uncalibrated_throttle_max = 0.5")
+                             .replace('command_style = "velocity"', 'command_style = "attitude"'))
     rig = Rig(device, twin=KinematicTwin(period_s=0.01, **TRUE_TWIN), period_s=0.01).start()
     host, port = device.address
     record = tmp_path / "steps.mcap"

@@ -13,6 +13,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from firmware_bridge.cli import PROBE_KEYS
 from firmware_bridge.errors import (
     ArmRefusedError,
+    CommandRefusedError,
     NotReadyError,
     SilentVehicleError,
     UnsupportedVehicleError,
@@ -64,25 +65,53 @@ def test_route_segment_telemetry_matches_twin_truth(rover, bridge):
     assert max_dev < 0.5 and final.speed_mps > 0.7  # along the route
 
 
-@pytest.mark.parametrize("style, param", [("attitude", "GUID_TIMEOUT"),
-                                          ("rc_override", "RC_OVERRIDE_TIME"),
-                                          ("manual_control", "RC_OVERRIDE_TIME")])
-def test_command_styles_reach_the_firmware(rover, bridge, style, param):
-    rig = rover()
+GUIDED_PARAMS = {"FS_GCS_ENABLE": 1.0, "FS_GCS_TIMEOUT": 3.0, "FS_TIMEOUT": 1.0, "FS_ACTION": 2.0,
+                 "ATC_DECEL_MAX": 4.0}
+RC_PARAMS = {"FS_GCS_ENABLE": 1.0, "FS_GCS_TIMEOUT": 3.0, "FS_TIMEOUT": 1.0, "FS_ACTION": 2.0,
+             "RC_OVERRIDE_TIME": 0.5}
+
+
+@pytest.mark.parametrize("style", ["velocity", "attitude", "rc_override", "manual_control"])
+def test_command_styles_reach_the_firmware(rover, bridge, style):
+    rig = rover(params={"FS_GCS_ENABLE": 0, "RC1_DZ": 0, "RC3_DZ": 0})
     v = bridge("mavlink", rover_url(rig), mavlink={"command_style": style})
-    assert rig.device.params[param] == 1.0  # the bridge pushed the firmware timeout
+    closed = style in ("velocity", "attitude")
+    want = GUIDED_PARAMS if closed else RC_PARAMS
+    assert {k: rig.device.params[k] for k in want} == want  # configured at connect
+    assert v.link.failsafes == want | ({"guided_target_timeout_s": 3.0} if closed else {})
     with pytest.raises(NotReadyError, match="arm"):
         v.command(0.2, 1.0)
     v.arm()
-    assert rig.device.mode_name == ("GUIDED" if style == "attitude" else "MANUAL")
+    assert rig.device.mode_name == ("GUIDED" if closed else "MANUAL")
     end = time.monotonic() + 1.5
-    while time.monotonic() < end and not (rig.output and rig.output.speed_mps > 0.999):
+    stick = v.link.cfg.throttle_stick(1.0, v.link.limits.speed_max_mps)  # open loop: 0.1
+    while time.monotonic() < end and not (
+            rig.output and (rig.output.speed_mps > 0.999 if closed else
+                            abs(rig.device.throttle - stick) < 1e-3)):
         v.command(0.2, 1.0)
         time.sleep(0.02)
     out = rig.output
-    tol = 1e-4 if style == "attitude" else 5e-3  # integer PWM steps
+    tol = 1e-4 if closed else 5e-3  # integer PWM steps
     assert out.steering_rad == pytest.approx(0.2, abs=tol)
-    assert out.speed_mps == pytest.approx(1.0, abs=tol)
+    if closed:  # the firmware's speed loop: the speed asked for
+        assert out.speed_mps == pytest.approx(1.0, abs=tol)
+    else:  # open loop: the throttle stick the uncalibrated cap allows
+        assert stick == pytest.approx(0.1) and rig.device.throttle == pytest.approx(stick, abs=tol)
+
+
+def test_a_parameter_the_firmware_lacks_refuses_the_drive_by_name(rover, bridge):
+    rig = rover()
+    del rig.device.params["ATC_DECEL_MAX"]  # an older or trimmed firmware: no PARAM_VALUE
+    with pytest.raises(CommandRefusedError, match="no parameter ATC_DECEL_MAX"):
+        bridge("mavlink", rover_url(rig))
+    v = bridge("mavlink", rover_url(rig), mavlink={"set_firmware_decel": False})
+    assert "ATC_DECEL_MAX" not in v.link.failsafes  # asked for nothing it lacks
+
+
+def test_a_foreign_gcs_sysid_refuses_the_drive(rover, bridge):
+    rig = rover(params={"MAV_GCS_SYSID": 200})
+    with pytest.raises(CommandRefusedError, match="MAV_GCS_SYSID is 200 but the bridge is sysid 255"):
+        bridge("mavlink", rover_url(rig))
 
 
 def test_preconditions_are_explained(rover, bridge):
@@ -195,28 +224,34 @@ def test_no_motion_after_reconnect_without_rearm(rover, bridge):
     assert wait_for(lambda: v.telemetry().link_ok, 1.5)
     assert wait_for(lambda: not rig.device.armed, 1.0)  # the bridge disarmed it on return
     t_back = time.monotonic()
+    coasting = rig.output.speed_mps  # disarmed, it coasts down; nothing may push it again
     for _ in range(10):  # the agent keeps commanding: refused, nothing moves
         with pytest.raises(NotReadyError, match="arm"):
             v.command(0.0, 1.0)
         time.sleep(0.02)
-    assert rig.wait_until(lambda c: c.speed_mps != 0.0, 0.1, after=t_back) is None
+    assert rig.wait_until(lambda c: c.speed_mps > coasting + 1e-6, 0.1, after=t_back) is None
     v.arm()
     v.command(0.0, 1.0)
     assert rig.wait_until(lambda c: c.speed_mps > 0.5, 1.0)
 
 
-@pytest.mark.parametrize("style", ["attitude", "rc_override"])
-def test_sigkill_of_the_commanding_process_stops_the_car(rover, style):
+@pytest.mark.parametrize("style, speed, stop_s", [("velocity", 1.0, 4.0), ("rc_override", 1.5, 6.0)])
+def test_sigkill_of_the_commanding_process_stops_the_car(rover, style, speed, stop_s):
+    """The mock side of tests/sitl's SIGKILL test, same bounds: GUIDED brakes after its fixed
+    3 s target timeout, MANUAL coasts after RC_OVERRIDE_TIME, and the GCS failsafe the bridge
+    configured (3 + 1 s) selects HOLD."""
     rig = rover()
     proc = start_cli("drive", "--link", "mavlink", "--url", rover_url(rig), "--style", style,
-                     "--speed", "1.0", "--seconds", "30", "--quiet")
+                     "--speed", str(speed), "--seconds", "30", "--quiet")
     try:
-        assert rig.wait_until(lambda c: c.speed_mps > 0.9, 15.0), proc.stderr.read1()
-        proc.kill()  # SIGKILL: no cleanup runs, only the firmware's own timeout can stop it
+        assert rig.wait_until(lambda c: c.speed_mps > 0.9, 15.0), proc.stderr.read()
+        time.sleep(1.0)
+        proc.kill()  # SIGKILL: no cleanup runs, only the firmware's own timers can stop it
         t_kill = time.monotonic()
-        dt = rig.stop_time_after(t_kill, timeout=3.0)
-        assert dt is not None and dt < 1.5, dt
-        assert dt > 0.5  # not instant: the firmware timeout (1.0 s, pushed by the bridge) fired
+        stopped = rig.wait_until(lambda c: c.speed_mps < 0.2, stop_s + 1.0, after=t_kill)
+        assert stopped is not None and stopped - t_kill <= stop_s, stopped
+        assert stopped - t_kill > 0.4  # not instant: the firmware's timers did it
+        assert wait_for(lambda: rig.device.mode_name == "HOLD", 4.5 - (time.monotonic() - t_kill))
     finally:
         proc.kill()
         proc.wait()
@@ -272,11 +307,10 @@ def test_probe_against_sim_serve_reports_rover_mode_arming_speed():
         drive.terminate()  # SIGTERM: the bridge sends neutral, then disarms, on the way out
         assert drive.wait(10) == 143
         rep = json.loads(run_cli("probe", "--url", url, "--json").stdout)
-        assert rep["armed"] is False and rep["mode"] == "GUIDED"
+        assert rep["armed"] is False and rep["mode"] in ("GUIDED", "HOLD")
         # the drive configured the GCS failsafe, and the probe reads it back unchanged
-        assert rep["failsafes"] | {"RC_OVERRIDE_TIME": None, "SCR_ENABLE": None} == {
-            "FS_GCS_ENABLE": 1.0, "FS_GCS_TIMEOUT": 2.0, "FS_TIMEOUT": 1.0, "FS_ACTION": 2.0,
-            "RC_OVERRIDE_TIME": None, "SCR_ENABLE": None}
+        fs = rep["failsafes"]
+        assert {k: fs[k] for k in GUIDED_PARAMS} == GUIDED_PARAMS
     finally:
         if drive is not None:
             drive.kill()
