@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_agent_tick.py [--models models/default] [--ticks 2000]
 
-Runs ``onboard.agent.Agent.tick`` on twin frames (one episode's observations, recorded first) with
+Runs ``onboard.loop.agent.Agent.tick`` on twin frames (one episode's observations, recorded first) with
 the LiDAR-proximity router and the supervisor; the cloud head runs in-process (its time is the
 separate ``cloud`` stage), and prints p50/p99 per stage in ms as JSON.
 """
@@ -21,13 +21,13 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=2000)
     args = ap.parse_args()
 
-    from onboard.agent import Agent
     from onboard.bundle import load_bundle
-    from onboard.cloud_link import EmulatedCloud
+    from onboard.cloud.link import EmulatedCloud
     from onboard.inference import OnnxModel
-    from onboard.loop import Profiler
-    from onboard.routers import LidarProximityRouter
-    from onboard.safety import SafetySupervisor
+    from onboard.loop.agent import Agent
+    from onboard.loop.routers import LidarProximityRouter
+    from onboard.loop.safety import SafetySupervisor
+    from onboard.loop.schedule import Profiler
     from onboard.types import Command
     from sim.routes import load_routes
     from sim.world import TwinWorld

@@ -40,8 +40,8 @@ def serve_floor(options=()) -> int:
     """Serve the constant-answer servicer on a free port; print its address as JSON."""
     import grpc
 
-    from onboard.oip import open_inference_grpc_pb2 as pb
-    from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
+    from onboard.cloud.oip import open_inference_grpc_pb2 as pb
+    from onboard.cloud.oip import open_inference_grpc_pb2_grpc as pb_grpc
 
     action = np.zeros((1, 2), "<f4").tobytes()
 
@@ -98,8 +98,8 @@ def round_trips(address: str, options, rate_hz: float, n: int, warmup: int = 50)
     """``n`` timed ModelInfer calls (ms) on one channel, paced at ``rate_hz`` (0: back-to-back)."""
     import grpc
 
-    from onboard.oip import open_inference_grpc_pb2 as pb
-    from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
+    from onboard.cloud.oip import open_inference_grpc_pb2 as pb
+    from onboard.cloud.oip import open_inference_grpc_pb2_grpc as pb_grpc
 
     with grpc.insecure_channel(address, options=list(options)) as channel:
         stub = pb_grpc.GRPCInferenceServiceStub(channel)

@@ -39,7 +39,7 @@ import numpy as np
 from calib.common import CalibError, print_json, progress, progress_enabled, rounded
 from calib.power import Integrator, PowerMeter, open_meter
 
-REFERENCE_BYTES = 24 * 24 * 2  # onboard.energy.EMBEDDING_BYTES_FP16
+REFERENCE_BYTES = 24 * 24 * 2  # onboard.score.energy.EMBEDDING_BYTES_FP16
 SOURCES = ("ina3221", "tegrastats", "constant")
 
 
@@ -168,7 +168,7 @@ def local_head_work(bundle: Path, providers: tuple[str, ...], threads: int
 def cloud_work(address: str, token_file: Path | None, tls_ca: Path | None, fp16: bool,
                timeout_s: float = 2.0) -> tuple[Callable[[], float | None], Callable[[], None]]:
     """One blocking request per call through the car's cloud client; returns bytes sent."""
-    from onboard.cloud_client import CloudClient
+    from onboard.cloud.client import CloudClient
 
     client = CloudClient(address, token_file=token_file, tls_ca=tls_ca, fp16=fp16,
                          default_deadline_s=timeout_s)

@@ -3,12 +3,12 @@
     python -m calib network --address 10.0.0.5:8001 --token-file token.txt --seconds 60 \\
         --rate 20 --out cars/red/rtt.txt --profile cars/red/car.toml
 
-Requests go out at ``--rate`` Hz through ``onboard.cloud_client.CloudClient.infer`` (blocking,
+Requests go out at ``--rate`` Hz through ``onboard.cloud.client.CloudClient.infer`` (blocking,
 the embedding and goal shapes the agent sends, FP16 or FP32 as the profile says); each round
 trip is timed on the monotonic clock around the call, so it includes everything the car waits
 for: serialisation, the radio, the server's queue and compute. A request without a reply within
 ``--timeout-ms`` is lost. From the samples: p50/p99, the loss rate, and fits of the two families
-``onboard/netem.py`` emulates, each with its Kolmogorov-Smirnov goodness of fit:
+``onboard/cloud/netem/`` emulates, each with its Kolmogorov-Smirnov goodness of fit:
 
 - Gaussian by its moments (mean, standard deviation), written ``gaussian:mean=M,std=S``;
 - Pareto by maximum likelihood (scale = the smallest round trip, shape from the log spacing,
@@ -110,7 +110,7 @@ def measure(infer: Callable[[], bool], seconds: float, rate_hz: float, warmup: i
 def cloud_infer(address: str, token_file: Path | None, tls_ca: Path | None, fp16: bool,
                 timeout_s: float, seed: int = 0) -> tuple[Callable[[], bool], Callable[[], None]]:
     """``infer()`` through the car's CloudClient with an agent-shaped request, and ``close()``."""
-    from onboard.cloud_client import CloudClient
+    from onboard.cloud.client import CloudClient
 
     client = CloudClient(address, token_file=token_file, tls_ca=tls_ca, fp16=fp16,
                          default_deadline_s=timeout_s)
@@ -231,7 +231,7 @@ def register(sub) -> None:
     p.add_argument("--rate", type=positive_float, required=True, metavar="HZ",
                    help="requests per second (the car sends at its control rate)")
     p.add_argument("--out", type=Path, required=True, metavar="FILE",
-                   help="the trace file to write (trace: format of onboard/netem.py)")
+                   help="the trace file to write (trace: format of onboard/cloud/netem/)")
     p.add_argument("--profile", type=Path, metavar="FILE",
                    help="the profile: its [cloud] settings are the defaults, and its "
                         "cloud.measured_latency is set (and cloud.latency, see --set-latency)")

@@ -73,7 +73,7 @@ def _init(bundle_dir: str, routes: str, seed: int, twin_config: Any = None) -> N
 
 
 def _run(job: Job) -> tuple[Job, dict[str, Any], Any]:
-    from onboard.episodes import episode_plan
+    from onboard.loop.episodes import episode_plan
     from sim.agent_policy import make_bundle_policy
     from sim.config import pedestrian_count
     from sim.runner import run_many
@@ -93,7 +93,7 @@ def _run(job: Job) -> tuple[Job, dict[str, Any], Any]:
 def _stats(ep: dict[str, Any]) -> Any:
     from dataclasses import fields
 
-    from onboard.metrics import EpisodeStats
+    from onboard.score.metrics import EpisodeStats
 
     return EpisodeStats(**{f.name: ep[f.name] for f in fields(EpisodeStats)})
 
@@ -190,7 +190,7 @@ def run_jobs(bundle_dir: str | Path, jobs: Sequence[Job], routes: str = "eval", 
 
 
 def summaries(results: dict[str, list]) -> dict[str, dict[str, Any]]:
-    from onboard.metrics import summarize
+    from onboard.score.metrics import summarize
 
     return {row: {k: round(v, 6) if isinstance(v, float) else v
                   for k, v in summarize([s for _, _, s in eps]).items()}
@@ -329,7 +329,7 @@ def evaluate_models(bundle_dir: str | Path, episodes: int = 20,
 
 
 def format_results(evaluation: dict[str, Any]) -> str:
-    from onboard.report import format_table
+    from onboard.score.report import format_table
 
     s = evaluation["summary"]
     rows = {}

@@ -4,7 +4,7 @@ The graph holds everything between the car's observation vector and the decision
 observation normalisation learned during training (VecNormalize's running mean and variance,
 clipped as in training), the policy's MLP and its action logits. The car decides cloud when
 ``logits[1] > logits[0]``, which is the trained policy's deterministic (argmax) action.
-``router.json`` beside the file holds its input layout (``onboard.routers.ObservationLayout``),
+``router.json`` beside the file holds its input layout (``onboard.loop.routers.ObservationLayout``),
 so the file also works alone as a profile's ``router.onnx``.
 """
 
@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from onboard.bundle import TensorSpec, rewrite_manifest
-from onboard.routers import ObservationLayout
+from onboard.loop.routers import ObservationLayout
 
 PARITY_TOL = 1e-5
 ROUTER_MODEL, ROUTER_NORM = "router_model.zip", "router_vecnormalize.pkl"  # in checkpoints/

@@ -63,7 +63,7 @@ def env_config(args: argparse.Namespace):
 def observation_layout(width: int, cfg):
     """The router input layout of an environment config whose observations are ``width`` wide
     (the envs run in other processes: the features count is what the width leaves)."""
-    from onboard.routers import ObservationLayout
+    from onboard.loop.routers import ObservationLayout
 
     features = width - 2 - 3 * cfg.history - 2 * cfg.stall - 2 * cfg.network
     return ObservationLayout(features, cfg.history, True, cfg.network, cfg.stall)
@@ -115,13 +115,13 @@ def newest_checkpoint(folder: Path) -> tuple[Path, Path] | None:
 
 def train_crossq(args: argparse.Namespace) -> dict:
     """CrossQ in the same environment with Box actions through the car's hysteresis: the warm
-    start of on-car fine-tuning (``onboard finetune``), sized for the car (onboard.learner)."""
+    start of on-car fine-tuning (``onboard finetune``), sized for the car (onboard.learn.learner)."""
     from dataclasses import replace
 
     import torch
 
     from offboard.router_export import install_crossq
-    from onboard.learner import LearnerConfig, export_actor, make_crossq
+    from onboard.learn.learner import LearnerConfig, export_actor, make_crossq
 
     torch.set_num_threads(1)
     cfg = replace(env_config(args), continuous=True)
@@ -275,7 +275,7 @@ def train(args: argparse.Namespace) -> dict:
 
 def register(sub) -> None:
     from offboard.warm_start import TEACHERS
-    from onboard.reward import ENERGY_CAPS, REWARDS
+    from onboard.learn.reward import ENERGY_CAPS, REWARDS
     from sim.conditions import CONDITIONS
     from sim.config import DENSITIES
 
@@ -302,7 +302,7 @@ def register(sub) -> None:
                    help="the network-aware variant: also observe RTT and deadline misses")
     p.add_argument("--stall-clock", action="store_true",
                    help="also observe how long and how often the local head has said stop "
-                        "(onboard.routers.StallClock; the patient-probe teacher needs it)")
+                        "(onboard.loop.routers.StallClock; the patient-probe teacher needs it)")
     p.add_argument("--reward", default="paper", choices=REWARDS)
     p.add_argument("--energy-cap", default="period", choices=ENERGY_CAPS,
                    help="the reward's m_e: a cloud step + one period of idle power (period), "

@@ -173,7 +173,7 @@ def verify_router(bundle: Bundle, problems: list[str], seed: int) -> dict[str, A
     (checkpoints/router_model.zip with its VecNormalize) within 1e-5."""
     from offboard.router_export import PARITY_TOL as ROUTER_TOL
     from offboard.router_export import load_trained, parity
-    from onboard.routers import make_router
+    from onboard.loop.routers import make_router
 
     out: dict[str, Any] = {"loads": False, "parity_max_abs": None, "layout": None}
     try:
@@ -206,7 +206,7 @@ def verify_extra_routers(bundle: Bundle, problems: list[str], seed: int) -> dict
     is the one recorded (sha256), loads as an ``onnx`` router with its layout and gives finite
     logits for both actions. (Their trained policies stay in their run folders: no parity.)"""
     from onboard.bundle import sha256_file
-    from onboard.routers import OnnxRouter
+    from onboard.loop.routers import OnnxRouter
 
     out: dict[str, Any] = {}
     rng = np.random.default_rng(seed)

@@ -44,7 +44,7 @@ class PatientGoTeacher:
     privileged = True
 
     def __init__(self) -> None:
-        from onboard.routers import patient_probe
+        from onboard.loop.routers import patient_probe
 
         self.schedule = patient_probe()
 
@@ -83,7 +83,7 @@ def merge(a: Demonstrations, b: Demonstrations, vecnorm) -> Demonstrations:
 
 
 def teacher(name: str):
-    from onboard.routers import StallProbeRouter, patient_probe
+    from onboard.loop.routers import StallProbeRouter, patient_probe
 
     if name == "stall-probe":
         return StallProbeRouter()

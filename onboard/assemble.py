@@ -23,13 +23,13 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from onboard.agent import Agent, AgentConfig
 from onboard.bundle import Bundle, load_bundle
-from onboard.car import CarPorts, ControlLoop, Staleness
-from onboard.energy import EnergyModel
+from onboard.loop.agent import Agent, AgentConfig
+from onboard.loop.control import CarPorts, ControlLoop, Staleness
+from onboard.loop.routers import make_router
+from onboard.loop.safety import SafetySupervisor, SupervisorConfig
 from onboard.profile import Profile
-from onboard.routers import make_router
-from onboard.safety import SafetySupervisor, SupervisorConfig
+from onboard.score.energy import EnergyModel
 
 
 @dataclass
@@ -50,7 +50,7 @@ class Assembly:
         """The car's drivers (camera, LiDAR, route), or the twin's link."""
         p = self.profile
         if p.is_twin:
-            from onboard.twin_ports import TwinLink, TwinPorts
+            from onboard.twin.ports import TwinLink, TwinPorts
 
             return TwinPorts(TwinLink(p.twin.link))
         return car_ports(p, self.vehicle)
@@ -94,9 +94,9 @@ def cloud_from_profile(profile: Profile, bundle: Bundle, seed: int = 0):
     """The v2 gRPC client of [cloud]; one warning if the server is not answering yet."""
     import math
 
-    from onboard.cloud_client import CloudClient
-    from onboard.cloud_link import GOAL_BYTES
-    from onboard.netem import NetworkEmulator
+    from onboard.cloud.client import CloudClient
+    from onboard.cloud.link import GOAL_BYTES
+    from onboard.cloud.netem import NetworkEmulator
 
     cl = profile.cloud
     emulate = None if cl.latency == "none" else NetworkEmulator(cl.latency, seed)
@@ -125,9 +125,9 @@ def supervisor_from_profile(profile: Profile) -> SafetySupervisor | None:
 
 def car_ports(profile: Profile, vehicle) -> CarPorts:
     """A real car's camera, X2 LiDAR and route (the devices are opened here)."""
-    from onboard.camera import open_camera
-    from onboard.lidar_x2 import open_lidar
-    from onboard.route import RouteTracker, load_route_line
+    from onboard.loop.route import RouteTracker, load_route_line
+    from onboard.sensors.camera import open_camera
+    from onboard.sensors.lidar_x2 import open_lidar
 
     if profile.control.route is None:
         raise ValueError(f"{profile.path or 'the profile'}: control.route is unset: a car "

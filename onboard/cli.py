@@ -16,8 +16,8 @@ from collections.abc import Callable, Sequence
 COMMAND_MODULES = {
     "init": "onboard.profile.init",
     "drive": "onboard.drive",
-    "reward-check": "onboard.reward_check",
-    "finetune": "onboard.finetune",
+    "reward-check": "onboard.learn.reward_check",
+    "finetune": "onboard.learn.finetune",
 }
 
 

@@ -5,7 +5,7 @@ clock until Ctrl-C / SIGTERM, ``--seconds`` or the route's end; a twin profile (
 --twin``) takes its sensors from ``sim serve --link`` while the commands go over the real bus
 (MAVLink or CAN) to the twin's mock Rover or VESC. In lockstep the twin plays episodes (its
 routes, seeds from ``--seed``) on its own clock; in real time the loop runs as on a car.
-Either way it is the same ``ControlLoop`` (onboard/car.py) and the same recording.
+Either way it is the same ``ControlLoop`` (onboard/loop/control.py) and the same recording.
 
 Flags that name a profile setting override it for this run (validated with the profile).
 Each run folder holds ``run.mcap``, ``summary.json`` and, on the twin, ``trajectories.json``.
@@ -118,7 +118,7 @@ def drive_episodes(loop, ports, route: str | None, args, stop: threading.Event, 
                    ) -> dict:
     """Lockstep twin: the planned episodes (``route``, else every route of the twin in turn),
     each through ``ControlLoop.tick``."""
-    from onboard.episodes import (
+    from onboard.loop.episodes import (
         drive_twin_episode,
         episode_plan,
         progress_printer,
@@ -148,8 +148,8 @@ def drive_realtime(loop, rate_hz: float, seconds: float | None, stop: threading.
                    warmup_s: float = 0.0) -> dict:
     """A car, or the real-time twin: the wall clock paces the loop (after ``warmup_s`` that
     are driven but not measured)."""
-    from onboard.car import run_loop
-    from onboard.loop import Profiler
+    from onboard.loop.control import run_loop
+    from onboard.loop.schedule import Profiler
 
     if warmup_s > 0:
         run_loop(loop, rate_hz, warmup_s, stop, until_done=True)
@@ -175,7 +175,7 @@ def loop_figures(loop) -> dict:
 
 
 def print_result(result: dict, router: str, out_dir: Path) -> None:
-    from onboard.report import format_table
+    from onboard.score.report import format_table
 
     if "summary" in result:
         print(format_table({f"agent {router}": result["summary"]}, "wall clock"))

@@ -3,8 +3,8 @@
 ``python -m sim run --policy agent --router R`` and the bundle policies (``local``: router local,
 no supervisor; ``cloud``: router cloud on the embedding; ``cloud-raw``: router cloud on the raw
 image; the paper's blocking mode with the emulated network) all drive the twin through the car's
-``onboard.car.ControlLoop`` and ``onboard.agent.Agent``, with an in-process cloud head
-(``onboard.cloud_link.EmulatedCloud``), so evaluation measures exactly what the car runs. The
+``onboard.loop.control.ControlLoop`` and ``onboard.loop.agent.Agent``, with an in-process cloud head
+(``onboard.cloud.link.EmulatedCloud``), so evaluation measures exactly what the car runs. The
 twin's observation is the loop's ports; the loop's command is what the runner steps the world
 with.
 """
@@ -13,15 +13,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from onboard.agent import Agent, AgentConfig
 from onboard.bundle import load_bundle
-from onboard.car import ControlLoop, Snapshot
-from onboard.cloud_link import EmulatedCloud
-from onboard.energy import EnergyModel
+from onboard.cloud.link import EmulatedCloud
 from onboard.inference import OnnxModel
-from onboard.metrics import Decision
-from onboard.routers import make_router
-from onboard.safety import SafetySupervisor, SupervisorConfig
+from onboard.loop.agent import Agent, AgentConfig
+from onboard.loop.control import ControlLoop, Snapshot
+from onboard.loop.routers import make_router
+from onboard.loop.safety import SafetySupervisor, SupervisorConfig
+from onboard.score.energy import EnergyModel
+from onboard.score.metrics import Decision
 from onboard.types import NEUTRAL, Command
 from sim.types import Observation
 
@@ -54,7 +54,7 @@ class CommandSink:
 
 
 class AgentPolicy:
-    """``router`` is a router name (``onboard.routers.make_router``) or a router object, or a
+    """``router`` is a router name (``onboard.loop.routers.make_router``) or a router object, or a
     callable ``(bundle, cloud) -> router`` for routers that need the bundle or the cloud link."""
 
     def __init__(self, bundle_dir: str | Path, router="local", payload: str = "embedding",

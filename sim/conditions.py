@@ -32,7 +32,7 @@ CAR_PERIOD_S = 0.05
 @dataclass(frozen=True)
 class Condition:
     name: str
-    latency: str  # an onboard.netem profile
+    latency: str  # an onboard.cloud.netem profile
     mode: str  # the agent's cloud mode
     deadline_s: float
     about: str

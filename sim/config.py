@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry, Mount
-from onboard.twin_protocol import DENSITIES  # the paper's pedestrian counts, one record
+from onboard.twin.protocol import DENSITIES  # the paper's pedestrian counts, one record
 
 MAX_RESOLUTION = 480
 

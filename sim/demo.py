@@ -185,7 +185,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def write_results(out: Path, results: dict[str, dict], args: argparse.Namespace) -> None:
-    from onboard.report import format_table
+    from onboard.score.report import format_table
 
     (out / "summary.json").write_text(json.dumps(
         {"routers": {r: v["summary"] for r, v in results.items()},

@@ -20,7 +20,7 @@ Methods (``--methods`` picks a subset):
 - ``oracle``: knows that difference (it runs the cloud head on every frame to decide): a
   ceiling, not a baseline;
 - ``stall-probe``: a hand rule (probe the cloud while the local head says stop, keep asking
-  while the cloud says go; ``onboard.routers.StallProbeRouter``), the k = 0 ablation's teacher;
+  while the cloud says go; ``onboard.loop.routers.StallProbeRouter``), the k = 0 ablation's teacher;
   ``patient-probe``: the same once a stall has outlasted those the local head clears by itself
   (60 ticks, none in a busy scene), the shipped router's teacher; references, not baselines;
 - ``unilcd`` (k = 0, no history), ``unilcd-history`` (k = 4 + the stall clock: the shipped
@@ -93,7 +93,7 @@ class OracleRouter:
 
 
 def make_router(method: str, bundle, cloud, setting: Setting):
-    from onboard.routers import (
+    from onboard.loop.routers import (
         CloudRouter,
         LidarProximityRouter,
         LocalRouter,
@@ -207,7 +207,7 @@ def ci95(values: list[float]) -> float:
 
 
 def row(method: str, episodes: list[dict]) -> dict:
-    from onboard.metrics import EpisodeStats, episode_metrics, summarize
+    from onboard.score.metrics import EpisodeStats, episode_metrics, summarize
 
     stats = [EpisodeStats(**{k: e[k] for k in EpisodeStats.__dataclass_fields__})
              for e in episodes]
@@ -225,7 +225,7 @@ def row(method: str, episodes: list[dict]) -> dict:
 
 def plan(routes: str, episodes: int, seeds: list[int]) -> list[tuple[str, int]]:
     """(route, seed) pairs: per seed s, ``episodes`` episodes with seeds 1000 s + i."""
-    from onboard.episodes import episode_plan
+    from onboard.loop.episodes import episode_plan
     from sim.routes import load_routes
 
     names = [r.name for r in load_routes(routes)]
@@ -282,7 +282,7 @@ def _run(methods: list[str], setting: Setting, pairs, workers: int, progress: bo
 
 
 def format_rows(rows: list[dict]) -> str:
-    from onboard.report import format_table
+    from onboard.score.report import format_table
 
     return format_table({r["method"]: r for r in rows}, "modelled")
 

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.metrics import NOMINAL_LOCAL_S, Decision
-from onboard.safety import swept_path
+from onboard.loop.safety import swept_path
+from onboard.score.metrics import NOMINAL_LOCAL_S, Decision
 from sim.config import CameraConfig
 from sim.geometry import to_frame
 from sim.types import Command, Observation

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.route import Polyline, Projection, to_frame, wrap_angle
+from onboard.loop.route import Polyline, Projection, to_frame, wrap_angle
 
 __all__ = ["Box2D", "Polyline", "Projection", "box_circle_distance", "boxes_overlap", "to_frame",
            "wrap_angle"]

@@ -5,8 +5,8 @@ One step is one control period of the car's ``ControlLoop``: the agent has alrea
 head on the frame (the observation), the action says local (0) or cloud (1), the loop ticks with
 that decision (cloud head in process, network emulated in simulated time, safety supervisor on,
 as on the car), and the world advances one period. What is learned here is what the car runs:
-the observation vector is ``onboard.routers.ObservationLayout.vector``, which the car's
-``OnnxRouter`` builds the same way, and the reward is ``onboard.reward.step_reward``.
+the observation vector is ``onboard.loop.routers.ObservationLayout.vector``, which the car's
+``OnnxRouter`` builds the same way, and the reward is ``onboard.learn.reward.step_reward``.
 
 - Observation: Box float32 = router features (the bundle manifest's layout: 38 today), the
   current local action, the last k (steering, speed, from-cloud) history entries (k = 0 is the
@@ -35,16 +35,16 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from onboard.agent import Agent, AgentConfig
 from onboard.bundle import load_bundle
-from onboard.car import ControlLoop
-from onboard.cloud_link import EmulatedCloud
-from onboard.energy import EnergyModel
+from onboard.cloud.link import EmulatedCloud
 from onboard.inference import OnnxModel
-from onboard.metrics import episode_metrics
-from onboard.reward import ENERGY_CAPS, energy_cap_J, step_reward
-from onboard.routers import ExternalRouter, Hysteresis, ObservationLayout
-from onboard.safety import SafetySupervisor
+from onboard.learn.reward import ENERGY_CAPS, energy_cap_J, step_reward
+from onboard.loop.agent import Agent, AgentConfig
+from onboard.loop.control import ControlLoop
+from onboard.loop.routers import ExternalRouter, Hysteresis, ObservationLayout
+from onboard.loop.safety import SafetySupervisor
+from onboard.score.energy import EnergyModel
+from onboard.score.metrics import episode_metrics
 from sim.agent_policy import CommandSink, ObservationPorts
 from sim.conditions import condition
 from sim.config import DENSITIES, TwinConfig
@@ -63,13 +63,13 @@ class RouterEnvConfig:
     deadline_s: float | None = None
     history: int = 4
     network: bool = False
-    stall: bool = False  # also observe the StallClock (onboard/routers.py)
+    stall: bool = False  # also observe the StallClock (onboard/loop/routers.py)
     reward: str = "paper"
     supervisor: bool = False  # as in the paper (and the eval suite): the router's own safety
     continuous: bool = False  # Box(-1, 1, (1,)) actions through a hysteresis (CrossQ)
     band: float = 0.1
     energy: EnergyModel = EnergyModel()
-    # the reward's m_e: "period" a cloud step + idle power over one period (onboard/reward.py),
+    # the reward's m_e: "period" a cloud step + idle power over one period (onboard/learn/reward.py),
     # "step" the cloud step alone (the metric's N_E per step: a cloud step earns 0 by itself)
     energy_cap: str = "period"
     max_steps: int = 1500
@@ -122,7 +122,7 @@ class RouterEnv(gym.Env):
         self.world = TwinWorld(replace(TwinConfig(), max_steps=cfg.max_steps,
                                        lidar_scans=cfg.supervisor))
         self.routes = load_routes(cfg.routes)
-        # the reward's m_e (onboard/reward.py)
+        # the reward's m_e (onboard/learn/reward.py)
         self.max_step_J = energy_cap_J(cfg.energy, cloud.bytes_per_request,
                                        self.world.cfg.dt if cfg.energy_cap == "period" else 0.0)
         self._obs = None

@@ -35,7 +35,7 @@ def make_policy(args: argparse.Namespace):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from onboard.report import format_table
+    from onboard.score.report import format_table
     from sim.routes import load_routes
     from sim.runner import report, run_many
     from sim.world import TwinWorld
@@ -56,7 +56,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     out["config"] = {"policy": args.policy, "routes": str(args.routes), "pedestrians": n_peds,
                      "seed": args.seed, "episodes": args.episodes}
     if args.trajectories:
-        from onboard.episodes import write_trajectories
+        from onboard.loop.episodes import write_trajectories
 
         write_trajectories(args.trajectories, records, args.routes, n_peds)
     if args.json:

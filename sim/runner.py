@@ -1,10 +1,10 @@
 """Episodes in simulated time: a policy drives the twin, the runner keeps the books.
 
-A policy returns a ``Decision`` per tick (``onboard.metrics``): the command, whether the cloud
+A policy returns a ``Decision`` per tick (``onboard.score.metrics``): the command, whether the cloud
 was used, the bytes it sent and the time the decision took. In simulated time that time is
 modelled (a nominal local compute time plus the emulated network delay), so that the same seed
 prints the same figures; ``measure_time=True`` uses the wall clock instead. The books are the
-car's own (``onboard.metrics.DecisionBook``).
+car's own (``onboard.score.metrics.DecisionBook``).
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from typing import Protocol
 
 import numpy as np
 
-from onboard.energy import EnergyModel
-from onboard.episodes import episode_plan
-from onboard.metrics import Decision, DecisionBook, EpisodeStats, episode_metrics, summarize
+from onboard.loop.episodes import episode_plan
+from onboard.score.energy import EnergyModel
+from onboard.score.metrics import Decision, DecisionBook, EpisodeStats, episode_metrics, summarize
 from sim.routes import Route
 from sim.types import Observation
 from sim.world import StepResult, TwinWorld

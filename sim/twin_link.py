@@ -1,4 +1,4 @@
-"""The twin's side of the sensor link (the protocol: onboard/twin_protocol.py).
+"""The twin's side of the sensor link (the protocol: onboard/twin/protocol.py).
 
 ``LinkedWorld`` is a ``sim.serve.TwinPort`` over ``TwinWorld`` that keeps the whole observation
 (camera, LiDAR, goal), not only the car's state; ``TwinLinkServer`` answers one agent at a time:
@@ -20,7 +20,7 @@ import socket
 import threading
 import time
 
-from onboard.twin_protocol import (
+from onboard.twin.protocol import (
     PROTOCOL,
     Bye,
     Error,

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.route import RouteTracker
+from onboard.loop.route import RouteTracker
 from sim.bullet import BulletClient, bind, p, pybullet_data, quiet_fds
 from sim.config import TwinConfig
 from sim.geometry import Box2D, box_circle_distance, boxes_overlap, wrap_angle

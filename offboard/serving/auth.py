@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterable
 
 import grpc
 
-from onboard.tokens import read_tokens
+from onboard.cloud.tokens import read_tokens
 
 __all__ = ["TokenAuthInterceptor", "read_tokens"]
 

@@ -1,6 +1,6 @@
 """Load generator for the cloud server: N cars at a rate, each with its own connection.
 
-Each car is a thread with its own ``onboard.cloud_client.CloudClient`` (its own TCP connection, as
+Each car is a thread with its own ``onboard.cloud.client.CloudClient`` (its own TCP connection, as
 real cars have), calling the blocking ``infer`` at ``rate_hz`` (0: back-to-back, closed loop) with
 a random phase. Round trips are measured by the client; ``mean_batch`` comes from the server's
 metrics service (None when the server has none, e.g. Triton). Without an address, a server is
@@ -24,10 +24,10 @@ from pathlib import Path
 import grpc
 import numpy as np
 
-from onboard.cloud_client import CloudClient
-from onboard.oip import open_inference_grpc_pb2 as pb
-from onboard.oip import serving_metrics_pb2 as mpb
-from onboard.oip import serving_metrics_pb2_grpc as mpb_grpc
+from onboard.cloud.client import CloudClient
+from onboard.cloud.oip import open_inference_grpc_pb2 as pb
+from onboard.cloud.oip import serving_metrics_pb2 as mpb
+from onboard.cloud.oip import serving_metrics_pb2_grpc as mpb_grpc
 
 RESULT_KEYS = ("p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch")
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -126,7 +126,7 @@ def fetch_metrics(client: CloudClient, timeout_s: float = 5.0) -> dict:
 
 
 def _input_shape(client: CloudClient, model: str, input_name: str) -> tuple[int, ...]:
-    from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
+    from onboard.cloud.oip import open_inference_grpc_pb2_grpc as pb_grpc
 
     stub = pb_grpc.GRPCInferenceServiceStub(client.channel)
     meta = stub.ModelMetadata(pb.ModelMetadataRequest(name=model), timeout=10,

@@ -51,7 +51,7 @@ def _port(text: str) -> int:
 
 
 def _token(path: str | None) -> str | None:
-    from onboard.tokens import read_tokens
+    from onboard.cloud.tokens import read_tokens
 
     return read_tokens(path)[0] if path else None
 
@@ -113,7 +113,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from offboard.serving.bench import default_models_dir
     from offboard.serving.server import InferenceServer, ServerConfig, ServingError
-    from onboard.tokens import read_tokens
+    from onboard.cloud.tokens import read_tokens
 
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -253,7 +253,7 @@ def _metrics(args: argparse.Namespace) -> int:
     import grpc
 
     from offboard.serving.bench import fetch_metrics
-    from onboard.cloud_client import CloudClient
+    from onboard.cloud.client import CloudClient
 
     client = CloudClient(args.address, token=_token(args.token_file), tls_ca=args.tls_ca,
                          tls=args.tls_ca is not None, tls_server_name=args.tls_server_name)

@@ -14,7 +14,7 @@ import grpc
 import numpy as np
 
 from onboard.bundle import ModelSpec, TensorSpec
-from onboard.oip import open_inference_grpc_pb2 as pb
+from onboard.cloud.oip import open_inference_grpc_pb2 as pb
 
 # wire datatype -> little-endian numpy dtype
 WIRE_DTYPES: dict[str, np.dtype] = {

@@ -39,11 +39,11 @@ from offboard.serving.protocol import (
 )
 from offboard.serving.tls import read_pem
 from onboard.bundle import BundleError, ModelSpec, load_bundle
+from onboard.cloud.oip import open_inference_grpc_pb2 as pb
+from onboard.cloud.oip import open_inference_grpc_pb2_grpc as pb_grpc
+from onboard.cloud.oip import serving_metrics_pb2 as mpb
+from onboard.cloud.oip import serving_metrics_pb2_grpc as mpb_grpc
 from onboard.inference import OnnxModel
-from onboard.oip import open_inference_grpc_pb2 as pb
-from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
-from onboard.oip import serving_metrics_pb2 as mpb
-from onboard.oip import serving_metrics_pb2_grpc as mpb_grpc
 
 log = logging.getLogger("offboard.serving")
 

@@ -17,7 +17,6 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
-from onboard.camera_source import TWIN
 from onboard.profile.schema import (
     BACKENDS,
     LOCKSTEP_SLEW_MIN,
@@ -25,6 +24,7 @@ from onboard.profile.schema import (
     TWIN_URLS,
     Profile,
 )
+from onboard.sensors.camera_source import TWIN
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -28,8 +28,8 @@ from pydantic import (
 
 from firmware_bridge.config import BridgeConfig, MavlinkConfig, VescConfig
 from firmware_bridge.geometry import CarGeometry
-from onboard.camera_source import TWIN, source_kind
-from onboard.tokens import is_loopback
+from onboard.cloud.tokens import is_loopback
+from onboard.sensors.camera_source import TWIN, source_kind
 
 PROFILE_NAME = "car.toml"
 PACKAGE_ROOT = Path(__file__).resolve().parents[2]
@@ -273,7 +273,7 @@ class CloudConfig(_Model):
                                 '"blocking" (the paper: keep the last command until it comes)')
     payload: Literal["fp16", "fp32"] = Field("fp16", description="embedding precision on the wire")
     latency: str = Field(
-        "none", description='extra emulated latency on the real link, wall clock (onboard.netem): '
+        "none", description='extra emulated latency on the real link, wall clock (onboard.cloud.netem): '
                             '"none", "gaussian:0.5,0.1", "pareto", "trace:FILE"')
 
     measured_latency: str = Field(
@@ -297,7 +297,7 @@ class CloudConfig(_Model):
     @field_validator("latency", "measured_latency")
     @classmethod
     def _latency(cls, value: str, info: ValidationInfo) -> str:
-        from onboard.netem import LatencySpecError, parse_latency
+        from onboard.cloud.netem import LatencySpecError, parse_latency
 
         text = value.strip()
         kind, _, rest = text.partition(":")
@@ -319,7 +319,7 @@ class CloudConfig(_Model):
 
 
 class EnergyConfig(_Model):
-    """The paper's energy model constants (onboard.energy.EnergyModel)."""
+    """The paper's energy model constants (onboard.score.energy.EnergyModel)."""
 
     local_J: float = Field(0.15, ge=0, description="energy of one local step, J")
     cloud_J: float = Field(1.5, ge=0, description="extra energy of one cloud step, J")
@@ -328,8 +328,8 @@ class EnergyConfig(_Model):
                                                  "(3 W = the paper's 0.15 J per 50 ms step)")
 
     def model(self):
-        """The ``onboard.energy.EnergyModel`` these constants describe."""
-        from onboard.energy import EnergyModel
+        """The ``onboard.score.energy.EnergyModel`` these constants describe."""
+        from onboard.score.energy import EnergyModel
 
         return EnergyModel(local_J=self.local_J, cloud_J=self.cloud_J, per_byte_J=self.per_byte_J,
                            idle_W=self.idle_W)

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[2]
 RANK = {"firmware_bridge": 0, "onboard": 1, "sim": 2, "offboard": 3}
 ALLOWED = {p: {q for q, r in RANK.items() if r <= RANK[p]} for p in RANK}
 ALLOWED["calib"] = {"calib", "onboard", "firmware_bridge"}
-GENERATED = ("onboard/oip/",)  # protoc output
+GENERATED = ("onboard/cloud/oip/",)  # protoc output
 
 
 def modules() -> dict[str, Path]:

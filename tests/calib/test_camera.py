@@ -53,7 +53,7 @@ def test_known_camera_is_recovered_written_and_undistorted_by_the_agent(views, c
     assert "# focal length along x, pixels" in can_profile.read_text()
 
     # the agent's own undistortion with the written values straightens the board again
-    from onboard.camera import FrameProcessor
+    from onboard.sensors.camera import FrameProcessor
 
     i = cam.intrinsics
     proc = FrameProcessor(None, (i.fx, i.fy, i.cx, i.cy), cam.distortion, (i.width, i.height))

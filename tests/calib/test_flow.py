@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from calib.cli import COMMANDS
-from onboard.netem import parse_latency
+from onboard.cloud.netem import parse_latency
 from onboard.profile import load_profile
 from tests.calib import synthetic as syn
 from tests.calib.conftest import ROOT, one_line_error, run_cli

@@ -11,7 +11,7 @@ import pytest
 
 from calib.network import cloud_infer, fit_gaussian, fit_pareto, measure
 from calib.profile_edit import update_profile
-from onboard.netem import Gaussian, Pareto, parse_latency
+from onboard.cloud.netem import Gaussian, Pareto, parse_latency
 from onboard.profile import init_profile, load_profile
 from tests.calib.conftest import one_line_error, run_cli, within
 from tests.calib.delay_proxy import (

@@ -10,7 +10,7 @@ import sim.eval_suite
 from offboard.router_export import install_router
 from offboard.tune_router import tune, write_margin
 from onboard.bundle import load_bundle
-from onboard.routers import ObservationLayout, OnnxRouter, make_router
+from onboard.loop.routers import ObservationLayout, OnnxRouter, make_router
 
 
 def _bundle_with_router(exported_bundle, tmp_path):

@@ -13,7 +13,7 @@ from offboard.warm_start import (
     discounted_returns,
     imitate,
 )
-from onboard.routers import (
+from onboard.loop.routers import (
     ObservationLayout,
     RouterInput,
     StallClock,

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from onboard.agent import NOMINAL_LOCAL_S, Agent, AgentConfig
 from onboard.bundle import load_bundle
-from onboard.cloud_link import EmulatedCloud
+from onboard.cloud.link import EmulatedCloud
 from onboard.inference import OnnxModel
-from onboard.routers import CloudRouter, LocalRouter, PeriodicRouter, StallClock
-from onboard.safety import SafetySupervisor
+from onboard.loop.agent import NOMINAL_LOCAL_S, Agent, AgentConfig
+from onboard.loop.routers import CloudRouter, LocalRouter, PeriodicRouter, StallClock
+from onboard.loop.safety import SafetySupervisor
 from onboard.types import LaserScan
 
 RNG = np.random.default_rng(0)

@@ -12,7 +12,7 @@ import pytest
 from offboard.serving.server import InferenceServer, ServerConfig
 from offboard.serving.tls import make_self_signed
 from onboard.assemble import assemble
-from onboard.car import Snapshot
+from onboard.loop.control import Snapshot
 from onboard.profile import profile_from_dict
 from onboard.types import Image, LaserScan
 
@@ -216,7 +216,7 @@ def test_telemetry_settings_reach_the_recorder(exported_bundle, tmp_path):
 
 def test_twin_link_is_where_the_ports_connect(exported_bundle):
     from onboard.profile import twin_profile_data
-    from onboard.twin_protocol import LinkError
+    from onboard.twin.protocol import LinkError
 
     data = twin_profile_data(link="127.0.0.1:9")
     data["models"] = {"bundle": str(exported_bundle)}

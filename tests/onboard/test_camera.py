@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from onboard.camera import Camera, CameraError, FrameProcessor, open_camera
 from onboard.profile.schema import CameraConfig
+from onboard.sensors.camera import Camera, CameraError, FrameProcessor, open_camera
 
 K = (200.0, 200.0, 160.0, 120.0)  # fx, fy, cx, cy of a 320x240 frame
 D = (-0.3, 0.1, 0.0, 0.0, 0.0)  # barrel distortion

@@ -10,9 +10,9 @@ import pytest
 from offboard.serving.server import load_models
 from offboard.serving.synthetic import make_synthetic_bundle
 from offboard.serving.tls import make_self_signed
-from onboard.cloud_client import CircuitBreaker, CloudClient
-from onboard.netem import NetworkEmulator
-from onboard.tokens import read_tokens
+from onboard.cloud.client import CircuitBreaker, CloudClient
+from onboard.cloud.netem import NetworkEmulator
+from onboard.cloud.tokens import read_tokens
 from tests.offboard.serving.helpers import start_server
 
 EMB = np.random.default_rng(0).uniform(-1, 1, (1, 24, 24)).astype(np.float32)

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from onboard.learner import (
+from onboard.learn.learner import (
     Learner,
     LearnerConfig,
     SessionModel,
@@ -19,7 +19,7 @@ from onboard.learner import (
     export_actor,
     make_crossq,
 )
-from onboard.routers import GaussianRouter, Hysteresis, ObservationLayout, RouterInput
+from onboard.loop.routers import GaussianRouter, Hysteresis, ObservationLayout, RouterInput
 
 LAYOUT = ObservationLayout(6, history=1)
 WIDTH = LAYOUT.width

@@ -8,7 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from onboard.lidar_x2 import (
+from onboard.profile.schema import LidarConfig
+from onboard.sensors.lidar_x2 import (
     LidarError,
     ScanAssembler,
     X2Lidar,
@@ -20,7 +21,6 @@ from onboard.lidar_x2 import (
     encode_revolution,
     open_lidar,
 )
-from onboard.profile.schema import LidarConfig
 from onboard.types import LaserScan
 
 # The zero packet of the SDK protocol document, byte for byte.

@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from onboard.loop import Profiler, RateLoop
-from onboard.routers import (
+from onboard.loop.routers import (
     History,
     LidarProximityRouter,
     PeriodicRouter,
     RouterInput,
     make_router,
 )
-from onboard.safety import SafetySupervisor, SupervisorConfig
+from onboard.loop.safety import SafetySupervisor, SupervisorConfig
+from onboard.loop.schedule import Profiler, RateLoop
 from onboard.types import LaserScan
 
 

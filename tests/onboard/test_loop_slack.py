@@ -3,7 +3,7 @@
 import threading
 import time
 
-from onboard.loop import LoopSlack, RateLoop
+from onboard.loop.schedule import LoopSlack, RateLoop
 
 
 def test_wait_holds_off_during_a_tick_and_for_work_that_would_reach_the_next():

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from onboard.netem import (
+from onboard.cloud.netem import (
     Gaussian,
     LatencySpecError,
     NetworkEmulator,

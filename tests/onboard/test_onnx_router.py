@@ -6,7 +6,7 @@ import torch
 
 from onboard.bundle import ModelSpec, TensorSpec, sha256_file
 from onboard.inference import resolve_providers
-from onboard.routers import ObservationLayout, OnnxRouter, RouterInput
+from onboard.loop.routers import ObservationLayout, OnnxRouter, RouterInput
 
 
 def export_router(path, width, layout: ObservationLayout | None = None):
@@ -61,7 +61,7 @@ def test_providers_keep_the_wanted_order_skip_missing_ones_and_end_with_cpu(monk
 
 def test_a_router_onnx_file_outside_a_bundle(tmp_path):
     from onboard.bundle import BundleError
-    from onboard.routers import make_router
+    from onboard.loop.routers import make_router
 
     layout = ObservationLayout(4, history=2, local_action=False)
     export_router(tmp_path / "mine.onnx", 10, layout)

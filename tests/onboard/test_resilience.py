@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from offboard.serving.server import InferenceServer, ServerConfig
-from onboard.agent import Agent, AgentConfig
 from onboard.bundle import load_bundle
-from onboard.car import ControlLoop, Snapshot, Staleness, run_loop
-from onboard.cloud_client import CloudClient
-from onboard.routers import CloudRouter, LocalRouter
-from onboard.safety import SafetySupervisor
+from onboard.cloud.client import CloudClient
+from onboard.loop.agent import Agent, AgentConfig
+from onboard.loop.control import ControlLoop, Snapshot, Staleness, run_loop
+from onboard.loop.routers import CloudRouter, LocalRouter
+from onboard.loop.safety import SafetySupervisor
 from onboard.types import Image, LaserScan
 from sim.config import TwinConfig
 from sim.world import TwinWorld

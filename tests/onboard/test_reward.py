@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from onboard.reward import COLLISION_PENALTY, step_reward, terms
+from onboard.learn.reward import COLLISION_PENALTY, step_reward, terms
 
 
 def test_each_term_of_the_paper_reward():
@@ -53,8 +53,8 @@ def test_the_additive_ablation():
 
 
 def test_the_reward_energy_cap_is_a_cloud_step_waiting_out_its_period():
-    from onboard.energy import EMBEDDING_BYTES_FP16, EnergyModel
-    from onboard.reward import energy_cap_J
+    from onboard.learn.reward import energy_cap_J
+    from onboard.score.energy import EMBEDDING_BYTES_FP16, EnergyModel
     e = EnergyModel(idle_W=3.0)
     cap = energy_cap_J(e, EMBEDDING_BYTES_FP16, 0.05)
     assert cap == pytest.approx(1.5 + 0.15 + 3.0 * 0.05)  # 1.80 J with the paper's constants

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from firmware_bridge.geometry import CarGeometry, Mount
-from onboard.reward import COLLISION_PENALTY, step_reward
-from onboard.route import Polyline
-from onboard.self_reward import SelfReward, SelfRewardConfig
+from onboard.learn.reward import COLLISION_PENALTY, step_reward
+from onboard.learn.self_reward import SelfReward, SelfRewardConfig
+from onboard.loop.route import Polyline
 from onboard.types import LaserScan, Pose2D
 
 LINE = Polyline(np.array([[0.0, 0.0], [20.0, 0.0]]))

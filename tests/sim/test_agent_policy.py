@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import pytest
 
-from onboard.energy import EnergyModel
+from onboard.score.energy import EnergyModel
 from sim.agent_policy import AgentPolicy, make_bundle_policy
 from sim.config import TwinConfig
 from sim.routes import load_routes

@@ -86,12 +86,12 @@ def car_run_mcap(bundle, path):
 
     from firmware_bridge.config import BridgeConfig
     from firmware_bridge.connect import open_vehicle
-    from onboard.agent import Agent
     from onboard.bundle import load_bundle
-    from onboard.car import CarPorts, ControlLoop, run_loop
-    from onboard.route import Polyline, RouteTracker
-    from onboard.routers import LocalRouter
-    from onboard.safety import SafetySupervisor
+    from onboard.loop.agent import Agent
+    from onboard.loop.control import CarPorts, ControlLoop, run_loop
+    from onboard.loop.route import Polyline, RouteTracker
+    from onboard.loop.routers import LocalRouter
+    from onboard.loop.safety import SafetySupervisor
     from onboard.telemetry import Recorder
     from onboard.types import Image, LaserScan
     from sim.devices.mavlink_rover import MavlinkRover

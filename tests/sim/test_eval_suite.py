@@ -69,7 +69,7 @@ def test_a_method_the_bundle_cannot_run_is_one_clear_line(exported_bundle):
 
 def test_the_rule_references_are_the_routers_their_names_say(exported_bundle):
     from onboard.bundle import load_bundle
-    from onboard.routers import PATIENT_PROBE, StallProbeRouter
+    from onboard.loop.routers import PATIENT_PROBE, StallProbeRouter
     from sim.eval_suite import Setting, make_router
 
     s = Setting(str(exported_bundle), 30, "eval", "none", "deadline", 0.05)

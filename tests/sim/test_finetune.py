@@ -83,7 +83,7 @@ def test_a_killed_finetune_resumes_from_its_last_checkpoint(twin_profile, tmp_pa
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     from onboard.bundle import load_bundle
-    from onboard.learner import Learner
+    from onboard.learn.learner import Learner
     from onboard.profile import load_profile
 
     bundle = load_bundle(load_profile(twin_profile).models.bundle)

@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from onboard.energy import EnergyModel
-from onboard.metrics import EpisodeStats, episode_metrics, summarize
+from onboard.score.energy import EnergyModel
+from onboard.score.metrics import EpisodeStats, episode_metrics, summarize
 
 E = EnergyModel()
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from onboard.routers import STALL_SPEED
+from onboard.loop.routers import STALL_SPEED
 from sim.router_env import RouterEnv, RouterEnvConfig
 
 
@@ -153,7 +153,7 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     from onboard.bundle import load_bundle
-    from onboard.routers import make_router
+    from onboard.loop.routers import make_router
 
     loaded = load_bundle(bundle)
     router = make_router("onnx", bundle=loaded)  # the agent's onnx router loads it

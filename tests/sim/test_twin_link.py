@@ -13,8 +13,8 @@ import pytest
 
 from firmware_bridge.config import BridgeConfig, Limits
 from firmware_bridge.connect import open_vehicle
-from onboard.twin_ports import TwinLink, TwinPorts
-from onboard.twin_protocol import (
+from onboard.twin.ports import TwinLink, TwinPorts
+from onboard.twin.protocol import (
     PROTOCOL,
     Bye,
     Error,

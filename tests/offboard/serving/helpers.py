@@ -8,8 +8,8 @@ import grpc
 import numpy as np
 
 from offboard.serving.server import InferenceServer, ServedModel, ServerConfig
-from onboard.oip import open_inference_grpc_pb2 as pb
-from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
+from onboard.cloud.oip import open_inference_grpc_pb2 as pb
+from onboard.cloud.oip import open_inference_grpc_pb2_grpc as pb_grpc
 
 EMB_SHAPE = (1, 24, 24)
 IMAGE_SHAPE = (3, 96, 96)

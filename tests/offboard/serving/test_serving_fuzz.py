@@ -7,7 +7,7 @@ import socket
 import grpc
 import numpy as np
 
-from onboard.oip import open_inference_grpc_pb2 as pb
+from onboard.cloud.oip import open_inference_grpc_pb2 as pb
 from tests.offboard.serving.helpers import action_of, stub_for, tensor_request
 
 DATATYPES = ["FP32", "FP16", "INT64", "FP64", "BYTES", "BOOL", "INT8", "", "fp32", "FP16\0"]

@@ -11,10 +11,10 @@ import tritonclient.grpc as tc
 from tritonclient.utils import InferenceServerException
 
 from offboard.serving.tls import make_self_signed
-from onboard.oip import open_inference_grpc_pb2 as pb
-from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
-from onboard.oip import serving_metrics_pb2 as mpb
-from onboard.oip import serving_metrics_pb2_grpc as mpb_grpc
+from onboard.cloud.oip import open_inference_grpc_pb2 as pb
+from onboard.cloud.oip import open_inference_grpc_pb2_grpc as pb_grpc
+from onboard.cloud.oip import serving_metrics_pb2 as mpb
+from onboard.cloud.oip import serving_metrics_pb2_grpc as mpb_grpc
 from tests.offboard.serving.helpers import action_of, tensor_request
 
 TOKEN = "s3cret-token"

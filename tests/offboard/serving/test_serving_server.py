@@ -9,7 +9,7 @@ import grpc
 import numpy as np
 import pytest
 
-from onboard.oip import open_inference_grpc_pb2 as pb
+from onboard.cloud.oip import open_inference_grpc_pb2 as pb
 from tests.offboard.serving.helpers import action_of, stub_for, tensor_request
 
 
@@ -208,8 +208,8 @@ def test_binds_loopback_by_default(serve):
 
 
 def test_metrics_service(serve):
-    from onboard.oip import serving_metrics_pb2 as mpb
-    from onboard.oip import serving_metrics_pb2_grpc as mpb_grpc
+    from onboard.cloud.oip import serving_metrics_pb2 as mpb
+    from onboard.cloud.oip import serving_metrics_pb2_grpc as mpb_grpc
 
     server = serve()
     stub = stub_for(server)

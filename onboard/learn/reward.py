@@ -54,7 +54,7 @@ ENERGY_CAPS = ("period", "step")  # readings of m_e a router can be trained with
 
 def energy_cap_J(energy, payload_bytes: int, period_s: float) -> float:
     """The reward's m_e: a cloud step with this payload plus idle power over one period
-    (``energy`` an ``onboard.energy.EnergyModel``)."""
+    (``energy`` an ``onboard.score.energy.EnergyModel``)."""
     return energy.max_step_J(payload_bytes) + energy.wait_J(period_s)
 
 

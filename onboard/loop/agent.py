@@ -2,7 +2,7 @@
 
 The agent is the part of the loop that does not touch hardware: local head -> router -> cloud
 (deadline-aware, with local fallback, or the paper's blocking mode) -> safety supervisor. The
-control loop (onboard/car.py) feeds it the newest sensor values and sends its command to the
+control loop (onboard/loop/control.py) feeds it the newest sensor values and sends its command to the
 vehicle, on the car, on the twin through its buses, and in ``sim run``.
 
 Modes, and how a delay d maps onto ticks in simulated time (the world is frozen during a tick's
@@ -31,11 +31,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.bundle import Bundle, preprocess
-from onboard.cloud_link import CloudLink
+from onboard.cloud.link import CloudLink
 from onboard.inference import OnnxModel
-from onboard.metrics import NOMINAL_LOCAL_S, Decision
-from onboard.routers import History, Router, RouterInput, StallClock
-from onboard.safety import SafetySupervisor, Verdict
+from onboard.loop.routers import History, Router, RouterInput, StallClock
+from onboard.loop.safety import SafetySupervisor, Verdict
+from onboard.score.metrics import NOMINAL_LOCAL_S, Decision
 from onboard.types import NEUTRAL, Command, LaserScan
 
 MODES = ("deadline", "blocking", "sync")

@@ -2,10 +2,10 @@
 
 The car's own ``ControlLoop`` drives (the safety supervisor stays on); the router is a CrossQ
 actor (``GaussianRouter``: exploration drawn here, on the car, from its mu and log_std) whose
-ONNX session the learner thread (``onboard.learner``) replaces every few hundred updates. Each
+ONNX session the learner thread (``onboard.learn.learner``) replaces every few hundred updates. Each
 tick hands the learner one transition (observation, action, reward, next observation); the
 reward is the car's own (``--reward onboard``: LiDAR, odometry, its route and books; see
-``onboard.self_reward``) or, on the twin, the twin's truth (``--reward privileged``), the same
+``onboard.learn.self_reward``) or, on the twin, the twin's truth (``--reward privileged``), the same
 formula either way. The loop never waits for the learner.
 
 A guard reverts to the previous router when the running reward of a new one drops by more than
@@ -74,9 +74,9 @@ class Finetune:
     """The pieces of one run: loop, router, learner, guard, rewards, recorder."""
 
     def __init__(self, parts, ports, args, out: Path) -> None:
-        from onboard.learner import Learner, LearnerConfig
-        from onboard.loop import LoopSlack
-        from onboard.routers import GaussianRouter, ObservationLayout
+        from onboard.learn.learner import Learner, LearnerConfig
+        from onboard.loop.routers import GaussianRouter, ObservationLayout
+        from onboard.loop.schedule import LoopSlack
 
         self.parts, self.ports, self.args, self.out = parts, ports, args, out
         agent = parts.agent
@@ -94,7 +94,7 @@ class Finetune:
                                slack=self.slack)
         self.start_transitions = int(model.replay_buffer.size())
         self._last_rec: tuple[float, int] | None = None  # (time, updates) at the last record
-        from onboard.learner import SessionModel, export_actor
+        from onboard.learn.learner import SessionModel, export_actor
 
         data, worst = export_actor(model, width)
         self.router.swap(SessionModel(data))
@@ -107,7 +107,7 @@ class Finetune:
         self._pending = None  # a swap the learner made, applied between ticks
 
     def _warm_start(self, width: int):
-        from onboard.learner import Learner, load_crossq
+        from onboard.learn.learner import Learner, load_crossq
 
         a = self.args
         if a.resume:
@@ -150,8 +150,8 @@ class Finetune:
 
     def evaluate(self, plan) -> float:
         """Mean ENS of the deterministic router on ``plan`` (no learning)."""
-        from onboard.episodes import drive_twin_episode
-        from onboard.metrics import episode_metrics
+        from onboard.loop.episodes import drive_twin_episode
+        from onboard.score.metrics import episode_metrics
 
         self.router.explore = False
         scores = []
@@ -164,10 +164,10 @@ class Finetune:
     def train_on_twin(self, minutes: float) -> dict:
         """Fine-tune on training episodes for ``minutes`` of wall-clock time, paced at
         ``--rate``; returns the steps and the loop's jitter."""
-        from onboard.loop import RateLoop
-        from onboard.reward import energy_cap_J, step_reward
-        from onboard.route import Polyline
-        from onboard.self_reward import SelfReward
+        from onboard.learn.reward import energy_cap_J, step_reward
+        from onboard.learn.self_reward import SelfReward
+        from onboard.loop.route import Polyline
+        from onboard.loop.schedule import RateLoop
 
         a, ports, loop = self.args, self.ports, self.loop
         welcome = ports.link.welcome
@@ -248,9 +248,9 @@ class Finetune:
         """Fine-tune on the wall clock at the profile's rate until ``minutes`` pass, the route
         ends or the run is stopped. A tick's reward is only known at the next tick, so each
         transition is handed over one tick late."""
-        from onboard.loop import RateLoop
-        from onboard.reward import energy_cap_J
-        from onboard.self_reward import SelfReward
+        from onboard.learn.reward import energy_cap_J
+        from onboard.learn.self_reward import SelfReward
+        from onboard.loop.schedule import RateLoop
 
         loop, agent, energy = self.loop, self.parts.agent, self.parts.energy
         max_step_J = energy_cap_J(energy, agent.cloud.bytes_per_request,
@@ -310,8 +310,8 @@ class Finetune:
 def cmd_finetune(args: argparse.Namespace) -> int:
     from onboard.assemble import assemble
     from onboard.drive import STAMP_FORMAT, twin_run_profile
-    from onboard.episodes import episode_plan
-    from onboard.twin_protocol import DENSITIES
+    from onboard.loop.episodes import episode_plan
+    from onboard.twin.protocol import DENSITIES
 
     if args.pedestrians is None and args.density is not None:
         args.pedestrians = DENSITIES[args.density]
@@ -379,7 +379,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     from onboard.drive import add_twin_args
-    from onboard.twin_protocol import DENSITIES
+    from onboard.twin.protocol import DENSITIES
 
     p = sub.add_parser("finetune", help="fine-tune the router online with CrossQ in the loop",
                        description=__doc__.split("\n\n")[0])

@@ -200,7 +200,7 @@ class Learner(threading.Thread):
         self.stats = LearnerStats()
         self.inbox: queue.Queue = queue.Queue(queue_size)
         self._halt = threading.Event()
-        self.slack = slack  # an onboard.loop.LoopSlack: update only between the loop's ticks
+        self.slack = slack  # an onboard.loop.schedule.LoopSlack: update only between the loop's ticks
         self._update_s = 0.005  # running estimate of one update's duration
         self._since_swap = 0
         self._last_ckpt = time.monotonic()

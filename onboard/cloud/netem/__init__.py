@@ -38,17 +38,24 @@ Decisions, documented:
 Modules: ``distributions`` (the delay families), ``spec`` (this grammar, trace files, the
 ``LatencyProfile``), ``emulator`` (a profile with its own seeded Generator). One emulator serves
 both clocks:
-- simulated time (the twin's lockstep clock): ``onboard.cloud_link.EmulatedCloud`` delays the
+- simulated time (the twin's lockstep clock): ``onboard.cloud.link.EmulatedCloud`` delays the
   in-process cloud head's reply in the caller's clock; the same Generator state gives the same
   delays (trace profiles also advance their own cursor);
-- real time: ``onboard.cloud_client.CloudClient(..., emulate=NetworkEmulator(...))`` holds each
+- real time: ``onboard.cloud.client.CloudClient(..., emulate=NetworkEmulator(...))`` holds each
   real reply back by a sampled delay on top of its real round trip (or drops it), on the wall
   clock (the car profile's ``cloud.latency``).
 """
 
-from onboard.netem.distributions import Constant, Distribution, Gaussian, Pareto, Trace, Uniform
-from onboard.netem.emulator import NetworkEmulator
-from onboard.netem.spec import (
+from onboard.cloud.netem.distributions import (
+    Constant,
+    Distribution,
+    Gaussian,
+    Pareto,
+    Trace,
+    Uniform,
+)
+from onboard.cloud.netem.emulator import NetworkEmulator
+from onboard.cloud.netem.spec import (
     PAPER_MEAN_S,
     PAPER_VARIANCE_S2,
     SYNTAX,

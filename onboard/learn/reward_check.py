@@ -1,7 +1,7 @@
 """``python -m onboard reward-check``: how well the car's own reward matches the twin's truth.
 
 Drives the twin (a twin profile, or ``--twin`` with its defaults) and computes, every tick, the
-router's reward twice: from what the car senses (``onboard.self_reward``: LiDAR contact, stuck,
+router's reward twice: from what the car senses (``onboard.learn.self_reward``: LiDAR contact, stuck,
 odometry speed, its own pose against its route, its books) and from the twin's privileged state
 (distance to the route, true speed, true collision). Both see the state after the tick's step.
 
@@ -50,7 +50,7 @@ class RewardPair:
         self._flagged_at = -10
 
     def add(self, k: int, sensors, commanded, energy_J: float) -> None:
-        from onboard.reward import step_reward
+        from onboard.learn.reward import step_reward
 
         steer = commanded.steering_rad / self.steering_max
         mine, ev = self.sr.step(sensors.t, sensors.odom.pose, sensors.scan,
@@ -82,10 +82,10 @@ def match(detected: list[int], truth: list[int]) -> tuple[int, int, list[int]]:
 
 
 def run_check(parts, ports, args) -> dict:
-    from onboard.episodes import episode_plan
-    from onboard.reward import energy_cap_J
-    from onboard.route import Polyline
-    from onboard.self_reward import SelfReward
+    from onboard.learn.reward import energy_cap_J
+    from onboard.learn.self_reward import SelfReward
+    from onboard.loop.episodes import episode_plan
+    from onboard.loop.route import Polyline
     from onboard.types import Command
 
     profile, agent = parts.profile, parts.agent
@@ -151,7 +151,7 @@ def run_check(parts, ports, args) -> dict:
 def cmd_check(args: argparse.Namespace) -> int:
     from onboard.assemble import assemble
     from onboard.drive import twin_run_profile
-    from onboard.twin_protocol import DENSITIES
+    from onboard.twin.protocol import DENSITIES
 
     if args.pedestrians is None and args.density is not None:
         args.pedestrians = DENSITIES[args.density]
@@ -179,7 +179,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     from onboard.drive import add_twin_args
-    from onboard.twin_protocol import DENSITIES
+    from onboard.twin.protocol import DENSITIES
 
     p = sub.add_parser("reward-check", help="compare the car's own reward with the twin's truth",
                        description=__doc__.split("\n\n")[0])

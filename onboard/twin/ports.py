@@ -1,8 +1,8 @@
 """The twin as the control loop's ports: sensors over the twin link, and in lockstep its clock.
 
-A car's loop reads camera, LiDAR and odometry from their drivers (``onboard.car.CarPorts``) and
+A car's loop reads camera, LiDAR and odometry from their drivers (``onboard.loop.control.CarPorts``) and
 runs on the wall clock. Against ``sim serve`` the same ``ControlLoop`` reads them from the twin
-link (``onboard.twin_protocol``) while its commands go over the real bus, and:
+link (``onboard.twin.protocol``) while its commands go over the real bus, and:
 - in lockstep, time is the twin's simulated time: ``now`` is the stamp of the newest sensors,
   and ``advance(command)`` asks the twin for the next period once that command is on the bus
   (or ``request`` now and ``receive`` later, so the twin steps while the car's process works);
@@ -17,8 +17,8 @@ import socket
 import time
 from collections.abc import Callable
 
-from onboard.car import Snapshot
-from onboard.twin_protocol import (
+from onboard.loop.control import Snapshot
+from onboard.twin.protocol import (
     PROTOCOL,
     Bye,
     Error,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from onboard.netem.spec import LatencyProfile, parse_latency
+from onboard.cloud.netem.spec import LatencyProfile, parse_latency
 
 
 class NetworkEmulator:

@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from onboard.latest import Latest
+from onboard.sensors.latest import Latest
 from onboard.types import LaserScan
 
 if TYPE_CHECKING:

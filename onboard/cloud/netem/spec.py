@@ -1,4 +1,4 @@
-"""The latency profile grammar (see ``onboard.netem``), trace files, and ``LatencyProfile``."""
+"""The latency profile grammar (see ``onboard.cloud.netem``), trace files, and ``LatencyProfile``."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.netem.distributions import Constant, Gaussian, Pareto, Trace, Uniform
+from onboard.cloud.netem.distributions import Constant, Gaussian, Pareto, Trace, Uniform
 
 PAPER_MEAN_S = 0.5
 PAPER_VARIANCE_S2 = 0.1

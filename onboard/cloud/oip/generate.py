@@ -1,6 +1,6 @@
 """Regenerate the Python stubs from the .proto files in this folder.
 
-    python -m onboard.oip.generate
+    python -m onboard.cloud.oip.generate
 
 The messages are built into a private descriptor pool (not protobuf's default pool), so this
 package can be imported in the same process as tritonclient, whose own stubs register the same
@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parents[1]
+ROOT = HERE.parents[2]
 PROTOS = ("open_inference_grpc.proto", "serving_metrics.proto")
 _DEFAULT = "DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile("
 _PRIVATE = ("# A private pool, so that tritonclient's identically named messages can coexist.\n"

@@ -2,7 +2,7 @@
 
 An episode on the twin is a reset, then ``ControlLoop.tick`` on the twin's clock until the twin
 says it is over (collision, deviation > 3 m, goal, 1500 steps). The books are the loop's own
-(``onboard.metrics``); the privileged progress the paper's metrics need comes with the twin's
+(``onboard.score.metrics``); the privileged progress the paper's metrics need comes with the twin's
 last sensors. A run folder holds ``summary.json`` (the metrics), ``trajectories.json`` (for
 ``python -m sim plot --run``) and ``run.mcap``.
 """
@@ -18,8 +18,8 @@ from typing import TypeVar
 
 import numpy as np
 
-from onboard.car import ControlLoop
-from onboard.metrics import EpisodeStats, episode_metrics, summarize
+from onboard.loop.control import ControlLoop
+from onboard.score.metrics import EpisodeStats, episode_metrics, summarize
 
 R = TypeVar("R")
 REFUSED_TICKS_MAX = 20  # a second of lockstep ticks the vehicle would not take: give up

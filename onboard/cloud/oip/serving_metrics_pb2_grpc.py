@@ -3,7 +3,7 @@
 import grpc
 import warnings
 
-from onboard.oip import serving_metrics_pb2 as onboard_dot_oip_dot_serving__metrics__pb2
+from onboard.cloud.oip import serving_metrics_pb2 as onboard_dot_cloud_dot_oip_dot_serving__metrics__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__
@@ -18,7 +18,7 @@ except ImportError:
 if _version_not_supported:
     raise RuntimeError(
         f'The grpc package installed is at version {GRPC_VERSION},'
-        + ' but the generated code in onboard/oip/serving_metrics_pb2_grpc.py depends on'
+        + ' but the generated code in onboard/cloud/oip/serving_metrics_pb2_grpc.py depends on'
         + f' grpcio>={GRPC_GENERATED_VERSION}.'
         + f' Please upgrade your grpc module to grpcio>={GRPC_GENERATED_VERSION}'
         + f' or downgrade your generated code using grpcio-tools<={GRPC_VERSION}.'
@@ -36,8 +36,8 @@ class ServingMetricsStub:
         """
         self.GetMetrics = channel.unary_unary(
                 '/unilcd.serving.ServingMetrics/GetMetrics',
-                request_serializer=onboard_dot_oip_dot_serving__metrics__pb2.MetricsRequest.SerializeToString,
-                response_deserializer=onboard_dot_oip_dot_serving__metrics__pb2.MetricsResponse.FromString,
+                request_serializer=onboard_dot_cloud_dot_oip_dot_serving__metrics__pb2.MetricsRequest.SerializeToString,
+                response_deserializer=onboard_dot_cloud_dot_oip_dot_serving__metrics__pb2.MetricsResponse.FromString,
                 _registered_method=True)
 
 
@@ -56,8 +56,8 @@ def add_ServingMetricsServicer_to_server(servicer, server):
     rpc_method_handlers = {
             'GetMetrics': grpc.unary_unary_rpc_method_handler(
                     servicer.GetMetrics,
-                    request_deserializer=onboard_dot_oip_dot_serving__metrics__pb2.MetricsRequest.FromString,
-                    response_serializer=onboard_dot_oip_dot_serving__metrics__pb2.MetricsResponse.SerializeToString,
+                    request_deserializer=onboard_dot_cloud_dot_oip_dot_serving__metrics__pb2.MetricsRequest.FromString,
+                    response_serializer=onboard_dot_cloud_dot_oip_dot_serving__metrics__pb2.MetricsResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -85,8 +85,8 @@ class ServingMetrics:
             request,
             target,
             '/unilcd.serving.ServingMetrics/GetMetrics',
-            onboard_dot_oip_dot_serving__metrics__pb2.MetricsRequest.SerializeToString,
-            onboard_dot_oip_dot_serving__metrics__pb2.MetricsResponse.FromString,
+            onboard_dot_cloud_dot_oip_dot_serving__metrics__pb2.MetricsRequest.SerializeToString,
+            onboard_dot_cloud_dot_oip_dot_serving__metrics__pb2.MetricsResponse.FromString,
             options,
             channel_credentials,
             insecure,

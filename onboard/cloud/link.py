@@ -1,7 +1,7 @@
 """The agent's cloud port: ask for an action, and learn whether the reply came in time.
 
 Two adapters behind one interface:
-- ``onboard.cloud_client.CloudClient``: the real thing, the v2 gRPC client, on the wall clock
+- ``onboard.cloud.client.CloudClient``: the real thing, the v2 gRPC client, on the wall clock
   (optionally with emulated extra latency, also on the wall clock).
 - ``EmulatedCloud``: the cloud head run in-process, with the reply delayed by the network
   emulator in the caller's (simulated) clock, for deterministic evaluation and RL in the twin.
@@ -19,7 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
-from onboard.netem import NetworkEmulator
+from onboard.cloud.netem import NetworkEmulator
 
 GOAL_BYTES = 2 * 4
 

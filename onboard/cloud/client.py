@@ -1,6 +1,6 @@
 """The car's cloud link: an Open Inference Protocol (KServe v2) gRPC client for the cloud head.
 
-It is the agent's cloud port on a real network (``onboard.cloud_link.CloudLink``: ``request``,
+It is the agent's cloud port on a real network (``onboard.cloud.link.CloudLink``: ``request``,
 ``reply``, ``latency``, ``reset``); the deadline and blocking policies are the agent's. Ways to
 use it:
 
@@ -45,10 +45,10 @@ from typing import Any
 import grpc
 import numpy as np
 
-from onboard.netem import NetworkEmulator
-from onboard.oip import open_inference_grpc_pb2 as pb
-from onboard.oip import open_inference_grpc_pb2_grpc as pb_grpc
-from onboard.tokens import is_loopback, read_tokens
+from onboard.cloud.netem import NetworkEmulator
+from onboard.cloud.oip import open_inference_grpc_pb2 as pb
+from onboard.cloud.oip import open_inference_grpc_pb2_grpc as pb_grpc
+from onboard.cloud.tokens import is_loopback, read_tokens
 
 _GRPC_PREFIX = 5  # compressed flag + 4-byte length in front of every gRPC message
 _WIRE = {"FP16": np.dtype("<f2"), "FP32": np.dtype("<f4")}
@@ -278,7 +278,7 @@ class CloudClient:
                 wake = min([deadline] + [h.ready_t for h in self._held[:1]])
                 self._arrival.wait(max(wake - now, 0.0))
 
-    # -- the agent's cloud port (onboard.cloud_link.CloudLink) ---------------------------------
+    # -- the agent's cloud port (onboard.cloud.link.CloudLink) ---------------------------------
 
     @property
     def bytes_per_request(self) -> int:

@@ -1,7 +1,7 @@
 """The router's reward from what the car itself senses: LiDAR, odometry, its route, its books.
 
 A real car has no simulator truth, so ``SelfReward`` computes the paper's terms (the same
-``onboard.reward.step_reward``, so twin training and on-car fine-tuning optimise one thing)
+``onboard.learn.reward.step_reward``, so twin training and on-car fine-tuning optimise one thing)
 from the car's own sensors, per tick:
 
 - collision: the nearest valid LiDAR return inside the car's footprint grown by ``margin_m``
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry
-from onboard.reward import RewardTerms, step_reward
-from onboard.route import Polyline, RouteTracker
+from onboard.learn.reward import RewardTerms, step_reward
+from onboard.loop.route import Polyline, RouteTracker
 from onboard.types import LaserScan, Pose2D
 
 STOPPED_MPS = 0.05

@@ -38,8 +38,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from onboard.camera_source import source_kind
-from onboard.latest import Latest
+from onboard.sensors.camera_source import source_kind
+from onboard.sensors.latest import Latest
 from onboard.types import Image
 
 if TYPE_CHECKING:

@@ -4,7 +4,7 @@ docs/architecture.md, one control tick: read the newest camera frame, LiDAR scan
 value older than its ``stale_after_s`` stops the car: it is an error, never silently reused), run
 the agent, send the command through the bridge, book and record the tick. ``ControlLoop.tick`` is
 the only control tick there is: a car runs it on the wall clock with its drivers
-(``CarPorts``), the twin runs it through its buses with ``onboard.twin_ports.TwinPorts`` (in
+(``CarPorts``), the twin runs it through its buses with ``onboard.twin.ports.TwinPorts`` (in
 lockstep on the twin's clock), and ``sim run`` runs it in-process. What is learned or measured in
 the twin is therefore what the car runs.
 """
@@ -20,14 +20,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry
-from onboard.agent import Agent, TickOutput
-from onboard.energy import EnergyModel
-from onboard.loop import Profiler, RateLoop
-from onboard.metrics import DecisionBook
-from onboard.route import RouteTracker
+from onboard.loop.agent import Agent, TickOutput
+from onboard.loop.route import RouteTracker
+from onboard.loop.schedule import Profiler, RateLoop
+from onboard.score.energy import EnergyModel
+from onboard.score.metrics import DecisionBook
 from onboard.types import NEUTRAL, Command, Image, LaserScan, Pose2D
 
-log = logging.getLogger("onboard.car")
+log = logging.getLogger("onboard.loop.control")
 
 
 @dataclass(frozen=True)
@@ -44,8 +44,8 @@ class Snapshot:
     speed_t: float | None
     goal: np.ndarray | None
     pose: Pose2D | None = None  # where the car believes it is (odometry / autopilot)
-    truth: object | None = None  # onboard.twin_protocol.Truth
-    progress: object | None = None  # onboard.twin_protocol.Progress
+    truth: object | None = None  # onboard.twin.protocol.Truth
+    progress: object | None = None  # onboard.twin.protocol.Progress
     done: bool = False
     reason: str | None = None
     barrier_timeouts: int = 0

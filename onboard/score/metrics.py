@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
-from onboard.energy import EnergyModel
+from onboard.score.energy import EnergyModel
 from onboard.types import Command
 
 NOMINAL_LOCAL_S = 0.010  # modelled time of one local decision in simulated time

@@ -1,0 +1,1 @@
+"""Generated Open Inference Protocol stubs (regenerate with `python -m onboard.cloud.oip.generate`)."""

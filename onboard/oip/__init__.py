@@ -1,1 +1,0 @@
-"""Generated Open Inference Protocol stubs (regenerate with `python -m onboard.oip.generate`)."""
