@@ -112,7 +112,7 @@ def _points(text: str) -> int:
 
 
 def register(sub) -> None:
-    from calib.cli import add_progress_flags, positive_float
+    from calib.args import add_progress_flags, positive_float
     from calib.common import summary
 
     p = sub.add_parser("actuators", help="steering, speed map and acceleration limits from "

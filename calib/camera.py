@@ -288,7 +288,7 @@ def parse_board(text: str) -> tuple[int, int]:
 
 
 def register(sub) -> None:
-    from calib.cli import add_progress_flags, positive_float
+    from calib.args import add_progress_flags, positive_float
     from calib.common import summary
 
     p = sub.add_parser("camera", help="intrinsics and distortion from views of a board",

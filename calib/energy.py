@@ -207,7 +207,7 @@ def schema_has_idle_W() -> bool:
 
 
 def register(sub) -> None:
-    from calib.cli import add_progress_flags, positive_float
+    from calib.args import add_progress_flags, positive_float
     from calib.common import summary
 
     p = sub.add_parser("energy", help="joules per local inference, per cloud request and byte; "

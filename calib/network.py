@@ -215,7 +215,7 @@ def _count(text: str) -> int:
 
 
 def register(sub) -> None:
-    from calib.cli import add_progress_flags, positive_float
+    from calib.args import add_progress_flags, positive_float
     from calib.common import summary
 
     p = sub.add_parser("network", help="round trips to the cloud; its latency profile",

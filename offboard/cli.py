@@ -5,8 +5,9 @@ Each command module registers its own subcommands with ``register(subparsers)`` 
 COMMAND_MODULES. Only the module of the command being run is imported (the training modules pull
 in torch; ``serve`` should not wait for that); ``--help`` at the top imports them all.
 
-A command raises CommandError (or BundleError, ValueError, OSError) for problems a user can fix:
-main prints them as one line and exits with status 2, never with a traceback.
+A command raises CommandError (offboard/errors.py; or BundleError, ValueError, OSError) for
+problems a user can fix: main prints them as one line and exits with status 2, never with a
+traceback.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
+from offboard.errors import CommandError
 from onboard.cli import lazy_parser, run_command
 
 COMMAND_MODULES = {
@@ -29,10 +31,6 @@ COMMAND_MODULES = {
     "train-selective-query": "offboard.train_selective",
     "tune-router": "offboard.tune_router",
 }
-
-
-class CommandError(Exception):
-    """A problem the user can fix; printed as ``error: <message>``."""
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:

@@ -9,7 +9,7 @@ import signal
 import sys
 import threading
 
-from offboard.cli import CommandError
+from offboard.errors import CommandError
 
 DEFAULT_ADDRESS = "127.0.0.1:8001"
 
