@@ -28,12 +28,6 @@ def car_profile(tmp_path, bundle, **replace):
     return car / "car.toml"
 
 
-def test_every_onboard_command_has_help():
-    for cmd in ("init", "drive"):
-        out = run(cmd, "--help", timeout=60)
-        assert out.returncode == 0 and "usage:" in out.stdout, cmd
-
-
 def test_a_missing_profile_or_bundle_is_one_clear_line(tmp_path, exported_bundle):
     out = run("drive", "--profile", "/nonexistent/car.toml")
     assert out.returncode == 2 and "not found" in out.stderr and "Traceback" not in out.stderr

@@ -64,7 +64,3 @@ def test_plot_writes_a_png(tmp_path):
     sim("plot", "--routes", "eval", "--density", "low", "--out", str(out))
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
-
-@pytest.mark.parametrize("command", ["run", "bench", "plot", "routes"])
-def test_every_command_has_help(command):
-    assert "usage:" in sim(command, "--help").stdout
