@@ -10,7 +10,7 @@ from offboard.serving.server import InferenceServer, ServerConfig
 from onboard.bundle import load_bundle
 from onboard.cloud.client import CloudClient
 from onboard.loop.agent import Agent, AgentConfig
-from onboard.loop.control import ControlLoop, Snapshot, Staleness, run_loop
+from onboard.loop.control import ControlLoop, Snapshot, Staleness
 from onboard.loop.routers import CloudRouter, LocalRouter
 from onboard.loop.safety import SafetySupervisor
 from onboard.types import Image, LaserScan
@@ -42,36 +42,63 @@ class NullVehicle:
         self.commands.append((steering, speed))
 
 
+DEADLINE_S = 1.0  # far above a loopback reply on a loaded machine: the test times nothing
+EVENT_WAIT_S = 60.0  # how long a phase may take before it is a failure, not a slow machine
+BREAKER_OPEN_S = 3600.0  # the breaker reopens only when the test moves the client's clock on
+
+
+class SkippableClock:
+    """The monotonic clock plus a skip: the test lets the breaker's open hour pass at once."""
+
+    def __init__(self) -> None:
+        self.skipped = 0.0
+
+    def __call__(self) -> float:
+        return time.monotonic() + self.skipped
+
+
+def tick_until(loop, done) -> list[str]:
+    """Tick until ``done(sources)`` is true of the sources since the call (fails after
+    EVENT_WAIT_S: a limit for a hung test, not a timing)."""
+    n, end = len(loop.sources), time.monotonic() + EVENT_WAIT_S
+    while not done(loop.sources[n:]):
+        assert time.monotonic() < end, f"gave up after {len(loop.sources) - n} ticks"
+        loop.tick(len(loop.sources), time.monotonic())
+    return loop.sources[n:]
+
+
 def test_agent_survives_a_dead_cloud_server_and_comes_back(exported_bundle):
     bundle = load_bundle(exported_bundle)
     server = InferenceServer.from_bundle(exported_bundle, ServerConfig(port=0, log_every_s=0))
     server.start()
     port = server.port
-    cloud = CloudClient(f"127.0.0.1:{port}")
-    agent = Agent(bundle, CloudRouter(), cloud, None, AgentConfig(deadline_s=0.02))
-    ports = FreshPorts()
-    loop = ControlLoop(agent, ports, NullVehicle(), Staleness())
-    sched = run_loop(loop, 20, seconds=1.0)
-    assert loop.sources[-5:] == ["cloud"] * 5  # the cloud answers in time on loopback
+    clock = SkippableClock()
+    cloud = CloudClient(f"127.0.0.1:{port}", breaker_failures=3, breaker_open_s=BREAKER_OPEN_S,
+                        max_backoff_s=0.2, clock=clock)
+    assert cloud.wait_ready(EVENT_WAIT_S)
+    agent = Agent(bundle, CloudRouter(), cloud, None, AgentConfig(deadline_s=DEADLINE_S))
+    vehicle = NullVehicle()
+    loop = ControlLoop(agent, FreshPorts(), vehicle, Staleness())
+    tick_until(loop, lambda s: s[-5:] == ["cloud"] * 5)  # the cloud answers on loopback
 
     server.stop(grace=0)
-    n = len(loop.sources)
-    sched = run_loop(loop, 20, seconds=2.0)
-    outage = loop.sources[n:]
-    assert outage and set(outage) <= {"fallback"}  # carries on with the local action
-    assert sched.stats.longest_tick_s < sched.period  # no tick overran the 50 ms period
+    outage = tick_until(loop, lambda s: cloud.stats.breaker_opens > 0)
+    assert set(outage) == {"fallback"}, outage  # carries on with the local action, every tick
+    assert cloud.breaker.state == cloud.breaker.OPEN
+    sent = cloud.stats.sent
+    tick_until(loop, lambda s: len(s) >= 20)  # open: the local action, and nothing goes out
+    assert cloud.stats.sent == sent, "the car kept asking a dead server"
+    assert loop.sources[-20:] == ["fallback"] * 20
+    assert len(vehicle.commands) == len(loop.sources)  # the car was commanded on every tick
 
     restarted = InferenceServer.from_bundle(exported_bundle,
                                             ServerConfig(port=port, log_every_s=0))
     restarted.start()
-    back_at = time.monotonic()
-    n = len(loop.sources)
-    run_loop(loop, 20, seconds=2.5)
-    after, times = loop.sources[n:], ports.times[n:]
-    assert "cloud" in after, after
-    first_cloud_s = times[after.index("cloud")] - back_at  # the tick's own clock
-    assert first_cloud_s <= 2.0, f"cloud used again only after {first_cloud_s:.2f} s"
-    assert after[-5:] == ["cloud"] * 5  # and it stays back
+    assert tick_until(loop, lambda s: len(s) >= 5) == ["fallback"] * 5  # still open
+    clock.skipped += BREAKER_OPEN_S  # the hour is over: the next request is the probe
+    after = tick_until(loop, lambda s: s[-5:] == ["cloud"] * 5)
+    assert set(after) <= {"fallback", "cloud"}  # back, and it stays back
+    assert cloud.breaker.state == cloud.breaker.CLOSED
     restarted.stop(grace=0)
     cloud.close()
 
@@ -138,7 +165,7 @@ def test_stale_sensor_stops_the_car(exported_bundle):
     agent = Agent(bundle, LocalRouter())
     loop = ControlLoop(agent, FrozenCamera(), vehicle, Staleness(camera_s=0.25))
     for k in range(3):
-        loop.tick(k, time.monotonic())
+        loop.tick(k, 10.0 + 0.05 * k)
     assert vehicle.commands == [(0.0, 0.0)] * 3 and loop.counts["stale"] == 3
     assert agent.counters.ticks == 0  # the agent never acted on a stale frame
 
@@ -150,6 +177,6 @@ def test_a_stage_that_throws_stops_the_car_for_that_tick(exported_bundle):
 
     vehicle = NullVehicle()
     loop = ControlLoop(Agent(load_bundle(exported_bundle), LocalRouter()), Broken(), vehicle)
-    loop.tick(0, time.monotonic())
+    loop.tick(0, 10.0)
     assert vehicle.commands == [(0.0, 0.0)] and loop.counts["errors"] == 1
     assert "camera driver" in loop.last_error

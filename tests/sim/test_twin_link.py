@@ -38,7 +38,9 @@ from sim.serve import Server
 from sim.twin_link import LinkedWorld, TwinLinkServer
 from tests.sim.conftest import straight_route
 
-BARRIER_S = 0.6
+SHORT_BARRIER_S = 0.6  # the barrier-timeout test: only a lower bound is checked on it
+LONG_BARRIER_S = 30.0  # the others: never reached once the command arrives (margin under load)
+EVENT_WAIT_S = 30.0  # how long a test waits for an event that must come
 
 
 def sensors(k: int = 3) -> Sensors:
@@ -90,15 +92,15 @@ class Rig:
     """A lockstep twin (straight route, small camera) behind a real link and a real MAVLink
     rover; ``commands`` records what the device output at each twin tick."""
 
-    def __init__(self) -> None:
+    def __init__(self, barrier_s: float = LONG_BARRIER_S) -> None:
         cfg = TwinConfig(randomize=False).with_resolution(16, 16)
         self.world = LinkedWorld([straight_route(12.0)], replace(cfg, max_steps=10_000))
         self.rover = MavlinkRover("127.0.0.1:0")
         self.commands: list[Command] = []
-        self.server = Server(self.world, self.rover,
-                             on_tick=lambda now, cmd, state: self.commands.append(cmd))
+        self.ticked = threading.Event()  # the twin advanced (its device's output is recorded)
+        self.server = Server(self.world, self.rover, on_tick=self._on_tick)
         self.link_server = TwinLinkServer(self.world, self.server, "127.0.0.1:0",
-                                          barrier_s=BARRIER_S)
+                                          barrier_s=barrier_s)
         self.link_server.start()
         host, port = self.rover.address
         limits = Limits(steering_slew_rad_s=100.0, accel_mps2=100.0, decel_mps2=100.0)
@@ -107,6 +109,24 @@ class Rig:
         self.vehicle.connect()
         self.vehicle.arm()
         self.ports = TwinPorts(TwinLink(self.link_server.address))
+
+    def _on_tick(self, now, cmd: Command, state) -> None:
+        self.commands.append(cmd)
+        self.ticked.set()
+
+    def polls_while_waiting(self, n: int) -> threading.Event:
+        """An event set once the twin has polled its device ``n`` times inside one step's
+        barrier, with no tick yet: the twin is waiting for the command, not past it."""
+        reached, polls = threading.Event(), [0]
+        poll = self.rover.poll
+
+        def counting_poll(now_s: float) -> None:
+            poll(now_s)
+            polls[0] += 1
+            if polls[0] >= n and not self.commands:
+                reached.set()
+        self.rover.poll = counting_poll
+        return reached
 
     def close(self) -> None:
         self.ports.close()
@@ -123,22 +143,28 @@ def rig():
     r.close()
 
 
+@pytest.fixture
+def short_barrier_rig():
+    r = Rig(SHORT_BARRIER_S)
+    yield r
+    r.close()
+
+
 def test_the_twin_does_not_advance_before_the_device_holds_the_command(rig):
     start = rig.ports.reset(0, "test_straight")
     assert rig.ports.link.welcome.lockstep and start.k == 0
     cmd = Command(0.2, 1.0)
-    late_s = 0.25
+    waiting = rig.polls_while_waiting(20)
+    sent_while_waiting = []
 
-    def send_late():
-        time.sleep(late_s)
+    def send_once_the_twin_waits():
+        sent_while_waiting.append(waiting.wait(EVENT_WAIT_S))
         rig.vehicle.command(cmd.steering_rad, cmd.speed_mps)
 
-    threading.Thread(target=send_late, daemon=True).start()
-    t0 = time.monotonic()
+    threading.Thread(target=send_once_the_twin_waits, daemon=True).start()
     after = rig.ports.advance(cmd)  # the twin is told to step before the command is on the bus
-    waited = time.monotonic() - t0
-    assert waited >= late_s - 0.01, f"the twin advanced after {waited:.3f} s, before the command"
-    assert waited < BARRIER_S and after.barrier_timeouts == 0
+    assert sent_while_waiting == [True], "the twin stepped without waiting for the command"
+    assert after.barrier_timeouts == 0
     assert after.k == 1 and len(rig.commands) == 1
     assert rig.commands[0].speed_mps == pytest.approx(cmd.speed_mps, abs=1e-3)
     assert rig.commands[0].steering_rad == pytest.approx(cmd.steering_rad, abs=1e-3)
@@ -149,7 +175,7 @@ def test_each_step_carries_exactly_the_command_just_sent(rig):
     wanted = [Command(0.0, 0.5), Command(0.1, 0.52), Command(0.1, 0.521), Command(-0.2, 0.8)]
     for cmd in wanted:  # nearly equal consecutive commands too: no step may use the older one
         rig.vehicle.command(cmd.steering_rad, cmd.speed_mps)
-        assert rig.vehicle.wait_sent(0.5)
+        assert rig.vehicle.wait_sent(EVENT_WAIT_S)
         rig.ports.advance(cmd)
     got = [(round(c.steering_rad, 4), round(c.speed_mps, 4)) for c in rig.commands]
     assert got == [(c.steering_rad, c.speed_mps) for c in wanted]
@@ -160,13 +186,11 @@ def test_a_requested_step_runs_while_the_caller_works_and_must_be_collected(rig)
     rig.ports.reset(0, "test_straight")
     cmd = Command(0.1, 0.7)
     rig.vehicle.command(cmd.steering_rad, cmd.speed_mps)
-    assert rig.vehicle.wait_sent(0.5)
+    assert rig.vehicle.wait_sent(EVENT_WAIT_S)
     rig.ports.request(cmd)
     with pytest.raises(LinkError, match="before the twin's answer to the last step"):
         rig.ports.reset(1, "test_straight")
-    deadline = time.monotonic() + 2.0
-    while not rig.commands and time.monotonic() < deadline:
-        time.sleep(0.005)
+    assert rig.ticked.wait(EVENT_WAIT_S)
     assert len(rig.commands) == 1  # the twin stepped before anyone waited for it
     after = rig.ports.receive()
     assert after.k == 1 and rig.ports.now == after.t and after.barrier_timeouts == 0
@@ -176,14 +200,15 @@ def test_a_requested_step_runs_while_the_caller_works_and_must_be_collected(rig)
     assert rig.ports.reset(1, "test_straight").k == 0  # the session goes on
 
 
-def test_a_command_that_never_arrives_is_a_counted_barrier_timeout(rig):
+def test_a_command_that_never_arrives_is_a_counted_barrier_timeout(short_barrier_rig):
+    rig = short_barrier_rig
     rig.ports.reset(0, "test_straight")
     t0 = time.monotonic()
     after = rig.ports.advance(Command(0.0, 1.2))  # nothing was sent on the bus
-    assert time.monotonic() - t0 >= BARRIER_S - 0.01
+    assert time.monotonic() - t0 >= SHORT_BARRIER_S - 0.01  # a lower bound: holds under load
     assert after.k == 1 and after.barrier_timeouts == 1
     rig.vehicle.command(0.0, 1.2)
-    rig.vehicle.wait_sent(0.5)
+    assert rig.vehicle.wait_sent(EVENT_WAIT_S)
     assert rig.ports.advance(Command(0.0, 1.2)).barrier_timeouts == 1  # counted once
 
 
