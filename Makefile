@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 DENSITY ?= crowd
 STAMP := $(VENV)/.installed
 
-.PHONY: demo demo-expert test lint models router routers selective crossq paper-tables bench \
+.PHONY: demo demo-expert test test-base-install lint models router routers selective crossq paper-tables bench \
 	clean venv
 
 venv: $(STAMP)
@@ -26,6 +26,11 @@ demo-expert: $(STAMP)
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q -p no:cacheprovider
+
+# The car's install (pyproject's base dependencies, no extras) in a fresh venv from the registry:
+# `onboard drive --help` and one tick against a fake vehicle (minutes: it downloads the wheels).
+test-base-install: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider -m baseinstall tests/base_install
 
 # Reproduce models/default from scratch (docs/models.md): expert data from the twin, imitation
 # learning (round 1, exported to runs/round1), one DAgger round (round 1's cloud policy drives,

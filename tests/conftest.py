@@ -13,3 +13,14 @@ def exported_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tests.bundle_factory import make_tiny_bundle
 
     return make_tiny_bundle(tmp_path_factory.mktemp("bundle"))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """``baseinstall`` tests download the base install from the registry: only with
+    ``-m baseinstall`` (``make test-base-install``)."""
+    if "baseinstall" in (config.getoption("markexpr") or ""):
+        return
+    skip = pytest.mark.skip(reason="opt-in: make test-base-install (pytest -m baseinstall)")
+    for item in items:
+        if "baseinstall" in item.keywords:
+            item.add_marker(skip)
