@@ -1,6 +1,7 @@
-"""Every command of every package, and every benchmark script, answers ``--help`` (exit 0, a
-usage line, a description). The commands are read off each package's own parser, so a command
-added later is covered without touching this file."""
+"""Every command of every package answers ``--help`` (exit 0, a usage line, a description),
+and so does every script in benchmarks/ and tools/. The commands
+are read off each package's own parser, so a command added later is covered without touching
+this file."""
 
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ CLIS = {"firmware_bridge": "firmware_bridge.cli", "onboard": "onboard.cli", "sim
         "offboard": "offboard.cli", "calib": "calib.cli"}
 TABLES = {"onboard": "COMMAND_MODULES", "sim": "COMMAND_MODULES", "offboard": "COMMAND_MODULES",
           "calib": "COMMANDS"}  # the lazy parsers' command tables
-BENCHMARKS = sorted(p.name for p in (ROOT / "benchmarks").glob("bench_*.py"))
+SCRIPTS = sorted(p.relative_to(ROOT).as_posix() for p in [*(ROOT / "benchmarks").glob("bench_*.py"),
+                                                           *(ROOT / "tools").glob("*.py")])
 
 
 def subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
@@ -54,9 +56,9 @@ def test_every_command_of_every_package_has_help(package):
         assert sub.description or any(a.help for a in sub._actions[1:]), f"{name}: no help"
 
 
-@pytest.mark.parametrize("script", BENCHMARKS)
-def test_every_benchmark_has_help(script, monkeypatch):
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_every_benchmark_and_tool_has_help(script, monkeypatch):
     def run(argv):
         monkeypatch.setattr(sys, "argv", [script, *argv])
-        runpy.run_path(str(ROOT / "benchmarks" / script), run_name="__main__")
+        runpy.run_path(str(ROOT / script), run_name="__main__")
     assert "usage:" in help_of(run, ["--help"])
