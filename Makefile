@@ -5,8 +5,8 @@ PY := $(VENV)/bin/python
 DENSITY ?= crowd
 STAMP := $(VENV)/.installed
 
-.PHONY: demo demo-expert test test-sitl lint models router routers selective crossq paper-tables \
-	bench clean venv
+.PHONY: demo demo-expert test test-sitl test-base-install lint models router routers selective \
+	crossq paper-tables bench clean venv
 
 venv: $(STAMP)
 
@@ -32,6 +32,11 @@ test: $(STAMP)
 # in parallel, ~45 s; the rest is driving in real time).
 test-sitl: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider -m sitl tests/sitl -s
+
+# The car's install (pyproject's base dependencies, no extras) in a fresh venv from the registry:
+# `onboard drive --help` and one tick against a fake vehicle (minutes: it downloads the wheels).
+test-base-install: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider -m baseinstall tests/base_install
 
 # Reproduce models/default from scratch (docs/models.md): expert data from the twin, imitation
 # learning (round 1, exported to runs/round1), one DAgger round (round 1's cloud policy drives,

@@ -20,3 +20,21 @@ def _private_state_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The bridge's trip log (and anything else under UNILCD_STATE_DIR) goes to the test's own
     folder, in this process and in the processes it starts, never to the user's home."""
     monkeypatch.setenv("UNILCD_STATE_DIR", str(tmp_path / "state"))
+
+
+#: marker -> the make target that runs it; these tests need a peer or the network, so they run
+#: only when named in ``-m`` (pytest -m sitl, ...), never in the default suite
+OPT_IN = {"baseinstall": "make test-base-install", "sitl": "make test-sitl"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Opt-in tests (``OPT_IN``) are skipped, with the command that runs them, unless ``-m``
+    names their marker."""
+    asked = config.getoption("markexpr") or ""
+    for marker, target in OPT_IN.items():
+        if marker in asked:
+            continue
+        skip = pytest.mark.skip(reason=f"opt-in: {target} (pytest -m {marker})")
+        for item in items:
+            if marker in item.keywords:
+                item.add_marker(skip)
