@@ -134,6 +134,7 @@ class ControlLoop:
         self.output: TickOutput | None = None
         self.energy_J = 0.0  # what the last tick cost
         self.sent: Command = NEUTRAL  # what went on the bus last, as the bridge lets it through
+        self._estop_seen: str | None = None  # the e-stop reason already recorded
         self.reset_episode()
 
     def reset_episode(self) -> None:
@@ -193,6 +194,17 @@ class ControlLoop:
         except BridgeError as e:  # not armed, e-stop, link lost: the bridge holds neutral
             self.counts["refused"] += 1
             self.last_error = str(e)
+            self._report_estop()
+
+    def _report_estop(self) -> None:
+        """A latched e-stop (the operator's, the bridge's overspeed guard's) goes into the
+        recording once per latch, with its reason: /events/estop."""
+        tel = self.vehicle.telemetry()
+        reason = tel.estop_reason if tel.estop else None
+        if reason is not None and reason != self._estop_seen:
+            log.error("e-stop latched: %s", reason)
+            self._event(self.clock(), "estop", {"reason": reason})
+        self._estop_seen = reason
 
     def _trace(self, now: float, snap: Snapshot, out: TickOutput) -> None:
         """Where the car was and who decided (plots): the twin's truth, else its own pose."""
