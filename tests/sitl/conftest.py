@@ -1,4 +1,4 @@
-"""Fixtures for the ``sitl`` tests: real ArduPilot Rover firmware, booted once per module."""
+"""Fixtures for the ``sitl`` tests: real ArduPilot Rover firmware, booted once per session."""
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def boot(tmp_path_factory: pytest.TempPathFactory, specs: dict[str, dict]) -> di
     return sitls
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def sitls(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Sitl]]:
     if sitl_missing():
         pytest.skip(sitl_missing())
