@@ -16,10 +16,12 @@ shared/peers/ardupilot-sitl; sources in docs/bridge.md and shared/notes/bridge.m
   (SET_MESSAGE_INTERVAL also sets the HEARTBEAT rate, as SITL allows);
 - PARAM_REQUEST_READ / PARAM_REQUEST_LIST / PARAM_SET for the parameters in ``DEFAULT_PARAMS``
   (4.7 names); a name Rover does not have gets no PARAM_VALUE at all, as on the firmware;
-- MANUAL/ACRO/STEERING are open-loop throttle: RC_CHANNELS_OVERRIDE and MANUAL_CONTROL (only from
-  MAV_GCS_SYSID, which also counts as the GCS being seen; lapsing after RC_OVERRIDE_TIME; RCn_DZ
-  dead zones) set the throttle, and the car's speed follows it with a lag and coasts at neutral
-  (``RoverConfig.full_throttle_mps`` and ``throttle_tau_s``, fitted to SITL);
+- the stick modes: RC_CHANNELS_OVERRIDE and MANUAL_CONTROL (only from MAV_GCS_SYSID, which also
+  counts as the GCS being seen; lapsing after RC_OVERRIDE_TIME; RCn_DZ dead zones). MANUAL is
+  open-loop throttle: the car's speed follows it with a lag and coasts at neutral
+  (``RoverConfig.full_throttle_mps`` and ``throttle_tau_s``, fitted to SITL). ACRO and STEERING
+  close the speed loop: the stick asks for stick x CRUISE_SPEED / CRUISE_THROTTLE (or
+  SPEED_MAX), as SITL does (1.00 m/s at stick 0.255 with 2 m/s at 50 %);
 - GUIDED closes the speed loop: SET_POSITION_TARGET_LOCAL_NED velocity (with yaw rate: turn rate
   and speed; alone: heading and speed; speed clamped to WP_SPEED) and SET_ATTITUDE_TARGET
   (thrust x WP_SPEED, body yaw rate or heading) are driven as given; a target expires after the
@@ -36,8 +38,8 @@ published states), so that in lockstep the world moves the same whatever the wal
 
 Garbage bytes, bad CRCs and truncated packets are dropped and counted in ``counters``.
 Conventions: ArduPilot steers positive right and reports NED; ``sim.types`` is ENU with steering
-positive left. The twin simulates MANUAL, ACRO and STEERING alike (sticks -> wheel angle and
-throttle), HOLD and GUIDED; other modes are refused.
+positive left. The twin simulates MANUAL, ACRO and STEERING (the steering stick is the wheel
+angle in all three), HOLD and GUIDED; other modes are refused.
 """
 
 from __future__ import annotations
@@ -56,7 +58,8 @@ from sim.types import NEUTRAL, Command, Pose2D, VehicleState
 
 MODE_NAMES: dict[int, str] = dict(mode_mapping_rover)
 MODES: dict[str, int] = {v: k for k, v in MODE_NAMES.items()}
-MANUAL_MODES = {MODES["MANUAL"], MODES["ACRO"], MODES["STEERING"]}
+MANUAL_MODES = {MODES["MANUAL"], MODES["ACRO"], MODES["STEERING"]}  # driven by the sticks
+SPEED_STICK_MODES = {MODES["ACRO"], MODES["STEERING"]}  # throttle stick -> a speed target
 SIMULATED_MODES = MANUAL_MODES | {MODES["HOLD"], MODES["GUIDED"]}
 ARMABLE_MODES = SIMULATED_MODES
 POSITION_MODES = {MODES[m] for m in ("GUIDED", "AUTO", "RTL", "SMART_RTL", "LOITER", "FOLLOW",
@@ -80,6 +83,9 @@ DEFAULT_PARAMS: dict[str, float] = {
     "FS_TIMEOUT": 1.5,  # s the condition must persist before FS_ACTION
     "FS_ACTION": 2.0,  # 0 nothing, else Hold (the twin has no RTL/SmartRTL)
     "WP_SPEED": 2.0,  # m/s; GUIDED speed limit, SET_ATTITUDE_TARGET thrust 1.0 (rover.parm: 5)
+    "CRUISE_SPEED": 2.0,  # m/s at CRUISE_THROTTLE: ACRO/STEERING's full stick (rover.parm: 5)
+    "CRUISE_THROTTLE": 50.0,  # % (rover.parm: 30)
+    "SPEED_MAX": 0.0,  # m/s; ACRO/STEERING's full stick when > 0
     "ATC_ACCEL_MAX": 1.0,  # m/s/s; GUIDED's braking to a stop when ATC_DECEL_MAX is 0
     "ATC_DECEL_MAX": 0.0,  # m/s/s; 0: ATC_ACCEL_MAX (both 0: no limit)
     "ARMING_CHECK": 1.0,  # 0 skips the pre-arm checks
@@ -540,9 +546,14 @@ class MavlinkRover:
     def _output(self, now: float) -> Command:
         v, dt = self._motion()
         if self.armed and self.mode in MANUAL_MODES:
-            self.throttle = self.channel_norm(int(self.params["RCMAP_THROTTLE"]), now)
+            stick = self.channel_norm(int(self.params["RCMAP_THROTTLE"]), now)
             steer = -self.channel_norm(int(self.params["RCMAP_ROLL"]), now) * \
                 self.cfg.steering_max_rad
+            if self.mode in SPEED_STICK_MODES:  # closed loop: the stick asks for a speed
+                speed = stick * self._stick_speed_max()
+                self.throttle = self._feed_forward(speed)
+                return Command(steer, speed)
+            self.throttle = stick
             return Command(steer, self._open_loop(v, dt))
         if self.armed and self.mode == MODES["GUIDED"]:
             g = self._guided_target(now)
@@ -563,6 +574,18 @@ class MavlinkRover:
             return 0.0, 0.0
         dt = 0.0 if self._prev_t is None else max(0.0, s.t - self._prev_t)
         return s.speed_mps, dt
+
+    def _stick_speed_max(self) -> float:
+        """Mode::calc_speed_max: the speed at full stick in ACRO and STEERING."""
+        p = self.params
+        cruise, throttle = p["CRUISE_SPEED"], p["CRUISE_THROTTLE"] / 100.0
+        if not 0.05 <= throttle <= 1.0:
+            top = cruise
+        elif p["SPEED_MAX"] > 0:
+            top = p["SPEED_MAX"]
+        else:
+            top = cruise / throttle
+        return max(0.0, min(30.0, top))
 
     def _open_loop(self, v: float, dt: float) -> float:
         """The speed one step on under open-loop throttle (RoverConfig's fit to SITL): first

@@ -293,6 +293,25 @@ def test_manual_is_open_loop_throttle_with_a_lag_and_coasting_fitted_to_sitl(dev
     assert speed_at(coast, 42.8) == pytest.approx(0.24 * v0 / 11.0, rel=0.15)
 
 
+@pytest.mark.parametrize("mode", [1, 3])  # ACRO, STEERING
+def test_acro_and_steering_close_the_speed_loop_on_the_stick(dev, gcs, mode):
+    """SITL (CRUISE_SPEED 2, CRUISE_THROTTLE 50): RC3 1650 (stick 0.255) held 1.00 m/s in both."""
+    d = dev()
+    g = gcs(d)
+    twin = KinematicTwin(**FAST_CAR)
+    assert g.command(0.0, m.MAV_CMD_DO_SET_MODE, 1, mode) == m.MAV_RESULT_ACCEPTED
+    g.command(0.0, m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    stick = every(1.0, lambda t: g.c.mav.rc_channels_override_send(
+        1, 1, 1500, 65535, 1650, 65535, 65535, 65535, 65535, 65535))
+    log = drive(d, twin, 0.0, 1.0, stick)
+    assert log[-1][1].speed_mps == pytest.approx(dz_norm(1650) * 2.0 / 0.5)  # 1.02 m/s at once
+    assert d.throttle == pytest.approx(log[-1][1].speed_mps / d.cfg.full_throttle_mps)
+    d.set_param("SPEED_MAX", 3.0)  # when set, full stick is SPEED_MAX
+    assert drive(d, twin, 1.0, 1.1, stick)[-1][1].speed_mps == pytest.approx(dz_norm(1650) * 3)
+    d.set_param("CRUISE_THROTTLE", 2.0)  # below 5 %: full stick is CRUISE_SPEED
+    assert drive(d, twin, 1.1, 1.2, stick)[-1][1].speed_mps == pytest.approx(dz_norm(1650) * 2)
+
+
 def test_hold_and_disarm_coast_like_neutral_throttle(dev, gcs):
     d = dev()
     g = gcs(d)

@@ -25,6 +25,8 @@ SITL_PORTS = (5800, 5900)  # SERIAL0/SERIAL1 pairs; instances 20-29 (lead's: 576
 SITL_DIFFERENCES = {
     "FS_GCS_ENABLE": "the twin enables the GCS failsafe; ArduPilot ships it off",
     "WP_SPEED": "Rover's default is 2 m/s; the SITL's rover.parm sets 5",
+    "CRUISE_SPEED": "Rover's default is 2 m/s; the SITL's rover.parm sets 5",
+    "CRUISE_THROTTLE": "Rover's default is 50 %; the SITL's rover.parm sets 30",
     **{f"RC{n}_{k}": "the SITL's rover.parm sets 1000-2000 us; Rover's default is 1100-1900"
        for n in (1, 3) for k in ("MIN", "MAX")},
 }
