@@ -1,5 +1,6 @@
 """The MAVLink backend against the twin's mock ArduPilot Rover over real UDP loopback."""
 
+import contextlib
 import json
 import math
 import socket
@@ -114,6 +115,25 @@ def test_a_foreign_gcs_sysid_refuses_the_drive(rover, bridge):
         bridge("mavlink", rover_url(rig))
 
 
+def test_the_overspeed_guard_stops_a_runaway_on_the_twin(rover, bridge):
+    """The twin side of tests/sitl's runaway: open-loop throttle with a wrong calibration (the
+    car is far faster than the bridge thinks), under a limit the twin's car can exceed."""
+    rig = rover(params={"RC3_DZ": 0})
+    v = bridge("mavlink", rover_url(rig), limits={"speed_max_mps": 0.6},
+               mavlink={"command_style": "rc_override", "rc_full_throttle_mps": 1.0})
+    v.arm()
+    end = time.monotonic() + 10.0
+    while time.monotonic() < end and not v.telemetry().estop:
+        with contextlib.suppress(NotReadyError):
+            v.command(0.0, 0.6)  # 60 % throttle: the mock's car heads for 12 m/s
+        time.sleep(0.02)
+    tel = v.telemetry()
+    assert tel.estop and tel.estop_reason.startswith("overspeed: measured"), tel
+    assert wait_for(lambda: not rig.device.armed, 1.0)  # forced disarm
+    with pytest.raises(NotReadyError, match="e-stop"):
+        v.command(0.0, 0.6)
+
+
 def test_preconditions_are_explained(rover, bridge):
     rig = rover()
     v = bridge("mavlink", rover_url(rig))
@@ -223,8 +243,8 @@ def test_no_motion_after_reconnect_without_rearm(rover, bridge):
     rig.start()
     assert wait_for(lambda: v.telemetry().link_ok, 1.5)
     assert wait_for(lambda: not rig.device.armed, 1.0)  # the bridge disarmed it on return
-    t_back = time.monotonic()
     coasting = rig.output.speed_mps  # disarmed, it coasts down; nothing may push it again
+    t_back = time.monotonic()
     for _ in range(10):  # the agent keeps commanding: refused, nothing moves
         with pytest.raises(NotReadyError, match="arm"):
             v.command(0.0, 1.0)
