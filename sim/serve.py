@@ -147,8 +147,9 @@ class Server:
     def device_t(self) -> float:
         """The devices' clock in lockstep: the wall clock. The world moves in simulated time,
         but the bus peers' timers (the bridge's heartbeats, resends and watchdog, the firmware's
-        GUID_TIMEOUT, GCS failsafe and VESC app timeout) all run on the wall clock: a device on
-        simulated time would see a twin running 5x faster than real time miss heartbeats."""
+        fixed 3 s GUIDED target timeout, GCS failsafe and VESC app timeout) all run on the wall
+        clock: a device on simulated time would see a twin running 5x faster than real time
+        miss heartbeats."""
         return self._clock() - self._lockstep_t0
 
     def idle(self) -> None:
