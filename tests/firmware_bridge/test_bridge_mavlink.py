@@ -243,13 +243,15 @@ def test_no_motion_after_reconnect_without_rearm(rover, bridge):
     rig.start()
     assert wait_for(lambda: v.telemetry().link_ok, 1.5)
     assert wait_for(lambda: not rig.device.armed, 1.0)  # the bridge disarmed it on return
-    coasting = rig.output.speed_mps  # disarmed, it coasts down; nothing may push it again
+    coasting = rig.truth.speed_mps  # disarmed, the car coasts down; nothing may push it again
     t_back = time.monotonic()
     for _ in range(10):  # the agent keeps commanding: refused, nothing moves
         with pytest.raises(NotReadyError, match="arm"):
             v.command(0.0, 1.0)
+        assert not rig.device.armed and rig.device.throttle == 0.0
         time.sleep(0.02)
-    assert rig.wait_until(lambda c: c.speed_mps > coasting + 1e-6, 0.1, after=t_back) is None
+    after = [truth.speed_mps for t, _, truth in list(rig.log) if t >= t_back]
+    assert after and max(after) <= coasting + 1e-9  # the car's own speed only falls
     v.arm()
     v.command(0.0, 1.0)
     assert rig.wait_until(lambda c: c.speed_mps > 0.5, 1.0)
