@@ -6,7 +6,7 @@ DENSITY ?= crowd
 STAMP := $(VENV)/.installed
 
 .PHONY: demo demo-expert test lint models router routers selective crossq paper-tables bench \
-	clean venv
+	clean venv triton-venv kserve-venv test-triton test-kserve
 
 venv: $(STAMP)
 
@@ -75,6 +75,31 @@ REUSE ?= 0
 paper-tables: $(STAMP)
 	$(PY) -m sim paper-tables --models models/default --out docs/results.md --plots docs/results --episodes $(EPISODES) --seeds $(SEEDS) --workers 2 $(if $(filter 1,$(REUSE)),--reuse)
 
+# The fleet's cloud (docs/fleet.md). A real tritonserver (nvidia-pytriton's wheel bundles one with
+# the python backend; numpy < 2) and the kserve SDK (protobuf < 7) cannot share the project's venv:
+# each gets its own; the tests run in the project's venv and find them (offboard/serving/tritonserver.py).
+TRITON_VENV := .venv-triton
+KSERVE_VENV := .venv-kserve
+
+$(TRITON_VENV)/.installed:
+	$(PYTHON) -m venv $(TRITON_VENV)
+	$(TRITON_VENV)/bin/pip install -q 'nvidia-pytriton>=0.5' 'onnxruntime>=1.17'
+	touch $@
+
+$(KSERVE_VENV)/.installed:
+	$(PYTHON) -m venv $(KSERVE_VENV)
+	$(KSERVE_VENV)/bin/pip install -q 'kserve>=0.13'
+	touch $@
+
+triton-venv: $(TRITON_VENV)/.installed
+kserve-venv: $(KSERVE_VENV)/.installed
+
+test-triton: $(STAMP) $(TRITON_VENV)/.installed
+	UNILCD_TRITON_VENV=$(abspath $(TRITON_VENV)) $(PY) -m pytest -q -p no:cacheprovider -m triton -rs tests/offboard/serving
+
+test-kserve: $(STAMP) $(KSERVE_VENV)/.installed
+	UNILCD_KSERVE_PYTHON=$(abspath $(KSERVE_VENV))/bin/python $(PY) -m pytest -q -p no:cacheprovider -m kserve -rs tests/offboard/serving
+
 lint: $(STAMP)
 	$(PY) -m ruff check .
 
@@ -84,4 +109,4 @@ bench: $(STAMP)
 	$(PY) -m sim bench --density crowd --steps 500
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(TRITON_VENV) $(KSERVE_VENV) build *.egg-info

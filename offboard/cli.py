@@ -20,6 +20,8 @@ COMMAND_MODULES = {
     "serve": "offboard.serving.cli",
     "bench": "offboard.serving.cli",
     "metrics": "offboard.serving.cli",
+    "export-triton": "offboard.serving.export_cli",
+    "export-kserve": "offboard.serving.export_cli",
     "collect": "offboard.collect",
     "train-policies": "offboard.train",
     "export": "offboard.export",

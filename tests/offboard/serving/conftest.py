@@ -34,3 +34,16 @@ def serve(models) -> Iterator[Callable[..., InferenceServer]]:
     yield start
     for s in started:
         s.stop(grace=0)
+
+
+OPT_IN_MARKERS = ("triton", "kserve")  # need a peer installed beside the project's venv
+
+
+def pytest_collection_modifyitems(config, items):
+    """Opt-in markers run only when ``-m`` names them (`make test-triton`, `make test-kserve`)."""
+    wanted = config.getoption("markexpr") or ""
+    for item in items:
+        for marker in OPT_IN_MARKERS:
+            if marker in item.keywords and marker not in wanted:
+                item.add_marker(pytest.mark.skip(reason=f"opt-in: run with -m {marker} "
+                                                        f"(make test-{marker})"))
