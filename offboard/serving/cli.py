@@ -104,6 +104,9 @@ def _register_serve(subparsers) -> None:
                    help="largest request accepted (default: the largest valid request + 64 KiB)")
     p.add_argument("--log-every", type=_nonneg_float, default=60.0, metavar="S",
                    help="log a counters line every S seconds (default 60; 0: never)")
+    p.add_argument("--reject-log-every", type=_nonneg_float, default=5.0, metavar="S",
+                   help="log rejected requests at most once per cause every S seconds, with "
+                        "counts (default 5)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.set_defaults(func=_serve)
 
@@ -125,7 +128,7 @@ def _serve(args: argparse.Namespace) -> int:
         else (), tls_cert=Path(args.tls_cert) if args.tls_cert else None,
         tls_key=Path(args.tls_key) if args.tls_key else None,
         max_message_bytes=args.max_message_bytes, workers=args.workers,
-        log_every_s=args.log_every)
+        log_every_s=args.log_every, reject_log_every_s=args.reject_log_every)
     try:
         server = InferenceServer.from_bundle(args.models or default_models_dir(), config)
         server.start()
@@ -271,6 +274,9 @@ def _metrics(args: argparse.Namespace) -> int:
           f"{','.join(snap['server']['models'])}")
     print(f"requests {snap['requests']}  ok {snap['ok']}  rejected {snap['rejected']} "
           f"{ {k: v for k, v in snap['rejects'].items() if v} }  errors {snap['errors']}")
+    causes = snap.get("reject_causes") or {}
+    if causes:
+        print("rejected by cause: " + ", ".join(f"{k} {v}" for k, v in causes.items()))
     print(f"latency p50 {lat['p50_ms']} ms  p99 {lat['p99_ms']} ms  max {lat['max_ms']} ms")
     for name, m in snap["models"].items():
         print(f"{name}: {m['requests']} requests, {m['batches']} batches, mean batch "

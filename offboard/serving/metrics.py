@@ -64,6 +64,7 @@ class Metrics:
         self.ok = 0
         self.control_requests = 0  # health and metadata RPCs
         self.rejects: Counter[str] = Counter()
+        self.reject_causes: Counter[str] = Counter()  # finer: what exactly was wrong
         self.errors = 0  # internal failures (a model that raised)
         self.latency = Histogram()  # ModelInfer handler time, successes only
         self.models: dict[str, dict[str, Any]] = defaultdict(
@@ -85,9 +86,10 @@ class Metrics:
             self.ok += 1
             self.latency.add(seconds * 1e3)
 
-    def reject(self, reason: str) -> None:
+    def reject(self, reason: str, cause: str | None = None) -> None:
         with self._lock:
             self.rejects[reason] += 1
+            self.reject_causes[cause or reason] += 1
 
     def error(self) -> None:
         with self._lock:
@@ -112,6 +114,7 @@ class Metrics:
                 "control_requests": self.control_requests,
                 "rejected": sum(self.rejects.values()),
                 "rejects": {r: self.rejects.get(r, 0) for r in REJECT_REASONS},
+                "reject_causes": dict(sorted(self.reject_causes.items())),
                 "errors": self.errors,
                 "batches": batches,
                 "rows": rows,

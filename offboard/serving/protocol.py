@@ -28,17 +28,20 @@ MODEL_VERSION = "1"
 
 
 class InferError(Exception):
-    """A request the server refuses; ``reason`` labels the metrics counter."""
+    """A request the server refuses; ``reason`` labels the metrics counter (a gRPC status
+    family), ``cause`` what exactly was wrong (the log and ``reject_causes`` count by it)."""
 
-    def __init__(self, code: grpc.StatusCode, message: str, reason: str = "invalid_argument"):
+    def __init__(self, code: grpc.StatusCode, message: str, reason: str = "invalid_argument",
+                 cause: str | None = None):
         super().__init__(message)
         self.code = code
         self.message = message
         self.reason = reason
+        self.cause = cause or reason
 
 
-def invalid(message: str) -> InferError:
-    return InferError(grpc.StatusCode.INVALID_ARGUMENT, message)
+def invalid(message: str, cause: str = "invalid_argument") -> InferError:
+    return InferError(grpc.StatusCode.INVALID_ARGUMENT, message, cause=cause)
 
 
 @dataclass(frozen=True)
@@ -75,11 +78,11 @@ def decode_inputs(request: pb.ModelInferRequest, sig: Signature, max_batch: int
     """Validate the request's tensors against ``sig``; returns (feeds in graph dtypes, rows)."""
     got = [t.name for t in request.inputs]
     if sorted(got) != sorted(sig.input_names):
-        raise invalid(f"model '{sig.name}' takes inputs {sig.input_names}, got {got}")
+        raise invalid(f"model '{sig.name}' takes inputs {sig.input_names}, got {got}", "input_names")
     raw = request.raw_input_contents
     if raw and len(raw) != len(request.inputs):
         raise invalid(f"raw_input_contents has {len(raw)} entries for {len(request.inputs)} "
-                      "inputs: send one blob per input, in the order of 'inputs'")
+                      "inputs: send one blob per input, in the order of 'inputs'", "raw_count")
     specs = {t.name: t for t in sig.inputs}
     feeds: dict[str, np.ndarray] = {}
     rows = -1
@@ -89,32 +92,32 @@ def decode_inputs(request: pb.ModelInferRequest, sig: Signature, max_batch: int
         accepted = ACCEPTED_WIRE[spec.dtype]
         if tensor.datatype not in accepted:
             raise invalid(f"{where}: datatype {tensor.datatype!r} not accepted; "
-                          f"send one of {list(accepted)}")
+                          f"send one of {list(accepted)}", "datatype")
         shape = tuple(tensor.shape)
         if len(shape) != len(spec.shape) or shape[1:] != spec.shape[1:]:
             raise invalid(f"{where}: shape {list(shape)} does not match {list(spec.shape)} "
-                          "(-1 is the batch)")
+                          "(-1 is the batch)", "shape")
         if not 1 <= shape[0] <= max_batch:
             raise invalid(f"{where}: batch {shape[0]} outside 1..{max_batch} "
-                          "(the server's max batch)")
+                          "(the server's max batch)", "batch")
         if rows not in (-1, shape[0]):
-            raise invalid(f"{where}: batch {shape[0]} differs from the other inputs' {rows}")
+            raise invalid(f"{where}: batch {shape[0]} differs from the other inputs' {rows}", "batch")
         rows = shape[0]
         wire = WIRE_DTYPES[tensor.datatype]
         count = math.prod(shape)
         if raw:
             if tensor.HasField("contents"):
-                raise invalid(f"{where}: both raw_input_contents and contents are set; use one")
+                raise invalid(f"{where}: both raw_input_contents and contents are set; use one", "contents")
             blob = raw[i]
             if len(blob) != count * wire.itemsize:
                 raise invalid(f"{where}: {len(blob)} bytes of raw content, expected "
-                              f"{count * wire.itemsize} ({list(shape)} x {tensor.datatype})")
+                              f"{count * wire.itemsize} ({list(shape)} x {tensor.datatype})", "byte_count")
             array = np.frombuffer(blob, dtype=wire, count=count)
         else:
             array = _typed_contents(tensor, wire, count, where)
         array = array.reshape(shape).astype(_GRAPH_DTYPES[spec.dtype])  # a fresh, owned copy
         if array.dtype.kind == "f" and not np.isfinite(array).all():
-            raise invalid(f"{where}: contains NaN or infinite values")
+            raise invalid(f"{where}: contains NaN or infinite values", "non_finite")
         feeds[tensor.name] = array
     return feeds, rows
 
@@ -125,9 +128,9 @@ def _typed_contents(tensor, wire: np.dtype, count: int, where: str) -> np.ndarra
     elif tensor.datatype == "INT64":
         values = tensor.contents.int64_contents
     else:
-        raise invalid(f"{where}: {tensor.datatype} must be sent in raw_input_contents")
+        raise invalid(f"{where}: {tensor.datatype} must be sent in raw_input_contents", "contents")
     if len(values) != count:
-        raise invalid(f"{where}: {len(values)} values in contents, expected {count}")
+        raise invalid(f"{where}: {len(values)} values in contents, expected {count}", "contents")
     return np.asarray(values, dtype=wire)
 
 
@@ -138,7 +141,7 @@ def requested_outputs(request: pb.ModelInferRequest, sig: Signature) -> list[str
     unknown = [n for n in names if n not in sig.output_names]
     if unknown or len(set(names)) != len(names):
         raise invalid(f"requested outputs {names}: model '{sig.name}' has "
-                      f"{sig.output_names} (each at most once)")
+                      f"{sig.output_names} (each at most once)", "outputs")
     return names
 
 

@@ -27,6 +27,7 @@ import numpy as np
 from offboard.serving import batching
 from offboard.serving.auth import TokenAuthInterceptor
 from offboard.serving.metrics import Metrics
+from offboard.serving.reject_log import DEFAULT_EVERY_S, RejectLog
 from offboard.serving.protocol import (
     MODEL_VERSION,
     InferError,
@@ -73,6 +74,7 @@ class ServerConfig:
     max_message_bytes: int | None = None  # None: the largest valid request + 64 KiB
     workers: int | None = None  # RPC threads (= max concurrent RPCs); None: from max_queue
     log_every_s: float = 60.0  # periodic summary log line; 0 disables
+    reject_log_every_s: float = DEFAULT_EVERY_S  # one log line per rejection cause per interval
 
     def validate(self) -> None:
         if not 0 <= self.port <= 65535:
@@ -82,6 +84,8 @@ class ServerConfig:
                 raise ServingError(f"{name.replace('_', '-')} must be >= 1")
         if self.max_delay_ms < 0:
             raise ServingError("max-delay-ms must be >= 0")
+        if self.reject_log_every_s < 0:
+            raise ServingError("reject-log-every must be >= 0")
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ServingError("TLS needs both --tls-cert and --tls-key")
 
@@ -143,7 +147,7 @@ class InferenceServer:
         self.port: int | None = None
         self._server: grpc.Server | None = None
         self._stop_logging = threading.Event()
-        self._warned: dict[str, float] = {}
+        self.reject_log = RejectLog(log, cfg.reject_log_every_s)
 
     @classmethod
     def from_bundle(cls, bundle_dir: str | Path, config: ServerConfig | None = None
@@ -170,13 +174,13 @@ class InferenceServer:
         ]
         interceptors = []
         if cfg.tokens:
-            interceptors.append(TokenAuthInterceptor(
-                cfg.tokens, on_reject=lambda: self.metrics.reject("unauthenticated")))
+            interceptors.append(TokenAuthInterceptor(cfg.tokens, on_reject=lambda: self.rejected(
+                "unauthenticated", "unauthenticated", "missing or invalid bearer token")))
         self._executor = ThreadPoolExecutor(self.workers, thread_name_prefix="rpc")
         server = grpc.server(self._executor, interceptors=interceptors, options=options,
                              maximum_concurrent_rpcs=self.workers)
-        pb_grpc.add_GRPCInferenceServiceServicer_to_server(_InferenceServicer(self), server)
-        mpb_grpc.add_ServingMetricsServicer_to_server(_MetricsServicer(self), server)
+        _add_service(server, pb, "GRPCInferenceService", _InferenceServicer(self), self)
+        _add_service(server, mpb, "ServingMetrics", _MetricsServicer(self), self)
         bind = f"[{cfg.host}]:{cfg.port}" if ":" in cfg.host else f"{cfg.host}:{cfg.port}"
         try:
             if cfg.tls_cert is not None:
@@ -214,6 +218,7 @@ class InferenceServer:
             self._executor.shutdown(wait=False)
         for b in self.batchers.values():
             b.close()
+        self.reject_log.flush()
         log.info("stopped; %s", self.metrics.summary_line())
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -265,22 +270,22 @@ class InferenceServer:
     def _log_loop(self) -> None:
         last = -1
         while not self._stop_logging.wait(self.config.log_every_s):
+            self.reject_log.flush()
             if self.metrics.requests != last:
                 last = self.metrics.requests
                 log.info("%s", self.metrics.summary_line())
 
-    def warn_limited(self, reason: str, message: str, every_s: float = 5.0) -> None:
-        """Log a rejected request, at most once per reason every ``every_s`` seconds."""
-        now = time.monotonic()
-        if now - self._warned.get(reason, -every_s) >= every_s:
-            self._warned[reason] = now
-            log.warning("rejected (%s): %s", reason, message)
+    def rejected(self, reason: str, cause: str, message: str) -> None:
+        """Count a refused request (``reason``: the status family, ``cause``: what was wrong) and
+        log it at most once per cause per interval, with counts; never a traceback."""
+        self.metrics.reject(reason, cause)
+        self.reject_log.note(cause, message)
 
     def model(self, name: str, version: str) -> ServedModel:
         if name not in self.models:
-            raise invalid(f"unknown model '{name}'; this server serves {sorted(self.models)}")
+            raise invalid(f"unknown model '{name}'; this server serves {sorted(self.models)}", "unknown_model")
         if version not in ("", MODEL_VERSION):
-            raise invalid(f"model '{name}' has only version '{MODEL_VERSION}', not '{version}'")
+            raise invalid(f"model '{name}' has only version '{MODEL_VERSION}', not '{version}'", "unknown_version")
         return self.models[name]
 
 
@@ -340,7 +345,7 @@ class _InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             size = request.ByteSize()
             if size > s.max_message_bytes:
                 raise invalid(f"request is {size} bytes; this server takes at most "
-                              f"{s.max_message_bytes} (max batch {s.config.max_batch})")
+                              f"{s.max_message_bytes} (max batch {s.config.max_batch})", "too_large")
             model = s.model(request.model_name, request.model_version)
             feeds, rows = decode_inputs(request, model.signature, s.config.max_batch)
             names = requested_outputs(request, model.signature)
@@ -349,15 +354,13 @@ class _InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
                                     on_item=lambda item: _cancel_on_close(context, batcher, item))
             response = encode_response(request, model.signature, names, outputs)
         except InferError as e:
-            s.metrics.reject(e.reason)
-            s.warn_limited(e.reason, e.message)
+            s.rejected(e.reason, e.cause, e.message)
             code, message = e.code, e.message
         except batching.BatchError as e:
             code, reason = _BATCH_ERRORS[type(e)]
             message = str(e)
             if reason:
-                s.metrics.reject(reason)
-                s.warn_limited(reason, message)
+                s.rejected(reason, reason, message)
             if isinstance(e, batching.RunFailed):
                 s.metrics.error()
         except Exception:  # never let one request take the server down
@@ -377,6 +380,58 @@ class _MetricsServicer(mpb_grpc.ServingMetricsServicer):
     def GetMetrics(self, request, context):
         self.s.metrics.control()
         return mpb.MetricsResponse(json=json.dumps(self.s.snapshot()))
+
+
+class _Undecodable:
+    """What a request that is not a valid protobuf message deserializes to: answered
+    INVALID_ARGUMENT by the servicer (gRPC's own handling logs a traceback per request)."""
+
+    __slots__ = ("type_name", "error")
+
+    def __init__(self, type_name: str, error: str) -> None:
+        self.type_name = type_name
+        self.error = error
+
+
+def _lenient(message_class) -> Callable[[bytes], object]:
+    from google.protobuf.message import DecodeError
+
+    def parse(data: bytes):
+        try:
+            return message_class.FromString(data)
+        except DecodeError as e:
+            return _Undecodable(message_class.DESCRIPTOR.full_name, str(e))
+
+    return parse
+
+
+def _refusing_undecodable(method, server: InferenceServer):
+    def handle(request, context):
+        if isinstance(request, _Undecodable):
+            message = f"the request is not a valid {request.type_name} message"
+            server.rejected("invalid_argument", "undecodable", message)
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, message)
+        return method(request, context)
+
+    return handle
+
+
+def _add_service(grpc_server: grpc.Server, module, service: str, servicer,
+                 server: InferenceServer) -> None:
+    """Register every RPC of ``service`` (from the generated module's descriptor), as the
+    generated add_*_to_server does, but with deserializers that do not raise."""
+    descriptor = module.DESCRIPTOR.services_by_name[service]
+    handlers = {}
+    for method in descriptor.methods:
+        request_class = getattr(module, method.input_type.name)
+        response_class = getattr(module, method.output_type.name)
+        handlers[method.name] = grpc.unary_unary_rpc_method_handler(
+            _refusing_undecodable(getattr(servicer, method.name), server),
+            request_deserializer=_lenient(request_class),
+            response_serializer=response_class.SerializeToString)
+    grpc_server.add_generic_rpc_handlers(
+        (grpc.method_handlers_generic_handler(descriptor.full_name, handlers),))
+    grpc_server.add_registered_method_handlers(descriptor.full_name, handlers)
 
 
 def _deadline(context: grpc.ServicerContext) -> float | None:

@@ -87,12 +87,14 @@ def test_malformed_requests_and_random_bytes_do_not_hurt_the_server(serve, model
     # undecodable protobuf bytes straight to the method
     raw = grpc.insecure_channel(server.address).unary_unary(
         "/inference.GRPCInferenceService/ModelInfer")
+    undecodable = 0
     for _ in range(300):
         try:
             raw(rng.bytes(int(rng.integers(0, 2000))), timeout=5)
         except grpc.RpcError as e:
-            # gRPC itself answers INTERNAL ("Exception deserializing request!") before our code
-            assert e.code() in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.INTERNAL)
+            # the server's lenient deserializer answers it (not gRPC's INTERNAL + traceback)
+            assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e
+            undecodable += 1
 
     # random bytes, HTTP/1 and broken HTTP/2 at the TCP port
     preface = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
@@ -116,7 +118,8 @@ def test_malformed_requests_and_random_bytes_do_not_hurt_the_server(serve, model
     assert stub.ServerLive(pb.ServerLiveRequest(), timeout=5).live
     snap = server.snapshot()
     assert snap["errors"] == 0
-    assert snap["rejects"]["invalid_argument"] == codes["INVALID_ARGUMENT"]
+    assert snap["rejects"]["invalid_argument"] == codes["INVALID_ARGUMENT"] + undecodable
+    assert sum(snap["reject_causes"].values()) == snap["rejected"]
 
 
 def _collect(futures: list, codes: dict[str, int]) -> None:
