@@ -27,7 +27,6 @@ import numpy as np
 from offboard.serving import batching
 from offboard.serving.auth import TokenAuthInterceptor
 from offboard.serving.metrics import Metrics
-from offboard.serving.reject_log import DEFAULT_EVERY_S, RejectLog
 from offboard.serving.protocol import (
     MODEL_VERSION,
     InferError,
@@ -38,6 +37,7 @@ from offboard.serving.protocol import (
     requested_outputs,
     tensor_metadata,
 )
+from offboard.serving.reject_log import DEFAULT_EVERY_S, RejectLog
 from offboard.serving.tls import read_pem
 from onboard.bundle import BundleError, ModelSpec, load_bundle
 from onboard.inference import OnnxModel
