@@ -10,6 +10,7 @@ started in a subprocess (its own interpreter, so server and cars do not share a 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import subprocess
@@ -20,6 +21,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import grpc
 import numpy as np
@@ -54,6 +56,8 @@ class BenchConfig:
     models_dir: str | None = None
     synthetic_head: str = "small"
     server_args: list[str] = field(default_factory=list)
+    server: str = "offboard"  # or "triton": a tritonserver on an export of models_dir
+    triton_options: Any = None  # offboard.serving.triton.TritonOptions for server="triton"
 
 
 def default_models_dir() -> Path:
@@ -149,10 +153,56 @@ def run_bench(cfg: BenchConfig, progress: Callable[[float, int], None] | None = 
     """Run the benchmark; returns the RESULT_KEYS plus an 'info' dict."""
     if cfg.cars < 1 or cfg.seconds <= 0 or cfg.rate_hz < 0:
         raise BenchError("need --cars >= 1, --seconds > 0 and --rate >= 0")
+    if cfg.address is None and cfg.server == "triton":
+        with _local_triton(cfg) as triton:
+            return _run(cfg, triton.grpc_address, progress,
+                        lambda _probe: triton_metrics(triton.metrics_port))
     if cfg.address is None:
         with _local_server(cfg) as server:
             return _run(cfg, server.address, progress)
     return _run(cfg, cfg.address, progress)
+
+
+@contextlib.contextmanager
+def _local_triton(cfg: BenchConfig):
+    """A tritonserver (offboard/serving/tritonserver.py) on an export of the bundle; the python
+    backend unless the install has the onnxruntime one."""
+    from offboard.serving.triton import TritonOptions, export_triton
+    from offboard.serving.tritonserver import TritonNotFound, TritonProcess, find_tritonserver
+
+    try:
+        install = find_tritonserver()
+    except TritonNotFound as e:
+        raise BenchError(str(e)) from None
+    options = cfg.triton_options or TritonOptions()
+    if install.backends is None or not (install.backends / "onnxruntime").is_dir():
+        options = dataclasses.replace(options, backend="python")
+    models = Path(cfg.models_dir) if cfg.models_dir else default_models_dir()
+    with tempfile.TemporaryDirectory(prefix="unilcd-bench-triton-") as tmp:
+        export_triton(models, Path(tmp) / "repo", options)
+        with TritonProcess(Path(tmp) / "repo", install) as triton:
+            yield triton
+
+
+def triton_metrics(port: int, timeout_s: float = 5.0) -> dict | None:
+    """Triton's Prometheus counters as the bits of GetMetrics that bench reads (per model
+    'batches' = executions, 'rows' = inferences), or None."""
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=timeout_s) as r:
+            text = r.read().decode()
+    except OSError:
+        return None
+    models: dict[str, dict[str, float]] = {}
+    for line in text.splitlines():
+        for metric, key in (("nv_inference_exec_count", "batches"),
+                            ("nv_inference_count", "rows")):
+            if line.startswith(metric + "{"):
+                labels, value = line[len(metric) + 1:].rsplit("} ", 1)
+                name = labels.split('model="', 1)[1].split('"', 1)[0]
+                models.setdefault(name, {})[key] = float(value)
+    return {"models": models}
 
 
 @contextlib.contextmanager
@@ -179,7 +229,8 @@ def _local_server(cfg: BenchConfig) -> Iterator[LocalServer]:
             server.stop()
 
 
-def _run(cfg: BenchConfig, address: str, progress) -> dict:
+def _run(cfg: BenchConfig, address: str, progress,
+         metrics: Callable[[CloudClient], dict | None] | None = None) -> dict:
     def client() -> CloudClient:
         return CloudClient(address, model=cfg.model, fp16=cfg.fp16, token=cfg.token,
                            tls_ca=cfg.tls_ca, tls=cfg.tls_ca is not None,
@@ -234,7 +285,7 @@ def _run(cfg: BenchConfig, address: str, progress) -> dict:
     def sample_metrics(key: str, at: float) -> None:
         time.sleep(max(0.0, at - time.monotonic()))
         try:
-            metrics_at[key] = fetch_metrics(probe)
+            metrics_at[key] = (metrics or fetch_metrics)(probe)
         except grpc.RpcError:
             metrics_at[key] = None
 

@@ -158,13 +158,20 @@ def _register_bench(subparsers) -> None:
                     "round-trip time at the client. Without --address it starts its own server "
                     "(models/default, or a synthetic bundle if there is none). --json prints "
                     '{"p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch"}.')
-    p.add_argument("--cars", type=_positive_int, default=1, help="concurrent cars (default 1)")
+    p.add_argument("--cars", "--clients", dest="cars", type=_positive_int, default=1,
+                   help="concurrent cars, one connection each (default 1)")
     p.add_argument("--rate", type=_nonneg_float, default=20.0, metavar="HZ",
                    help="requests per second per car (default 20; 0: back-to-back)")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="each car sends its next request when the reply comes (= --rate 0)")
     p.add_argument("--seconds", type=_nonneg_float, default=10.0, help="measured seconds")
     p.add_argument("--warmup", type=_nonneg_float, default=1.0, metavar="S",
                    help="unmeasured seconds first (default 1)")
     p.add_argument("--address", help="server to measure (default: start one)")
+    p.add_argument("--server", default="offboard", metavar="KIND[:ADDRESS]",
+                   help="offboard (default: starts `offboard serve`) or triton (starts a "
+                        "tritonserver on an export of --models, docs/fleet.md); with :ADDRESS, "
+                        "measure that running v2 server instead (= --address)")
     _add_client_options(p)
     p.add_argument("--model", default="cloud_head", choices=["cloud_head", "cloud_raw"])
     p.add_argument("--fp32", action="store_true", help="send FP32 instead of FP16")
@@ -178,6 +185,8 @@ def _register_bench(subparsers) -> None:
     g.add_argument("--max-delay-ms", type=_nonneg_float, help="server --max-delay-ms")
     g.add_argument("--max-queue", type=_positive_int, help="server --max-queue")
     g.add_argument("--threads", type=_positive_int, help="server --threads")
+    g.add_argument("--instances", type=_positive_int,
+                   help="server --instances (Triton: instance_group count)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show progress on stderr (default: when stderr is a terminal)")
@@ -190,8 +199,17 @@ def _bench(args: argparse.Namespace) -> int:
 
     if args.seconds <= 0:
         raise CommandError("--seconds must be > 0")
+    kind, _, address = args.server.partition(":")
+    if kind not in ("offboard", "triton"):
+        raise CommandError(f"--server {args.server!r}: the kind is offboard or triton")
+    if address:
+        if args.address and args.address != address:
+            raise CommandError("--server KIND:ADDRESS and --address name two servers")
+        args.address = address
+    if args.closed_loop:
+        args.rate = 0.0
     server_args = []
-    for flag in ("max_batch", "max_delay_ms", "max_queue", "threads"):
+    for flag in ("max_batch", "max_delay_ms", "max_queue", "threads", "instances"):
         value = getattr(args, flag)
         if value is not None:
             if args.address:
@@ -205,7 +223,8 @@ def _bench(args: argparse.Namespace) -> int:
                       tls_server_name=args.tls_server_name, model=args.model,
                       fp16=not args.fp32, timeout_s=args.timeout_ms / 1e3, warmup_s=args.warmup,
                       models_dir=args.models, synthetic_head=args.synthetic_head,
-                      server_args=server_args)
+                      server_args=server_args, server=kind,
+                      triton_options=_triton_options(args) if kind == "triton" else None)
     show = sys.stderr.isatty() if args.progress is None else args.progress
     try:
         result = run_bench(cfg, _progress_bar(args.warmup + args.seconds) if show else None)
@@ -225,6 +244,20 @@ def _bench(args: argparse.Namespace) -> int:
         if info["last_error"]:
             print(f"last error: {info['last_error']}")
     return 0
+
+
+def _triton_options(args: argparse.Namespace):
+    """bench's server knobs as the Triton export's (the same meaning, docs/fleet.md)."""
+    from offboard.serving.triton import TritonOptions
+
+    if args.threads is not None:
+        raise CommandError("--threads applies to `offboard serve`; Triton's python backend "
+                           "reads UNILCD_ORT_THREADS")
+    options = TritonOptions()
+    return TritonOptions(
+        max_batch=args.max_batch or options.max_batch,
+        queue_delay_us=round(1000 * args.max_delay_ms) if args.max_delay_ms else 0,
+        max_queue=args.max_queue or options.max_queue, instances=args.instances or 1)
 
 
 def _progress_bar(total_s: float):

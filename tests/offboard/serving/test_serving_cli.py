@@ -79,3 +79,59 @@ def test_bench_starts_its_own_server(bundle_dir, capsys):
                  "--models", str(bundle_dir), "--max-batch", "4", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "1 car(s) at 40.0 Hz" in out and "errors 0" in out
+
+
+def test_bench_clients_closed_loop_is_rate_zero(bundle_dir, capsys):
+    assert main(["bench", "--clients", "2", "--closed-loop", "--seconds", "1", "--warmup", "0.2",
+                 "--models", str(bundle_dir), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "2 car(s) at max Hz" in out and "errors 0" in out
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["bench", "--server", "mlserver"], "the kind is offboard or triton"),
+    (["bench", "--server", "triton:127.0.0.1:1", "--address", "127.0.0.1:2"], "two servers"),
+    (["bench", "--server", "triton", "--threads", "2"], "UNILCD_ORT_THREADS"),
+    (["bench", "--server", "triton:127.0.0.1:1", "--max-batch", "4"],
+     "cannot be used with --address"),
+])
+def test_bench_server_choice_errors(argv, words, capsys):
+    assert main(argv) == 2
+    line = one_line_error(capsys)
+    assert words in line, line
+
+
+def test_triton_metrics_reads_prometheus_counters():
+    """bench's mean batch for Triton: inferences / executions per model, from its metrics port."""
+    import http.server
+    import threading
+
+    from offboard.serving.bench import _mean_batch, triton_metrics
+
+    pages = iter([
+        '# HELP nv_inference_count x\nnv_inference_count{model="cloud_head",version="1"} 10\n'
+        'nv_inference_exec_count{model="cloud_head",version="1"} 10\n'
+        'nv_inference_count{model="cloud_raw",version="1"} 3\n',
+        'nv_inference_count{model="cloud_head",version="1"} 130\n'
+        'nv_inference_exec_count{model="cloud_head",version="1"} 50\n'])
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            body = next(pages).encode()
+            self.send_response(200)
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    httpd = http.server.HTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    try:
+        start, end = triton_metrics(httpd.server_port), triton_metrics(httpd.server_port)
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+    assert start["models"]["cloud_raw"] == {"rows": 3.0}
+    assert _mean_batch(start, end, "cloud_head") == 3.0  # 120 rows in 40 executions
+    assert triton_metrics(httpd.server_port, timeout_s=0.5) is None  # closed: no metrics
