@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from offboard.cli import CommandError
+from offboard.errors import CommandError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
