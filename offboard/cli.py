@@ -28,6 +28,7 @@ COMMAND_MODULES = {
     "train-router": "offboard.train_router",
     "train-selective-query": "offboard.train_selective",
     "tune-router": "offboard.tune_router",
+    "tune-baselines": "offboard.tune_baselines",
 }
 
 

@@ -328,7 +328,7 @@ def register(sub) -> None:
                         "for routers/NAME.onnx (ablations the evaluation suite runs)")
     p.add_argument("--no-tune", action="store_true",
                    help="with --install: keep the policy's argmax instead of picking a decision "
-                        "margin by ENS on training routes (`offboard tune-router`)")
+                        "margin by ENS on the validation split (`offboard tune-router`)")
     p.add_argument("--out", default="runs/router", help="run folder")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true")

@@ -1,5 +1,5 @@
-"""``python -m offboard tune-router``: pick a learned router's decision margin by ENS on training
-routes.
+"""``python -m offboard tune-router``: pick a learned router's decision margin by ENS on the
+validation split.
 
 PPO's router is trained on the paper's per-step reward, while the paper judges it by ENS, an
 episode-level product (ENS = P_E NS with P_E falling linearly in the cloud fraction): no per-step
@@ -7,9 +7,11 @@ reward matches it exactly, and the trained policy's argmax sends more frames tha
 (docs/router.md has the measurements). As the selective-query baseline picks its probability
 threshold by ENS on training episodes, the learned router picks a margin m: cloud when
 logit_cloud - logit_local > m (m = 0 is the policy's argmax). Candidates are evaluated with the
-evaluation suite on the *training* routes (never the evaluation routes the tables report), the
-same episodes for every candidate, and the one with the best mean ENS over the densities is
-written into the router's sidecar JSON and manifest entry as ``decision``.
+evaluation suite on the *validation* split (sim/routes.py: neither the routes trained on nor the
+evaluation routes the tables report), the same episodes for every candidate, and the one with the
+best mean ENS over the densities is written into the router's sidecar JSON and manifest entry as
+``decision``. ``offboard tune-baselines`` tunes the baselines with the same plan (episodes, seed
+base, densities: these defaults), so router and baselines get the same budget.
 """
 
 from __future__ import annotations
@@ -19,8 +21,9 @@ import json
 from pathlib import Path
 
 DEFAULT_MARGINS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0)
-DEFAULT_EPISODES = 6  # training-route episodes per density and candidate
-DEFAULT_SEED = 7
+DEFAULT_EPISODES = 6  # validation episodes per density and candidate
+DEFAULT_SEED = 2  # the validation split's first seed base
+SPLIT = "validation"  # where every choice is made
 
 
 def _sidecar(models: Path, method: str) -> Path:
@@ -47,15 +50,17 @@ def write_margin(models: Path, method: str, decision: dict) -> None:
 
 def tune(models: str | Path, method: str, margins: list[float], densities: list[str],
          episodes: int, seed: int, workers: int, progress: bool = True) -> dict:
-    """Evaluate each margin on the training routes; write and return the best."""
+    """Evaluate each margin on the validation split; write and return the best."""
     from sim.conditions import condition
     from sim.config import DENSITIES
-    from sim.eval_suite import Setting, evaluate, plan
+    from sim.eval_suite import Setting, evaluate, split_plan
+    from sim.routes import split_of
 
     models = Path(models).resolve()
     if not margins:
         raise ValueError("--margins: give at least one margin")
-    pairs = plan("train", episodes, [seed])
+    pairs = split_plan(SPLIT, episodes, [seed])
+    routes = split_of(SPLIT).routes
     c = condition("none")
     # each candidate is written where the suite's workers read it; an interrupted search puts
     # back what the router had, so the bundle never keeps a half-searched margin
@@ -67,7 +72,7 @@ def tune(models: str | Path, method: str, margins: list[float], densities: list[
             write_margin(models, method, {"cloud_logit_margin": m})
             scores[m] = {}
             for d in densities:
-                s = Setting(str(models), DENSITIES[d], "train", c.latency, c.mode, c.deadline_s)
+                s = Setting(str(models), DENSITIES[d], routes, c.latency, c.mode, c.deadline_s)
                 row = evaluate([method], s, pairs, workers, progress)[0]
                 scores[m][d] = {k: round(row[k], 3) for k in ("ENS", "NS", "cloud_fraction")}
                 print(f"tune-router: margin {m:g}, {d}: ENS {row['ENS']:.2f}, NS "
@@ -76,7 +81,7 @@ def tune(models: str | Path, method: str, margins: list[float], densities: list[
         write_margin(models, method, before)
         raise
     best = max(margins, key=lambda m: sum(scores[m][d]["ENS"] for d in densities))
-    decision = {"cloud_logit_margin": best, "picked_by": "mean ENS on training routes",
+    decision = {"cloud_logit_margin": best, "picked_by": f"mean ENS on the {SPLIT} split",
                 "episodes_per_density": len(pairs), "seed": seed, "condition": "none",
                 "candidates": {f"{m:g}": scores[m] for m in margins}}
     write_margin(models, method, decision)
@@ -98,8 +103,9 @@ def register(sub) -> None:
                    type=lambda s: [d for d in s.split(",") if d],
                    help=f"comma-separated densities ({', '.join(DENSITIES)})")
     p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
-                   help="training-route episodes per density (default %(default)s)")
-    p.add_argument("--seed", type=int, default=DEFAULT_SEED)
+                   help="validation episodes per density (default %(default)s)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                   help="the validation seed base (episode seeds 1000 s + i; default %(default)s)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true")

@@ -28,12 +28,17 @@ def non_negative_int(text: str) -> int:
     return v
 
 
-def add_world_args(p: argparse.ArgumentParser) -> None:
-    """The scenario flags shared by run, bench, plot, serve, demo."""
+def add_density_args(p: argparse.ArgumentParser) -> None:
+    """How many pedestrians: --density or --pedestrians (``pedestrians_of``)."""
     p.add_argument("--density", choices=list(DENSITIES), default="high",
                    help="pedestrians along the route: low 5, medium 15, high 30, crowd 70")
     p.add_argument("--pedestrians", type=non_negative_int, default=None,
                    help="an explicit pedestrian count (overrides --density)")
+
+
+def add_world_args(p: argparse.ArgumentParser) -> None:
+    """The scenario flags shared by run, bench, plot, serve, demo."""
+    add_density_args(p)
     p.add_argument("--routes", default="eval",
                    help=f"route set ({', '.join(ROUTE_SETS)}) or a route JSON file")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")

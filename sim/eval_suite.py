@@ -1,8 +1,10 @@
 """``python -m sim eval --suite paper``: the paper's evaluation, every method on the same episodes.
 
 One row per method with the paper's columns (ENS, NS, SR, RC, infractions/m, J/m, FPS, cloud
-fraction), each with a 95 % confidence interval over episodes (Student t), all methods on the
-same episodes (routes and seeds), episodes spread over worker processes. Everything runs in
+fraction), each with a 95 % confidence interval over episodes (Student t, sim/stats.py), and its
+episodes one by one (``per_episode``: what paired comparisons are computed from), all methods on
+the same episodes (routes and seeds of one ``--split``, sim/routes.py: ``validation`` for every
+choice, ``evaluation`` for the final tables only), episodes spread over worker processes. Everything runs in
 simulated time through the car's own control loop (sim/agent_policy.py): FPS is modelled. The
 car's LiDAR safety supervisor is off unless ``--supervisor``: as in the paper, the router's own
 effect on safety (calling the cloud when it matters) is what is measured; on the car the
@@ -10,19 +12,23 @@ supervisor stays on beneath any router.
 
 Methods (``--methods`` picks a subset):
 - ``local``, ``cloud`` (the embedding), ``cloud-raw`` (the raw image): the fixed policies;
-- ``periodic2``, ``periodic5``, ``periodic10``: the cloud every N-th tick;
+- ``periodic2``, ``periodic5``, ``periodic10``: the cloud every N-th tick (any ``periodicN``);
+  ``periodic-tuned``: at the period ``offboard tune-baselines`` picked on the validation split;
 - ``random``: the cloud with probability = ``unilcd-history``'s cloud fraction on the same
   episodes (it runs after that row; alone, ``--random-p`` sets it);
-- ``lidar1.5m``, ``lidar3m``: the cloud while anything is that near in the front sector;
+- ``lidar1.5m``, ``lidar3m``: the cloud while anything is that near in the front sector (any
+  ``lidarXm``); ``lidar-tuned``: at the threshold ``offboard tune-baselines`` picked;
 - ``selective-query``: the bundle's classifier of "the cloud's action differs from the local
   one by more than a margin" (``offboard train-selective-query``), the strongest learned non-RL
-  baseline;
+  baseline, at the manifest's threshold (``offboard tune-baselines`` picks it; a candidate
+  threshold T runs as ``selective-query@T``);
 - ``oracle``: knows that difference (it runs the cloud head on every frame to decide): a
   ceiling, not a baseline;
 - ``stall-probe``: a hand rule (probe the cloud while the local head says stop, keep asking
   while the cloud says go; ``onboard.routers.StallProbeRouter``), the k = 0 ablation's teacher;
   ``patient-probe``: the same once a stall has outlasted those the local head clears by itself
-  (60 ticks, none in a busy scene), the shipped router's teacher; references, not baselines;
+  (60 ticks, none in a busy scene), the shipped router's teacher; baselines like the others
+  (the router must beat the project's own unprivileged hand rules too);
 - ``unilcd`` (k = 0, no history), ``unilcd-history`` (k = 4 + the stall clock: the shipped
   router),
   ``unilcd-additive`` (the additive reward), ``unilcd-network`` (sees RTT and misses): learned
@@ -33,8 +39,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
+import re
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -45,21 +51,51 @@ import numpy as np
 
 from sim.args import non_negative_int
 
-METHODS = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10", "random",
-           "lidar1.5m", "lidar3m", "selective-query", "oracle", "stall-probe", "patient-probe",
+METHODS = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10",
+           "periodic-tuned", "random", "lidar1.5m", "lidar3m", "lidar-tuned", "selective-query",
+           "oracle", "stall-probe", "patient-probe",
            "unilcd",
            "unilcd-history",
            "unilcd-additive", "unilcd-network")
-BASELINES = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10", "random",
-             "lidar1.5m", "lidar3m", "selective-query")
+BASELINES = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10",
+             "periodic-tuned", "random", "lidar1.5m", "lidar3m", "lidar-tuned",
+             "selective-query", "stall-probe", "patient-probe")  # not oracle: a ceiling
+TUNED = {"periodic-tuned": "periodic", "lidar-tuned": "lidar"}  # method -> manifest baselines key
+CANDIDATE = re.compile(r"^(periodic)(\d+)$|^(lidar)(\d+(?:\.\d+)?)m$|^(selective-query)@"
+                       r"(0?\.\d+|1(?:\.0*)?|0)$")  # what tuning runs: a family and a value
 LEARNED = {"unilcd": "routers/unilcd.onnx", "unilcd-history": "router.onnx",
            "unilcd-additive": "routers/unilcd-additive.onnx",
            "unilcd-network": "routers/unilcd-network.onnx"}
 ORACLE_MARGIN = 0.15  # |a_cloud - a_local|_1 in normalised action units
 COLUMNS = ("ENS", "NS", "SR", "RC", "infractions_per_m", "energy_J_per_m", "fps",
            "cloud_fraction")
-T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26,
-       10: 2.23, 12: 2.18, 15: 2.13, 20: 2.09, 25: 2.06, 30: 2.04}
+EPISODE_COLUMNS = ("ENS", "NS", "SR", "RC", "time_to_goal_s", "infractions",
+                   "infractions_per_m", "J", "J_per_m", "cloud_fraction")
+
+
+def family(method: str) -> str:
+    """The suite's method a name belongs to (``periodic7`` -> ``periodic2``'s place, for order
+    and checks); raises on a name the suite does not know."""
+    if method in METHODS:
+        return method
+    m = CANDIDATE.match(method)
+    if m is None:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}, "
+                         "periodicN, lidarXm or selective-query@T (a threshold in [0, 1])")
+    return {"periodic": "periodic10", "lidar": "lidar3m",
+            "selective-query": "selective-query"}[next(g for g in m.groups()[::2] if g)]
+
+
+def resolve(method: str, bundle) -> str:
+    """The router a method runs: a tuned baseline's name becomes its candidate's
+    (``periodic-tuned`` -> ``periodic7`` when the bundle's tuning picked 7)."""
+    if method not in TUNED:
+        return method
+    tuned = bundle.manifest.get("baselines", {}).get(TUNED[method])
+    if tuned is None:
+        raise ValueError(f"method {method}: the bundle has no tuned {TUNED[method]} baseline "
+                         "(`python -m offboard tune-baselines`)")
+    return tuned["method"]
 
 
 @dataclass(frozen=True)
@@ -105,6 +141,7 @@ def make_router(method: str, bundle, cloud, setting: Setting):
         patient_probe,
     )
 
+    method = resolve(method, bundle)
     if method in ("local",):
         return LocalRouter()
     if method in ("cloud", "cloud-raw"):
@@ -115,9 +152,11 @@ def make_router(method: str, bundle, cloud, setting: Setting):
         return LidarProximityRouter(float(method[len("lidar"):-1]))
     if method == "random":
         return RandomRouter(setting.random_p)
-    if method == "selective-query":
+    if method.startswith("selective-query"):
         entry = bundle.manifest["models"]["selective_query"]
-        return SelectiveQueryRouter(bundle.model("selective_query"), entry.get("threshold", 0.5))
+        _, at, value = method.partition("@")
+        return SelectiveQueryRouter(bundle.model("selective_query"),
+                                    float(value) if at else entry.get("threshold", 0.5))
     if method == "oracle":
         return OracleRouter(cloud)
     if method == "stall-probe":
@@ -132,7 +171,11 @@ def make_router(method: str, bundle, cloud, setting: Setting):
 
 def missing_models(method: str, bundle) -> str | None:
     """Why a method cannot run with this bundle (None: it can)."""
-    if method == "selective-query" and "selective_query" not in bundle.models:
+    family(method)  # an unknown name is an error, not a missing model
+    if method in TUNED and TUNED[method] not in bundle.manifest.get("baselines", {}):
+        return (f"the bundle has no tuned {TUNED[method]} baseline "
+                "(`python -m offboard tune-baselines`)")
+    if method.startswith("selective-query") and "selective_query" not in bundle.models:
         return "the bundle has no selective_query model (`offboard train-selective-query`)"
     if method == "cloud-raw" and "cloud_raw" not in bundle.models:
         return "the bundle has no cloud_raw model"
@@ -150,7 +193,7 @@ _POLICIES: dict = {}
 def needs_lidar(method: str, setting: Setting) -> bool:
     """Only the supervisor and the LiDAR routers read the scan; without them the twin skips
     its ray casts (the driving is unchanged: tests/sim/test_router_env.py)."""
-    return setting.supervisor or method.startswith("lidar")
+    return setting.supervisor or family(method).startswith("lidar")
 
 
 def _policy(method: str, setting: Setting):
@@ -191,45 +234,76 @@ def run_one(job: tuple[str, Setting, str, int]) -> dict:
     policy.seed_episodes(seed)
     rec = run_episode(_WORLDS[lidar], policy, route, seed, setting.pedestrians)
     return {"method": method, "route": route_name, "seed": seed, "reason": rec.reason,
-            **asdict(rec.stats)}
+            "steps": rec.steps, "sim_time_s": rec.sim_time_s, **asdict(rec.stats)}
 
 
-# -- statistics -------------------------------------------------------------------------------
+# -- rows -------------------------------------------------------------------------------------
 
-def ci95(values: list[float]) -> float:
-    """Half-width of the 95 % confidence interval of the mean (Student t)."""
-    n = len(values)
-    if n < 2:
-        return float("nan")
-    df = n - 1
-    t = T95[max(k for k in T95 if k <= df)] if df <= max(T95) else 1.96
-    return float(t * np.std(values, ddof=1) / math.sqrt(n))
+def episode_row(e: dict) -> dict:
+    """One episode as the tables keep it (``per_episode``): who, how it ended, its scores."""
+    from onboard.metrics import MIN_DISTANCE_M, EpisodeStats, episode_metrics
+
+    s = EpisodeStats(**{k: e[k] for k in EpisodeStats.__dataclass_fields__})
+    m = episode_metrics(s)
+    goal = e["reason"] == "goal"
+    out = {"route": e["route"], "seed": e["seed"], "reason": e["reason"], "steps": e["steps"],
+           "ENS": m.ENS, "NS": m.NS, "SR": m.SR, "RC": m.RC,
+           "time_to_goal_s": e["sim_time_s"] if goal else None,
+           "infractions": s.collisions, "infractions_per_m": m.infractions_per_m,
+           "J": s.energy_J, "J_per_m": s.energy_J / max(s.distance_m, MIN_DISTANCE_M),
+           "cloud_fraction": m.cloud_fraction}
+    return {k: round(v, 6) if isinstance(v, float) else v for k, v in out.items()}
 
 
-def row(method: str, episodes: list[dict]) -> dict:
+def split_name(routes: str) -> str:
+    """The protocol's split a route set belongs to (``custom`` for a route file of one's own)."""
+    from sim.routes import SPLITS
+
+    return next((s.name for s in SPLITS.values() if s.routes == routes), "custom")
+
+
+def row(method: str, episodes: list[dict], routes: str) -> dict:
+    """A method's row: the paper's columns with intervals, how episodes ended, every episode."""
     from onboard.metrics import EpisodeStats, episode_metrics, summarize
+    from sim.stats import mean_ci95
 
     stats = [EpisodeStats(**{k: e[k] for k in EpisodeStats.__dataclass_fields__})
              for e in episodes]
     s = summarize(stats)
     per = [vars(episode_metrics(x)) for x in stats]
-    out = {"method": method, **{k: round(float(s[k]), 6) for k in COLUMNS},
-           "episodes": len(stats)}
-    out["ci95"] = {k: round(ci95([p[k] for p in per]), 6) for k in COLUMNS}
+    out = {"method": method, "split": split_name(routes),
+           **{k: round(float(s[k]), 6) for k in COLUMNS}, "episodes": len(stats)}
+    out["ci95"] = {k: round(mean_ci95([p[k] for p in per]), 6) for k in COLUMNS}
     out["ends"] = {r: sum(e["reason"] == r for e in episodes)
                    for r in sorted({e["reason"] for e in episodes})}
+    out["per_episode"] = [episode_row(e) for e in sorted(episodes,
+                                                         key=lambda e: (e["seed"], e["route"]))]
     return out
 
 
 # -- the suite --------------------------------------------------------------------------------
 
 def plan(routes: str, episodes: int, seeds: list[int]) -> list[tuple[str, int]]:
-    """(route, seed) pairs: per seed s, ``episodes`` episodes with seeds 1000 s + i."""
+    """(route, seed) pairs: per seed base s, ``episodes`` episodes with seeds 1000 s + i."""
     from onboard.episodes import episode_plan
-    from sim.routes import load_routes
+    from sim.routes import SEED_STRIDE, load_routes
 
+    if episodes > SEED_STRIDE:
+        raise ValueError(f"at most {SEED_STRIDE} episodes per seed base (the next base's "
+                         f"episodes start {SEED_STRIDE} seeds on), got {episodes}")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seed bases {seeds} repeat one: its episodes would count twice")
     names = [r.name for r in load_routes(routes)]
-    return [pair for s in seeds for pair in episode_plan(names, episodes, 1000 * s)]
+    return [pair for s in seeds for pair in episode_plan(names, episodes, SEED_STRIDE * s)]
+
+
+def split_plan(split: str, episodes: int, seeds: list[int] | None = None
+               ) -> list[tuple[str, int]]:
+    """The episodes of a split: its routes, its seed bases unless ``seeds`` are given."""
+    from sim.routes import split_of
+
+    sp = split_of(split)
+    return plan(sp.routes, episodes, list(seeds) if seeds is not None else list(sp.seeds))
 
 
 def evaluate(methods: list[str], setting: Setting, pairs: list[tuple[str, int]], workers: int,
@@ -252,8 +326,12 @@ def evaluate(methods: list[str], setting: Setting, pairs: list[tuple[str, int]],
 
         rows += _run(["random"], replace(setting, random_p=round(p, 4)), pairs, workers,
                      progress)
-    order = {m: i for i, m in enumerate(METHODS)}
-    return sorted(rows, key=lambda r: order[r["method"]])
+    return sorted(rows, key=lambda r: method_rank(r["method"]))
+
+
+def method_rank(method: str) -> tuple[int, str]:
+    """Where a method's row goes in a table: the suite's order, candidates beside their kind."""
+    return METHODS.index(family(method)), method
 
 
 def _run(methods: list[str], setting: Setting, pairs, workers: int, progress: bool
@@ -278,7 +356,7 @@ def _run(methods: list[str], setting: Setting, pairs, workers: int, progress: bo
                 bar.update()
     if bar:
         bar.close()
-    return [row(m, [r for r in results if r["method"] == m]) for m in methods]
+    return [row(m, [r for r in results if r["method"] == m], setting.routes) for m in methods]
 
 
 def format_rows(rows: list[dict]) -> str:
@@ -341,27 +419,32 @@ def plot(rows: list[dict], path: str | Path, title: str) -> Path:
 def setting_from(args: argparse.Namespace) -> tuple[Setting, dict]:
     from sim.args import pedestrians_of
     from sim.conditions import condition
+    from sim.routes import split_of
 
     c = condition(args.condition)
     latency = args.latency if args.latency is not None else c.latency
     mode = args.cloud_mode if args.cloud_mode is not None else c.mode
     deadline = args.deadline_ms / 1000 if args.deadline_ms is not None else c.deadline_s
-    s = Setting(str(Path(args.models).resolve()), pedestrians_of(args), args.routes, latency,
+    routes = split_of(args.split).routes
+    s = Setting(str(Path(args.models).resolve()), pedestrians_of(args), routes, latency,
                 mode, deadline, args.random_p, args.supervisor)
     return s, {"name": args.condition, "latency": latency, "mode": mode,
                "deadline_ms": round(deadline * 1000, 3), "density": args.density,
                "supervisor": args.supervisor,
-               "pedestrians": s.pedestrians, "routes": args.routes}
+               "pedestrians": s.pedestrians, "split": args.split, "routes": routes}
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from sim.routes import split_of
+
     if args.suite != "paper":
         raise ValueError(f"unknown suite {args.suite!r}; there is 'paper'")
     setting, cond = setting_from(args)
-    pairs = plan(args.routes, args.episodes, args.seeds)
+    pairs = split_plan(args.split, args.episodes, args.seeds)
+    seeds = args.seeds if args.seeds is not None else list(split_of(args.split).seeds)
     t0 = time.monotonic()
     rows = evaluate(args.methods, setting, pairs, args.workers, not args.no_progress)
-    doc = {"condition": {**cond, "episodes": len(pairs), "seeds": args.seeds,
+    doc = {"condition": {**cond, "episodes": len(pairs), "seeds": seeds,
                          "seconds": round(time.monotonic() - t0, 1), "timing": "modelled"},
            "rows": rows}
     if args.table:
@@ -369,7 +452,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         Path(args.table).write_text(markdown(rows, doc["condition"]) + "\n")
     if args.plot:
         plot(rows, args.plot, f"{cond['name']}, {cond['density']} ({cond['pedestrians']} "
-                              f"pedestrians), {len(pairs)} episodes")
+                              f"pedestrians), {args.split} split, {len(pairs)} episodes")
     if args.json:
         print(json.dumps(doc))
     else:
@@ -377,17 +460,45 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+class Refused(argparse.Action):
+    """A flag other commands take that this suite would not apply: an error saying why, never
+    silently ignored (so nobody believes a run used a camera or speed it did not)."""
+
+    def __init__(self, option_strings, dest, why: str, **kw) -> None:
+        super().__init__(option_strings, dest, nargs="?", help=argparse.SUPPRESS, **kw)
+        self.why = why
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        parser.error(f"{option_string} is not applied by the suite: {self.why}")
+
+
+REFUSED_FLAGS = {
+    "--seed": "its episodes are the split's (route, seed) pairs; pick seed bases with --seeds",
+    "--routes": "the routes are the split's (--split train, validation or evaluation)",
+    "--camera": "every episode uses the twin's default camera (sim/config.py TwinConfig)",
+    "--max-speed": "every episode uses the twin's default car (sim/config.py TwinConfig)",
+}
+
+
 def register(sub) -> None:
-    from sim.args import add_world_args
+    from sim.args import add_density_args
     from sim.conditions import CONDITIONS
+    from sim.routes import SPLITS
 
     p = sub.add_parser("eval", help="the paper's evaluation suite: every method, same episodes",
-                       description=__doc__.split("\n\n")[0])
+                       description=__doc__.split("\n\n")[0], allow_abbrev=False)
     p.add_argument("--suite", default="paper", help="the suite (paper)")
+    p.add_argument("--split", default="evaluation", choices=list(SPLITS),
+                   help="whose routes and seeds: validation for every choice, evaluation for "
+                        "the final tables only (default %(default)s; sim/routes.py)")
     p.add_argument("--models", default="models/default", help="model bundle")
-    p.add_argument("--episodes", type=non_negative_int, default=10, help="episodes per seed")
-    p.add_argument("--seeds", default=[0, 1], type=lambda s: [int(v) for v in s.split(",")],
-                   help="comma-separated seed bases (episode seeds 1000 s + i)")
+    p.add_argument("--episodes", type=non_negative_int, default=10,
+                   help="episodes per seed base")
+    p.add_argument("--seeds", default=None, type=lambda s: [int(v) for v in s.split(",")],
+                   help="comma-separated seed bases (episode seeds 1000 s + i; default the "
+                        + "split's: " + "; ".join(f"{k} {','.join(map(str, v.seeds))}"
+                                                  for k, v in SPLITS.items()) + ")")
+    add_density_args(p)
     p.add_argument("--condition", default="none", choices=list(CONDITIONS),
                    help="named network condition (sim/conditions.py)")
     p.add_argument("--latency", default=None, help="override the condition's latency")
@@ -395,7 +506,8 @@ def register(sub) -> None:
     p.add_argument("--deadline-ms", type=float, default=None)
     p.add_argument("--methods", default=list(METHODS),
                    type=lambda s: [m for m in s.split(",") if m],
-                   help=f"comma-separated subset of {', '.join(METHODS)}")
+                   help=f"comma-separated subset of {', '.join(METHODS)}; or a candidate "
+                        "periodicN, lidarXm, selective-query@T")
     p.add_argument("--random-p", type=float, default=0.3,
                    help="random's cloud probability when unilcd-history is not run with it")
     p.add_argument("--supervisor", action="store_true",
@@ -405,6 +517,6 @@ def register(sub) -> None:
     p.add_argument("--plot", default=None, metavar="FILE.png", help="NS vs cloud fraction, J/m")
     p.add_argument("--json", action="store_true")
     p.add_argument("--no-progress", action="store_true")
-    add_world_args(p)
+    for flag, why in REFUSED_FLAGS.items():
+        p.add_argument(flag, action=Refused, why=why)
     p.set_defaults(func=cmd_eval)
-    p.set_defaults(routes="eval")

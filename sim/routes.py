@@ -1,12 +1,20 @@
 """Routes (waypoint lists <= 40 m) and the static obstacles beside them.
 
-Route sets ship as JSON in sim/data/ (``train``: 12 routes, ``eval``: 6 held-out routes) and are
-reproduced by ``python -m sim routes --regenerate``. A route file of your own can be passed
-anywhere a set name is accepted. Format ``unilcd-routes/1``::
+Route sets ship as JSON in sim/data/ (``train``: 12 routes, ``validation``: 6 and ``eval``: 6
+held-out routes) and are reproduced by ``python -m sim routes --regenerate``. A route file of your
+own can be passed anywhere a set name is accepted. Format ``unilcd-routes/1``::
 
     {"format": "unilcd-routes/1", "routes": [{"name": "s_curve", "waypoints": [[x, y], ...],
       "obstacles": [{"kind": "pole", "x": 1, "y": 2, "radius": 0.08, "height": 2.0},
                     {"kind": "bench"|"wall", "x", "y", "yaw", "length", "width", "height"}]}]}
+
+The evaluation protocol's three splits (``SPLITS``) are route sets with seed bases, disjoint by
+route (tests/sim/test_splits.py): ``train`` (what models and routers learn on: training draws its
+episode seeds freely on these routes, so no seed of them can be held out), ``validation`` (every
+choice: margins, thresholds, periods, checkpoints, recipes) and ``evaluation`` (the final
+tables only; its routes and seeds are those the tables always used, so earlier rows compare).
+The validation routes are new shapes made by the same generator with their own seed, added
+after the other two sets, which regenerate byte for byte as before.
 """
 
 from __future__ import annotations
@@ -21,7 +29,7 @@ from sim.geometry import Box2D, Polyline, box_circle_distance
 
 FORMAT = "unilcd-routes/1"
 DATA = Path(__file__).parent / "data"
-ROUTE_SETS = ("train", "eval")
+ROUTE_SETS = ("train", "validation", "eval")
 MAX_ROUTE_M = 40.0
 SPACING_M = 0.25
 CLEARANCE_M = 1.1  # free corridor half-width kept around every route
@@ -75,8 +83,8 @@ def load_routes(which: str | Path) -> list[Route]:
     """A set name (``train``/``eval``) or a path to a route JSON file."""
     path = DATA / f"routes_{which}.json" if str(which) in ROUTE_SETS else Path(which)
     if not path.is_file():
-        raise RouteError(f"route file {path} not found (use --routes train, --routes eval "
-                         "or a path to a unilcd-routes/1 JSON file)")
+        raise RouteError(f"route file {path} not found (use --routes "
+                         f"{', '.join(ROUTE_SETS)} or a path to a unilcd-routes/1 JSON file)")
     try:
         doc = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -134,6 +142,40 @@ EVAL_SHAPES: dict[str, list[tuple[float, float]]] = {
     "eval_double_turn": [(9, 0), (6.3, -1 / 4), (7, 0), (6.3, 1 / 4), (7, 0)],
     "eval_wiggle": [(5, 0), (5, 1 / 6), (5, -1 / 6), (5, -1 / 6), (5, 1 / 6), (8, 0)],
 }
+
+VALIDATION_SHAPES: dict[str, list[tuple[float, float]]] = {
+    "val_straight": [(34, 0)],
+    "val_s_tight": [(5, 0), (10, 1 / 6), (10, -1 / 6), (7, 0)],
+    "val_l_right": [(13, 0), (4.7, -1 / 3), (15, 0)],
+    "val_arc_left": [(5, 0), (25, 1 / 13), (5, 0)],
+    "val_double_turn": [(8, 0), (5.5, 1 / 3.5), (8, 0), (5.5, -1 / 3.5), (8, 0)],
+    "val_wiggle": [(6, 0), (5, -1 / 7), (5, 1 / 7), (5, 1 / 7), (5, -1 / 7), (8, 0)],
+}
+GENERATOR_SEEDS = {"train": 1, "eval": 2, "validation": 3}
+SHAPES = {"train": TRAIN_SHAPES, "eval": EVAL_SHAPES, "validation": VALIDATION_SHAPES}
+
+
+@dataclass(frozen=True)
+class Split:
+    """A split of the evaluation protocol: a route set and the seed bases its plans use
+    (episode i of base s has seed ``SEED_STRIDE * s + i``)."""
+
+    name: str
+    routes: str
+    seeds: tuple[int, ...]
+
+
+SEED_STRIDE = 1000  # seed bases are this far apart: at most this many episodes per base
+SPLITS = {"train": Split("train", "train", (7,)),
+          "validation": Split("validation", "validation", (2, 3)),
+          "evaluation": Split("evaluation", "eval", (0, 1))}
+
+
+def split_of(name: str) -> Split:
+    """The split called ``name``, or one clear error listing them."""
+    if name not in SPLITS:
+        raise ValueError(f"unknown split {name!r}; choose from {', '.join(SPLITS)}")
+    return SPLITS[name]
 
 
 def shape_waypoints(pieces: list[tuple[float, float]], spacing: float = SPACING_M) -> np.ndarray:
@@ -202,9 +244,9 @@ def regenerate() -> list[Path]:
     """Write the shipped route sets (deterministic)."""
     DATA.mkdir(exist_ok=True)
     paths = []
-    for which, shapes, seed in (("train", TRAIN_SHAPES, 1), ("eval", EVAL_SHAPES, 2)):
+    for which, shapes in SHAPES.items():
         path = DATA / f"routes_{which}.json"
-        save_routes(generate(shapes, seed), path)
+        save_routes(generate(shapes, GENERATOR_SEEDS[which]), path)
         paths.append(path)
     return paths
 
@@ -223,5 +265,5 @@ def _cmd_routes(args) -> int:
             print(f"wrote {path}")
     for which in ROUTE_SETS:
         for r in load_routes(which):
-            print(f"{which:<6} {r.name:<22} {r.length:5.1f} m  {len(r.obstacles)} obstacles")
+            print(f"{which:<10} {r.name:<22} {r.length:5.1f} m  {len(r.obstacles)} obstacles")
     return 0

@@ -45,7 +45,7 @@ def test_tune_keeps_the_best_mean_ens_and_an_interrupted_search_restores(exporte
     ens = {0.0: {10: 40.0, 70: 30.0}, 1.0: {10: 44.0, 70: 33.0}, 2.0: {10: 50.0, 70: 20.0}}
 
     def fake_evaluate(methods, setting, pairs, workers, progress=True):
-        assert methods == ["unilcd-history"] and setting.routes == "train"
+        assert methods == ["unilcd-history"] and setting.routes == "validation"
         m = _margin_on_disk(bundle)  # what the suite's workers would load
         return [{"method": methods[0], "ENS": ens[m][setting.pedestrians], "NS": 60.0,
                  "cloud_fraction": 0.1}]

@@ -9,16 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from sim.eval_suite import ci95, plan, row
+from sim.eval_suite import family, plan, row
 
-ROW_KEYS = {"method", "ENS", "NS", "SR", "RC", "infractions_per_m", "energy_J_per_m", "fps",
-            "cloud_fraction", "episodes", "ci95", "ends"}
-
-
-def test_ci95_is_the_student_t_half_width():
-    v = [1.0, 2.0, 3.0, 4.0, 5.0]
-    assert ci95(v) == pytest.approx(2.78 * np.std(v, ddof=1) / np.sqrt(5))
-    assert np.isnan(ci95([3.0]))
+ROW_KEYS = {"method", "split", "ENS", "NS", "SR", "RC", "infractions_per_m", "energy_J_per_m",
+            "fps", "cloud_fraction", "episodes", "ci95", "ends", "per_episode"}
+EPISODE_KEYS = {"route", "seed", "reason", "steps", "ENS", "NS", "SR", "RC", "time_to_goal_s",
+                "infractions", "infractions_per_m", "J", "J_per_m", "cloud_fraction"}
 
 
 def test_the_plan_gives_every_seed_its_own_episodes():
@@ -30,28 +26,55 @@ def test_the_plan_gives_every_seed_its_own_episodes():
 def test_rows_pool_per_metre_rates_and_carry_intervals():
     eps = [{"route_length_m": 10.0, "progress_m": p, "distance_m": p, "collisions": c,
             "max_deviation_m": 0.1, "success": p == 10.0, "n_local": 90, "n_cloud": 10,
-            "energy_J": 28.5, "max_step_J": 1.65, "decision_s": 1.0, "reason": "goal"}
+            "energy_J": 28.5, "max_step_J": 1.65, "decision_s": 1.0,
+            "reason": "goal" if p == 10.0 else "timeout", "route": f"r{c}", "seed": 7 - c,
+            "steps": 100, "sim_time_s": 5.0}
            for p, c in ((10.0, 0), (5.0, 1))]
-    r = row("x", eps)
-    assert set(r) == ROW_KEYS and r["episodes"] == 2
+    r = row("x", eps, "validation")
+    assert set(r) == ROW_KEYS and r["episodes"] == 2 and r["split"] == "validation"
     assert r["infractions_per_m"] == pytest.approx(1 / 15, abs=1e-6)  # pooled over 15 m
     assert r["RC"] == pytest.approx(75.0) and r["ci95"]["RC"] > 0
+    # half-width of two RCs 100 and 50: t(0.975, 1) sd / sqrt 2
+    assert r["ci95"]["RC"] == pytest.approx(12.7062047 * np.std([100, 50], ddof=1) / np.sqrt(2),
+                                            rel=1e-6)
+    slow, fast = r["per_episode"]  # by seed
+    assert set(slow) == EPISODE_KEYS and (slow["route"], slow["seed"]) == ("r1", 6)
+    assert (slow["time_to_goal_s"], fast["time_to_goal_s"]) == (None, 5.0)
+    assert (slow["infractions"], slow["RC"], slow["SR"], fast["SR"]) == (1, 50.0, 0.0, 100.0)
+    assert slow["J"] == 28.5 and slow["J_per_m"] == pytest.approx(28.5 / 5)
+    assert fast["cloud_fraction"] == pytest.approx(0.1)
+    assert row("x", eps, "eval")["split"] == "evaluation"
+    assert row("x", eps, "my_routes.json")["split"] == "custom"
+
+
+def test_candidate_names_belong_to_their_kind_and_others_are_refused():
+    assert family("periodic17") == "periodic10" and family("lidar2.25m") == "lidar3m"
+    assert family("selective-query@0.35") == "selective-query" == family("selective-query")
+    for bad in ("periodic", "periodicx", "lidar2", "selective-query@1.5", "oracle2"):
+        with pytest.raises(ValueError, match="unknown method"):
+            family(bad)
 
 
 def test_the_suite_cli_json_table_and_plot(exported_bundle, tmp_path):
     r = subprocess.run([sys.executable, "-m", "sim", "eval", "--suite", "paper", "--models",
                         str(exported_bundle), "--pedestrians", "2", "--episodes", "2",
-                        "--seeds", "0", "--methods", "local,periodic2,oracle,random",
+                        "--split", "validation",
+                        "--seeds", "0", "--methods", "local,periodic2,oracle,random,periodic7",
                         "--random-p", "0.5", "--workers", "2", "--json", "--table",
                         str(tmp_path / "t.md"), "--plot", str(tmp_path / "p.png"),
                         "--no-progress"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     doc = json.loads(r.stdout)
     assert doc["condition"]["name"] == "none" and doc["condition"]["timing"] == "modelled"
+    assert doc["condition"]["split"] == "validation" and doc["condition"]["seeds"] == [0]
     rows = {x["method"]: x for x in doc["rows"]}
-    assert list(rows) == ["local", "periodic2", "random", "oracle"]  # the suite's order
+    assert list(rows) == ["local", "periodic2", "periodic7", "random", "oracle"]  # suite order
     for x in rows.values():
         assert set(x) == ROW_KEYS and x["episodes"] == 2 and set(x["ci95"]) > {"ENS", "NS"}
+        assert x["split"] == "validation"
+        assert [(e["route"], e["seed"]) for e in x["per_episode"]] == \
+            [("val_straight", 0), ("val_s_tight", 1)]
+    assert rows["periodic7"]["cloud_fraction"] == pytest.approx(1 / 7, abs=0.01)
     assert rows["local"]["cloud_fraction"] == 0.0
     assert rows["periodic2"]["cloud_fraction"] == pytest.approx(0.5, abs=0.01)
     assert 0.3 < rows["random"]["cloud_fraction"] < 0.7
@@ -65,6 +88,24 @@ def test_a_method_the_bundle_cannot_run_is_one_clear_line(exported_bundle):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no selective_query model" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("flag", ["--seed", "--camera", "--max-speed", "--routes"])
+def test_a_flag_the_suite_does_not_apply_is_an_error(flag):
+    from sim.eval_suite import REFUSED_FLAGS
+
+    r = subprocess.run([sys.executable, "-m", "sim", "eval", flag, "3", "--episodes", "1"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and f"{flag} is not applied by the suite" in r.stderr
+    assert REFUSED_FLAGS[flag] in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_tuned_baseline_the_bundle_lacks_is_one_clear_line(exported_bundle):
+    r = subprocess.run([sys.executable, "-m", "sim", "eval", "--models", str(exported_bundle),
+                        "--methods", "periodic-tuned", "--episodes", "1"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no tuned periodic baseline" in r.stderr
+    assert "offboard tune-baselines" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_the_rule_references_are_the_routers_their_names_say(exported_bundle):
