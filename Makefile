@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 DENSITY ?= crowd
 STAMP := $(VENV)/.installed
 
-.PHONY: demo demo-expert test lint models router routers selective crossq paper-tables bench \
+.PHONY: demo demo-expert test lint models router routers selective crossq baselines paper-tables bench \
 	clean venv
 
 venv: $(STAMP)
@@ -65,11 +65,18 @@ selective: $(STAMP)
 crossq: $(STAMP)
 	$(PY) -m offboard train-router --algo crossq --models models/default --timesteps 60000 --envs 1 --density high,crowd --out runs/router-crossq --install
 
-# docs/results.md and docs/results/*.png from the shipped bundle (sim/paper_tables.py); the
-# issue's figures use 10 episodes x 2 seeds per density (`make paper-tables EPISODES=5` halves it);
+# Every baseline tuned on the validation split with the router's margin budget (tune-router's
+# episodes, seed base and densities): periodic 2..30, the LiDAR and selective-query threshold
+# grids grown until their peak is inside (offboard/tune_baselines.py); picks into the manifest.
+baselines: $(STAMP)
+	$(PY) -m offboard tune-baselines --models models/default --workers 2
+
+# docs/results.md and docs/results/*.png|json from the shipped bundle (sim/paper_tables.py) on the
+# evaluation split: 30 episodes x 2 seed bases = 60 per table (`make paper-tables EPISODES=10`
+# for a quicker look);
 # `make paper-tables REUSE=1` keeps the rows whose bundle files are unchanged (after `make router`:
 # only the router's rows and random's run again)
-EPISODES ?= 10
+EPISODES ?= 30
 SEEDS ?= 0,1
 REUSE ?= 0
 paper-tables: $(STAMP)

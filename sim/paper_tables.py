@@ -1,9 +1,11 @@
 """``python -m sim paper-tables``: regenerate docs/results.md and its plots from the bundle.
 
-Runs the paper's evaluation suite (sim/eval_suite.py) for each condition and density, writes one
-table per (condition, density) with 95 % intervals, the NS-vs-cloud-fraction and NS-vs-J/m plots,
-the paper's Table 2 rows beside ours for comparison, and the issue's checks computed from the
-rows (PASS/FAIL, with the gap when one fails). Every figure in the file comes from this run,
+Runs the paper's evaluation suite (sim/eval_suite.py) on the evaluation split (sim/routes.py;
+every choice was made on the validation split) for each condition and density, writes one
+table per (condition, density) with 95 % intervals and every episode's row (the JSON beside the
+plots), the NS-vs-cloud-fraction and NS-vs-J/m plots, the paper's Table 2 rows beside ours for
+comparison, and the issue's checks as paired comparisons over the same episodes (difference and
+ratio of the means with 95 % bootstrap intervals, sim/stats.py; PASS/FAIL). Every figure in the file comes from this run,
 or, with ``--reuse``, from an earlier run of it that read exactly the same bundle files: each row
 records its run (date, commit, machine) and the sha256 of every file its episodes read, and a
 row is kept only when the current bundle's files, the condition, the episode plan and the kind
@@ -34,10 +36,44 @@ PAPER_TABLE2_HIGH = (  # PAPER.md: ENS, NS, SR, RC, infractions/m, J/m, FPS
 )
 PAPER_SUBSET = ["local", "cloud", "periodic5", "unilcd", "unilcd-history"]
 PAPER_CONDITIONS = ("paper-sync", "paper-blocking")
+ROUTER = "unilcd-history"
+HAND_RULES = ("stall-probe", "patient-probe")  # the project's own rules: baselines, but the
+# 1.2x target is against the best baseline outside them
+RATIO_TARGET, RATIO_LOWER = 1.2, 1.1
+SR_TARGET = 30.0
+NS_OVER_RANDOM = 10.0
+
+
+def compare(a: dict, b: dict, metric: str = "ENS"):
+    """Row a against row b on ``metric``, paired over their episodes (sim/stats.py)."""
+    from sim.stats import paired_bootstrap, paired_values
+
+    if "per_episode" not in a or "per_episode" not in b:
+        raise ValueError(f"{a['method']} or {b['method']}: a row without its episodes (from "
+                         "before per-episode rows were kept): run it again")
+    return paired_bootstrap(*paired_values(a["per_episode"], b["per_episode"], metric))
+
+
+def _interval(lo: float | None, hi: float | None, f: str) -> str:
+    return "[" + ", ".join("inf" if v is None else format(v, f) for v in (lo, hi)) + "]"
+
+
+def describe(c, metric: str = "ENS") -> str:
+    """A paired comparison as the checks print it."""
+    text = (f"{metric} {c.mean_a:.2f} vs {c.mean_b:.2f}, difference {c.diff:+.2f} "
+            f"{_interval(*c.diff_ci95, '+.2f')}")
+    if c.ratio is not None:
+        text += f", ratio {c.ratio:.3f} {_interval(*c.ratio_ci95, '.3f')}"
+    return text + f" (95 %, n = {c.n})"
+
+
+def _check(name: str, ok: bool, detail: str, c=None) -> dict:
+    return {"check": name, "ok": bool(ok), "detail": detail,
+            "comparison": None if c is None else c.to_json()}
 
 
 def checks(results: dict[tuple[str, str], list[dict]]) -> list[dict]:
-    """The issue's targets, each with its measured figures."""
+    """The issue's targets, each a paired comparison over the table's episodes."""
     from sim.eval_suite import BASELINES
 
     out = []
@@ -45,29 +81,68 @@ def checks(results: dict[tuple[str, str], list[dict]]) -> list[dict]:
         if cond not in ("none", "wifi"):
             continue
         by = {r["method"]: r for r in rows}
-        if "unilcd-history" not in by:
+        if ROUTER not in by:
             continue
-        u = by["unilcd-history"]
-        base = {m: by[m]["ENS"] for m in BASELINES if m in by}
-        best = max(base, key=base.get)
-        out.append({"check": f"{cond}/{dens}: UniLCD + history ENS above every baseline",
-                    "ok": u["ENS"] > base[best],
-                    "detail": f"{u['ENS']:.2f} vs best baseline {best} {base[best]:.2f}"})
+        u, where = by[ROUTER], f"{cond}/{dens}"
+        vs = {m: compare(u, by[m]) for m in BASELINES if m in by}
+        if not vs:
+            continue
+        closest = min(vs, key=lambda m: vs[m].diff)
+        behind = [m for m in vs if vs[m].diff <= 0]
+        out.append(_check(f"{where}: UniLCD + history ENS above every baseline", not behind,
+                          f"closest {closest}: {describe(vs[closest])}"
+                          + (f"; not above: {', '.join(behind)}" if behind else ""),
+                          vs[closest]))
         if dens == "crowd":
-            out.append({"check": f"{cond}/{dens}: ENS >= 1.2x the best baseline's",
-                        "ok": u["ENS"] >= 1.2 * base[best],
-                        "detail": f"{u['ENS']:.2f} vs 1.2 x {base[best]:.2f} = "
-                                  f"{1.2 * base[best]:.2f}"})
+            weakest = min(vs, key=lambda m: vs[m].diff_ci95[0])
+            out.append(_check(f"{where}: every paired ENS difference to a baseline has its 95 % "
+                              "interval above 0", vs[weakest].diff_ci95[0] > 0,
+                              f"lowest bound: {weakest}: {describe(vs[weakest])}", vs[weakest]))
+            outside = {m: c for m, c in vs.items() if m not in HAND_RULES}
+            if outside:
+                best = max(outside, key=lambda m: outside[m].mean_b)
+                c = outside[best]
+                lo = c.ratio_ci95[0] if c.ratio_ci95 else None
+                out.append(_check(
+                    f"{where}: ENS >= {RATIO_TARGET}x the best baseline outside the hand rules, "
+                    f"ratio interval's lower bound >= {RATIO_LOWER}",
+                    c.ratio is not None and c.ratio >= RATIO_TARGET and lo is not None
+                    and lo >= RATIO_LOWER, f"best {best}: {describe(c)}", c))
+            out.append(_check(f"{where}: SR >= {SR_TARGET:g} %", u["SR"] >= SR_TARGET,
+                              f"SR {u['SR']:.1f} % ({u.get('ends', {})})"))
             if "random" in by:
-                out.append({"check": f"{cond}/{dens}: NS >= random's NS + 10 at its cloud "
-                                     "fraction", "ok": u["NS"] >= by["random"]["NS"] + 10,
-                            "detail": f"{u['NS']:.2f} vs {by['random']['NS']:.2f} + 10 "
-                                      f"(random at {by['random']['cloud_fraction']:.1%})"})
+                c = compare(u, by["random"], "NS")
+                out.append(_check(f"{where}: NS >= random's NS + {NS_OVER_RANDOM:g} at its cloud "
+                                  "fraction", c.diff >= NS_OVER_RANDOM,
+                                  f"{describe(c, 'NS')} (random at "
+                                  f"{by['random']['cloud_fraction']:.1%})", c))
         if "unilcd" in by:
-            out.append({"check": f"{cond}/{dens}: k = 4 beats k = 0 (ENS)",
-                        "ok": u["ENS"] > by["unilcd"]["ENS"],
-                        "detail": f"{u['ENS']:.2f} vs {by['unilcd']['ENS']:.2f}"})
+            c = compare(u, by["unilcd"])
+            crowd = dens == "crowd"
+            out.append(_check(f"{where}: k = 4 beats k = 0 (ENS"
+                              + (", interval above 0)" if crowd else ")"),
+                              c.diff_ci95[0] > 0 if crowd else c.diff > 0, describe(c), c))
     return out
+
+
+def paired_table(rows: list[dict]) -> str:
+    """Every method against the router on the table's episodes: ENS difference and ratio."""
+    by = {r["method"]: r for r in rows}
+    if ROUTER not in by or "per_episode" not in by[ROUTER]:
+        return ""
+    from sim.stats import RESAMPLES
+
+    lines = [f"Paired against {ROUTER} on the same episodes (ENS; 95 % intervals, "
+             f"{RESAMPLES} bootstrap resamples of the episodes):", "",
+             f"| method | {ROUTER} - method | {ROUTER} / method |", "|---|---|---|"]
+    for m, r in by.items():
+        if m == ROUTER or "per_episode" not in r:
+            continue
+        c = compare(by[ROUTER], r)
+        ratio = "n/a (ENS 0)" if c.ratio is None else \
+            f"{c.ratio:.3f} {_interval(*c.ratio_ci95, '.3f')}"
+        lines.append(f"| {m} | {c.diff:+.2f} {_interval(*c.diff_ci95, '+.2f')} | {ratio} |")
+    return "\n".join(lines)
 
 
 def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dict) -> None:
@@ -78,7 +153,9 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
              "Generated by `make paper-tables` (`python -m sim paper-tables`) from the shipped "
              f"bundle `{meta['models']}`; do not edit by hand. {meta['episodes']} episodes per "
              f"density and condition ({meta['per_seed']} per seed, seeds {meta['seeds']}), the "
-             "same episodes for every method, on the evaluation routes (never trained on); "
+             f"same episodes for every method, on the {meta.get('split', 'evaluation')} split "
+             "(sim/routes.py: routes never trained on; every choice, margins, thresholds and "
+             "periods included, was made on the validation split); "
              f"{meta['seconds'] / 60:.0f} min on {meta['workers']} workers"
              + (f" ({meta['kept']} rows kept from earlier runs by `--reuse`, each table says "
                 "which)" if meta.get("kept") else "") + ". Everything runs in "
@@ -92,12 +169,18 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
     if meta["not_run"]:
         lines += ["Not run (the bundle lacks their models): " + "; ".join(
             f"`{m}`: {why}" for m, why in meta["not_run"].items()) + ".", ""]
-    lines += ["## Checks", ""]
+    lines += ["## Checks", "", "Each a paired comparison over the table's episodes: the "
+              "difference and the ratio of the means, with 95 % bootstrap intervals.", ""]
     for c in checks(results):
         lines.append(f"- [{'PASS' if c['ok'] else 'FAIL'}] {c['check']}: {c['detail']}")
     for (cond, dens), rows in results.items():
         lines += ["", f"## {cond}, {dens}", "",
-                  markdown(rows, conds[(cond, dens)]), "", provenance(rows), "",
+                  markdown(rows, conds[(cond, dens)]), "", provenance(rows), ""]
+        paired = paired_table(rows)
+        if paired:
+            lines += [paired, ""]
+        lines += [f"Every episode's row: [{plots.name}/{cond}-{dens}.json]"
+                  f"({plots.name}/{cond}-{dens}.json) (`rows[].per_episode`).", "",
                   f"![NS against cloud fraction and J/m]({plots.name}/{cond}-{dens}.png)"]
     lines += ["", "## The paper's Table 2 (High, CARLA), for comparison", "",
               "| method | ENS | NS | SR | RC | infr/m | J/m | FPS |", "|---|---|---|---|---|---|---|---|"]
@@ -112,7 +195,7 @@ def method_inputs(method: str, bundle) -> dict[str, str]:
     """What a method's episodes read beyond the code: bundle files by sha256, and the rule
     parameters a file does not hold. A row made from other inputs is not kept by --reuse."""
     from onboard.routers import PATIENT_PROBE
-    from sim.eval_suite import LEARNED, ORACLE_MARGIN
+    from sim.eval_suite import LEARNED, ORACLE_MARGIN, TUNED
 
     if method == "random":  # it runs at the learned router's cloud fraction
         return {"random_p_from": "unilcd-history", **method_inputs("unilcd-history", bundle)}
@@ -124,6 +207,9 @@ def method_inputs(method: str, bundle) -> dict[str, str]:
         files.append("selective_query.onnx")
         entry = bundle.manifest["models"].get("selective_query", {})
         extra["selective_query_threshold"] = str(entry.get("threshold", 0.5))
+    elif method in TUNED:  # the pick tune-baselines wrote
+        extra["tuned"] = json.dumps(bundle.manifest.get("baselines", {}).get(TUNED[method]),
+                                    sort_keys=True)
     elif method == "oracle":
         extra["oracle_margin"] = str(ORACLE_MARGIN)
     elif method == "patient-probe":
@@ -215,12 +301,23 @@ def cmd_tables(args: argparse.Namespace) -> int:
     from onboard.bundle import load_bundle
     from sim.conditions import condition
     from sim.config import DENSITIES
-    from sim.eval_suite import METHODS, Setting, evaluate, missing_models, plan, plot
+    from sim.eval_suite import (
+        METHODS,
+        Setting,
+        evaluate,
+        method_rank,
+        missing_models,
+        plot,
+        split_plan,
+    )
+    from sim.routes import split_of
 
     t0 = time.monotonic()
     plots = Path(args.plots)
     plots.mkdir(parents=True, exist_ok=True)
-    pairs = plan("eval", args.episodes, args.seeds)
+    split = split_of(args.split)
+    seeds = args.seeds if args.seeds is not None else list(split.seeds)
+    pairs = split_plan(split.name, args.episodes, seeds)
     results, conds = {}, {}
     chosen = args.methods or list(METHODS)
     unknown = [m for m in chosen if m not in METHODS]
@@ -237,9 +334,9 @@ def cmd_tables(args: argparse.Namespace) -> int:
              for c in args.paper_conditions]
     run = {"date": time.strftime("%Y-%m-%d"), "commit": code_version(Path(__file__).parent),
            "machine": machine_kind()}
-    plan_doc = {"episodes_per_seed": args.episodes, "seeds": args.seeds, "routes": "eval"}
+    plan_doc = {"episodes_per_seed": args.episodes, "seeds": seeds, "split": split.name,
+                "routes": split.routes}
     inputs = {m: method_inputs(m, bundle) for m in methods}  # hashed once for every table
-    order = {m: i for i, m in enumerate(METHODS)}
     kept_count = 0
     for cond, dens, methods in jobs:
         c = condition(cond)
@@ -251,15 +348,15 @@ def cmd_tables(args: argparse.Namespace) -> int:
                          {m: inputs[m] for m in methods}, run["machine"]) if args.reuse else {}
         todo = [m for m in methods if m not in kept]
         random_p = kept["unilcd-history"]["cloud_fraction"] if "unilcd-history" in kept else 0.0
-        setting = Setting(str(Path(args.models).resolve()), DENSITIES[dens], "eval", c.latency,
-                          c.mode, c.deadline_s, random_p=round(random_p, 4))
+        setting = Setting(str(Path(args.models).resolve()), DENSITIES[dens], split.routes,
+                          c.latency, c.mode, c.deadline_s, random_p=round(random_p, 4))
         print(f"paper-tables: {cond} / {dens}: {len(todo)} methods x {len(pairs)} episodes"
               + (f" ({len(kept)} rows kept: {', '.join(kept)})" if kept else ""), flush=True)
         fresh = evaluate(todo, setting, pairs, args.workers, not args.no_progress) if todo else []
         for r in fresh:
             r["run"] = {**run, "inputs": inputs[r["method"]]}
         kept_count += len(kept)
-        rows = sorted(fresh + list(kept.values()), key=lambda r: order[r["method"]])
+        rows = sorted(fresh + list(kept.values()), key=lambda r: method_rank(r["method"]))
         results[(cond, dens)] = rows
         plot(rows, plots / f"{cond}-{dens}.png",
              f"{cond}, {dens} ({DENSITIES[dens]} pedestrians), {len(pairs)} episodes")
@@ -268,7 +365,8 @@ def cmd_tables(args: argparse.Namespace) -> int:
         # after every table, so an interrupted run keeps (and says) what it finished
         done = len(results)
         meta = {"models": args.models, "episodes": len(pairs), "per_seed": args.episodes,
-                "seeds": args.seeds, "workers": args.workers, "not_run": not_run,
+                "seeds": seeds, "split": split.name, "workers": args.workers,
+                "not_run": not_run,
                 "seconds": time.monotonic() - t0, "kept": kept_count,
                 "pending": [f"{c} / {d}" for c, d, _ in jobs[done:]]}
         write_results(Path(args.out), plots, results, conds, meta)
@@ -276,16 +374,27 @@ def cmd_tables(args: argparse.Namespace) -> int:
     return 0
 
 
+EPISODES_PER_SEED = 30
+
+
 def register(sub) -> None:
     import os
+
+    from sim.routes import SPLITS
 
     p = sub.add_parser("paper-tables", help="regenerate docs/results.md and its plots",
                        description=__doc__.split("\n\n")[0])
     p.add_argument("--models", default="models/default")
     p.add_argument("--out", default="docs/results.md")
     p.add_argument("--plots", default="docs/results", help="folder for the PNG and JSON files")
-    p.add_argument("--episodes", type=non_negative_int, default=10, help="episodes per seed")
-    p.add_argument("--seeds", default=[0, 1], type=lambda s: [int(v) for v in s.split(",")])
+    p.add_argument("--split", default="evaluation", choices=list(SPLITS),
+                   help="whose routes and seeds (default %(default)s: the final tables; "
+                        "validation for tables to choose by)")
+    p.add_argument("--episodes", type=non_negative_int, default=EPISODES_PER_SEED,
+                   help="episodes per seed base (default %(default)s: 60 per table with the "
+                        "split's two seed bases)")
+    p.add_argument("--seeds", default=None, type=lambda s: [int(v) for v in s.split(",")],
+                   help="seed bases (default the split's)")
     p.add_argument("--densities", default=["high", "crowd"],
                    type=lambda s: [d for d in s.split(",") if d])
     p.add_argument("--conditions", default=["none", "wifi"],
