@@ -6,9 +6,10 @@ label "the cloud's action differs from the local one by more than ``--margin``" 
 normalised actions) from the router features and the local action. Data: twin episodes driven
 through the car's control loop by a router that asks the cloud at random (``--cloud-p``), so
 that both local- and cloud-driven states are seen; every frame is labelled by running the cloud
-head on it. The decision threshold on the predicted probability is then picked among
-``--thresholds`` by ENS on training episodes (what the learned router optimises too), and
-stored in the manifest entry with the classifier's figures.
+head on it. The decision threshold on the predicted probability is then picked from the grid
+``--thresholds`` (grown past an edge peak) by mean ENS over the densities on the validation
+split, as ``offboard tune-baselines`` does (what the learned router's margin is picked by too),
+and stored in the manifest entry with the classifier's figures.
 """
 
 from __future__ import annotations
@@ -111,19 +112,16 @@ def export(model, width: int, path: Path) -> Path:
     return path
 
 
-def pick_threshold(models: str, thresholds: list[float], episodes: int, workers: int
-                   ) -> tuple[float, dict]:
-    """The threshold with the best ENS on training episodes at High (seed base 7)."""
-    from sim.eval_suite import Setting, evaluate, plan
+def pick_threshold(models: str, thresholds: list[float], densities: list[str], episodes: int,
+                   workers: int) -> tuple[float, dict]:
+    """The threshold with the best mean ENS on the validation split (tune-baselines' search:
+    the grid grown until its peak is inside), and every candidate's figures."""
+    from offboard.tune_baselines import MAX_EXTENSIONS, family, tune_family
+    from offboard.tune_router import DEFAULT_SEED
 
-    scores = {}
-    setting = Setting(str(Path(models).resolve()), 30, "train", "none", "deadline", 0.05)
-    for th in thresholds:
-        update_entry(models, threshold=th)
-        (r,) = evaluate(["selective-query"], setting, plan("train", episodes, [7]), workers,
-                        False)
-        scores[th] = {"ENS": r["ENS"], "NS": r["NS"], "cloud_fraction": r["cloud_fraction"]}
-    return max(scores, key=lambda th: scores[th]["ENS"]), scores
+    pick = tune_family(Path(models).resolve(), family("selective-query", thresholds), densities,
+                       episodes, DEFAULT_SEED, workers, MAX_EXTENSIONS, progress=False)
+    return pick["value"], pick["candidates"]
 
 
 def update_entry(models: str, width: int | None = None, **meta) -> None:
@@ -147,7 +145,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     update_entry(args.models, x.shape[1], margin=args.margin, threshold=0.5, figures=figures,
                  training={"episodes": args.episodes, "densities": args.density,
                            "cloud_p": args.cloud_p, "seed": args.seed, "epochs": args.epochs})
-    best, scores = pick_threshold(args.models, args.thresholds, args.tune_episodes, args.workers)
+    best, scores = pick_threshold(args.models, args.thresholds, list(args.density),
+                                  args.tune_episodes, args.workers)
     out = {**figures, "threshold": best, "threshold_scores": scores,
            "seconds": round(time.monotonic() - t0, 1)}
     update_entry(args.models, threshold=best, figures=out)
@@ -158,6 +157,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
+    from offboard.tune_router import DEFAULT_EPISODES
+
     p = sub.add_parser("train-selective-query", help="train the selective-query baseline into "
                                                      "a bundle", description=__doc__.split(
                                                          "\n\n")[0])
@@ -170,8 +171,11 @@ def register(sub) -> None:
                    help="label: the actions differ by more than this (L1, normalised)")
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--thresholds", default=[0.3, 0.5, 0.7],
-                   type=lambda s: [float(v) for v in s.split(",")])
-    p.add_argument("--tune-episodes", type=int, default=6, help="training episodes per threshold")
+                   type=lambda s: [float(v) for v in s.split(",")],
+                   help="first threshold grid (grown past an edge peak; default %(default)s)")
+    p.add_argument("--tune-episodes", type=int, default=DEFAULT_EPISODES,
+                   help="validation episodes per density and threshold (default %(default)s, "
+                        "tune-router's)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")

@@ -434,6 +434,22 @@ def setting_from(args: argparse.Namespace) -> tuple[Setting, dict]:
                "pedestrians": s.pedestrians, "split": args.split, "routes": routes}
 
 
+def runnable(models: str) -> list[str]:
+    """Every method the bundle can run; the others are named on stderr (asked for by name,
+    a method the bundle cannot run is an error instead)."""
+    from onboard.bundle import load_bundle
+
+    bundle = load_bundle(models)
+    out = []
+    for m in METHODS:
+        why = missing_models(m, bundle)
+        if why:
+            print(f"sim eval: leaving out {m}: {why}", file=sys.stderr)
+        else:
+            out.append(m)
+    return out
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from sim.routes import split_of
 
@@ -443,7 +459,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     pairs = split_plan(args.split, args.episodes, args.seeds)
     seeds = args.seeds if args.seeds is not None else list(split_of(args.split).seeds)
     t0 = time.monotonic()
-    rows = evaluate(args.methods, setting, pairs, args.workers, not args.no_progress)
+    rows = evaluate(args.methods or runnable(setting.models), setting, pairs, args.workers,
+                    not args.no_progress)
     doc = {"condition": {**cond, "episodes": len(pairs), "seeds": seeds,
                          "seconds": round(time.monotonic() - t0, 1), "timing": "modelled"},
            "rows": rows}
@@ -504,10 +521,11 @@ def register(sub) -> None:
     p.add_argument("--latency", default=None, help="override the condition's latency")
     p.add_argument("--cloud-mode", default=None, choices=["deadline", "blocking", "sync"])
     p.add_argument("--deadline-ms", type=float, default=None)
-    p.add_argument("--methods", default=list(METHODS),
+    p.add_argument("--methods", default=None,
                    type=lambda s: [m for m in s.split(",") if m],
                    help=f"comma-separated subset of {', '.join(METHODS)}; or a candidate "
-                        "periodicN, lidarXm, selective-query@T")
+                        "periodicN, lidarXm, selective-query@T (default: every method the "
+                        "bundle can run)")
     p.add_argument("--random-p", type=float, default=0.3,
                    help="random's cloud probability when unilcd-history is not run with it")
     p.add_argument("--supervisor", action="store_true",

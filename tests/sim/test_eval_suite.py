@@ -121,3 +121,16 @@ def test_the_rule_references_are_the_routers_their_names_say(exported_bundle):
         tuple(PATIENT_PROBE[k] for k in ("patience", "busy_patience", "busy_rate"))
     with pytest.raises(ValueError, match="unknown method"):
         make_router("patient", b, None, s)
+
+
+def test_by_default_every_method_the_bundle_can_run_and_the_rest_named(exported_bundle,
+                                                                      capsys):
+    from sim.eval_suite import METHODS, runnable
+
+    got = runnable(str(exported_bundle))
+    err = capsys.readouterr().err
+    assert "periodic-tuned" not in got and "leaving out periodic-tuned: the bundle has no " \
+        "tuned periodic baseline" in err
+    assert "selective-query" not in got and "leaving out selective-query" in err
+    assert {"local", "periodic2", "stall-probe", "patient-probe", "oracle"} <= set(got)
+    assert got == [m for m in METHODS if m in got]  # the suite's order
