@@ -4,11 +4,11 @@ One row per method with the paper's columns (ENS, NS, SR, RC, infractions/m, J/m
 fraction), each with a 95 % confidence interval over episodes (Student t, sim/stats.py), and its
 episodes one by one (``per_episode``: what paired comparisons are computed from), all methods on
 the same episodes (routes and seeds of one ``--split``, sim/routes.py: ``validation`` for every
-choice, ``evaluation`` for the final tables only), episodes spread over worker processes. Everything runs in
-simulated time through the car's own control loop (sim/agent_policy.py): FPS is modelled. The
-car's LiDAR safety supervisor is off unless ``--supervisor``: as in the paper, the router's own
-effect on safety (calling the cloud when it matters) is what is measured; on the car the
-supervisor stays on beneath any router.
+choice, ``evaluation`` for the final tables only), episodes spread over worker processes.
+Everything runs in simulated time through the car's own control loop (sim/agent_policy.py): FPS
+is modelled. The car's LiDAR safety supervisor is off unless ``--supervisor``: as in the paper,
+the router's own effect on safety (calling the cloud when it matters) is what is measured; on
+the car the supervisor stays on beneath any router.
 
 Methods (``--methods`` picks a subset):
 - ``local``, ``cloud`` (the embedding), ``cloud-raw`` (the raw image): the fixed policies;
@@ -69,13 +69,12 @@ LEARNED = {"unilcd": "routers/unilcd.onnx", "unilcd-history": "router.onnx",
 ORACLE_MARGIN = 0.15  # |a_cloud - a_local|_1 in normalised action units
 COLUMNS = ("ENS", "NS", "SR", "RC", "infractions_per_m", "energy_J_per_m", "fps",
            "cloud_fraction")
-EPISODE_COLUMNS = ("ENS", "NS", "SR", "RC", "time_to_goal_s", "infractions",
-                   "infractions_per_m", "J", "J_per_m", "cloud_fraction")
 
 
 def family(method: str) -> str:
-    """The suite's method a name belongs to (``periodic7`` -> ``periodic2``'s place, for order
-    and checks); raises on a name the suite does not know."""
+    """The suite's method a name belongs to, for its place in a table (``periodic7`` ->
+    ``periodic10``, ``selective-query@0.3`` -> ``selective-query``); raises on a name the suite
+    does not know."""
     if method in METHODS:
         return method
     m = CANDIDATE.match(method)
@@ -381,9 +380,13 @@ def markdown(rows: list[dict], condition: dict) -> str:
     return "\n".join(lines)
 
 
+EPISODE_KEY = {"cloud_fraction": "cloud_fraction", "energy_J_per_m": "J_per_m"}
+
+
 def plot(rows: list[dict], path: str | Path, title: str) -> Path:
-    """NS against cloud fraction and against J/m; every router a point, the fixed-rate
-    routers' curve drawn (so learning can be compared with picking a rate)."""
+    """NS against cloud fraction and against J/m; every router a point with its 95 % interval
+    and its episodes faint around it, the fixed-rate routers' curve drawn (so learning can be
+    compared with picking a rate)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -399,8 +402,12 @@ def plot(rows: list[dict], path: str | Path, title: str) -> Path:
                     label="fixed rate (local, periodic, cloud)")
         for r in rows:
             learned = r["method"].startswith("unilcd")
-            ax.errorbar(r[key], r["NS"], yerr=r["ci95"]["NS"], fmt="*" if learned else "o",
-                        ms=11 if learned else 6, capsize=2)
+            bar = ax.errorbar(r[key], r["NS"], yerr=r["ci95"]["NS"], fmt="*" if learned else "o",
+                              ms=11 if learned else 6, capsize=2)
+            per = r.get("per_episode", [])
+            if per:  # every episode, faint, in the method's colour
+                ax.scatter([e[EPISODE_KEY[key]] for e in per], [e["NS"] for e in per], s=7,
+                           alpha=0.25, color=bar[0].get_color(), linewidths=0)
             ax.annotate(r["method"], (r[key], r["NS"]), fontsize=7, xytext=(3, 3),
                         textcoords="offset points")
         ax.set_xlabel(label)
