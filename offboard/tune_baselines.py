@@ -134,7 +134,6 @@ def tune(models: str | Path, names: list[str], densities: list[str], episodes: i
          max_extensions: int = MAX_EXTENSIONS, progress: bool = True) -> dict[str, dict]:
     """Tune each named family; write the picks into the bundle's manifest (``baselines``, and
     the selective-query entry's threshold); return them."""
-    from offboard.train_selective import update_entry
     from onboard.bundle import load_bundle, rewrite_manifest
 
     models = Path(models).resolve()
@@ -150,9 +149,9 @@ def tune(models: str | Path, names: list[str], densities: list[str], episodes: i
     key = {"periodic": "periodic", "lidar": "lidar", "selective-query": "selective_query"}
     section = {**load_bundle(models).manifest.get("baselines", {}),
                **{key[n]: p for n, p in picks.items()}}
-    rewrite_manifest(models, sections={"baselines": section})
-    if "selective-query" in picks:
-        update_entry(str(models), threshold=picks["selective-query"]["value"])
+    threshold = {"selective_query": {"threshold": picks["selective-query"]["value"]}} \
+        if "selective-query" in picks else None  # where the suite's selective-query reads it
+    rewrite_manifest(models, sections={"baselines": section}, model_meta=threshold)
     return picks
 
 
