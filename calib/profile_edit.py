@@ -1,9 +1,10 @@
 """Write calibrated values into a car profile, keeping everything else, comments included.
 
 ``update_profile(path, {"camera": {"distortion": [...]}, "camera.intrinsics": {"fx": ...}})``
-sets each key of each table (dotted table paths, plain values), then re-validates the file with
-``onboard.profile.load_profile``. The original is copied to a timestamped backup first; if the
-result does not validate, the backup is put back and the problem is raised as one line.
+sets each key of each table (dotted table paths, plain values) and validates the new text as
+``onboard.profile.load_profile`` would, before any file is touched; a result that does not
+validate is raised as one line and nothing is written. Then the original is copied to a
+timestamped backup and the new text replaces it atomically.
 
 Decisions, documented:
 - Values already in the file are replaced in place with tomlkit, which keeps the comment above
@@ -16,13 +17,21 @@ Decisions, documented:
   doc comment.
 - A command may change only its own section: any difference outside the tables it names is a bug
   and refuses the write.
+- A profile without write permission (``chmod 0444``) is refused, not replaced: replacing a file
+  needs only a writable folder, so the file's own mode bits are checked (root included). The new
+  file gets the original's mode and owner (a 0600 profile stays 0600); it is created 0600, so it
+  is never readable by others while it is written.
+- A write that fails (disk full, a folder that became read-only) removes its temporary file and
+  the backup it made: the profile is as it was and nothing stray is left beside it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
+import stat
 import sys
 import time
 from dataclasses import dataclass
@@ -57,21 +66,41 @@ def update_profile(path: str | Path, updates: dict[str, dict[str, Any]]) -> Writ
     path = profile_file(path)
     try:
         original = path.read_text(encoding="utf-8")
+        mode = path.stat()
     except OSError as e:
         raise CalibError(f"cannot read profile {path}: {e.strerror or e}") from None
+    refuse_read_only(path, mode)
     text = edit_text(original, updates, where=str(path))
     check_only_sections(original, text, {t.split(".")[0] for t in updates}, str(path))
+    validate_text(text, path)
     backup = _backup(path)
-    _write_atomic(path, text)
-    from onboard.profile import ProfileError, load_profile
+    try:
+        _write_atomic(path, text, mode)
+    except CalibError:
+        backup.unlink(missing_ok=True)  # the profile is untouched: its backup is not needed
+        raise
+    from onboard.profile import load_profile
+
+    return Written(path, backup, load_profile(path))
+
+
+def refuse_read_only(path: Path, st: os.stat_result) -> None:
+    """A profile its owner made read-only is not replaced (root would be allowed to)."""
+    if not st.st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH) or not os.access(path,
+                                                                                     os.W_OK):
+        raise CalibError(f"profile {path} is read-only (mode {stat.S_IMODE(st.st_mode):04o}); "
+                         f"nothing written: make it writable (chmod u+w {path}) to calibrate")
+
+
+def validate_text(text: str, path: Path) -> None:
+    """The new text must load as the profile file would (paths relative to its folder)."""
+    from onboard.profile import ProfileError, profile_from_dict
 
     try:
-        profile = load_profile(path)
+        profile_from_dict(tomllib.loads(text), base_dir=path.resolve().parent, where=str(path))
     except ProfileError as e:
-        _write_atomic(path, original)
         raise CalibError(f"the calibrated values do not validate, {path} left as it was: "
                          + " / ".join(e.problems)) from None
-    return Written(path, backup, profile)
 
 
 def edit_text(text: str, updates: dict[str, dict[str, Any]], where: str = "profile") -> str:
@@ -212,10 +241,35 @@ def _backup(path: Path) -> Path:
     return backup
 
 
-def _write_atomic(path: Path, text: str) -> None:
+def _write_atomic(path: Path, text: str, original: os.stat_result) -> None:
+    """Replace ``path`` by ``text`` with the original's mode and owner; on failure nothing of
+    the attempt is left (the temporary file is removed) and ``path`` is unchanged."""
     tmp = path.with_name(f".{path.name}.calib.tmp")
     try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            _keep_owner(tmp, original)
+            os.chmod(tmp, stat.S_IMODE(original.st_mode))
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise
     except OSError as e:
-        raise CalibError(f"cannot write {path}: {e.strerror or e}") from None
+        raise CalibError(f"cannot write {path}: {e.strerror or e}; it was left as it was"
+                         ) from None
+
+
+def _keep_owner(tmp: Path, original: os.stat_result) -> None:
+    """The original's owner and group; a user who may not give a file away keeps their own."""
+    if (original.st_uid, original.st_gid) == (os.geteuid(), os.getegid()):
+        return
+    try:
+        os.chown(tmp, original.st_uid, original.st_gid)
+    except PermissionError:
+        with contextlib.suppress(PermissionError):
+            os.chown(tmp, -1, original.st_gid)  # a group of our own may still be kept

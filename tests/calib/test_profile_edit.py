@@ -4,6 +4,9 @@ leave the profile as it was."""
 from __future__ import annotations
 
 import difflib
+import errno
+import os
+import stat
 
 import pytest
 
@@ -95,3 +98,61 @@ def test_broken_toml_is_one_clear_line(tmp_path):
         update_profile(p, {"energy": {"local_J": 0.2}})
     assert "not valid TOML" in str(e.value)
     assert p.read_text() == "[energy\nlocal_J = 1\n"
+
+
+# -- what would corrupt a profile is refused; a failed write leaves nothing behind -------------
+
+
+def folder_state(profile) -> tuple[list[str], str, int]:
+    """Every name in the profile's folder, the profile's text and its mode bits."""
+    names = sorted(p.name for p in profile.parent.iterdir())
+    return names, profile.read_text(), stat.S_IMODE(profile.stat().st_mode)
+
+
+def test_a_read_only_profile_is_refused_not_replaced(can_profile):
+    os.chmod(can_profile, 0o444)
+    before = folder_state(can_profile)
+    with pytest.raises(CalibError) as e:
+        update_profile(can_profile, {"energy": {"local_J": 0.2}})
+    assert "read-only (mode 0444)" in str(e.value) and "chmod u+w" in str(e.value)
+    assert folder_state(can_profile) == before  # no backup, no temporary file, same bytes
+
+
+@pytest.mark.parametrize("mode", [0o600, 0o640])
+def test_mode_and_owner_are_kept(can_profile, mode):
+    os.chmod(can_profile, mode)
+    os.chown(can_profile, 4321, 4322)  # the suite runs as root here: a profile of someone else
+    written = update_profile(can_profile, {"energy": {"local_J": 0.2}})
+    st = can_profile.stat()
+    assert stat.S_IMODE(st.st_mode) == mode
+    assert (st.st_uid, st.st_gid) == (4321, 4322)
+    assert stat.S_IMODE(written.backup.stat().st_mode) == mode  # the backup is no more open
+    assert load_profile(can_profile).energy.local_J == 0.2
+
+
+def fail_with(errno_: int):
+    def fail(*args, **kwargs):
+        raise OSError(errno_, os.strerror(errno_))
+    return fail
+
+
+@pytest.mark.parametrize("where, errno_", [("fsync", errno.ENOSPC), ("replace", errno.EACCES)])
+def test_a_failed_write_leaves_no_backup_or_temporary_file(can_profile, monkeypatch, where,
+                                                          errno_):
+    """The disk fills while the new text is written, or the rename is refused: one line, the
+    profile untouched, nothing new in its folder."""
+    before = folder_state(can_profile)
+    monkeypatch.setattr(os, where, fail_with(errno_))
+    with pytest.raises(CalibError) as e:
+        update_profile(can_profile, {"energy": {"local_J": 0.2}})
+    monkeypatch.undo()
+    assert f"cannot write {can_profile}" in str(e.value) and "left as it was" in str(e.value)
+    assert os.strerror(errno_) in str(e.value)
+    assert folder_state(can_profile) == before
+
+
+def test_a_refused_value_leaves_no_backup(can_profile):
+    before = folder_state(can_profile)
+    with pytest.raises(CalibError):
+        update_profile(can_profile, {"vehicle.vesc": {"servo_min": 0.9, "servo_max": 0.1}})
+    assert folder_state(can_profile) == before
