@@ -5,7 +5,8 @@
 
 OpenCV's pinhole model with 4, 5 (default) or 8 distortion coefficients, fitted by
 ``cv2.calibrateCamera`` to the board corners found in every image; images where the board is not
-found are skipped and listed. Written to the profile: ``camera.intrinsics`` (fx, fy, cx, cy and
+found, and files that cannot be read (empty, truncated, not an image), are skipped and listed
+with the reason: ``12 used, 1 skipped: bad.jpg (empty file)``. Written to the profile: ``camera.intrinsics`` (fx, fy, cx, cy and
 the width/height they hold at) and ``camera.distortion``, which the agent's camera uses to
 undistort every frame (``cv2.initUndistortRectifyMap`` with K as the new camera matrix).
 
@@ -20,15 +21,24 @@ Decisions, documented:
   exactly as the agent's frames are (new camera matrix = K) and fitted with a homography to the
   flat board; the residual (``straightness_px``) is what distortion is left after correction.
 - ``--device`` keeps a frame only when the board is found, at least ``--interval`` seconds after
-  the last kept one and moved by more than 5 % of the image diagonal, so the views differ.
+  the last kept one and moved by more than 5 % of the image diagonal, so the views differ. For a
+  video file the seconds are the video's own (frame index / its frame rate): a file is read far
+  faster than real time, and on the wall clock the default 0.5 s would keep one view of it.
+- The views must be at the size the car captures (``camera.capture_width`` x
+  ``capture_height``, when the profile sets it): the car scales intrinsics calibrated at another
+  size to the captured one, which is right only for a sensor mode that scales the same image
+  (binning), and wrong for one that crops. So another size is refused; ``--rescale`` accepts it
+  when the aspect ratio is the same (the car then scales), and a different aspect ratio (a crop)
+  is refused even then.
 """
 
 from __future__ import annotations
 
 import argparse
 import re
+import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,7 +50,17 @@ from calib.common import CalibError, iterate, print_json, progress, progress_ena
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
 MIN_VIEWS = 3
 DIST_FLAGS = {4: cv2.CALIB_FIX_K3, 5: 0, 8: cv2.CALIB_RATIONAL_MODEL}
-JSON_KEYS = ("fx", "fy", "cx", "cy", "dist", "rms_px", "images_used", "images_skipped")
+JSON_KEYS = ("fx", "fy", "cx", "cy", "dist", "rms_px", "images_used", "images_skipped",
+             "images_skipped_why")
+NO_BOARD = "no board found"
+ASPECT_TOLERANCE = 0.01  # relative: 640x480 vs 1280x960 is the same image, 1280x720 is not
+
+
+@dataclass(frozen=True)
+class Unreadable:
+    """A file that is not a usable image, and why (it is listed as skipped, never dropped)."""
+
+    reason: str
 
 
 @dataclass(frozen=True)
@@ -87,6 +107,7 @@ class Calibration:
     rms_px: float
     residuals: dict[str, float]  # per used image, RMS reprojection error, pixels
     skipped: list[str]
+    skip_reasons: dict[str, str] = field(default_factory=dict)  # skipped name -> why
     straightness_px: float = 0.0
     views: list[View] = field(default_factory=list, repr=False)
 
@@ -101,7 +122,13 @@ class Calibration:
                 "rms_px": rounded(self.rms_px, 6),
                 "images_used": [{"image": n, "rms_px": rounded(r, 6)}
                                 for n, r in self.residuals.items()],
-                "images_skipped": list(self.skipped)}
+                "images_skipped": list(self.skipped),
+                "images_skipped_why": {n: self.skip_reasons.get(n, NO_BOARD)
+                                       for n in self.skipped}}
+
+    def skipped_text(self) -> str:
+        """``NAME (why), ...`` of every skipped image."""
+        return ", ".join(f"{n} ({self.skip_reasons.get(n, NO_BOARD)})" for n in self.skipped)
 
     def profile_updates(self) -> dict[str, dict]:
         w, h = self.size
@@ -148,38 +175,78 @@ def _gray(image: np.ndarray) -> np.ndarray:
 
 # -- calibration ----------------------------------------------------------------------------
 
-def find_views(frames: Iterable[tuple[str, np.ndarray]], board: Board, show: bool = False
-               ) -> tuple[list[View], list[str], tuple[int, int] | None]:
-    """The views where the board is found, the names of the others, and the image size."""
-    views, skipped, size = [], [], None
+Frame = tuple[str, "np.ndarray | Unreadable"]
+
+
+def find_views(frames: Iterable[Frame], board: Board, show: bool = False,
+               check_size: Callable[[str, tuple[int, int]], None] | None = None
+               ) -> tuple[list[View], dict[str, str], tuple[int, int] | None]:
+    """The views where the board is found, the others (name -> why skipped), the image size.
+
+    ``check_size(name, (w, h))`` is called with the first readable image (it raises to refuse).
+    """
+    views, skipped, size = [], {}, None
     for name, image in iterate(frames, "detecting the board", show):
+        if isinstance(image, Unreadable):
+            skipped[name] = image.reason
+            continue
         h, w = image.shape[:2]
         if size is None:
             size = (w, h)
+            if check_size is not None:
+                check_size(name, size)
         elif size != (w, h):
             raise CalibError(f"{name} is {w}x{h} but the first image is {size[0]}x{size[1]}: "
                              "calibrate one resolution at a time")
         found = detect(_gray(image), board)
         if found is None:
-            skipped.append(name)
+            skipped[name] = NO_BOARD
         else:
             views.append(View(name, *found))
     return views, skipped, size
 
 
-def calibrate(frames: Iterable[tuple[str, np.ndarray]], board: Board, dist_coeffs: int = 5,
-              show: bool = False, what: str = "the images") -> Calibration:
+def capture_size_check(capture: tuple[int, int] | None, rescale: bool, where: str
+                       ) -> Callable[[str, tuple[int, int]], None]:
+    """``check_size`` for find_views: the views must be at the profile's capture size (see the
+    module docstring; ``--rescale`` accepts the same aspect ratio)."""
+
+    def check(name: str, size: tuple[int, int]) -> None:
+        if capture is None or size == capture:
+            return
+        (w, h), (cw, ch) = size, capture
+        same_aspect = abs((w / h) / (cw / ch) - 1.0) <= ASPECT_TOLERANCE
+        if not same_aspect:
+            raise CalibError(f"{name} is {w}x{h} but {where} captures {cw}x{ch} "
+                             "(camera.capture_width/height), another aspect ratio: a different "
+                             "crop of the sensor, whose intrinsics cannot be scaled; calibrate "
+                             f"with views captured at {cw}x{ch}")
+        if not rescale:
+            raise CalibError(f"{name} is {w}x{h} but {where} captures {cw}x{ch} "
+                             "(camera.capture_width/height): the car would scale these "
+                             f"intrinsics to {cw}x{ch}; calibrate with views captured at "
+                             f"{cw}x{ch}, or pass --rescale if that mode scales the same image")
+
+    return check
+
+
+def calibrate(frames: Iterable[Frame], board: Board, dist_coeffs: int = 5,
+              show: bool = False, what: str = "the images",
+              check_size: Callable[[str, tuple[int, int]], None] | None = None) -> Calibration:
     """Fit K and distortion to every view of the board (see the module docstring)."""
     if dist_coeffs not in DIST_FLAGS:
         raise CalibError(f"--dist-coeffs must be one of {sorted(DIST_FLAGS)}, got {dist_coeffs}")
-    views, skipped, size = find_views(frames, board, show)
+    views, skipped, size = find_views(frames, board, show, check_size)
     tried = len(views) + len(skipped)
     if tried == 0:
         raise CalibError(f"no image in {what}")
+    unreadable = {n: why for n, why in skipped.items() if why != NO_BOARD}
     if len(views) < MIN_VIEWS:
+        also = ("; unreadable: " + ", ".join(f"{n} ({why})" for n, why in unreadable.items())
+                if unreadable else "")
         raise CalibError(f"the {board.cols}x{board.rows} board was found in {len(views)} of "
                          f"{tried} images of {what}; need at least {MIN_VIEWS} (10-20 advised): "
-                         "check that --board counts inner corners, and the lighting")
+                         "check that --board counts inner corners, and the lighting" + also)
     obj = [v.object_points for v in views]
     img = [v.image_points for v in views]
     flags = DIST_FLAGS[dist_coeffs]
@@ -192,7 +259,8 @@ def calibrate(frames: Iterable[tuple[str, np.ndarray]], board: Board, dist_coeff
         proj, _ = cv2.projectPoints(v.object_points, r, t, K, dist)
         err = proj.reshape(-1, 2) - v.image_points.reshape(-1, 2)
         residuals[v.name] = float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))))
-    cal = Calibration(size, K, dist, float(rms), residuals, skipped, views=views)
+    cal = Calibration(size, K, dist, float(rms), residuals, list(skipped), dict(skipped),
+                      views=views)
     cal.straightness_px = straightness(cal)
     return cal
 
@@ -214,20 +282,37 @@ def straightness(cal: Calibration) -> float:
 
 # -- sources --------------------------------------------------------------------------------
 
-def images_in(folder: Path) -> Iterator[tuple[str, np.ndarray]]:
-    """Every image file in ``folder`` (sorted by name); unreadable files are skipped."""
+def images_in(folder: Path) -> Iterator[Frame]:
+    """Every image file in ``folder`` (sorted by name); one that cannot be read comes as
+    ``Unreadable(why)``, so it is listed, not silently dropped."""
     if not folder.is_dir():
         raise CalibError(f"--images {folder}: not a folder")
     for path in sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is not None:
-            yield path.name, image
+        yield path.name, read_image(path)
+
+
+def read_image(path: Path) -> np.ndarray | Unreadable:
+    """The BGR image in ``path``, or why there is none."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        return Unreadable(f"cannot be read: {e.strerror or e}")
+    if not data:
+        return Unreadable("empty file")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        return Unreadable("not a decodable image: truncated or another format")
+    return image
 
 
 def capture(source: str, board: Board, frames: int, seconds: float, interval_s: float,
             save: Path | None = None, show: bool = False) -> list[tuple[str, np.ndarray]]:
-    """Grab distinct views of the board from a camera (index, video file, URL or pipeline)."""
+    """Grab distinct views of the board from a camera (index, video file, URL or pipeline).
+
+    ``interval_s`` is on the video's own clock for a file, on the wall clock for a live source
+    (see the module docstring)."""
     cap = _open(source)
+    clock = video_clock(cap) if Path(source).is_file() else time.monotonic
     kept: list[tuple[str, np.ndarray]] = []
     last_t, last_pts = -1e9, None
     end = time.monotonic() + seconds
@@ -237,7 +322,7 @@ def capture(source: str, board: Board, frames: int, seconds: float, interval_s: 
             ok, image = cap.read()
             if not ok or image is None:
                 break  # a video file ended, or the device went away
-            now = time.monotonic()
+            now = clock()
             if now - last_t < interval_s:
                 continue
             found = detect(_gray(image), board)
@@ -254,6 +339,21 @@ def capture(source: str, board: Board, frames: int, seconds: float, interval_s: 
         bar.close()
         cap.release()
     return kept
+
+
+def video_clock(cap: cv2.VideoCapture) -> Callable[[], float]:
+    """Seconds into a video file of the frame just read: its index over the file's frame rate
+    (its position in milliseconds when the file gives no rate)."""
+    fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    frames = {"read": -1}
+
+    def now() -> float:
+        frames["read"] += 1
+        if fps > 0:
+            return frames["read"] / fps
+        return float(cap.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
+
+    return now
 
 
 def _open(source: str) -> cv2.VideoCapture:
@@ -315,7 +415,12 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=positive_float, default=120.0,
                    help="--device: give up collecting after this long")
     p.add_argument("--interval", type=float, default=0.5, metavar="S",
-                   help="--device: at least this long between kept views")
+                   help="--device: at least this long between kept views (seconds of video "
+                        "for a file, of wall clock for a live camera; default 0.5)")
+    p.add_argument("--rescale", action="store_true",
+                   help="accept views at another size than the profile's camera.capture_width "
+                        "x capture_height with the same aspect ratio (the car scales the "
+                        "intrinsics); default: refused")
     p.add_argument("--save", type=Path, metavar="DIR", help="--device: save the kept views here")
     p.add_argument("--json", action="store_true", help=f"print one JSON object {JSON_KEYS}")
     add_progress_flags(p)
@@ -326,34 +431,42 @@ def run(args: argparse.Namespace) -> int:
     from calib.common import load, profile_file
     from calib.profile_edit import update_profile
 
-    load(args.profile)  # a broken profile is reported before any work
+    cam = load(args.profile).camera  # a broken profile is reported before any work
+    capture_wh = ((cam.capture_width, cam.capture_height) if cam.capture_width is not None
+                  else None)
+    check = capture_size_check(capture_wh, args.rescale, f"the profile {args.profile}")
     show = progress_enabled(args.progress)
     cols, rows = args.board
     board = Board(cols, rows, args.square_mm / 1000.0, args.pattern,
                   None if args.marker_mm is None else args.marker_mm / 1000.0, args.dictionary)
     if args.images is not None:
-        frames: Iterable[tuple[str, np.ndarray]] = images_in(args.images)
+        frames: Iterable[Frame] = images_in(args.images)
         what = str(args.images)
     else:
         frames = capture(args.device, board, args.frames, args.seconds, args.interval,
                          args.save, show)
         what = f"camera {args.device}"
-    cal = calibrate(frames, board, args.dist_coeffs, show, what)
+    cal = calibrate(frames, board, args.dist_coeffs, show, what, check)
+    if capture_wh is not None and cal.size != capture_wh:
+        print(f"note: calibrated at {cal.size[0]}x{cal.size[1]} (--rescale): the car scales "
+              f"these intrinsics to its capture size {capture_wh[0]}x{capture_wh[1]}",
+              file=sys.stderr)
+    if cal.skipped and args.json:  # the text report says it on stdout
+        print(f"note: {len(cal.skipped)} of {len(cal.skipped) + len(cal.residuals)} images "
+              f"skipped: {cal.skipped_text()}", file=sys.stderr)
     written = update_profile(args.profile, cal.profile_updates())
     if args.json:
         print_json(cal.to_json())
         return 0
     i = cal.intrinsics
-    print(f"camera: {len(cal.residuals)} views used, {len(cal.skipped)} skipped, "
-          f"{cal.size[0]}x{cal.size[1]}")
+    print(f"camera: {len(cal.residuals)} used, {len(cal.skipped)} skipped"
+          + (f": {cal.skipped_text()}" if cal.skipped else "") + f"; {cal.size[0]}x{cal.size[1]}")
     print(f"  fx {i['fx']:.2f}  fy {i['fy']:.2f}  cx {i['cx']:.2f}  cy {i['cy']:.2f}")
     print(f"  distortion {', '.join(f'{d:.5f}' for d in cal.dist)}")
     print(f"  reprojection RMS {cal.rms_px:.3f} px; after the car's undistortion the board is "
           f"flat to {cal.straightness_px:.3f} px")
     worst = sorted(cal.residuals.items(), key=lambda kv: -kv[1])[:3]
     print("  worst views: " + ", ".join(f"{n} {r:.3f} px" for n, r in worst))
-    if cal.skipped:
-        print(f"  skipped (no board found): {', '.join(cal.skipped)}")
     print(f"wrote camera.intrinsics and camera.distortion to {profile_file(args.profile)} "
           f"(backup {written.backup.name})")
     return 0

@@ -3,6 +3,7 @@ undistortion the agent's camera then applies makes the board flat again."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import cv2
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from calib.camera import Board, calibrate, images_in
+from calib.profile_edit import update_profile
 from onboard.profile import load_profile
 from tests.calib import synthetic as syn
 from tests.calib.conftest import one_line_error, run_cli
@@ -37,7 +39,7 @@ def test_known_camera_is_recovered_written_and_undistorted_by_the_agent(views, c
                            "--square-mm", 25, "--profile", can_profile, "--json")
     assert code == 0
     assert set(out) == {"fx", "fy", "cx", "cy", "dist", "rms_px", "images_used",
-                        "images_skipped"}
+                        "images_skipped", "images_skipped_why"}
     truth = {"fx": syn.K_TRUE[0, 0], "fy": syn.K_TRUE[1, 1], "cx": syn.K_TRUE[0, 2],
              "cy": syn.K_TRUE[1, 2]}
     for k, v in truth.items():
@@ -126,3 +128,101 @@ def test_bad_board_argument_is_one_line(capsys, can_profile, views):
 def test_images_are_read_sorted_and_unreadable_files_skipped(views):
     names = [n for n, _ in images_in(views)]
     assert names == sorted(names) and "empty0.png" in names
+
+
+# -- what would corrupt a profile: unreadable images, another size, one view of a video ------
+
+
+def test_unreadable_and_empty_images_are_reported_not_dropped(views, tmp_path, can_profile,
+                                                              capsys):
+    folder = tmp_path / "views"
+    shutil.copytree(views, folder)
+    (folder / "bad.jpg").write_bytes(b"")
+    (folder / "cut.png").write_bytes((views / "view00.png").read_bytes()[:200])
+    code, out, err = run_cli(capsys, "camera", "--images", folder, "--board", "9x6",
+                             "--square-mm", 25, "--profile", can_profile, "--json")
+    assert code == 0
+    assert out["images_skipped"] == ["bad.jpg", "cut.png", "empty0.png"]
+    assert out["images_skipped_why"] == {
+        "bad.jpg": "empty file", "cut.png": "not a decodable image: truncated or another format",
+        "empty0.png": "no board found"}
+    assert f"3 of {len(syn.VIEWS) + 3} images skipped: bad.jpg (empty file)" in err
+
+
+def test_the_text_report_names_each_skipped_image_and_why(views, tmp_path, can_profile,
+                                                          capsys):
+    folder = tmp_path / "views"
+    shutil.copytree(views, folder)
+    (folder / "bad.jpg").write_bytes(b"")
+    assert main_text(capsys, "camera", "--images", folder, "--board", "9x6", "--square-mm", 25,
+                     "--profile", can_profile).startswith(
+        f"camera: {len(syn.VIEWS)} used, 2 skipped: bad.jpg (empty file), empty0.png (no board "
+        "found); 640x480")
+
+
+def main_text(capsys, *argv) -> str:
+    from calib.cli import main
+
+    assert main([str(a) for a in argv]) == 0
+    return capsys.readouterr().out
+
+
+def with_capture_size(profile: Path, w: int, h: int) -> Path:
+    update_profile(profile, {"camera": {"capture_width": w, "capture_height": h}})
+    return profile
+
+
+def test_views_at_another_size_than_the_capture_are_refused_unless_rescale(views, can_profile,
+                                                                           capsys):
+    with_capture_size(can_profile, 320, 240)
+    before = can_profile.read_text()
+    line = one_line_error(capsys, "camera", "--images", views, "--board", "9x6", "--square-mm",
+                          25, "--profile", can_profile)
+    assert "is 640x480 but the profile" in line and "captures 320x240" in line
+    assert "--rescale" in line
+    assert can_profile.read_text() == before
+    # the same aspect ratio: --rescale lets the car scale the intrinsics, and it says so
+    code, out, err = run_cli(capsys, "camera", "--images", views, "--board", "9x6",
+                             "--square-mm", 25, "--profile", can_profile, "--rescale", "--json")
+    assert code == 0 and "the car scales these intrinsics to its capture size 320x240" in err
+    intr = load_profile(can_profile).camera.intrinsics
+    assert (intr.width, intr.height) == (640, 480) and intr.fx == pytest.approx(out["fx"])
+
+
+def test_another_aspect_ratio_is_a_crop_and_refused_even_with_rescale(views, can_profile,
+                                                                      capsys):
+    with_capture_size(can_profile, 640, 360)
+    before = can_profile.read_text()
+    line = one_line_error(capsys, "camera", "--images", views, "--board", "9x6", "--square-mm",
+                          25, "--profile", can_profile, "--rescale")
+    assert "another aspect ratio" in line and "captures 640x360" in line
+    assert can_profile.read_text() == before
+
+
+def board_video(views: Path, path: Path, fps: int, hold: int, n: int = 7) -> Path:
+    """``n`` views of the board, each held for ``hold`` frames, then a frame without it."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, syn.SIZE)
+    for shot in sorted(views.glob("view*.png"))[:n] + [views / "empty0.png"]:
+        frame = cv2.imread(str(shot))
+        for _ in range(hold):
+            writer.write(frame)
+    writer.release()
+    return path
+
+
+def test_a_video_file_is_timed_by_its_own_clock(views, tmp_path, can_profile, capsys):
+    """With the default --interval (0.5 s) a video read much faster than real time still gives
+    every view held for 0.6 s; --interval 1 keeps those 1 s of video apart: views 0, 1, 3, 5, 6
+    (each starts 0.6 s after the last)."""
+    video = board_video(views, tmp_path / "board.avi", fps=10, hold=6)
+    code, out, _ = run_cli(capsys, "camera", "--device", video, "--board", "9x6", "--square-mm",
+                           25, "--profile", can_profile, "--json")
+    assert code == 0 and len(out["images_used"]) == 7
+    code, out, _ = run_cli(capsys, "camera", "--device", video, "--board", "9x6", "--square-mm",
+                           25, "--profile", can_profile, "--interval", 1, "--save",
+                           tmp_path / "kept", "--json")
+    assert code == 0 and len(out["images_used"]) == 5
+    kept = [cv2.imread(str(p)) for p in sorted((tmp_path / "kept").glob("*.png"))]
+    shots = [cv2.imread(str(p)) for p in sorted(views.glob("view*.png"))[:7]]
+    nearest = [int(np.argmin([np.abs(k.astype(int) - s).mean() for s in shots])) for k in kept]
+    assert nearest == [0, 1, 3, 5, 6]
