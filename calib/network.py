@@ -27,6 +27,10 @@ Decisions, documented:
   as soon as it came. A slow link therefore lowers the achieved rate instead of queueing
   requests behind each other, which would measure the queue, not the link.
 - The first ``--warmup`` requests (channel set-up, TCP/TLS handshakes) are not counted.
+- A server that never answers is said within seconds, not after SECONDS x HZ lost requests
+  (60 s at 20 Hz with the 2 s timeout: 40 minutes): when no request has had a reply
+  ``--connect-timeout-ms`` (default 5000) after the first was sent, the measurement stops with
+  one line naming the address. Once one reply has come, lost requests are measured as loss.
 - The KS p-value is computed with parameters fitted to the same data, so it is optimistic
   (Lilliefors); it ranks the two families, it does not prove either.
 """
@@ -79,15 +83,22 @@ class Measurement:
 
 # -- measuring ------------------------------------------------------------------------------
 
+class NoReply(CalibError):
+    """No request got a reply within the first-reply deadline."""
+
+
 def measure(infer: Callable[[], bool], seconds: float, rate_hz: float, warmup: int = 10,
             show: bool = False, clock: Callable[[], float] = time.monotonic,
-            sleep: Callable[[float], None] = time.sleep) -> Measurement:
+            sleep: Callable[[float], None] = time.sleep,
+            first_reply_s: float | None = None) -> Measurement:
     """Call ``infer()`` (True: a reply came) ``seconds`` x ``rate_hz`` times, one per slot of
     1/rate_hz (or at once when the previous reply came after the slot), timing each call; the
-    first ``warmup`` calls are not counted."""
+    first ``warmup`` calls are not counted. Raises ``NoReply`` when no call has had a reply
+    ``first_reply_s`` after the first one started."""
     period = 1.0 / rate_hz
+    deadline = FirstReply(clock, first_reply_s)
     for _ in range(warmup):
-        infer()
+        deadline.check(infer())
     samples: list[float | None] = []
     planned = max(1, round(seconds * rate_hz))
     start = slot = clock()
@@ -101,10 +112,27 @@ def measure(infer: Callable[[], bool], seconds: float, rate_hz: float, warmup: i
             t0 = clock()
             ok = infer()
             samples.append(clock() - t0 if ok else None)
+            deadline.check(ok)
             bar.update(1)
     finally:
         bar.close()
     return Measurement(tuple(samples), rate_hz, seconds)
+
+
+class FirstReply:
+    """Raises ``NoReply`` once ``limit_s`` has passed since the start without any reply."""
+
+    def __init__(self, clock: Callable[[], float], limit_s: float | None) -> None:
+        self.clock, self.limit_s = clock, limit_s
+        self.start = clock()
+        self.replied = limit_s is None
+        self.sent = 0
+
+    def check(self, ok: bool) -> None:
+        self.sent += 1
+        self.replied = self.replied or ok
+        if not self.replied and self.clock() - self.start >= self.limit_s:
+            raise NoReply(f"no reply within {self.limit_s:g} s ({self.sent} requests sent)")
 
 
 def cloud_infer(address: str, token_file: Path | None, tls_ca: Path | None, fp16: bool,
@@ -242,6 +270,9 @@ def register(sub) -> None:
                    help="what cloud.latency becomes (default best: the closer fit by KS)")
     p.add_argument("--timeout-ms", type=positive_float, default=2000.0,
                    help="a reply later than this counts as lost (default 2000)")
+    p.add_argument("--connect-timeout-ms", type=positive_float, default=5000.0,
+                   help="stop when no request has had a reply this long after the first was "
+                        "sent (default 5000): a server that is not there is said at once")
     p.add_argument("--warmup", type=_count, default=10, metavar="N",
                    help="requests sent first and not counted (default 10)")
     p.add_argument("--fp32", action="store_true", help="send FP32 (default: the profile's "
@@ -277,7 +308,12 @@ def run(args: argparse.Namespace) -> int:
     address, token, ca, fp16 = _client_settings(args)
     infer, close = cloud_infer(address, token, ca, fp16, args.timeout_ms / 1000.0)
     try:
-        m = measure(infer, args.seconds, args.rate, args.warmup, progress_enabled(args.progress))
+        m = measure(infer, args.seconds, args.rate, args.warmup, progress_enabled(args.progress),
+                    first_reply_s=args.connect_timeout_ms / 1000.0)
+    except NoReply as e:
+        raise CalibError(f"{address}: {e}: is `python -m offboard serve` running there, the "
+                         "address and port right, and --tls-ca/--token-file what the server "
+                         "wants? (nothing written)") from None
     finally:
         close()
     write_trace(args.out, m, address)

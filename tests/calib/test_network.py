@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from calib.network import cloud_infer, fit_gaussian, fit_pareto, measure
+from calib.network import NoReply, cloud_infer, fit_gaussian, fit_pareto, measure
 from calib.profile_edit import update_profile
 from onboard.netem import Gaussian, Pareto, parse_latency
 from onboard.profile import init_profile, load_profile
@@ -159,3 +159,78 @@ def test_lost_replies_are_counted_and_an_unreachable_server_is_one_line(tmp_path
     assert "must be > 0" in one_line_error(capsys, "network", "--address", "127.0.0.1:9",
                                            "--seconds", 0, "--rate", 1, "--out",
                                            tmp_path / "t.txt")
+
+
+class FakeClock:
+    """Simulated time: ``sleep`` and each request advance it, nothing waits."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+
+
+def test_a_server_that_never_answers_is_said_within_the_first_reply_deadline():
+    """60 s at 20 Hz with 2 s timeouts would be 1210 lost requests, 40 minutes: it stops after
+    the 5 s deadline, three requests in."""
+    clock, calls = FakeClock(), []
+
+    def lost() -> bool:
+        calls.append(clock.t)
+        clock.sleep(2.0)
+        return False
+
+    with pytest.raises(NoReply) as e:
+        measure(lost, 60.0, 20.0, warmup=10, clock=clock, sleep=clock.sleep, first_reply_s=5.0)
+    assert len(calls) == 3 and clock.t == 6.0
+    assert "no reply within 5 s (3 requests sent)" in str(e.value)
+
+
+def test_the_first_reply_deadline_over_random_sequences():
+    """Property: the measurement stops exactly when a request ends past the deadline with no
+    reply before it (warm-up included); after one reply, losses are measured, never stopped."""
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        n_warm, n = int(rng.integers(0, 4)), int(rng.integers(1, 30))
+        outcomes = list(rng.random(n_warm + n) < rng.choice([0.0, 0.05, 0.3]))
+        durations = list(rng.uniform(0.01, 1.5, n_warm + n))
+        limit = float(rng.uniform(0.5, 8.0))
+        t, expect_stop_after = 0.0, None
+        for k, (ok, d) in enumerate(zip(outcomes, durations, strict=True)):
+            t += d
+            if ok:
+                break
+            if t >= limit:
+                expect_stop_after = k + 1
+                break
+        clock, calls = FakeClock(), []
+
+        def infer(clock=clock, calls=calls, outcomes=outcomes, durations=durations) -> bool:
+            k = len(calls)
+            calls.append(k)
+            clock.sleep(durations[k])
+            return bool(outcomes[k])
+
+        try:
+            m = measure(infer, n / 1e6, 1e6, warmup=n_warm, clock=clock, sleep=clock.sleep,
+                        first_reply_s=limit)
+        except NoReply:
+            assert expect_stop_after == len(calls), (outcomes, durations, limit)
+            continue
+        assert expect_stop_after is None and len(calls) == n_warm + n
+        assert len(m.samples) == n
+
+
+def test_an_address_with_no_server_is_one_line_within_the_deadline(tmp_path, capsys,
+                                                                  rover_profile):
+    before = rover_profile.read_text()
+    line = one_line_error(capsys, "network", "--address", "127.0.0.1:9", "--seconds", 30,
+                          "--rate", 2, "--timeout-ms", 50, "--connect-timeout-ms", 300,
+                          "--out", tmp_path / "t.txt", "--profile", rover_profile)
+    assert line.startswith("error: 127.0.0.1:9: no reply within 0.3 s (")
+    assert "offboard serve" in line and "nothing written" in line
+    assert rover_profile.read_text() == before and not (tmp_path / "t.txt").exists()
