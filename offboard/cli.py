@@ -21,6 +21,7 @@ COMMAND_MODULES = {
     "bench": "offboard.serving.cli",
     "metrics": "offboard.serving.cli",
     "collect": "offboard.collect",
+    "dataset": "offboard.mcap_dataset",
     "train-policies": "offboard.train",
     "export": "offboard.export",
     "verify-models": "offboard.verify",

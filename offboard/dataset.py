@@ -55,8 +55,13 @@ def episode_file(index: int) -> str:
     return f"episodes/ep_{index:05d}.npz"
 
 
-def write_episode(root: str | Path, index: int, arrays: dict[str, np.ndarray]) -> str:
-    """Validate and write one episode; returns its file name relative to ``root``."""
+def write_episode(root: str | Path, index: int, arrays: dict[str, np.ndarray],
+                  compresslevel: int | None = None) -> str:
+    """Validate and write one episode; returns its file name relative to ``root``.
+
+    ``compresslevel`` (zlib 1-9) trades size for speed; None is ``np.savez_compressed``'s.
+    Either way the file is a compressed npz that ``np.load`` reads.
+    """
     root = Path(root)
     n = len(arrays["images"])
     out = {}
@@ -74,9 +79,23 @@ def write_episode(root: str | Path, index: int, arrays: dict[str, np.ndarray]) -
     path = root / rel
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez_compressed(tmp, **out)
+    if compresslevel is None:
+        np.savez_compressed(tmp, **out)
+    else:
+        _savez(tmp, out, compresslevel)
     os.replace(tmp, path)
     return rel
+
+
+def _savez(path: Path, arrays: dict[str, np.ndarray], compresslevel: int) -> None:
+    """``np.savez_compressed`` at a chosen zlib level (the same zip of .npy members)."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED,
+                         compresslevel=compresslevel) as zf:
+        for name, a in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
 def load_episode(root: str | Path, entry: dict[str, Any] | str) -> dict[str, np.ndarray]:
@@ -127,9 +146,16 @@ def write_manifest(root: str | Path, manifest: dict[str, Any]) -> None:
 
 def split_episodes(episodes: Sequence[dict[str, Any]], val_frac: float, seed: int = 0
                    ) -> tuple[list[int], list[int]]:
-    """Episode indices (train, val), stratified by density so each density is in both."""
+    """Episode indices (train, val), stratified by density so each density is in both.
+
+    Episodes that carry their own ``split`` ("train"/"val": a car drive converted by
+    ``offboard dataset --from-mcap``, split by drive, never by frame) keep it.
+    """
     if not 0 <= val_frac < 1:
         raise ValueError(f"val_frac must be in [0, 1), got {val_frac}")
+    if episodes and all(e.get("split") in ("train", "val") for e in episodes):
+        return (sorted(int(e["index"]) for e in episodes if e["split"] == "train"),
+                sorted(int(e["index"]) for e in episodes if e["split"] == "val"))
     rng = random.Random(seed)
     by_density: dict[str, list[int]] = {}
     for e in episodes:
