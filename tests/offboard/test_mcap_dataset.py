@@ -43,11 +43,11 @@ def profile(tmp_path_factory) -> Path:
 def drives(tmp_path_factory) -> dict[str, tuple[Path, DriveSpec]]:
     folder = tmp_path_factory.mktemp("drives")
     specs = {
-        "lag100": DriveSpec(seconds=40, lag_s=0.1, seed=1, stop=(20.0, 24.0),
-                            estop=(28.0, 31.0), disarmed=(34.0, 36.0)),
-        "lag0": DriveSpec(seconds=30, lag_s=0.0, seed=2, stop=None),
-        "lag200": DriveSpec(seconds=30, lag_s=0.2, seed=3, stop=None),
-        "lag130": DriveSpec(seconds=30, lag_s=0.13, seed=4, stop=None),
+        "lag100": DriveSpec(seconds=26, lag_s=0.1, seed=1, stop=(8.0, 12.0),
+                            estop=(14.0, 17.0), disarmed=(19.0, 21.0)),
+        "lag0": DriveSpec(seconds=20, lag_s=0.0, seed=2, stop=None),
+        "lag200": DriveSpec(seconds=20, lag_s=0.2, seed=3, stop=None),
+        "lag130": DriveSpec(seconds=32, lag_s=0.13, seed=4, stop=None),
     }
     return {name: (folder / f"{name}.mcap", record_drive(folder / f"{name}.mcap", spec))
             for name, spec in specs.items()}
@@ -104,11 +104,11 @@ def test_standstill_estop_and_disarmed_stretches_are_dropped_and_counted(drives,
     assert report["dropped"]["estop"] == 60 and set(report["dropped"]) >= set(dropped)
     t = np.concatenate([load_episode(tmp_path / "ds", e)["t"]
                         for e in read_manifest(tmp_path / "ds")["episodes"]]) - spec.t0
-    for lo, hi in ((21.0, 24.0), (28.0, 31.0), (34.0, 36.0)):
+    for lo, hi in ((9.0, 12.0), (14.0, 17.0), (19.0, 21.0)):
         assert not np.any((t >= lo) & (t < hi - 1e-6)), (lo, hi)
-    assert np.any((t > 24.5) & (t < 27.5))  # driving again after the stop
+    assert np.any((t > 12.5) & (t < 13.5))  # driving again after the stop
     kept = report["drives"][0]["frames"]
-    assert kept + sum(dropped.values()) == report["drives"][0]["frames_recorded"] == 800
+    assert kept + sum(dropped.values()) == report["drives"][0]["frames_recorded"] == 520
     assert (tmp_path / "ds" / "report.png").stat().st_size > 5000
     hist = report["histograms"]["speed_mps"]
     assert sum(hist["counts"]) == kept and len(hist["edges"]) == len(hist["counts"]) + 1
@@ -187,7 +187,7 @@ def test_bad_recordings_are_one_line_each_and_the_rest_converts(drives, tmp_path
     assert f"{not_mcap}: not an MCAP file" in said[not_mcap]
     assert "no such file" in said[tmp_path / "missing.mcap"]
     assert [d["file"] for d in report["drives"]] == [str(good)]
-    assert len(report["failed"]) == 5 and report["frames"] > 500
+    assert len(report["failed"]) == 5 and report["frames"] > 300
     # nothing convertible at all: the same lines, then one saying so, exit 2
     code, _, err = convert_cli(capsys, "--from-mcap", cut, no_camera, "--profile", profile,
                                "--out", tmp_path / "none")
