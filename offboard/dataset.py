@@ -295,6 +295,7 @@ class DrivingDataset(torch.utils.data.Dataset):
         self.goals = torch.from_numpy(np.concatenate(parts["goals"]).astype(np.float32))
         self.actions = torch.from_numpy(np.concatenate(parts["actions"]).astype(np.float32))
         self.blocked = torch.from_numpy(np.concatenate(parts["blocked"]))
+        self.weights = torch.ones(len(self.images))  # per frame: its source's loss weight
         self.episodes = chosen
         h, w = self.images.shape[1:3]
         self.preprocessing = preprocessing or Preprocessing(image_size=(h, w))
@@ -303,8 +304,11 @@ class DrivingDataset(torch.utils.data.Dataset):
                                f"{list(self.preprocessing.image_size)}")
         self.augmentation = augmentation or AugmentConfig.none()
 
-    def extend(self, other: DrivingDataset) -> None:
-        """Append another folder's frames (DAgger aggregation); same frame size and action scale."""
+    def extend(self, other: DrivingDataset, weight: float = 1.0) -> None:
+        """Append another folder's frames (DAgger aggregation, car + twin co-training); same frame
+        size and action scale. ``weight`` multiplies each of its frames' loss (``l1_loss``)."""
+        if not (math.isfinite(weight) and weight >= 0):
+            raise DatasetError(f"{other.root}: a source weight must be >= 0, got {weight}")
         if other.images.shape[1:] != self.images.shape[1:]:
             raise DatasetError(f"{other.root}: frames are {list(other.images.shape[1:3])}, not "
                                f"{list(self.images.shape[1:3])} like {self.root}")
@@ -315,6 +319,18 @@ class DrivingDataset(torch.utils.data.Dataset):
         self.goals = torch.cat([self.goals, other.goals])
         self.actions = torch.cat([self.actions, other.actions])
         self.blocked = torch.cat([self.blocked, other.blocked])
+        self.weights = torch.cat([self.weights, other.weights * float(weight)])
+
+    def scale_weights(self, weight: float) -> None:
+        """This dataset's own frames (those so far) weigh ``weight`` (``--data-weight``)."""
+        if not (math.isfinite(weight) and weight >= 0):
+            raise DatasetError(f"{self.root}: a source weight must be >= 0, got {weight}")
+        self.weights = self.weights * float(weight)
+
+    @property
+    def weighted(self) -> bool:
+        """Whether any frame weighs other than 1 (the loss is then the weighted mean)."""
+        return bool((self.weights != 1.0).any())
 
     def __len__(self) -> int:
         return len(self.images)
@@ -333,7 +349,7 @@ class DrivingDataset(torch.utils.data.Dataset):
         if augment_ and self.augmentation.enabled:
             x, goals, actions = augment(x, goals, actions, self.augmentation, gen)
         return {"image": normalize(x, self.preprocessing), "goal": goals, "action": actions,
-                "blocked": self.blocked[idx_t]}
+                "blocked": self.blocked[idx_t], "weight": self.weights[idx_t]}
 
     def batches(self, batch_size: int, shuffle: bool = True, gen: torch.Generator | None = None,
                 augment_: bool = True, drop_last: bool = False

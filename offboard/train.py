@@ -71,6 +71,8 @@ class TrainConfig:
     resume: bool = False
     progress: bool = True
     extra_data: tuple[str, ...] = ()  # more folders for training only (DAgger aggregation)
+    extra_weights: tuple[float, ...] = ()  # the loss weight of each extra folder (default 1)
+    data_weight: float = 1.0  # the loss weight of --data's training frames
     init: str | None = None  # a trained bundle/checkpoint folder to start every phase from
 
     def to_json(self) -> dict[str, Any]:
@@ -79,7 +81,17 @@ class TrainConfig:
                 "lr_schedule": self.lr_schedule, "val_frac": self.val_frac, "seed": self.seed,
                 "augment": self.augment.to_json(), "model": self.model.to_json(),
                 "phases": list(self.phases), "loss": "L1", "optimizer": "AdamW",
-                "extra_data": list(self.extra_data), "init": self.init}
+                "extra_data": list(self.extra_data), "init": self.init,
+                "extra_weights": list(self.source_weights()[1]),
+                "data_weight": self.data_weight}
+
+    def source_weights(self) -> tuple[float, tuple[float, ...]]:
+        """(--data's weight, each extra folder's), the missing ones 1."""
+        if len(self.extra_weights) > len(self.extra_data):
+            raise ValueError(f"{len(self.extra_weights)} extra weights for "
+                             f"{len(self.extra_data)} extra data folders")
+        pad = (1.0,) * (len(self.extra_data) - len(self.extra_weights))
+        return self.data_weight, tuple(self.extra_weights) + pad
 
 
 # -- the loop --------------------------------------------------------------------------------------
@@ -91,6 +103,16 @@ def _forward(kind: str, model: nn.Module, image: torch.Tensor, goal: torch.Tenso
     if kind == "local":
         return model(image, goal)[2]
     return model(image, goal)
+
+
+def l1_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None
+            ) -> torch.Tensor:
+    """The training loss: mean absolute error; with per-frame weights (each frame's source's,
+    ``--data-weight`` / ``--extra-data DIR:W``) the weighted mean over the batch's frames."""
+    err = (pred - target).abs()
+    if weight is None:
+        return err.mean()
+    return (err.mean(dim=1) * weight).sum() / weight.sum().clamp_min(1e-12)
 
 
 def evaluate(kind: str, model: nn.Module, ds: DrivingDataset, batch_size: int,
@@ -155,7 +177,8 @@ def train_phase(kind: str, model: nn.Module, train_ds: DrivingDataset,
         running = 0.0
         for i, b in enumerate(bar, 1):
             pred = _forward(kind, model, b["image"].to(device), b["goal"].to(device))
-            loss = (pred - b["action"].to(device)).abs().mean()
+            loss = l1_loss(pred, b["action"].to(device),
+                           b["weight"].to(device) if train_ds.weighted else None)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -216,11 +239,14 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
     manifest = read_manifest(cfg.data)
     train_eps, val_eps = split_episodes(manifest["episodes"], cfg.val_frac, cfg.seed)
     train_ds = DrivingDataset(cfg.data, train_eps, augmentation=cfg.augment)
+    data_weight, extra_weights = cfg.source_weights()
+    train_ds.scale_weights(data_weight)
     extra = []
-    for folder in cfg.extra_data:
+    for folder, weight in zip(cfg.extra_data, extra_weights, strict=True):
         more = DrivingDataset(folder)
-        train_ds.extend(more)
-        extra.append({"path": str(folder), "episodes": len(more.episodes), "frames": len(more)})
+        train_ds.extend(more, weight)
+        extra.append({"path": str(folder), "episodes": len(more.episodes), "frames": len(more),
+                      "weight": weight})
     # --init: every phase's checkpoint, read (and checked) once, before any training
     init = {k: _init_checkpoint(cfg, k) for k in cfg.phases if k in PHASES} if cfg.init else {}
     summary_path = out / "train.json"
@@ -246,7 +272,8 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
                     "frames": len(train_ds) + (len(val_ds) if val_ds else 0),
                     "train_episodes": train_eps, "val_episodes": val_eps,
                     "densities": sorted({str(e.get("density")) for e in manifest["episodes"]}),
-                    "routes": manifest.get("routes"), "extra": extra},
+                    "routes": manifest.get("routes"), "extra": extra,
+                    "weight": data_weight},
         "versions": {"torch": torch.__version__, "numpy": np.__version__,
                      "python": platform.python_version()},
         "action": manifest.get("action", {"steering_max_rad": 0.45, "speed_max_mps": 1.5}),
@@ -336,8 +363,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset folder written by `collect`")
     p.add_argument("--out", required=True, help="output folder, e.g. models/NAME")
     p.add_argument("--extra-data", default="",
-                   help="comma-separated dataset folders added to the training split (e.g. "
-                        "DAgger data from `collect --driver`); validation stays on --data")
+                   help="comma-separated dataset folders added to the training split (DAgger "
+                        "data from `collect --driver`, twin data next to a car's), each "
+                        "optionally DIR:WEIGHT, the loss weight of its frames (default 1); "
+                        "validation stays on --data")
+    p.add_argument("--data-weight", type=float, default=1.0,
+                   help="loss weight of --data's training frames (default 1)")
     p.add_argument("--init", default=None,
                    help="start every phase from this folder's checkpoints (a warm start, e.g. "
                         "after adding DAgger data); needs the same model config")
@@ -370,6 +401,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_main)
 
 
+def extra_sources(text: str) -> dict[str, tuple]:
+    """``DIR[:WEIGHT],...`` -> TrainConfig's extra_data and extra_weights."""
+    folders, weights = [], []
+    for item in (s.strip() for s in text.split(",")):
+        if not item:
+            continue
+        folder, _, tail = item.rpartition(":")
+        try:
+            weight = float(tail) if folder else 1.0
+        except ValueError:  # a ':' that is part of the path
+            folder, weight = item, 1.0
+        if not folder:
+            folder = item
+        if not (math.isfinite(weight) and weight >= 0):
+            raise ValueError(f"--extra-data {item}: the weight must be a number >= 0")
+        folders.append(folder)
+        weights.append(weight)
+    return {"extra_data": tuple(folders), "extra_weights": tuple(weights)}
+
+
 def _main(args: argparse.Namespace) -> int:
     augment = (AugmentConfig.none() if args.augment == "none"
                else _overrides(args.augment, AugmentConfig(), "augment"))
@@ -382,8 +433,7 @@ def _main(args: argparse.Namespace) -> int:
         phases=tuple(s.strip() for s in args.phases.split(",") if s.strip()),
         device=args.device, threads=args.threads, log_dir=args.log_dir, resume=args.resume,
         progress=not args.no_progress,
-        extra_data=tuple(s.strip() for s in args.extra_data.split(",") if s.strip()),
-        init=args.init)
+        **extra_sources(args.extra_data), data_weight=args.data_weight, init=args.init)
     summary = train_policies(cfg)
     brief = {k: {"best_epoch": v["best_epoch"], "val": v["val"], "seconds": v["seconds"]}
              for k, v in summary["phases"].items()}
