@@ -23,6 +23,7 @@ atomically, so an interrupted collection leaves a valid dataset that ``collect``
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -59,8 +60,8 @@ def write_episode(root: str | Path, index: int, arrays: dict[str, np.ndarray],
                   compresslevel: int | None = None) -> str:
     """Validate and write one episode; returns its file name relative to ``root``.
 
-    ``compresslevel`` (zlib 1-9) trades size for speed; None is ``np.savez_compressed``'s.
-    Either way the file is a compressed npz that ``np.load`` reads.
+    ``compresslevel`` (zlib 1-9) trades size for speed, and members that do not compress are
+    stored (``_savez``); None is ``np.savez_compressed``'s. Either way ``np.load`` reads it.
     """
     root = Path(root)
     n = len(arrays["images"])
@@ -88,14 +89,23 @@ def write_episode(root: str | Path, index: int, arrays: dict[str, np.ndarray],
 
 
 def _savez(path: Path, arrays: dict[str, np.ndarray], compresslevel: int) -> None:
-    """``np.savez_compressed`` at a chosen zlib level (the same zip of .npy members)."""
+    """``np.savez_compressed`` at a chosen zlib level (the same zip of .npy members). A member
+    whose first MiB does not shrink by 10 % is stored as it is: deflating data that does not
+    compress (noisy camera frames) costs more time than it saves space."""
     import zipfile
+    import zlib
 
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED,
                          compresslevel=compresslevel) as zf:
         for name, a in arrays.items():
-            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+            a = np.ascontiguousarray(a)
+            sample = a.reshape(-1).view(np.uint8)[: 1 << 20].tobytes()
+            shrinks = bool(sample) and len(zlib.compress(sample, compresslevel)) < 0.9 * len(sample)
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, a, allow_pickle=False)
+            zf.writestr(f"{name}.npy", buffer.getbuffer(),
+                        compress_type=zipfile.ZIP_DEFLATED if shrinks else zipfile.ZIP_STORED,
+                        compresslevel=compresslevel)
 
 
 def load_episode(root: str | Path, entry: dict[str, Any] | str) -> dict[str, np.ndarray]:

@@ -37,6 +37,22 @@ def test_episode_roundtrip_and_dtypes(tmp_path: Path, episode_maker) -> None:
     assert not list(tmp_path.glob("episodes/*.tmp*"))
 
 
+def test_an_episode_at_a_chosen_level_stores_what_does_not_compress(tmp_path: Path,
+                                                                     episode_maker) -> None:
+    """Random frames are stored, the smooth arrays deflated; np.load reads it back the same."""
+    import zipfile
+
+    ep = episode_maker(np.random.default_rng(0), 40)
+    ep["poses"] = np.zeros((40, 3))  # compresses to nothing
+    rel = write_episode(tmp_path, 0, ep, compresslevel=1)
+    kinds = {i.filename: i.compress_type for i in zipfile.ZipFile(tmp_path / rel).infolist()}
+    assert kinds["images.npy"] == zipfile.ZIP_STORED
+    assert kinds["poses.npy"] == zipfile.ZIP_DEFLATED
+    back = load_episode(tmp_path, rel)
+    for k, v in ep.items():
+        np.testing.assert_array_equal(back[k], np.asarray(v).astype(back[k].dtype))
+
+
 def test_episode_write_errors(tmp_path: Path, episode_maker) -> None:
     ep = episode_maker(np.random.default_rng(0), 5)
     with pytest.raises(DatasetError, match="'actions' is missing"):
