@@ -22,7 +22,9 @@ Decisions, documented:
   command through a first-order response (time constant fitted too), over lags -200..500 ms in
   5 ms steps; the lag with the least normalised squared error of both wins.
 - The label of a frame taken at t is the command the car was executing then: the last
-  command recorded at or before t - lag (the executed commands are the labels).
+  command recorded at or before t - lag (within 1 us: timestamps are rounded to ns); the
+  executed commands are the labels. ``--lag-ms 0`` labels a frame with the command recorded
+  with it.
 - Dropped, and counted by reason: frames outside the odometry (``no_odometry``), before the
   first command or more than 0.5 s after the last one (``no_command``), while the vehicle was
   e-stopped or disarmed (``estop``, ``disarmed``: boolean ``estop`` / ``armed`` fields on
@@ -380,7 +382,7 @@ def align(drive: Drive, lag_s: float, goal_of: Callable[[np.ndarray], np.ndarray
     reason = np.full(n, "", dtype=object)
     outside = (ft < drive.pose_t[0]) | (ft > drive.pose_t[-1])
     reason[outside] = "no_odometry"
-    executed_at = ft - lag_s
+    executed_at = ft - lag_s + 1e-6  # a command stamped with a frame counts (ns rounding)
     idx = np.searchsorted(drive.cmd_t, executed_at, side="right") - 1
     stale = (idx < 0) | (executed_at - drive.cmd_t[np.maximum(idx, 0)] > COMMAND_STALE_S)
     reason[(reason == "") & stale] = "no_command"

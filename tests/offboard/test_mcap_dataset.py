@@ -92,6 +92,23 @@ def test_labels_are_the_commands_executed_at_each_frame(drives, profile, tmp_pat
     assert np.mean(np.abs(issued[:, 0] / scale[0] - actions[:, 0]) > 1e-6) > 0.5
 
 
+def test_a_given_lag_on_the_command_period_labels_with_the_command_stamped_then(drives, profile,
+                                                                              tmp_path, capsys):
+    """--lag-ms 100 with commands every 50 ms: a frame's label is the command recorded exactly
+    100 ms before it, though both stamps are rounded to nanoseconds."""
+    path, spec = drives["lag100"]
+    code, report, _ = convert_cli(capsys, "--from-mcap", path, "--profile", profile, "--out",
+                                  tmp_path / "ds", "--val-frac", 0, "--lag-ms", 100)
+    assert code == 0
+    manifest = read_manifest(tmp_path / "ds")
+    rows = [load_episode(tmp_path / "ds", e) for e in manifest["episodes"]]
+    t = np.concatenate([r["t"] for r in rows])
+    steering = np.concatenate([r["actions"] for r in rows])[:, 0]
+    k = np.round((t - spec.t0) / TICK_S).astype(int)
+    expected = spec.truth["executed"][k, 0] / manifest["action"]["steering_max_rad"]
+    assert np.allclose(steering, np.clip(expected, -1, 1), atol=1e-6)
+
+
 def test_standstill_estop_and_disarmed_stretches_are_dropped_and_counted(drives, profile,
                                                                          tmp_path, capsys):
     path, spec = drives["lag100"]
