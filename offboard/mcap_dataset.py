@@ -19,8 +19,10 @@ Decisions, documented:
   from the recording: the yaw rate the car measured (from ``/pose``) against the yaw rate the
   recorded steering gives at the measured speed (the bicycle model of the profile's
   ``[car]``, ``CarGeometry.yaw_rate``), and the measured speed against the recorded speed
-  command through a first-order response (time constant fitted too), over lags -200..500 ms in
-  5 ms steps; the lag with the least normalised squared error of both wins.
+  command through a first-order response (time constant fitted too), over lags -200..500 ms
+  (every 20 ms, then every 5 ms around the best, then a parabola through the best three); the
+  lag with the least sum of both channels' normalised squared errors wins. Each channel's own
+  best lag is reported too (they should agree).
 - The label of a frame taken at t is the command the car was executing then: the last
   command recorded at or before t - lag (within 1 us: timestamps are rounded to ns); the
   executed commands are the labels. ``--lag-ms 0`` labels a frame with the command recorded
