@@ -29,7 +29,7 @@ Decisions, documented:
 - The first ``--warmup`` requests (channel set-up, TCP/TLS handshakes) are not counted.
 - A server that never answers is said within seconds, not after SECONDS x HZ lost requests
   (60 s at 20 Hz with the 2 s timeout: 40 minutes): when no request has had a reply
-  ``--connect-timeout-ms`` (default 5000) after the first was sent, the measurement stops with
+  ``--connect-timeout-ms`` (default 10000) after the first was sent, the measurement stops with
   one line naming the address. Once one reply has come, lost requests are measured as loss.
 - The KS p-value is computed with parameters fitted to the same data, so it is optimistic
   (Lilliefors); it ranks the two families, it does not prove either.
@@ -270,9 +270,9 @@ def register(sub) -> None:
                    help="what cloud.latency becomes (default best: the closer fit by KS)")
     p.add_argument("--timeout-ms", type=positive_float, default=2000.0,
                    help="a reply later than this counts as lost (default 2000)")
-    p.add_argument("--connect-timeout-ms", type=positive_float, default=5000.0,
+    p.add_argument("--connect-timeout-ms", type=positive_float, default=10000.0,
                    help="stop when no request has had a reply this long after the first was "
-                        "sent (default 5000): a server that is not there is said at once")
+                        "sent (default 10000): a server that is not there is said at once")
     p.add_argument("--warmup", type=_count, default=10, metavar="N",
                    help="requests sent first and not counted (default 10)")
     p.add_argument("--fp32", action="store_true", help="send FP32 (default: the profile's "

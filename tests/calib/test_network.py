@@ -139,7 +139,7 @@ def test_a_cars_profile_keeps_its_real_link(cloud_server, rover_profile, tmp_pat
     code, out, err = run_cli(capsys, "network", "--address", cloud_server, "--seconds", 0.4,
                              "--rate", 30, "--out", tmp_path / "rtt.txt", "--profile",
                              rover_profile, "--json")
-    assert code == 0 and out["samples"] == 12
+    assert code == 0 and out["samples"] == 12, err
     cloud = load_profile(rover_profile).cloud
     assert cloud.latency == "none"
     assert cloud.measured_latency.startswith(("gaussian:", "pareto:"))
