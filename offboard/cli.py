@@ -25,6 +25,7 @@ COMMAND_MODULES = {
     "export-triton": "offboard.serving.export_cli",
     "export-kserve": "offboard.serving.export_cli",
     "collect": "offboard.collect",
+    "dataset": "offboard.mcap_dataset",
     "train-policies": "offboard.train",
     "export": "offboard.export",
     "verify-models": "offboard.verify",

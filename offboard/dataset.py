@@ -23,6 +23,7 @@ atomically, so an interrupted collection leaves a valid dataset that ``collect``
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -55,8 +56,13 @@ def episode_file(index: int) -> str:
     return f"episodes/ep_{index:05d}.npz"
 
 
-def write_episode(root: str | Path, index: int, arrays: dict[str, np.ndarray]) -> str:
-    """Validate and write one episode; returns its file name relative to ``root``."""
+def write_episode(root: str | Path, index: int, arrays: dict[str, np.ndarray],
+                  compresslevel: int | None = None) -> str:
+    """Validate and write one episode; returns its file name relative to ``root``.
+
+    ``compresslevel`` (zlib 1-9) trades size for speed, and members that do not compress are
+    stored (``_savez``); None is ``np.savez_compressed``'s. Either way ``np.load`` reads it.
+    """
     root = Path(root)
     n = len(arrays["images"])
     out = {}
@@ -74,9 +80,32 @@ def write_episode(root: str | Path, index: int, arrays: dict[str, np.ndarray]) -
     path = root / rel
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez_compressed(tmp, **out)
+    if compresslevel is None:
+        np.savez_compressed(tmp, **out)
+    else:
+        _savez(tmp, out, compresslevel)
     os.replace(tmp, path)
     return rel
+
+
+def _savez(path: Path, arrays: dict[str, np.ndarray], compresslevel: int) -> None:
+    """``np.savez_compressed`` at a chosen zlib level (the same zip of .npy members). A member
+    whose first MiB does not shrink by 10 % is stored as it is: deflating data that does not
+    compress (noisy camera frames) costs more time than it saves space."""
+    import zipfile
+    import zlib
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED,
+                         compresslevel=compresslevel) as zf:
+        for name, a in arrays.items():
+            a = np.ascontiguousarray(a)
+            sample = a.reshape(-1).view(np.uint8)[: 1 << 20].tobytes()
+            shrinks = bool(sample) and len(zlib.compress(sample, compresslevel)) < 0.9 * len(sample)
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, a, allow_pickle=False)
+            zf.writestr(f"{name}.npy", buffer.getbuffer(),
+                        compress_type=zipfile.ZIP_DEFLATED if shrinks else zipfile.ZIP_STORED,
+                        compresslevel=compresslevel)
 
 
 def load_episode(root: str | Path, entry: dict[str, Any] | str) -> dict[str, np.ndarray]:
@@ -127,9 +156,16 @@ def write_manifest(root: str | Path, manifest: dict[str, Any]) -> None:
 
 def split_episodes(episodes: Sequence[dict[str, Any]], val_frac: float, seed: int = 0
                    ) -> tuple[list[int], list[int]]:
-    """Episode indices (train, val), stratified by density so each density is in both."""
+    """Episode indices (train, val), stratified by density so each density is in both.
+
+    Episodes that carry their own ``split`` ("train"/"val": a car drive converted by
+    ``offboard dataset --from-mcap``, split by drive, never by frame) keep it.
+    """
     if not 0 <= val_frac < 1:
         raise ValueError(f"val_frac must be in [0, 1), got {val_frac}")
+    if episodes and all(e.get("split") in ("train", "val") for e in episodes):
+        return (sorted(int(e["index"]) for e in episodes if e["split"] == "train"),
+                sorted(int(e["index"]) for e in episodes if e["split"] == "val"))
     rng = random.Random(seed)
     by_density: dict[str, list[int]] = {}
     for e in episodes:
@@ -269,6 +305,7 @@ class DrivingDataset(torch.utils.data.Dataset):
         self.goals = torch.from_numpy(np.concatenate(parts["goals"]).astype(np.float32))
         self.actions = torch.from_numpy(np.concatenate(parts["actions"]).astype(np.float32))
         self.blocked = torch.from_numpy(np.concatenate(parts["blocked"]))
+        self.weights = torch.ones(len(self.images))  # per frame: its source's loss weight
         self.episodes = chosen
         h, w = self.images.shape[1:3]
         self.preprocessing = preprocessing or Preprocessing(image_size=(h, w))
@@ -277,8 +314,11 @@ class DrivingDataset(torch.utils.data.Dataset):
                                f"{list(self.preprocessing.image_size)}")
         self.augmentation = augmentation or AugmentConfig.none()
 
-    def extend(self, other: DrivingDataset) -> None:
-        """Append another folder's frames (DAgger aggregation); same frame size and action scale."""
+    def extend(self, other: DrivingDataset, weight: float = 1.0) -> None:
+        """Append another folder's frames (DAgger aggregation, car + twin co-training); same frame
+        size and action scale. ``weight`` multiplies each of its frames' loss (``l1_loss``)."""
+        if not (math.isfinite(weight) and weight >= 0):
+            raise DatasetError(f"{other.root}: a source weight must be >= 0, got {weight}")
         if other.images.shape[1:] != self.images.shape[1:]:
             raise DatasetError(f"{other.root}: frames are {list(other.images.shape[1:3])}, not "
                                f"{list(self.images.shape[1:3])} like {self.root}")
@@ -289,6 +329,18 @@ class DrivingDataset(torch.utils.data.Dataset):
         self.goals = torch.cat([self.goals, other.goals])
         self.actions = torch.cat([self.actions, other.actions])
         self.blocked = torch.cat([self.blocked, other.blocked])
+        self.weights = torch.cat([self.weights, other.weights * float(weight)])
+
+    def scale_weights(self, weight: float) -> None:
+        """This dataset's own frames (those so far) weigh ``weight`` (``--data-weight``)."""
+        if not (math.isfinite(weight) and weight >= 0):
+            raise DatasetError(f"{self.root}: a source weight must be >= 0, got {weight}")
+        self.weights = self.weights * float(weight)
+
+    @property
+    def weighted(self) -> bool:
+        """Whether any frame weighs other than 1 (the loss is then the weighted mean)."""
+        return bool((self.weights != 1.0).any())
 
     def __len__(self) -> int:
         return len(self.images)
@@ -307,7 +359,7 @@ class DrivingDataset(torch.utils.data.Dataset):
         if augment_ and self.augmentation.enabled:
             x, goals, actions = augment(x, goals, actions, self.augmentation, gen)
         return {"image": normalize(x, self.preprocessing), "goal": goals, "action": actions,
-                "blocked": self.blocked[idx_t]}
+                "blocked": self.blocked[idx_t], "weight": self.weights[idx_t]}
 
     def batches(self, batch_size: int, shuffle: bool = True, gen: torch.Generator | None = None,
                 augment_: bool = True, drop_last: bool = False
