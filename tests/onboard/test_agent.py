@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from onboard.bundle import load_bundle
+from onboard.bundle import load_bundle, preprocess
 from onboard.cloud.link import EmulatedCloud
 from onboard.inference import OnnxModel
 from onboard.loop.agent import NOMINAL_LOCAL_S, Agent, AgentConfig
@@ -49,6 +49,16 @@ def test_cloud_reply_in_time_is_used(bundle):
     assert out.bytes_sent == 24 * 24 * 2 + 8  # fp16 embedding + fp32 goal
     assert agent.history.array()[-1, 2] == 1.0
     assert agent.counters.cloud == 1
+    # the command is the cloud head's action on the embedding as it crossed the wire (fp16),
+    # computed here from the ONNX files, and not the local head's
+    local = OnnxModel.load(bundle.model("local_head")).run(
+        {"image": preprocess(FRAME, bundle.preprocessing), "goal": GOAL.reshape(1, 2)})
+    wire = local["embedding"].astype(np.float16).astype(np.float32)
+    cloud = OnnxModel.load(bundle.model("cloud_head")).run(
+        {"embedding": wire, "goal": GOAL.reshape(1, 2)})["action"][0]
+    assert not np.allclose(cloud, local["action"][0], atol=1e-3)  # the test can tell them apart
+    assert out.command == agent.to_command(cloud)
+    assert out.command != agent.to_command(out.local_action)
 
 
 def test_late_cloud_reply_falls_back_to_the_local_action(bundle):

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from onboard.bundle import preprocess
+from onboard.inference import OnnxModel
 from onboard.loop.routers import STALL_SPEED
 from sim.router_env import RouterEnv, RouterEnvConfig
 
@@ -31,12 +33,24 @@ def test_check_env_passes(env):
 def test_the_observation_is_the_layout_the_car_builds(env):
     obs, info = env.reset(seed=3, options={"route": 0, "seed": 11})
     assert obs.shape == env.observation_space.shape == (env.layout.width,)
+    # what the car's router would see, computed here from the bundle's local head on the
+    # twin's frame: its router features, its action, and an empty history (4 x 3 zeros)
     o = env._obs
-    ri = env.agent.observe(o.t, o.image.rgb, o.goal, o.scan)
-    np.testing.assert_array_equal(obs, env.layout.vector(ri))
-    assert env.layout.width == ri.features.size + 2 + 3 * 4
-    np.testing.assert_array_equal(obs[ri.features.size:ri.features.size + 2], ri.local_action)
+    local = OnnxModel.load(env.bundle.model("local_head")).run(
+        {"image": preprocess(o.image.rgb, env.bundle.preprocessing),
+         "goal": np.asarray(o.goal, np.float32).reshape(1, 2)})
+    f = local["router_features"].shape[-1]
+    assert env.layout.width == f + 2 + 3 * 4
+    np.testing.assert_allclose(obs[:f], local["router_features"][0], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(obs[f:f + 2], local["action"][0], rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(obs[f + 2:], np.zeros(12, np.float32))
     assert info["seed"] == 11 and info["route"] == env.routes[0].name
+    # after a cloud step the newest history row is that tick's command and its source
+    obs, _, _, _, info = env.step(1)
+    cmd = env.vehicle.last
+    newest = np.array([cmd.steering_rad / env.bundle.steering_max_rad,
+                       cmd.speed_mps / env.bundle.speed_max_mps, 1.0], np.float32)
+    np.testing.assert_allclose(obs[-3:], newest, rtol=1e-5, atol=1e-6)
 
 
 def test_actions_route_the_tick_and_the_reward_charges_the_cloud(env):
