@@ -45,6 +45,7 @@ import numpy as np
 from calib.common import CalibError, rounded
 from calib.recording import Sample, Timeline
 from firmware_bridge.config import BridgeConfig, RcChannel
+from firmware_bridge.geometry import steering_for_curvature
 
 MIN_SPEED_MPS = 0.15  # slower windows say nothing about the steering
 STRAIGHT_RAD = 0.25  # |delta| below: gentle enough for the speed map (a pose point within
@@ -146,7 +147,7 @@ def _measure(part: Sequence[Sample], wheelbase_m: float) -> Window:
     delta = None
     if arc is not None and arc[0] > 0.05 and abs(speed) >= MIN_SPEED_MPS:
         kappa = arc[1] / arc[0] * direction  # heading change per metre: no clock involved
-        delta = math.atan(kappa * wheelbase_m)
+        delta = steering_for_curvature(kappa, wheelbase_m)
     motor = [s.motor_speed for s in part if s.motor_speed is not None]
     return Window(part[0].steering_cmd, part[0].speed_cmd, t0, t1, len(part), speed, delta,
                   float(np.mean(motor)) if motor else None, _steady(part, speed))

@@ -41,6 +41,7 @@ import numpy as np
 from calib.common import CalibError, progress
 from calib.recording import Sample, Timeline
 from firmware_bridge.config import BridgeConfig
+from firmware_bridge.geometry import curvature
 
 OPEN_SLEW = 50.0  # rad/s and m/s^2: the bridge's own slew limits out of the way
 OVERSPEED = 1.3
@@ -181,7 +182,7 @@ def _sweep_path(block: Sequence[Segment], pose: Pose, nominal: Callable[[float],
     x, y, yaw = pose
     reach = math.hypot(x, y)
     for seg in block:
-        kappa = math.tan(nominal(seg.steering)) / wheelbase_m
+        kappa = float(curvature(nominal(seg.steering), wheelbase_m))
         n = 20
         step = seg.speed * seg.seconds / n
         for _ in range(n):

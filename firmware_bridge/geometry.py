@@ -7,12 +7,16 @@ that needs it, so nothing copies a wheelbase. A car profile's ``[car]`` section 
 
 Frames: the base frame sits at the rear axle's centre on the ground, x forward, y left, z up,
 yaw counter-clockwise; a mount's pitch > 0 tilts the sensor down.
+
+The bicycle model's maths lives here too, once (tests/architecture/test_one_copy.py): curvature
+of a wheel angle, the wheel angle of a curvature, yaw rate, pure pursuit, Ackermann wheel angles.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
@@ -59,7 +63,7 @@ class CarGeometry(BaseModel):
 
     def yaw_rate(self, speed_mps: float, steering_rad: float) -> float:
         """Bicycle model: the yaw rate (CCW) a front-wheel angle gives at a speed."""
-        return speed_mps * math.tan(steering_rad) / self.wheelbase_m
+        return yaw_rate(speed_mps, steering_rad, self.wheelbase_m)
 
     def steering(self, yaw_rate: float, speed_mps: float) -> float:
         """The inverse: the wheel angle for a yaw rate at a speed (0 at standstill)."""
@@ -69,3 +73,37 @@ class CarGeometry(BaseModel):
 
 
 DEFAULT_GEOMETRY = CarGeometry()
+
+
+def curvature(steering_rad, wheelbase_m: float):
+    """Bicycle model: the rear axle's path curvature (1/m, + = left) for a wheel angle (a float
+    or an array)."""
+    return np.tan(steering_rad) / wheelbase_m
+
+
+def steering_for_curvature(curvature_per_m: float, wheelbase_m: float) -> float:
+    """The inverse: the wheel angle that drives a curvature."""
+    return math.atan(curvature_per_m * wheelbase_m)
+
+
+def yaw_rate(speed_mps: float, steering_rad: float, wheelbase_m: float) -> float:
+    """The yaw rate (rad/s, CCW) a wheel angle gives at a speed."""
+    return speed_mps * math.tan(steering_rad) / wheelbase_m
+
+
+def pure_pursuit(target_xy, lookahead_m: float, wheelbase_m: float) -> float:
+    """The wheel angle of the arc through a target point in the car's frame, with the
+    lookahead distance as its chord (Coulter 1992: atan(2 L sin(alpha) / ld))."""
+    alpha = np.arctan2(target_xy[1], target_xy[0])
+    return float(np.arctan2(2 * wheelbase_m * np.sin(alpha), lookahead_m))
+
+
+def ackermann(steering_rad: float, wheelbase_m: float, track_m: float) -> tuple[float, float]:
+    """Left and right wheel angles for a bicycle-model wheel angle (the inner wheel turns
+    more)."""
+    if abs(steering_rad) < 1e-6:
+        return 0.0, 0.0
+    radius = wheelbase_m / np.tan(steering_rad)
+    left = float(np.arctan(wheelbase_m / (radius - track_m / 2)))
+    right = float(np.arctan(wheelbase_m / (radius + track_m / 2)))
+    return left, right

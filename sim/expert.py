@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_bridge.geometry import curvature, pure_pursuit
 from onboard.loop.safety import swept_path
 from onboard.score.metrics import NOMINAL_LOCAL_S, Decision
 from sim.config import CameraConfig
@@ -67,15 +68,13 @@ class Expert:
         ld = pr.lookahead_m + pr.lookahead_gain_s * max(obs.truth.speed_mps, 0.0)
         s = w.line.project(np.array([pose.x, pose.y]), w.tracker.s).s
         target = to_frame(w.line.point_at(s + ld)[None], pose.x, pose.y, pose.yaw)[0]
-        alpha = np.arctan2(target[1], target[0])
         lmax = w.cfg.car.max_steering_rad
-        return float(np.clip(np.arctan2(2 * w.cfg.car.wheelbase_m * np.sin(alpha), ld),
-                             -lmax, lmax))
+        return float(np.clip(pure_pursuit(target, ld, w.cfg.car.wheelbase_m), -lmax, lmax))
 
     def speed(self, obs: Observation, steer: float) -> float:
         w, pr = self.world, self.params
         vmax = w.cfg.car.max_speed_mps
-        kappa = abs(np.tan(steer)) / w.cfg.car.wheelbase_m
+        kappa = abs(curvature(steer, w.cfg.car.wheelbase_m))
         v = min(vmax, np.sqrt(pr.lateral_accel_mps2 / kappa)) if kappa > 1e-6 else vmax
         blocked, near = self.pedestrian_threat(obs, steer)
         self._clear_for = 0 if blocked else self._clear_for + 1

@@ -28,6 +28,7 @@ from typing import Protocol
 
 from firmware_bridge.errors import BridgeError
 from firmware_bridge.geometry import DEFAULT_GEOMETRY
+from firmware_bridge.geometry import yaw_rate as bicycle_yaw_rate
 from sim.devices.device import Device
 from sim.types import NEUTRAL, Command, Pose2D, VehicleState
 
@@ -68,7 +69,7 @@ class KinematicTwin:
                                                                  steer_t - s.steering_rad))
         rate = self.accel if abs(speed_t) > abs(s.speed_mps) else self.decel
         speed = s.speed_mps + max(-rate * dt, min(rate * dt, speed_t - s.speed_mps))
-        yaw_rate = speed * math.tan(steer) / self.wheelbase_m
+        yaw_rate = bicycle_yaw_rate(speed, steer, self.wheelbase_m)
         yaw_mid = s.pose.yaw + 0.5 * yaw_rate * dt
         self.t += dt
         x = s.pose.x + speed * math.cos(yaw_mid) * dt

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_bridge.geometry import ackermann
 from onboard.loop.route import RouteTracker
 from sim.bullet import BulletClient, bind, p, pybullet_data, quiet_fds
 from sim.config import TwinConfig
@@ -407,13 +408,3 @@ class _SceneCache:
 def episode_rng(seed: int) -> np.random.Generator:
     """The one random stream of an episode; the crowd is drawn from it first."""
     return np.random.default_rng([int(seed), 7])
-
-
-def ackermann(steer: float, wheelbase: float, track: float) -> tuple[float, float]:
-    """Left and right wheel angles for a bicycle-model steering angle (inner wheel turns more)."""
-    if abs(steer) < 1e-6:
-        return 0.0, 0.0
-    radius = wheelbase / np.tan(steer)
-    left = float(np.arctan(wheelbase / (radius - track / 2)))
-    right = float(np.arctan(wheelbase / (radius + track / 2)))
-    return left, right

@@ -25,6 +25,8 @@ import sys
 
 import numpy as np
 
+from firmware_bridge.geometry import pure_pursuit
+
 MATCH_TICKS = 1
 
 
@@ -33,7 +35,7 @@ def pursuit(goal: np.ndarray, wheelbase_m: float, steering_max: float) -> float:
     d2 = float(goal[0] ** 2 + goal[1] ** 2)
     if d2 < 1e-6:
         return 0.0
-    return float(np.clip(math.atan(2.0 * wheelbase_m * goal[1] / d2), -steering_max,
+    return float(np.clip(pure_pursuit(goal, math.sqrt(d2), wheelbase_m), -steering_max,
                          steering_max))
 
 

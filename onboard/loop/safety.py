@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry
+from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry, curvature
 from onboard.types import LaserScan
 
 
@@ -41,7 +41,7 @@ class Verdict:
 def swept_path(steer: float, wheelbase: float, length: float, step: float = 0.15) -> np.ndarray:
     """Points (x, y, arclength) of the rear-axle arc for a steering angle, in the car frame."""
     s = np.arange(0.0, length + step, step)
-    kappa = np.tan(steer) / wheelbase
+    kappa = curvature(steer, wheelbase)
     if abs(kappa) < 1e-6:
         return np.stack([s, np.zeros_like(s), s], 1)
     return np.stack([np.sin(kappa * s) / kappa, (1 - np.cos(kappa * s)) / kappa, s], 1)
@@ -71,7 +71,7 @@ class SafetySupervisor:
         pts = self.points(scan)
         if not len(pts):
             return float("inf")
-        kappa = np.tan(steer) / g.wheelbase_m
+        kappa = curvature(steer, g.wheelbase_m)
         if abs(kappa) < 1e-6:
             free, lateral = pts[:, 0] - g.front_m, pts[:, 1]
         else:

@@ -1,0 +1,60 @@
+"""One copy of each piece of car maths: the bicycle model (curvature, the wheel angle of a
+curvature, yaw rate, pure pursuit, Ackermann) is written only in firmware_bridge/geometry.py;
+everything else calls it. Checked by reading the source, so a re-typed copy fails here."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("firmware_bridge", "onboard", "sim", "offboard", "calib", "benchmarks")
+HOME = "firmware_bridge/geometry.py"
+TAN = r"(?:np\.|math\.|numpy\.)?(?:tan|arctan|arctan2|atan|atan2)\("
+BICYCLE = {  # the shapes the maths takes when it is re-typed
+    "curvature or yaw rate (tan(delta) / L)": rf"{TAN}[^\n]*\)\s*/\s*[\w.]*wheelbase",
+    "turning radius (L / tan(delta))": rf"wheelbase[\w.]*\s*/\s*{TAN}",
+    "wheel angle of a curvature or pure pursuit (atan(.. L ..))": rf"{TAN}[^\n]*wheelbase",
+}
+
+
+def source_lines():
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            rel = path.relative_to(ROOT).as_posix()
+            for i, line in enumerate(path.read_text().splitlines(), 1):
+                code = line.split("#")[0]
+                if code.strip() and not code.lstrip().startswith(('"', "'")):
+                    yield rel, i, code
+
+
+def copies(lines) -> list[str]:
+    """One entry per line outside the home that looks like the maths (its first shape)."""
+    out = []
+    for rel, i, code in lines:
+        what = next((w for w, p in BICYCLE.items() if re.search(p, code)), None)
+        if rel != HOME and what:
+            out.append(f"{rel}:{i}: {what}: {code.strip()}")
+    return out
+
+
+def test_the_bicycle_model_is_written_once():
+    found = copies(source_lines())
+    assert not found, "bicycle-model maths outside firmware_bridge/geometry.py:\n" + \
+        "\n".join(found)
+
+
+def test_the_one_copy_is_where_the_rule_says():
+    from firmware_bridge import geometry
+
+    for name in ("curvature", "steering_for_curvature", "yaw_rate", "pure_pursuit", "ackermann"):
+        assert callable(getattr(geometry, name)), name
+    home = [(HOME, i, c) for rel, i, c in source_lines() if rel == HOME]
+    assert len(copies([("elsewhere.py", i, c) for _, i, c in home])) >= 3  # the patterns bite
+
+
+def test_a_re_typed_copy_is_found():
+    planted = [("onboard/loop/safety.py", 44, "    kappa = np.tan(steer) / g.wheelbase_m"),
+               ("sim/world.py", 9, "    radius = wheelbase / np.tan(steer)"),
+               ("sim/expert.py", 72, "    d = np.arctan2(2 * w.cfg.car.wheelbase_m * s, ld)")]
+    assert len(copies(planted)) == 3
