@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -21,7 +21,9 @@ from onboard.score.energy import EnergyModel
 from onboard.score.metrics import Decision, DecisionBook, EpisodeStats, episode_metrics, summarize
 from sim.routes import Route
 from sim.types import Observation
-from sim.world import StepResult, TwinWorld
+
+if TYPE_CHECKING:  # type hints only: importing the runner (and Policy) needs no PyBullet
+    from sim.world import StepResult, TwinWorld
 
 
 class Policy(Protocol):

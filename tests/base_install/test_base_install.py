@@ -41,6 +41,13 @@ def test_drive_help_and_one_tick_without_the_twin_or_the_trainers():
     assert "tick: local" in r.stdout and "heavy modules imported: none" in r.stdout
 
 
+def test_the_twins_runner_and_policy_protocol_import_without_pybullet():
+    code = BLOCKED.split("sys.argv =")[0] + "import sim.runner\nprint(sim.runner.Policy)\n"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+
+
 @pytest.mark.baseinstall
 @pytest.mark.timeout(1800)  # it downloads and installs the base wheels
 def test_a_venv_with_the_base_install_only_drives_one_tick(tmp_path):
