@@ -18,6 +18,8 @@ import argparse
 import json
 from pathlib import Path
 
+from onboard.loop.routers import read_sidecar
+
 DEFAULT_MARGINS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0)
 DEFAULT_EPISODES = 6  # training-route episodes per density and candidate
 DEFAULT_SEED = 7
@@ -36,7 +38,7 @@ def write_margin(models: Path, method: str, decision: dict) -> None:
     from onboard.bundle import rewrite_manifest
 
     side = _sidecar(models, method)
-    meta = json.loads(side.read_text())
+    meta = read_sidecar(side)
     meta["decision"] = decision
     tmp = side.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(meta, indent=1))
@@ -59,7 +61,7 @@ def tune(models: str | Path, method: str, margins: list[float], densities: list[
     c = condition("none")
     # each candidate is written where the suite's workers read it; an interrupted search puts
     # back what the router had, so the bundle never keeps a half-searched margin
-    before = json.loads(_sidecar(models, method).read_text()).get("decision") or \
+    before = read_sidecar(_sidecar(models, method)).get("decision") or \
         {"cloud_logit_margin": 0.0}
     scores: dict[float, dict[str, dict]] = {}
     try:

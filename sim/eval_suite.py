@@ -161,9 +161,10 @@ def _policy(method: str, setting: Setting):
         history = 4
         if method in LEARNED:
             from onboard.bundle import load_bundle
+            from onboard.loop.routers import read_sidecar
 
-            side = load_bundle(setting.models).root / LEARNED[method]
-            history = json.loads(side.with_suffix(".json").read_text())["observation"]["history"]
+            side = read_sidecar(load_bundle(setting.models).root / LEARNED[method])
+            history = side["observation"]["history"]
         payload = "image" if method == "cloud-raw" else "embedding"
         _POLICIES[key] = AgentPolicy(
             setting.models, router=lambda b, m: make_router(method, b, m, setting),

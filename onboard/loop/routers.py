@@ -310,21 +310,15 @@ class OnnxRouter:
         """A router ONNX outside a bundle (the profile's ``router.onnx``): its signature is read
         from the file, its input layout from ``<file>.json`` beside it (written by the
         exporter)."""
-        import json
-
         from onboard.bundle import BundleError, router_spec_from_file
 
         spec = router_spec_from_file(path)
-        side = Path(path).with_suffix(".json")
+        meta = read_sidecar(path)
         try:
-            meta = json.loads(side.read_text())
             layout = ObservationLayout.from_json(meta["observation"])
             margin = decision_margin(meta)
-        except FileNotFoundError:
-            raise BundleError(f"router file {path} has no {side.name} beside it (its input "
-                              "layout, written by `offboard train-router`)") from None
         except (KeyError, ValueError, TypeError) as e:
-            raise BundleError(f"{side}: {e}") from None
+            raise BundleError(f"{sidecar_path(path)}: {e}") from None
         return cls(spec, layout, providers, threads, margin)
 
     def reset(self) -> None:
@@ -336,6 +330,31 @@ class OnnxRouter:
     def decide(self, x: RouterInput) -> bool:
         logits = self.logits(x)
         return bool(logits[1] - logits[0] > self.cloud_margin)
+
+
+def sidecar_path(onnx_path: str | Path) -> Path:
+    """Where a router ONNX's sidecar lives: ``<file>.json`` beside it."""
+    return Path(onnx_path).with_suffix(".json")
+
+
+def read_sidecar(onnx_path: str | Path) -> dict:
+    """The router's sidecar (its input layout, kind, decision margin, training record), the
+    one reader: a missing or unreadable file is a BundleError naming it."""
+    import json
+
+    from onboard.bundle import BundleError
+
+    side = sidecar_path(onnx_path)
+    try:
+        doc = json.loads(side.read_text())
+    except FileNotFoundError:
+        raise BundleError(f"router file {onnx_path} has no {side.name} beside it (its input "
+                          "layout, written by `offboard train-router`)") from None
+    except (OSError, ValueError) as e:
+        raise BundleError(f"{side}: the router's sidecar is unreadable: {e}") from None
+    if not isinstance(doc, dict):
+        raise BundleError(f"{side}: the router's sidecar is not a JSON object")
+    return doc
 
 
 def decision_margin(meta: dict) -> float:
@@ -388,19 +407,17 @@ class GaussianRouter:
     @classmethod
     def from_file(cls, path: str | Path, providers=("cpu",), threads: int = 1, **kw
                   ) -> GaussianRouter:
-        import json
 
         from onboard.bundle import BundleError, gaussian_spec_from_file
         from onboard.inference import OnnxModel
 
         spec = gaussian_spec_from_file(path)
-        side = Path(path).with_suffix(".json")
+        doc = read_sidecar(path)
         try:
-            doc = json.loads(side.read_text())
             layout = ObservationLayout.from_json(doc["observation"])
-        except (OSError, KeyError, ValueError) as e:
-            raise BundleError(f"{side}: the router's layout is missing or malformed: {e}"
-                              ) from None
+        except (KeyError, ValueError) as e:
+            raise BundleError(f"{sidecar_path(path)}: the router's layout is missing or "
+                              f"malformed: {e}") from None
         kw.setdefault("band", float(doc.get("band", 0.1)))
         return cls(OnnxModel.load(spec, providers, threads), layout,
                    name=f"crossq:{Path(path).stem}", **kw)
@@ -511,12 +528,11 @@ def make_router(kind: str, *, period: int = 5, lidar_threshold_m: float = 2.0, b
 
 def _is_gaussian(path: str | Path) -> bool:
     """A CrossQ actor (outputs mu, log_std), by its sidecar's ``kind``."""
-    import json
+    from onboard.bundle import BundleError
 
-    side = Path(path).with_suffix(".json")
     try:
-        return json.loads(side.read_text()).get("kind") == "crossq"
-    except (OSError, ValueError):
+        return read_sidecar(path).get("kind") == "crossq"
+    except BundleError:
         return False
 
 

@@ -58,3 +58,11 @@ def test_a_re_typed_copy_is_found():
                ("sim/world.py", 9, "    radius = wheelbase / np.tan(steer)"),
                ("sim/expert.py", 72, "    d = np.arctan2(2 * w.cfg.car.wheelbase_m * s, ld)")]
     assert len(copies(planted)) == 3
+
+
+def test_the_router_sidecar_has_one_reader():
+    """``onboard.loop.routers.read_sidecar`` parses a router's ``<file>.json``; nothing else
+    reads one (writers may write it)."""
+    reads = re.compile(r"json\.loads\([^\n]*(side|sidecar|with_suffix\(\"\.json\"\))")
+    found = [f"{rel}: {code.strip()}" for rel, i, code in source_lines() if reads.search(code)]
+    assert found == ["onboard/loop/routers.py: doc = json.loads(side.read_text())"], found
