@@ -43,6 +43,15 @@ class LaserScan:
     range_max: float
     ranges: np.ndarray  # float32 (n_beams,), metres; 0.0 = no valid return
 
+    def points(self, mount) -> np.ndarray:
+        """Valid returns (> 0 and >= ``range_min``) as (x, y) in the car's base frame, for a
+        LiDAR at ``mount`` (``firmware_bridge.geometry.Mount``): the one transform the safety
+        supervisor and the car's own reward share."""
+        valid = (self.ranges > 0) & (self.ranges >= self.range_min)
+        r = self.ranges[valid].astype(np.float64)
+        a = self.angle_min + np.nonzero(valid)[0] * self.angle_increment + mount.yaw
+        return np.stack([mount.x + r * np.cos(a), mount.y + r * np.sin(a)], 1)
+
 
 @dataclass(frozen=True)
 class Image:

@@ -64,11 +64,7 @@ class SelfReward:
 
     def points(self, scan: LaserScan) -> np.ndarray:
         """Valid returns (x, y) in the car's base frame."""
-        m = self.geometry.lidar_mount
-        valid = (scan.ranges > 0) & (scan.ranges >= scan.range_min)
-        r = scan.ranges[valid].astype(np.float64)
-        a = scan.angle_min + np.nonzero(valid)[0] * scan.angle_increment + m.yaw
-        return np.stack([m.x + r * np.cos(a), m.y + r * np.sin(a)], 1)
+        return scan.points(self.geometry.lidar_mount)
 
     def contact(self, scan: LaserScan | None) -> bool:
         """A return inside the footprint grown by the margin."""

@@ -58,11 +58,7 @@ class SafetySupervisor:
 
     def points(self, scan: LaserScan) -> np.ndarray:
         """Valid returns as (x, y) in the car's base frame."""
-        m = self.geometry.lidar_mount
-        valid = scan.ranges > 0
-        r = scan.ranges[valid].astype(np.float64)
-        a = scan.angle_min + np.nonzero(valid)[0] * scan.angle_increment + m.yaw
-        return np.stack([m.x + r * np.cos(a), m.y + r * np.sin(a)], 1)
+        return scan.points(self.geometry.lidar_mount)
 
     def free_distance(self, scan: LaserScan, steer: float) -> float:
         """Distance the front bumper can travel along the commanded arc before a LiDAR return
