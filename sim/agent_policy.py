@@ -17,7 +17,7 @@ from onboard.bundle import load_bundle
 from onboard.cloud.link import EmulatedCloud
 from onboard.inference import OnnxModel
 from onboard.loop.agent import Agent, AgentConfig
-from onboard.loop.control import ControlLoop, Snapshot
+from onboard.loop.control import ControlLoop, DirectVehicle, Snapshot
 from onboard.loop.routers import make_router
 from onboard.loop.safety import SafetySupervisor, SupervisorConfig
 from onboard.score.energy import EnergyModel
@@ -43,7 +43,7 @@ class ObservationPorts:
         return Snapshot(o.image, o.scan, o.odom.speed_mps, o.odom.t, o.goal, pose=o.odom.pose)
 
 
-class CommandSink:
+class CommandSink(DirectVehicle):
     """The loop's vehicle: keeps the command for the runner, which steps the world with it."""
 
     def __init__(self) -> None:

@@ -178,7 +178,6 @@ class Finetune:
         end = time.monotonic() + 60.0 * minutes
         sched = RateLoop(a.rate, slack=self.slack) if a.rate > 0 else None
         state = {"episode": 0, "steps": 0}
-        wait_sent = getattr(loop.vehicle, "wait_sent", None)
 
         def new_episode():
             routes = list(welcome.routes)
@@ -218,8 +217,7 @@ class Finetune:
                 settle()
             self.apply_swap(now)
             loop.tick(state["k"], ports.now)
-            if wait_sent is not None:
-                wait_sent(0.1)
+            loop.vehicle.wait_sent(0.1)
             # the twin simulates this period while the learner has the slack
             ports.request(loop.sent)
             state["prev"] = (state["obs"], self.router.last_action, loop.sent, loop.energy_J)

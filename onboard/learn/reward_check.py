@@ -120,8 +120,7 @@ def run_check(parts, ports, args) -> dict:
                 loop.vehicle.command(cmd.steering_rad, cmd.speed_mps)
                 sp = loop.vehicle.limited(cmd.steering_rad, cmd.speed_mps)
                 cmd, joules = Command(sp.steering_rad, sp.speed_mps), parts.energy.step_J(False)
-            if hasattr(loop.vehicle, "wait_sent"):
-                loop.vehicle.wait_sent(0.1)
+            loop.vehicle.wait_sent(0.1)
             sensors = ports.advance(cmd)
             k += 1
             pair.add(k, sensors, cmd, joules)

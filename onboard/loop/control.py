@@ -16,6 +16,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -50,6 +51,42 @@ class Snapshot:
     reason: str | None = None
     barrier_timeouts: int = 0
     extra: dict = field(default_factory=dict)
+
+
+@runtime_checkable
+class Ports(Protocol):
+    """Where a tick's inputs come from: ``CarPorts`` on a car, ``onboard.twin.ports.TwinPorts``
+    over the twin link, ``sim.agent_policy.ObservationPorts`` in-process."""
+
+    def read(self, now: float) -> Snapshot: ...
+
+
+@runtime_checkable
+class LoopVehicle(Protocol):
+    """What the loop drives: ``firmware_bridge.safety.SafeVehicle`` on a car and on the twin's
+    buses, ``DirectVehicle`` where no bridge sits between (in-process, tests)."""
+
+    def command(self, steering_rad: float, speed_mps: float) -> None: ...
+
+    def limited(self, steering_rad: float, speed_mps: float):
+        """What the bridge lets through of a command (``.steering_rad``, ``.speed_mps``)."""
+
+    def wait_sent(self, timeout_s: float) -> bool:
+        """Block until the last command is on the bus (lockstep: before the twin steps)."""
+
+
+class DirectVehicle:
+    """A ``LoopVehicle`` with nothing between the loop and the actuators: every command goes
+    through as it is and is 'sent' at once. Subclasses implement ``command``."""
+
+    def command(self, steering_rad: float, speed_mps: float) -> None:
+        raise NotImplementedError
+
+    def limited(self, steering_rad: float, speed_mps: float) -> Command:
+        return Command(steering_rad, speed_mps)
+
+    def wait_sent(self, timeout_s: float) -> bool:
+        return True
 
 
 @dataclass(frozen=True)
@@ -117,7 +154,8 @@ class ControlLoop:
     """One tick: read, check staleness, decide, command, book, record. Never raises into the
     loop: a failing stage stops the car for that tick and is counted."""
 
-    def __init__(self, agent: Agent, ports, vehicle, staleness: Staleness | None = None,
+    def __init__(self, agent: Agent, ports: Ports, vehicle: LoopVehicle,
+                 staleness: Staleness | None = None,
                  recorder=None, energy: EnergyModel | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.agent, self.ports, self.vehicle = agent, ports, vehicle
@@ -185,8 +223,7 @@ class ControlLoop:
     def _command(self, cmd: Command) -> None:
         from firmware_bridge.errors import BridgeError
 
-        limited = getattr(self.vehicle, "limited", None)
-        sp = limited(cmd.steering_rad, cmd.speed_mps) if limited else cmd
+        sp = self.vehicle.limited(cmd.steering_rad, cmd.speed_mps)
         self.sent = Command(sp.steering_rad, sp.speed_mps)
         try:
             self.vehicle.command(cmd.steering_rad, cmd.speed_mps)

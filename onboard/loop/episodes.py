@@ -56,7 +56,6 @@ def drive_twin_episode(loop: ControlLoop, ports, route: str, seed: int,
     loop.agent.reset(seed)
     loop.reset_episode()
     traj = [(start.t, start.truth.x, start.truth.y, 0.0)]  # as sim run: where each tick led
-    wait_sent = getattr(loop.vehicle, "wait_sent", None)
     k = refused = 0
     while True:
         before = loop.counts["refused"]
@@ -65,8 +64,7 @@ def drive_twin_episode(loop: ControlLoop, ports, route: str, seed: int,
         if refused >= REFUSED_TICKS_MAX:  # every step would wait out the barrier for nothing
             raise VehicleRefusedError(f"the vehicle refused {refused} commands in a row: "
                                       f"{loop.last_error}")
-        if wait_sent is not None:  # the frame is on the bus before the twin is told to step
-            wait_sent(0.1)
+        loop.vehicle.wait_sent(0.1)  # the frame is on the bus before the twin is told to step
         sensors = ports.advance(loop.sent)
         traj.append((sensors.t, sensors.truth.x, sensors.truth.y,
                      float(out is not None and out.source in ("cloud", "hold"))))

@@ -13,6 +13,8 @@ import sys
 
 import numpy as np
 
+from onboard.loop.control import DirectVehicle
+
 HEAVY = ("torch", "pybullet", "gymnasium", "stable_baselines3", "sb3_contrib", "tensorboard",
          "matplotlib")
 
@@ -29,7 +31,9 @@ class FakeSensors:
         return Snapshot(Image(now, frame), scan, 0.0, now, np.array([2.0, 0.0], np.float32))
 
 
-class FakeVehicle:
+class FakeVehicle(DirectVehicle):
+    """No bridge between: it keeps the commands it is given."""
+
     def __init__(self) -> None:
         self.commands: list[tuple[float, float]] = []
 

@@ -12,7 +12,7 @@ import pytest
 from offboard.serving.server import InferenceServer, ServerConfig
 from offboard.serving.tls import make_self_signed
 from onboard.assemble import assemble
-from onboard.loop.control import Snapshot
+from onboard.loop.control import DirectVehicle, Snapshot
 from onboard.profile import profile_from_dict
 from onboard.types import Image, LaserScan
 
@@ -35,7 +35,7 @@ class Ports:
         return Snapshot(Image(now, FRAME), scan, 1.0, now, np.array([2.0, 0.0], np.float32))
 
 
-class Sink:
+class Sink(DirectVehicle):
     def command(self, steering, speed):
         self.last = (steering, speed)
 

@@ -10,7 +10,7 @@ from offboard.serving.server import InferenceServer, ServerConfig
 from onboard.bundle import load_bundle
 from onboard.cloud.client import CloudClient
 from onboard.loop.agent import Agent, AgentConfig
-from onboard.loop.control import ControlLoop, Snapshot, Staleness
+from onboard.loop.control import ControlLoop, DirectVehicle, Snapshot, Staleness
 from onboard.loop.routers import CloudRouter, LocalRouter
 from onboard.loop.safety import SafetySupervisor
 from onboard.types import Image, LaserScan
@@ -34,7 +34,7 @@ class FreshPorts:
         return Snapshot(Image(now, FRAME), scan, 0.0, now, np.array([2.0, 0.0], np.float32))
 
 
-class NullVehicle:
+class NullVehicle(DirectVehicle):
     def __init__(self):
         self.commands = []
 
