@@ -50,7 +50,8 @@ class Tracer:
         if event != "call":
             return
         path = Path(frame.f_code.co_filename)
-        if path.is_relative_to(ROOT) and "tools" not in path.parts:
+        if path.is_relative_to(ROOT) and "tools" not in path.parts and \
+                "site-packages" not in path.parts:  # a venv inside the checkout is not ours
             self.calls.add((path.relative_to(ROOT).as_posix(), frame.f_code.co_qualname))
 
 
