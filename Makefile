@@ -31,7 +31,7 @@ test: $(STAMP)
 # UNILCD_SITL_DIR): each test skips with the reason when it is absent. About 8 min (two SITLs boot
 # in parallel, ~45 s; the rest is driving in real time).
 test-sitl: $(STAMP)
-	$(PY) -m pytest -q -p no:cacheprovider -m sitl tests/sitl -s
+	$(PY) -m pytest -q -p no:cacheprovider -m sitl tests/sitl tests/sim/test_rover_script.py -s
 
 # The car's install (pyproject's base dependencies, no extras) in a fresh venv from the registry:
 # `onboard drive --help` and one tick against a fake vehicle (minutes: it downloads the wheels).
