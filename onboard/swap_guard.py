@@ -110,13 +110,14 @@ class SwapGuard:
         self._rewards.append(float(reward))
         if len(self._rewards) < self.window:
             return GuardStep()
-        mean = sum(self._rewards) / len(self._rewards)
+        n = len(self._rewards)
+        mean = sum(self._rewards) / n
         self._rewards = []
         if self.trial is None:  # the start router's reference, or a re-measure between trials
             if self.best_mean is None:
                 self.best_mean = mean
             return self._start_waiting(GuardStep())
-        return self._judge(self.trial, mean)
+        return self._judge(self.trial, mean, n)
 
     # -- inside --------------------------------------------------------------------------------
 
@@ -127,13 +128,13 @@ class SwapGuard:
             step.drive = self.trial
         return step
 
-    def _judge(self, snap: RouterSnapshot, mean: float) -> GuardStep:
+    def _judge(self, snap: RouterSnapshot, mean: float, ticks: int) -> GuardStep:
         if mean < self.best_mean - self.margin:
             return self._reject(snap, f"mean reward {mean:.4f} is below the best kept "
                                 f"router's {self.best_mean:.4f} minus the margin "
-                                f"{self.margin:g}", ticks=self.window, mean=mean)
+                                f"{self.margin:g}", ticks=ticks, mean=mean)
         verdict = Verdict("kept", snap.id, "within the margin of the best kept router",
-                          mean, self.best_mean, self.window)
+                          mean, self.best_mean, ticks)
         self.kept += 1
         self.trial = None
         if mean > self.best_mean:  # else it drives; the best stays reference and fallback
