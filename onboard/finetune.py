@@ -8,10 +8,13 @@ reward is the car's own (``--reward onboard``: LiDAR, odometry, its route and bo
 ``onboard.self_reward``) or, on the twin, the twin's truth (``--reward privileged``), the same
 formula either way. The loop never waits for the learner.
 
-A guard reverts to the previous router when the running reward of a new one drops by more than
-``--guard-margin`` over ``--guard-window`` ticks, and says so. The learner checkpoints the model
-and the replay buffer every ``--checkpoint-s`` seconds; after a crash or SIGKILL, ``--resume
-DIR`` continues from the last checkpoint.
+A guard (``onboard.swap_guard``) puts each new router on trial for ``--guard-window`` ticks and
+keeps it only if its mean reward is no more than ``--guard-margin`` below the best router kept
+so far; a rejected one (or one with NaN or Inf in its weights, outputs, losses or rewards) hands
+the car back to the best router, rolls the learner back to its weights, and is explained in
+``/events/revert``. The learner checkpoints the model and the replay buffer every
+``--checkpoint-s`` seconds; after a crash or SIGKILL, ``--resume DIR`` continues from the last
+checkpoint, with its step counters and episode index.
 
 On the twin (lockstep), ``ens_before`` and ``ens_after`` are measured by this command on the
 same held-out episodes (seeds 90000 + i, exploration and learning off); between them it
@@ -30,60 +33,61 @@ import json
 import sys
 import threading
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
+
+from onboard.swap_guard import GuardStep, RouterSnapshot, SwapGuard
+from onboard.transitions import Decided, DecisionLog, transition
 
 HELD_OUT_SEED = 90000
 TRAIN_SEED = 100
 
 
-class SwapGuard:
-    """Revert a swap whose router earns clearly less than the one it replaced."""
+def router_layout(parts, args):
+    """The CrossQ router's input layout for this bundle and agent."""
+    from onboard.routers import ObservationLayout
 
-    def __init__(self, margin: float = 0.1, window: int = 200) -> None:
-        self.margin, self.window = margin, window
-        self.recent: deque[float] = deque(maxlen=window)
-        self.previous: tuple[object, float] | None = None  # (model, its mean reward)
-        self.since_swap = 0
-        self.reverts = 0
+    agent = parts.agent
+    features = agent.bundle.model("local_head").output("router_features").shape[-1]
+    return ObservationLayout(features, agent.cfg.history, True, args.network)
 
-    def swapped(self, old_model) -> None:
-        if len(self.recent) >= self.window // 2:
-            self.previous = (old_model, float(np.mean(self.recent)))
-        self.recent.clear()
-        self.since_swap = 0
 
-    def observe(self, reward: float):
-        """This tick's reward; returns the model to revert to, or None."""
-        self.recent.append(reward)
-        self.since_swap += 1
-        if self.previous is None or self.since_swap < self.window:
-            return None
-        old, old_mean = self.previous
-        self.previous = None
-        if float(np.mean(self.recent)) < old_mean - self.margin:
-            self.reverts += 1
-            self.recent.clear()
-            return old
-        return None
+def load_start_model(parts, args):
+    """The CrossQ model to fine-tune (``--resume`` DIR, ``--warm-start`` FILE or the bundle's),
+    and the counters to continue from; raises one ``ValueError`` naming what is wrong. Called
+    before the car is armed."""
+    from onboard.learner import Learner, load_crossq
+
+    width = router_layout(parts, args).width
+    if args.resume:
+        model = Learner.resume(args.resume, width)
+        return model, Learner.read_mark(args.resume)
+    path = Path(args.warm_start) if args.warm_start else \
+        parts.agent.bundle.root / "checkpoints" / "router_crossq.zip"
+    if not path.is_file():
+        raise ValueError(f"no CrossQ router to start from at {path}: train one with "
+                         "`python -m offboard train-router --algo crossq --install`, or "
+                         "give --warm-start FILE")
+    return load_crossq(path, width), {}
 
 
 class Finetune:
     """The pieces of one run: loop, router, learner, guard, rewards, recorder."""
 
-    def __init__(self, parts, ports, args, out: Path) -> None:
-        from onboard.learner import Learner, LearnerConfig
+    def __init__(self, parts, ports, args, out: Path, start=None) -> None:
+        from onboard.learner import Learner, LearnerConfig, model_weights
         from onboard.loop import LoopSlack
-        from onboard.routers import GaussianRouter, ObservationLayout
+        from onboard.routers import GaussianRouter
 
         self.parts, self.ports, self.args, self.out = parts, ports, args, out
         agent = parts.agent
-        features = agent.bundle.model("local_head").output("router_features").shape[-1]
-        self.layout = ObservationLayout(features, agent.cfg.history, True, args.network)
+        self.layout = router_layout(parts, args)
         width = self.layout.width
-        model = self._warm_start(width)
+        model, mark = start if start is not None else load_start_model(parts, args)
+        # where a resumed run goes on from: its steps and the next training episode
+        self.progress = {"steps": int(mark.get("steps", 0)),
+                         "episode": int(mark.get("episode", 0))}
         cfg = LearnerConfig(checkpoint_s=args.checkpoint_s, swap_every=args.swap_every)
         self.router = GaussianRouter(None, self.layout, band=args.band, explore=True,
                                      seed=args.seed)
@@ -91,56 +95,79 @@ class Finetune:
         paced = not parts.profile.is_twin or args.rate > 0
         self.slack = LoopSlack() if paced else None
         self.learner = Learner(model, width, out / "learner", self._on_swap, cfg,
-                               slack=self.slack)
+                               slack=self.slack, counters=lambda: dict(self.progress))
+        self.learner.restore_stats(mark)
         self.start_transitions = int(model.replay_buffer.size())
         self._last_rec: tuple[float, int] | None = None  # (time, updates) at the last record
         from onboard.learner import SessionModel, export_actor
 
         data, worst = export_actor(model, width)
-        self.router.swap(SessionModel(data))
+        start_router = RouterSnapshot(0, SessionModel(data), model_weights(model))
+        self.router.swap(start_router.model)
         self.start_parity = worst
         agent.swap_router(self.router)
-        self.guard = SwapGuard(args.guard_margin, args.guard_window)
+        self.guard = SwapGuard(start_router, args.guard_margin, args.guard_window)
+        self.driving = 0  # the snapshot the car drives
+        self.trials = 0  # snapshots the car has driven on trial
+        self.dropped_transitions: dict[str, int] = {}  # not stored, by why (NaN, Inf)
         self.recorder = parts.open_recorder(out / "run.mcap")
         self.loop = parts.loop(ports, self.recorder)
         self._lock = threading.Lock()
-        self._pending = None  # a swap the learner made, applied between ticks
+        self._pending: list = []  # snapshots the learner made, judged between ticks
 
-    def _warm_start(self, width: int):
-        from onboard.learner import Learner, load_crossq
-
-        a = self.args
-        if a.resume:
-            return Learner.resume(a.resume, width)
-        path = Path(a.warm_start) if a.warm_start else \
-            self.parts.agent.bundle.root / "checkpoints" / "router_crossq.zip"
-        if not path.is_file():
-            raise ValueError(f"no CrossQ router to start from at {path}: train one with "
-                             "`python -m offboard train-router --algo crossq --install`, or "
-                             "give --warm-start FILE")
-        return load_crossq(path, width)
-
-    def _on_swap(self, model, n: int) -> None:  # the learner thread
+    def _on_swap(self, snap: RouterSnapshot, fault: str | None) -> None:  # the learner thread
         with self._lock:
-            self._pending = (model, n)
+            self._pending.append((snap, fault))
 
     def apply_swap(self, t: float) -> None:
-        """Between ticks: the learner's newest router, or the guard's revert."""
+        """Between ticks: hand the learner's new snapshots to the guard."""
         with self._lock:
-            pending, self._pending = self._pending, None
-        if pending is not None:
-            self.guard.swapped(self.router.model)
-            self.router.swap(pending[0])
-            self.recorder.scalars("/events/swap", t, {"swap": pending[1],
-                                                      "updates": self.learner.stats.updates})
+            pending, self._pending = self._pending, []
+        for snap, fault in pending:
+            self._follow(t, self.guard.offer(snap, fault))
 
-    def observe_reward(self, t: float, reward: float) -> None:
-        back = self.guard.observe(reward)
-        if back is not None:
-            self.router.swap(back)
-            self.recorder.scalars("/events/revert", t, {"reverts": self.guard.reverts})
-            print(f"finetune: reverted to the previous router (its reward was higher by more "
-                  f"than {self.guard.margin})", file=sys.stderr, flush=True)
+    def observe_reward(self, t: float, reward: float, decided: Decided) -> None:
+        """The reward of a decision, for the guard: only if the router now driving made it."""
+        if decided.router_version == self.router.version:
+            self._follow(t, self.guard.observe(reward, bool(np.isfinite(decided.action))))
+
+    def _follow(self, t: float, step: GuardStep) -> None:
+        """Do what the guard says: drive its router, roll the learner back, explain."""
+        for v in step.verdicts:
+            if v.kind != "rejected":
+                self.recorder.scalars("/events/guard", t, v.as_dict())
+                continue
+            self.learner.rollback(step.drive.weights, self.guard.generation)
+            self.recorder.scalars("/events/revert", t, {
+                **v.as_dict(), "reverts": self.guard.reverts,
+                "learner": f"rolled back to the weights of snapshot {step.drive.id}"})
+            print(f"finetune: rejected snapshot {v.snapshot} ({v.reason}); driving snapshot "
+                  f"{step.drive.id} again, the learner rolls back to its weights",
+                  file=sys.stderr, flush=True)
+        if step.drive is not None and step.drive.id != self.driving:
+            self.router.swap(step.drive.model)
+            self.driving = step.drive.id
+            if not any(v.kind == "rejected" for v in step.verdicts):
+                self.trials += 1
+                self.recorder.scalars("/events/swap", t, {
+                    "swap": step.drive.id, "updates": self.learner.stats.updates})
+
+    def store(self, t: float, prev: Decided, reward: float, next_obs: np.ndarray,
+              terminated: bool, truncated: bool) -> None:
+        """One transition to the learner (unless NaN or Inf is in it: counted and said) and
+        its reward to the guard."""
+        tr = transition(prev, reward, next_obs, terminated, truncated)
+        bad = tr.nonfinite()
+        if bad is None:
+            self.learner.offer(tr.obs, tr.action, tr.reward, tr.next_obs, tr.terminated,
+                               tr.truncated)
+        else:
+            n = self.dropped_transitions[bad] = self.dropped_transitions.get(bad, 0) + 1
+            if n == 1:
+                print(f"finetune: a transition with a non-finite {bad} is not stored (each "
+                      "is counted in the JSON's dropped_transitions)", file=sys.stderr,
+                      flush=True)
+        self.observe_reward(t, reward, prev)
 
     def vector(self, sensors) -> np.ndarray:
         ri = self.parts.agent.observe(sensors.t, sensors.image.rgb, sensors.goal, sensors.scan)
@@ -177,24 +204,29 @@ class Finetune:
         steer_max = self.parts.agent.bundle.steering_max_rad
         end = time.monotonic() + 60.0 * minutes
         sched = RateLoop(a.rate, slack=self.slack) if a.rate > 0 else None
-        state = {"episode": 0, "steps": 0}
+        state: dict = {"steps": 0}
+        progress = self.progress
         wait_sent = getattr(loop.vehicle, "wait_sent", None)
+        decisions = DecisionLog(self.router)
 
         def new_episode():
             routes = list(welcome.routes)
-            i = state["episode"]
+            i = progress["episode"]
             route = routes[i % len(routes)]
-            s = ports.reset(TRAIN_SEED + i, route, a.pedestrians)
+            ports.reset(TRAIN_SEED + i, route, a.pedestrians)
             self.parts.agent.reset(TRAIN_SEED + i)
             loop.reset_episode()
-            state.update(episode=i + 1, k=0, obs=self.vector(s),
-                         self_reward=SelfReward(Polyline(np.asarray(welcome.waypoints[route])),
-                                                max_step_J, self.parts.profile.car))
+            progress["episode"] = i + 1
+            state.update(k=0, self_reward=SelfReward(
+                Polyline(np.asarray(welcome.waypoints[route])), max_step_J,
+                self.parts.profile.car))
 
         def settle(last: bool = False) -> None:
-            """The twin's answer to the last tick's command completes that tick's transition."""
+            """The twin's answer to the last tick's command completes that tick's transition:
+            its reward, and the observation the router sees at the next tick."""
             s = ports.receive()
-            obs, action, cmd, energy_J = state.pop("prev")
+            prev = state.pop("prev")  # None: the last tick made no decision, stores nothing
+            cmd, energy_J = state.pop("sent")
             steer = cmd.steering_rad / steer_max
             if a.reward == "privileged":
                 hit = s.done and s.reason == "collision"
@@ -205,11 +237,10 @@ class Finetune:
                                                      s.odom.speed_mps, cmd.speed_mps, steer,
                                                      energy_J)
             self.recorder.scalars("/reward", s.t, terms.as_dict())
-            nxt = self.vector(s)
             terminated = s.done and s.reason != "timeout"
-            self.learner.offer(obs, action, terms.reward, nxt, terminated, s.reason == "timeout")
-            self.observe_reward(s.t, terms.reward)
-            state["obs"] = nxt
+            if prev is not None:
+                self.store(s.t, prev, terms.reward, self.vector(s), terminated,
+                           s.reason == "timeout")
             if s.done and not last:
                 new_episode()
 
@@ -222,9 +253,11 @@ class Finetune:
                 wait_sent(0.1)
             # the twin simulates this period while the learner has the slack
             ports.request(loop.sent)
-            state["prev"] = (state["obs"], self.router.last_action, loop.sent, loop.energy_J)
+            state["prev"] = decisions.after_tick(loop)  # None: stale, failed or holding
+            state["sent"] = (loop.sent, loop.energy_J)
             state["k"] += 1
             state["steps"] += 1
+            progress["steps"] += 1
             if state["steps"] % 100 == 0:
                 self._record_learner(ports.now)
             return time.monotonic() < end
@@ -239,15 +272,16 @@ class Finetune:
                 k += 1
             jitter = None
         settle(last=True)
-        return {"steps": state["steps"], "episodes": state["episode"], "jitter_ms": jitter,
+        return {"steps": state["steps"], "episodes": progress["episode"], "jitter_ms": jitter,
                 "overruns": sched.stats.overruns if sched else None}
 
     # -- a car ---------------------------------------------------------------------------------
 
-    def train_on_car(self, minutes: float) -> dict:
-        """Fine-tune on the wall clock at the profile's rate until ``minutes`` pass, the route
-        ends or the run is stopped. A tick's reward is only known at the next tick, so each
-        transition is handed over one tick late."""
+    def train_on_car(self, minutes: float, clock=time.monotonic, sleep=time.sleep) -> dict:
+        """Fine-tune on ``clock`` at the profile's rate until ``minutes`` pass, the route ends
+        or the run is stopped. A tick's reward is only known from the next tick's reading, so
+        each transition is stored one tick late, with the observation the router decides on
+        in that next tick as its next observation."""
         from onboard.loop import RateLoop
         from onboard.reward import energy_cap_J
         from onboard.self_reward import SelfReward
@@ -257,32 +291,30 @@ class Finetune:
                                   1.0 / self.parts.rate_hz)
         sr = SelfReward(self.ports.tracker.line, max_step_J, self.parts.profile.car)
         steer_max = agent.bundle.steering_max_rad
-        end = time.monotonic() + 60.0 * minutes
-        state = {"prev": None, "steps": 0, "rewards": []}
+        end = clock() + 60.0 * minutes
+        state: dict = {"prev": None, "steps": 0, "rewards": []}
+        decisions = DecisionLog(self.router)
 
         def step(k: int, now: float) -> bool:
             self.apply_swap(now)
-            out = loop.tick(k, now)
+            loop.tick(k, now)
             snap = loop.snapshot
-            if out is None or snap is None:  # stale or failed: the car stopped; no transition
-                state["prev"] = None
-                return time.monotonic() < end
-            obs = self.layout.vector(agent.observe(now, snap.image.rgb, snap.goal, snap.scan))
-            if state["prev"] is not None:
-                p_obs, p_a, p_cmd, p_J = state["prev"]
+            decided = decisions.after_tick(loop)  # None: stale or failed, the car stopped
+            prev, state["prev"] = state["prev"], decided
+            if prev is not None and decided is not None:
                 terms, _ = sr.step(now, snap.pose, snap.scan, snap.speed_mps or 0.0,
-                                   p_cmd.speed_mps, p_cmd.steering_rad / steer_max, p_J)
-                self.learner.offer(p_obs, p_a, terms.reward, obs, snap.done, False)
-                self.observe_reward(now, terms.reward)
+                                   prev.command.speed_mps,
+                                   prev.command.steering_rad / steer_max, prev.energy_J)
+                self.store(now, prev, terms.reward, decided.obs, snap.done, False)
                 self.recorder.scalars("/reward", now, terms.as_dict())
                 state["rewards"].append(terms.reward)
-            state["prev"] = (obs, self.router.last_action, loop.sent, loop.energy_J)
             state["steps"] += 1
+            self.progress["steps"] += 1
             if state["steps"] % 100 == 0:
                 self._record_learner(now)
-            return time.monotonic() < end and not snap.done
+            return clock() < end and not (snap is not None and snap.done)
 
-        sched = RateLoop(self.parts.rate_hz, slack=self.slack)
+        sched = RateLoop(self.parts.rate_hz, clock=clock, sleep=sleep, slack=self.slack)
         sched.run(step)
         r = state["rewards"]
         third = max(len(r) // 3, 1)
@@ -327,13 +359,14 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     # (Python's default hand-off interval, 5 ms, would be the loop's jitter by itself)
     sys.setswitchinterval(0.001)
     parts = assemble(profile)
+    start = load_start_model(parts, args)  # a bad checkpoint or warm start: before arming
     ports = parts.open_ports()
     t0 = time.monotonic()
     run = None
     try:
         parts.vehicle.connect()
         parts.vehicle.arm()
-        run = Finetune(parts, ports, args, out)
+        run = Finetune(parts, ports, args, out, start)
         if profile.is_twin:
             held_out = list(episode_plan(list(ports.link.welcome.routes), args.eval_episodes,
                                          HELD_OUT_SEED))
@@ -361,8 +394,12 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     learn_s = 60.0 * args.minutes
     result = {"ens_before": None if np.isnan(before) else round(before, 4),
               "ens_after": None if np.isnan(after) else round(after, 4),
-              "steps": trained["steps"], "updates": st.updates, "swaps": st.swaps,
+              "steps": trained["steps"], "updates": st.updates, "swaps": run.trials,
               "reverts": run.guard.reverts, "wall_s": round(time.monotonic() - t0, 1),
+              "snapshots": st.swaps, "kept": run.guard.kept, "rollbacks": st.rollbacks,
+              "snapshot_faults": st.faults, "dropped_transitions": run.dropped_transitions,
+              "driving_snapshot": run.driving, "total_steps": run.progress["steps"],
+              "episode_index": run.progress["episode"],
               "updates_per_s": round(st.rate(learn_s), 2), "episodes": trained["episodes"],
               "jitter_ms": trained["jitter_ms"], "overruns": trained["overruns"],
               "reward": args.reward, "transitions": st.transitions, "dropped": st.dropped,
@@ -373,7 +410,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     (out / "finetune.json").write_text(json.dumps(result, indent=1))
     print(json.dumps(result) if args.json else
           f"ENS {result['ens_before']} -> {result['ens_after']}; {st.updates} updates, "
-          f"{st.swaps} swaps, {run.guard.reverts} reverts in {result['wall_s']} s; wrote {out}")
+          f"{run.trials} swaps, {run.guard.reverts} reverts in {result['wall_s']} s; wrote {out}")
     return 0
 
 

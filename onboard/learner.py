@@ -11,8 +11,10 @@ statistics, and a model shared across threads corrupts itself). The thread:
    stalled loop's data);
 3. every ``swap_every`` updates snapshots the actor (a fresh actor with the state dict loaded,
    in eval mode), exports it to ONNX (features -> mu, log_std), checks the ONNX against the
-   torch snapshot on a replay batch, and hands the new session to ``on_swap`` (the router swaps
-   its reference between ticks);
+   torch snapshot on a replay batch, and hands the new snapshot (session, weights, any
+   fault: non-finite weights, outputs or losses, a parity miss) to ``on_swap``; the guard
+   (``onboard.swap_guard``) decides whether the car drives it, and may ``rollback`` the
+   learner to the weights of the best router it kept;
 4. saves the model and the replay buffer every ``checkpoint_s`` seconds (``resume`` loads them).
 
 Sizes for a car: actor [64, 64], critic [256, 256], batch 64 (the default [256, 256] / [1024,
@@ -63,7 +65,10 @@ class LearnerStats:
     updates: int = 0
     swaps: int = 0
     dropped: int = 0  # transitions the queue could not take (the loop never blocks)
+    nonfinite: int = 0  # transitions refused for NaN or Inf
     checkpoints: int = 0
+    rollbacks: int = 0  # times the guard sent the learner back to kept weights
+    faults: int = 0  # snapshots handed over with a fault (non-finite, parity)
     last_swap_parity: float | None = None
     losses: dict[str, float] = field(default_factory=dict)
     error: str | None = None
@@ -112,10 +117,26 @@ def make_crossq(width: int, seed: int = 0, config: LearnerConfig | None = None, 
                   policy_kwargs={"net_arch": NET_ARCH}, tensorboard_log=tensorboard_log)
 
 
+class CheckpointError(ValueError):
+    """A CrossQ model or learner checkpoint that cannot be used (named, with why)."""
+
+
 def load_crossq(path: str | Path, width: int):
+    """A CrossQ model saved by stable-baselines3 for a ``width``-wide router input; one
+    ``CheckpointError`` naming the file when it is not one."""
+    import zipfile
+
     from sb3_contrib import CrossQ
 
-    return CrossQ.load(str(path), env=_SpacesEnv(width), device="cpu")
+    path = Path(path)
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"{path} is not a CrossQ model (not a zip file saved by "
+                              "stable-baselines3: truncated, or another kind of file)")
+    try:
+        return CrossQ.load(str(path), env=_SpacesEnv(width), device="cpu")
+    except Exception as e:  # sb3 raises anything from KeyError to pickle errors
+        raise CheckpointError(f"{path}: cannot load it as a CrossQ router for a {width}-wide "
+                              f"input: {type(e).__name__}: {e}") from None
 
 
 def actor_module(model):
@@ -159,6 +180,13 @@ def export_actor(model, width: int, check: np.ndarray | None = None) -> tuple[by
     return data, float(max(np.abs(g - w).max() for g, w in zip(got, want, strict=True)))
 
 
+def nonfinite_outputs(session, batch: np.ndarray) -> str | None:
+    """NaN or Inf in the exported actor's (mu, log_std) on a replay batch, or None."""
+    out = session.run({"features": batch.astype(np.float32)})
+    bad = [k for k, v in out.items() if not np.isfinite(v).all()]
+    return f"non-finite outputs ({', '.join(bad)})" if bad else None
+
+
 class SessionModel:
     """An in-memory ONNX actor with ``OnnxModel``'s ``run`` (what ``GaussianRouter`` calls)."""
 
@@ -183,12 +211,55 @@ def lower_thread_priority(nice: int) -> None:
                        min(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + nice, 19))
 
 
+def model_weights(model) -> dict:
+    """A copy of everything training changes (policy with BatchRenorm statistics, the
+    optimizers, the entropy coefficient): what a rollback restores."""
+    import copy
+
+    w = {"policy": copy.deepcopy(model.policy.state_dict()),
+         "actor_opt": copy.deepcopy(model.actor.optimizer.state_dict()),
+         "critic_opt": copy.deepcopy(model.critic.optimizer.state_dict())}
+    if getattr(model, "log_ent_coef", None) is not None:
+        w["log_ent_coef"] = model.log_ent_coef.detach().clone()
+        w["ent_opt"] = copy.deepcopy(model.ent_coef_optimizer.state_dict())
+    return w
+
+
+def load_weights(model, w: dict) -> None:
+    """Put ``model_weights`` back (the learner thread only)."""
+    import torch
+
+    model.policy.load_state_dict(w["policy"])
+    model.actor.optimizer.load_state_dict(w["actor_opt"])
+    model.critic.optimizer.load_state_dict(w["critic_opt"])
+    if "log_ent_coef" in w:
+        with torch.no_grad():
+            model.log_ent_coef.copy_(w["log_ent_coef"])
+        model.ent_coef_optimizer.load_state_dict(w["ent_opt"])
+    model.policy.set_training_mode(False)
+
+
+def nonfinite_weights(w: dict) -> str | None:
+    """The first policy tensor holding NaN or Inf, or None."""
+    for name, t in w["policy"].items():
+        if t.is_floating_point() and not bool(t.isfinite().all()):
+            return f"non-finite weights ({name})"
+    if "log_ent_coef" in w and not bool(w["log_ent_coef"].isfinite().all()):
+        return "non-finite entropy coefficient"
+    return None
+
+
+def nonfinite_losses(losses: dict[str, float]) -> str | None:
+    bad = [f"{k}={v}" for k, v in losses.items() if not np.isfinite(v)]
+    return f"non-finite losses ({', '.join(bad)})" if bad else None
+
+
 class Learner(threading.Thread):
     """The one thread that trains; see the module docstring."""
 
     def __init__(self, model, width: int, folder: str | Path, on_swap,
                  config: LearnerConfig | None = None, queue_size: int = 4096,
-                 slack=None) -> None:
+                 slack=None, counters=None) -> None:
         super().__init__(name="crossq-learner", daemon=True)
         from stable_baselines3.common.logger import Logger
 
@@ -201,9 +272,14 @@ class Learner(threading.Thread):
         self.inbox: queue.Queue = queue.Queue(queue_size)
         self._halt = threading.Event()
         self.slack = slack  # an onboard.loop.LoopSlack: update only between the loop's ticks
+        self.counters = counters  # () -> the loop's counters a checkpoint keeps (steps, ...)
         self._update_s = 0.005  # running estimate of one update's duration
         self._since_swap = 0
         self._last_ckpt = time.monotonic()
+        self.generation = 0  # of the kept weights the learner trains from (the guard's)
+        self._rollback: tuple[dict, int] | None = None  # set by the loop, applied here
+        self._rollback_lock = threading.Lock()
+        self._fault: str | None = None  # training broke: no updates until a rollback
         model.set_logger(Logger(folder=None, output_formats=[]))  # train() without learn()
         model.policy.set_training_mode(False)
 
@@ -211,10 +287,20 @@ class Learner(threading.Thread):
 
     def offer(self, obs: np.ndarray, action: float, reward: float, next_obs: np.ndarray,
               terminated: bool, truncated: bool) -> None:
+        if not (np.isfinite(reward) and np.isfinite(action) and np.isfinite(obs).all()
+                and np.isfinite(next_obs).all()):
+            self.stats.nonfinite += 1  # a NaN in the buffer would poison every update
+            return
         try:
             self.inbox.put_nowait((obs, action, reward, next_obs, terminated, truncated))
         except queue.Full:
             self.stats.dropped += 1
+
+    def rollback(self, weights: dict, generation: int) -> None:
+        """The guard rejected a snapshot: train from ``weights`` (the best kept router's) from
+        the next update on; snapshots made before then are of an older generation."""
+        with self._rollback_lock:
+            self._rollback = (weights, generation)
 
     def stop(self, timeout: float = 10.0) -> None:
         self._halt.set()
@@ -231,8 +317,10 @@ class Learner(threading.Thread):
         try:
             while not self._halt.is_set():
                 got = self._drain()
+                self._apply_rollback()
                 budget = self.stats.transitions * self.cfg.updates_per_step - self.stats.updates
-                if self.model.replay_buffer.size() >= self.cfg.learning_starts and budget >= 1:
+                if self._fault is None and budget >= 1 and \
+                        self.model.replay_buffer.size() >= self.cfg.learning_starts:
                     # between ticks only; after 0.25 s without room (ticks longer than their
                     # period), update anyway rather than stop learning
                     if self.slack is not None:
@@ -248,6 +336,15 @@ class Learner(threading.Thread):
             self.checkpoint()
         except Exception as e:  # the loop must go on with the router it has
             self.stats.error = f"{type(e).__name__}: {e}"
+
+    def _apply_rollback(self) -> None:
+        with self._rollback_lock:
+            pending, self._rollback = self._rollback, None
+        if pending is None:
+            return
+        load_weights(self.model, pending[0])
+        self.generation, self._fault, self._since_swap = pending[1], None, 0
+        self.stats.rollbacks += 1
 
     def _drain(self) -> int:
         n = 0
@@ -270,19 +367,31 @@ class Learner(threading.Thread):
         values = self.model.logger.name_to_value
         self.stats.losses = {k.split("/")[-1]: float(v) for k, v in values.items()
                              if k.startswith("train/")}
-        if self._since_swap >= self.cfg.swap_every:
-            self._swap()
+        fault = nonfinite_losses(self.stats.losses)
+        if fault is not None or self._since_swap >= self.cfg.swap_every:
+            self._swap(fault)
 
-    def _swap(self) -> None:
+    def _swap(self, fault: str | None = None) -> None:
+        """Snapshot, export and check the actor; hand it over, with the first fault found."""
+        from onboard.swap_guard import RouterSnapshot
+
+        weights = model_weights(self.model)
+        fault = fault or nonfinite_weights(weights)
         batch = self.model.replay_buffer.sample(256).observations.cpu().numpy()
         data, worst = export_actor(self.model, self.width, batch)
         self.stats.last_swap_parity = worst
         self._since_swap = 0
-        if worst > PARITY_TOL:  # keep driving with what we have
-            self.stats.error = f"exported actor differs by {worst:.2e}: not swapped"
-            return
+        session = SessionModel(data)
+        if fault is None:
+            fault = nonfinite_outputs(session, batch)
+        if fault is None and not worst <= PARITY_TOL:  # NaN > tol is False: ask it this way
+            fault = f"exported actor differs from the torch one by {worst:.2e}"
         self.stats.swaps += 1
-        self.on_swap(SessionModel(data), self.stats.swaps)
+        if fault is not None:
+            self._fault = fault  # no more updates from these weights until a rollback
+            self.stats.faults += 1
+            self.stats.error = f"snapshot {self.stats.swaps}: {fault}"
+        self.on_swap(RouterSnapshot(self.stats.swaps, session, weights, self.generation), fault)
 
     def checkpoint(self) -> None:
         """Model and replay buffer, each written to a temporary file and renamed, then
@@ -295,17 +404,51 @@ class Learner(threading.Thread):
         os.replace(f / "crossq.tmp.zip", f / MODEL_FILE)
         self.model.save_replay_buffer(str(f / "replay.tmp.pkl"))
         os.replace(f / "replay.tmp.pkl", f / BUFFER_FILE)
-        mark = {"transitions": int(self.model.replay_buffer.size()),
-                "updates": self.stats.updates, "swaps": self.stats.swaps, "time": time.time()}
+        mark = {**(self.counters() if self.counters else {}),
+                "transitions": int(self.model.replay_buffer.size()),
+                "received": self.stats.transitions, "updates": self.stats.updates,
+                "swaps": self.stats.swaps, "time": time.time()}
         (f / "checkpoint.tmp").write_text(json.dumps(mark))
         os.replace(f / "checkpoint.tmp", f / MARK_FILE)
         self._last_ckpt = time.monotonic()
         self.stats.checkpoints += 1
 
+    def restore_stats(self, mark: dict) -> None:
+        """Counters of a resumed run, from its ``checkpoint.json`` (``read_mark``): the update
+        budget goes on from them instead of from zero."""
+        st = self.stats
+        st.transitions = int(mark.get("received", mark.get("transitions", 0)))
+        st.updates, st.swaps = int(mark.get("updates", 0)), int(mark.get("swaps", 0))
+
+    @staticmethod
+    def read_mark(folder: str | Path) -> dict:
+        """The counters of the checkpoint in ``folder``; a ``CheckpointError`` if unreadable."""
+        import json
+
+        path = Path(folder) / MARK_FILE
+        try:
+            mark = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise CheckpointError(f"{folder} holds no learner checkpoint ({MARK_FILE} is "
+                                  "missing: give the run's learner/ folder)") from None
+        except (OSError, ValueError) as e:
+            raise CheckpointError(f"{path} is unreadable: {e}") from None
+        if not isinstance(mark, dict):
+            raise CheckpointError(f"{path} is not a checkpoint mark (a JSON object)")
+        return mark
+
     @staticmethod
     def resume(folder: str | Path, width: int) -> Any:
-        """The model saved in ``folder`` with its replay buffer."""
+        """The model saved in ``folder`` with its replay buffer; one ``CheckpointError``
+        naming the file that is missing or corrupt."""
         folder = Path(folder)
+        Learner.read_mark(folder)
         model = load_crossq(folder / MODEL_FILE, width)
-        model.load_replay_buffer(str(folder / BUFFER_FILE))
+        buffer = folder / BUFFER_FILE
+        try:
+            model.load_replay_buffer(str(buffer))
+        except Exception as e:  # truncated pickle: EOFError, UnpicklingError, ...
+            raise CheckpointError(f"{buffer}: the replay buffer is unreadable "
+                                  f"({type(e).__name__}: {e}); the checkpoint is damaged")  \
+                from None
         return model

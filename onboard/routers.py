@@ -383,6 +383,8 @@ class GaussianRouter:
         self.name = name
         self.last_action = 0.0  # what the learner is told this tick's action was
         self.last_log_std = 0.0
+        self.last_observation: np.ndarray | None = None  # the vector it decided on
+        self.decisions = 0  # decide() calls: a tick without one made no decision
         self.version = 0
 
     @classmethod
@@ -413,11 +415,17 @@ class GaussianRouter:
         self.hysteresis.reset()
 
     def dist(self, x: RouterInput) -> tuple[float, float]:
-        out = self.model.run({"features": self.layout.vector(x)[None]})
+        return self._dist(self.layout.vector(x))
+
+    def _dist(self, v: np.ndarray) -> tuple[float, float]:
+        out = self.model.run({"features": v[None]})
         return float(out["mu"][0, 0]), float(out["log_std"][0, 0])
 
     def decide(self, x: RouterInput) -> bool:
-        mu, log_std = self.dist(x)
+        v = self.layout.vector(x)
+        self.last_observation = v
+        self.decisions += 1
+        mu, log_std = self._dist(v)
         self.last_log_std = log_std
         u = mu + np.exp(log_std) * self.rng.standard_normal() if self.explore else mu
         self.last_action = float(np.tanh(u))

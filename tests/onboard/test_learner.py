@@ -132,3 +132,94 @@ def test_the_gaussian_router_explores_on_the_car_and_decides_greedily_otherwise(
     before = r.version
     r.swap(SessionModel(data))
     assert r.version == before + 1
+
+
+def drained_learner(tmp_path, n=128):
+    """A learner (thread not started) with ``n`` transitions in its buffer: its steps are
+    called one by one, so nothing races the test."""
+    snaps = []
+    learner = Learner(make_crossq(WIDTH, 0, LearnerConfig(learning_starts=64)), WIDTH, tmp_path,
+                      lambda snap, fault: snaps.append((snap, fault)),
+                      LearnerConfig(learning_starts=64, swap_every=1000))
+    feed(learner, n, np.random.default_rng(3))
+    learner._drain()
+    return learner, snaps
+
+
+def test_nan_weights_reject_the_snapshot_and_a_rollback_restores_the_kept_weights(tmp_path):
+    import torch
+
+    from onboard.learner import model_weights
+
+    learner, snaps = drained_learner(tmp_path)
+    kept = model_weights(learner.model)
+    learner._update()
+    assert snaps == [] and learner._fault is None
+    with torch.no_grad():
+        learner.model.actor.mu.weight[0, 0] = float("nan")
+    learner._swap()
+    (snap, fault), = snaps
+    assert fault == "non-finite weights (actor.mu.weight)" and learner._fault == fault
+    assert "non-finite" in learner.stats.error and learner.stats.faults == 1
+    learner.rollback(kept, generation=1)
+    learner._apply_rollback()
+    assert learner._fault is None and learner.generation == 1 and learner.stats.rollbacks == 1
+    now = learner.model.policy.state_dict()
+    assert all(torch.equal(now[k], kept["policy"][k]) for k in kept["policy"])
+    learner._swap()
+    assert snaps[-1][1] is None and snaps[-1][0].generation == 1
+
+
+def test_a_nan_loss_hands_over_a_faulty_snapshot_at_once(tmp_path):
+    import torch
+
+    learner, snaps = drained_learner(tmp_path)
+    with torch.no_grad():  # the critic now answers NaN: its loss is NaN at the next update
+        next(learner.model.critic.parameters()).fill_(float("nan"))
+    learner._update()
+    (snap, fault), = snaps
+    assert fault.startswith("non-finite")
+    assert learner._fault is not None  # and no update runs until the guard rolls it back
+
+
+def test_the_parity_check_fails_a_nan_export(tmp_path, monkeypatch):
+    """``nan > tol`` is False: the check must not let a NaN difference through."""
+    import onboard.learner as L
+
+    learner, snaps = drained_learner(tmp_path)
+    real = L.export_actor
+    monkeypatch.setattr(L, "export_actor", lambda *a: (real(*a)[0], float("nan")))
+    monkeypatch.setattr(L, "nonfinite_outputs", lambda *a: None)
+    learner._swap()
+    assert "differs from the torch one by nan" in snaps[-1][1]
+
+
+def test_offer_refuses_a_nan_transition(tmp_path):
+    learner = Learner(make_crossq(WIDTH), WIDTH, tmp_path, lambda s, f: None)
+    x = np.zeros(WIDTH, np.float32)
+    learner.offer(x, 0.1, float("nan"), x, False, False)
+    learner.offer(x, float("inf"), 0.0, x, False, False)
+    learner.offer(np.full(WIDTH, np.nan, np.float32), 0.1, 0.0, x, False, False)
+    learner.offer(x, 0.1, 0.0, x, False, False)
+    assert learner.stats.nonfinite == 3 and learner.inbox.qsize() == 1
+
+
+def test_a_damaged_checkpoint_or_warm_start_is_one_clear_error(tmp_path):
+    from onboard.learner import CheckpointError, load_crossq
+
+    learner, _ = drained_learner(tmp_path / "ck", 80)
+    learner.checkpoint()
+    assert Learner.resume(tmp_path / "ck", WIDTH).replay_buffer.size() == 80
+    buf = tmp_path / "ck" / "replay.pkl"
+    buf.write_bytes(buf.read_bytes()[: buf.stat().st_size // 2])  # truncated
+    with pytest.raises(CheckpointError, match=r"replay\.pkl: the replay buffer is unreadable"):
+        Learner.resume(tmp_path / "ck", WIDTH)
+    (tmp_path / "ck" / "checkpoint.json").unlink()
+    with pytest.raises(CheckpointError, match="checkpoint.json is missing"):
+        Learner.resume(tmp_path / "ck", WIDTH)
+    bad = tmp_path / "not.zip"
+    bad.write_text("hello")
+    with pytest.raises(CheckpointError, match="not.zip is not a CrossQ model"):
+        load_crossq(bad, WIDTH)
+    with pytest.raises(CheckpointError, match="for a 9-wide input"):
+        load_crossq(tmp_path / "ck" / "crossq.zip", 9)
