@@ -1,0 +1,187 @@
+"""``Finetune.train_on_car`` driven through a fake vehicle, camera and LiDAR on an injected
+clock, at the real 20 Hz schedule: each stored transition is exactly (the vector the router ran,
+the action it took, the reward that action earned from the next reading, the vector the router
+ran next)."""
+
+from __future__ import annotations
+
+import argparse
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from onboard.assemble import Assembly
+from onboard.bundle import load_bundle
+from onboard.car import CarPorts, Staleness
+from onboard.cloud_link import EmulatedCloud
+from onboard.energy import EnergyModel
+from onboard.inference import OnnxModel
+from onboard.learner import make_crossq
+from onboard.profile import default_profile
+from onboard.route import Polyline, RouteTracker
+from onboard.routers import CloudRouter
+from onboard.types import Image, LaserScan
+
+PERIOD = 0.05
+STALE_TICK = 30  # the camera hands over an old frame at this tick: the car stops, no decision
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += dt
+
+
+class FakeCamera:
+    """A fresh random frame per read; at ``STALE_TICK`` an old one."""
+
+    def __init__(self, clock: Clock) -> None:
+        self.clock, self.reads = clock, 0
+        self.rng = np.random.default_rng(5)
+
+    def read(self) -> Image:
+        self.reads += 1
+        rgb = self.rng.integers(0, 255, (96, 96, 3), dtype=np.uint8)
+        age = 1.0 if self.reads == STALE_TICK + 1 else 0.0
+        return Image(self.clock() - age, rgb)
+
+    def close(self) -> None:
+        pass
+
+
+class FakeLidar:
+    """A wall 3 m ahead, fresh every read."""
+
+    def __init__(self, clock: Clock) -> None:
+        self.clock = clock
+
+    def read(self) -> LaserScan:
+        ranges = np.zeros(360, np.float32)
+        ranges[170:190] = 3.0
+        return LaserScan(self.clock(), -np.pi, 2 * np.pi / 360, 0.1, 8.0, ranges)
+
+    def close(self) -> None:
+        pass
+
+
+class FakeVehicle:
+    """Moves 4 cm along x per telemetry read, at 0.8 m/s measured; records commands."""
+
+    def __init__(self, clock: Clock) -> None:
+        self.clock, self.n, self.sent = clock, 0, []
+        self.readings: list[SimpleNamespace] = []
+
+    def command(self, steering_rad: float, speed_mps: float) -> None:
+        self.sent.append((steering_rad, speed_mps))
+
+    def telemetry(self) -> SimpleNamespace:
+        self.n += 1
+        t = self.clock()
+        pose = SimpleNamespace(t=t, x=0.04 * self.n, y=0.01 * np.sin(self.n), yaw=0.0)
+        tel = SimpleNamespace(speed_mps=0.8, speed_t=t, pose=pose, command=None)
+        self.readings.append(tel)
+        return tel
+
+
+class RecordingSession:
+    """The router's real ONNX session, recording every input vector it runs."""
+
+    def __init__(self, session) -> None:
+        self.session, self.inputs = session, []
+
+    def run(self, feeds):
+        self.inputs.append(feeds["features"][0].copy())
+        return self.session.run(feeds)
+
+
+@pytest.fixture
+def car(exported_bundle, tmp_path):
+    clock = Clock()
+    bundle = load_bundle(exported_bundle)
+    cloud = EmulatedCloud(OnnxModel.load(bundle.model("cloud_head")))
+    from onboard.agent import Agent, AgentConfig
+
+    agent = Agent(bundle, CloudRouter(), cloud, None, AgentConfig(history=4))
+    vehicle = FakeVehicle(clock)
+    profile = default_profile("mavlink", base_dir=tmp_path)
+    parts = Assembly(profile, agent, vehicle, Staleness(), EnergyModel())
+    tracker = RouteTracker(Polyline(np.array([[0.0, 0.0], [40.0, 0.0]])))
+    ports = CarPorts(FakeCamera(clock), FakeLidar(clock), vehicle, tracker, profile.car)
+    return SimpleNamespace(clock=clock, parts=parts, ports=ports, vehicle=vehicle,
+                           bundle=bundle, profile=profile)
+
+
+def finetune_args(tmp_path, width: int, **kw) -> argparse.Namespace:
+    warm = tmp_path / "warm.zip"
+    make_crossq(width).save(str(warm))
+    base = dict(resume=None, warm_start=str(warm), network=False, band=0.1, seed=0,
+                checkpoint_s=30.0, swap_every=500, guard_margin=0.1, guard_window=200,
+                rate=20.0, minutes=1.0)
+    return argparse.Namespace(**{**base, **kw})
+
+
+def stored(learner) -> list[tuple]:
+    out = []
+    while not learner.inbox.empty():
+        out.append(learner.inbox.get_nowait())
+    return out
+
+
+def test_train_on_car_stores_what_the_router_saw_did_earned_and_saw_next(car, tmp_path):
+    from onboard.finetune import Finetune, router_layout
+    from onboard.reward import energy_cap_J
+    from onboard.self_reward import SelfReward
+
+    layout = router_layout(car.parts, SimpleNamespace(network=False))
+    ft = Finetune(car.parts, car.ports, finetune_args(tmp_path, layout.width), tmp_path / "out")
+    ft.router.model = RecordingSession(ft.router.model)
+    actions, ticked = [], []
+    decide, tick = ft.router.decide, ft.loop.tick
+
+    def deciding(x):
+        d = decide(x)
+        actions.append(ft.router.last_action)
+        return d
+
+    def ticking(k, now):
+        out = tick(k, now)
+        ticked.append((now, ft.loop.snapshot, ft.loop.sent, ft.loop.energy_J))
+        return out
+
+    ft.router.decide, ft.loop.tick = deciding, ticking
+    got = ft.train_on_car(3.0 / 60.0, clock=car.clock, sleep=car.clock.sleep)
+    ft.recorder.close()
+    ticks = got["steps"]
+    assert ticks >= 3.0 / PERIOD and len(ticked) == ticks  # the 20 Hz schedule, 3 s of it
+    seen = ft.router.model.inputs
+    assert len(seen) == len(actions) == ticks - 1  # every tick decided but the stale one
+    tuples = stored(ft.learner)
+    # consecutive decisions are paired, except across the stale tick
+    tick_of = [k for k in range(ticks) if k != STALE_TICK]  # the tick of each decision
+    pairs = [(i, i + 1) for i in range(len(tick_of) - 1)
+             if tick_of[i + 1] - tick_of[i] == 1]
+    assert len(tuples) == len(pairs) == ticks - 3
+    # the reward of decision i: tick i's command and energy, judged on the next tick's reading
+    agent = car.parts.agent
+    sr = SelfReward(Polyline(np.array([[0.0, 0.0], [40.0, 0.0]])),
+                    energy_cap_J(car.parts.energy, agent.cloud.bytes_per_request, PERIOD),
+                    car.profile.car)
+    steer_max = car.bundle.steering_max_rad
+    hist = slice(layout.features + 2, layout.features + 2 + 3 * layout.history)
+    for (i, j), (obs, a, r, nxt, term, trunc) in zip(pairs, tuples, strict=True):
+        assert np.array_equal(obs, seen[i]), f"transition {i}: not the vector the router ran"
+        assert np.array_equal(nxt, seen[j]), f"transition {i}: not the next vector it ran"
+        assert a == actions[i] and not term and not trunc
+        _, _, sent, energy = ticked[tick_of[i]]
+        now, snap, _, _ = ticked[tick_of[j]]
+        want, _ = sr.step(now, snap.pose, snap.scan, snap.speed_mps, sent.speed_mps,
+                          sent.steering_rad / steer_max, energy)
+        assert r == pytest.approx(want.reward), f"transition {i}: the reward of another tick"
+        # the history it holds stops at the tick before: this tick's own action is not in it
+        assert not np.array_equal(obs[hist], nxt[hist])
