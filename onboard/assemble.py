@@ -139,4 +139,5 @@ def car_ports(profile: Profile, vehicle) -> CarPorts:
     except Exception:
         camera.close()
         raise
-    return CarPorts(camera, lidar, vehicle, tracker, profile.car)
+    return CarPorts(camera, lidar, vehicle, tracker, profile.car,
+                    frozen_after_s=profile.camera.stale_after_s)

@@ -59,16 +59,26 @@ class Staleness:
     odometry_s: float = 0.25
 
     def check(self, snap: Snapshot, now: float) -> list[str]:
-        """Names of the inputs that are missing or too old."""
-        bad = []
-        if snap.image is None or now - snap.image.t > self.camera_s:
-            bad.append("camera")
-        if snap.scan is None or now - snap.scan.t > self.lidar_s:
-            bad.append("lidar")
-        if snap.speed_t is None or now - snap.speed_t > self.odometry_s:
-            bad.append("odometry")
+        """Names of the inputs that are missing, too old or faulty."""
+        return list(self.problems(snap, now))
+
+    def problems(self, snap: Snapshot, now: float) -> dict[str, str]:
+        """Each input that stops the car, with why: missing, older than its limit (it stopped
+        publishing), or a fault its driver's port found (``extra["faults"]``)."""
+        bad = {}
+        image_t = snap.image.t if snap.image is not None else None
+        scan_t = snap.scan.t if snap.scan is not None else None
+        for name, t, limit in (("camera", image_t, self.camera_s),
+                               ("lidar", scan_t, self.lidar_s),
+                               ("odometry", snap.speed_t, self.odometry_s)):
+            if t is None:
+                bad[name] = "nothing received yet"
+            elif now - t > limit:
+                bad[name] = f"last value {now - t:.2f} s old (limit {limit:g} s)"
         if snap.goal is None:
-            bad.append("goal")
+            bad["goal"] = "no goal (no pose yet)"
+        for name, why in snap.extra.get("faults", {}).items():
+            bad.setdefault(name, why)
         return bad
 
 
@@ -77,9 +87,14 @@ class CarPorts:
     (the autopilot's, or dead reckoning from speed and steering with the car's wheelbase)."""
 
     def __init__(self, camera, lidar, vehicle, tracker: RouteTracker,
-                 geometry: CarGeometry = DEFAULT_GEOMETRY, goal_tolerance_m: float = 0.75) -> None:
+                 geometry: CarGeometry = DEFAULT_GEOMETRY, goal_tolerance_m: float = 0.75,
+                 frozen_after_s: float = 0.25) -> None:
+        from onboard.sensor_health import FrozenFrame
+
         self.camera, self.lidar, self.vehicle, self.tracker = camera, lidar, vehicle, tracker
         self.geometry = geometry
+        self.frozen = FrozenFrame()
+        self.frozen_after_s = frozen_after_s  # identical frames for longer: a frozen camera
         self.goal_tolerance_m = goal_tolerance_m
         self._dead_reckoned = np.zeros(3)
         self._last_t: float | None = None
@@ -92,8 +107,12 @@ class CarPorts:
             self.tracker.update(pose.x, pose.y)
             goal = self.tracker.goal(pose.x, pose.y, pose.yaw)
             done = self.tracker.s >= self.tracker.line.length - self.goal_tolerance_m
-        return Snapshot(self.camera.read(), self.lidar.read(), tel.speed_mps, tel.speed_t, goal,
-                        pose=pose, done=done, reason="goal" if done else None)
+        from onboard.sensor_health import sensor_faults
+
+        image, scan = self.camera.read(), self.lidar.read()
+        faults = sensor_faults(self.frozen, image, scan, self.frozen_after_s)
+        return Snapshot(image, scan, tel.speed_mps, tel.speed_t, goal, pose=pose, done=done,
+                        reason="goal" if done else None, extra={"faults": faults})
 
     def _pose(self, tel, now: float) -> Pose2D | None:
         if tel.pose is not None:
@@ -134,6 +153,7 @@ class ControlLoop:
         self.output: TickOutput | None = None
         self.energy_J = 0.0  # what the last tick cost
         self.sent: Command = NEUTRAL  # what went on the bus last, as the bridge lets it through
+        self._stale_inputs: set[str] = set()  # the inputs stopping the car, as last said
         self.reset_episode()
 
     def reset_episode(self) -> None:
@@ -151,13 +171,17 @@ class ControlLoop:
             snap = self.snapshot = self.ports.read(now)
             t1 = self.clock()
             self.profiler.add("read", t1 - t0)
-            stale = self.staleness.check(snap, now)
-            if stale:
+            problems = self.staleness.problems(snap, now)
+            if problems:
                 self.counts["stale"] += 1
                 self._command(NEUTRAL)
-                self._event(now, "stale", {"inputs": stale})
+                self._say_stale(problems)
+                self._event(now, "stale", {"inputs": list(problems),
+                                           "why": "; ".join(f"{k}: {v}"
+                                                            for k, v in problems.items())})
                 self.sources.append("stale")
                 return None
+            self._say_stale({})
             out = self.agent.tick(now, snap.image.rgb, snap.goal, snap.scan, snap.speed_mps)
             self.profiler.add_all(out.timings)
             t2 = self.clock()
@@ -181,6 +205,16 @@ class ControlLoop:
             return None
         finally:
             self.profiler.add("tick", self.clock() - t0)
+
+    def _say_stale(self, problems: dict[str, str]) -> None:
+        """One log line when the set of inputs that stop the car changes (not one a tick)."""
+        if set(problems) == self._stale_inputs:
+            return
+        if problems:
+            log.warning("car stopped: %s", "; ".join(f"{k}: {v}" for k, v in problems.items()))
+        elif self._stale_inputs:
+            log.warning("inputs fresh again (%s): driving", ", ".join(sorted(self._stale_inputs)))
+        self._stale_inputs = set(problems)
 
     def _command(self, cmd: Command) -> None:
         from firmware_bridge.errors import BridgeError

@@ -114,8 +114,8 @@ def car_run_mcap(bundle, path):
     vehicle = open_vehicle(config=BridgeConfig().with_url("mavlink", f"udpout:{host}:{port}"))
     vehicle.connect()
     vehicle.arm()
-    frame = np.zeros((96, 96, 3), np.uint8)
-    ports = CarPorts(Driver(lambda t: Image(t, frame)),
+    noise = np.random.default_rng(0)  # a real camera's frames never repeat byte for byte
+    ports = CarPorts(Driver(lambda t: Image(t, noise.integers(0, 4, (96, 96, 3), np.uint8))),
                      Driver(lambda t: LaserScan(t, -np.pi, 2 * np.pi / 360, 0.1, 8.0,
                                                 np.full(360, 5.0, np.float32))),
                      vehicle, RouteTracker(Polyline(np.array([[0.0, 0.0], [30.0, 0.0]]))))
