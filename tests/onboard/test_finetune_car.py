@@ -185,3 +185,72 @@ def test_train_on_car_stores_what_the_router_saw_did_earned_and_saw_next(car, tm
         assert r == pytest.approx(want.reward), f"transition {i}: the reward of another tick"
         # the history it holds stops at the tick before: this tick's own action is not in it
         assert not np.array_equal(obs[hist], nxt[hist])
+
+
+def test_a_bad_warm_start_or_damaged_checkpoint_is_one_error_before_arming(tmp_path,
+                                                                           exported_bundle):
+    """On a car profile whose vehicle is not there: the model's error comes first, before
+    the bridge is even connected (connecting would fail with the bridge's own error)."""
+    import shutil
+
+    from onboard.learner import Learner, LearnerConfig
+    from tests.onboard.test_drive import car_profile, run
+
+    profile = car_profile(tmp_path, exported_bundle)
+    not_zip = tmp_path / "router.zip"
+    not_zip.write_text("not a model")
+    out = run("finetune", "--profile", str(profile), "--warm-start", str(not_zip))
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    errors = [ln for ln in out.stderr.splitlines() if ln.startswith("error:")]
+    assert errors == [f"error: {not_zip} is not a CrossQ model (not a zip file saved by "
+                      "stable-baselines3: truncated, or another kind of file)"]
+    bundle = load_bundle(exported_bundle)
+    from onboard.finetune import router_layout
+
+    agent = SimpleNamespace(bundle=bundle, cfg=SimpleNamespace(history=4))
+    width = router_layout(SimpleNamespace(agent=agent), SimpleNamespace(network=False)).width
+    ck = tmp_path / "ck"
+    learner = Learner(make_crossq(width), width, ck, lambda s, f: None, LearnerConfig())
+    x = np.zeros(width, np.float32)
+    for _ in range(20):
+        learner.offer(x, 0.0, 0.0, x, False, False)
+    learner._drain()
+    learner.checkpoint()
+    buf = ck / "replay.pkl"
+    buf.write_bytes(buf.read_bytes()[:1000])
+    out = run("finetune", "--profile", str(profile), "--resume", str(ck))
+    errors = [ln for ln in out.stderr.splitlines() if ln.startswith("error:")]
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert len(errors) == 1 and "replay.pkl: the replay buffer is unreadable" in errors[0]
+    shutil.rmtree(ck)
+    out = run("finetune", "--profile", str(profile), "--resume", str(ck))
+    assert out.returncode == 2 and "holds no learner checkpoint" in out.stderr
+
+
+def test_resume_restores_the_step_counters_and_the_episode_index(car, tmp_path):
+    """A checkpoint keeps the loop's steps and the next episode index with the learner's
+    counters; a Finetune started from it goes on from them."""
+    from onboard.finetune import Finetune, load_start_model, router_layout
+    from onboard.learner import Learner
+
+    layout = router_layout(car.parts, SimpleNamespace(network=False))
+    args = finetune_args(tmp_path, layout.width)
+    ft = Finetune(car.parts, car.ports, args, tmp_path / "one")
+    ft.progress.update(steps=1234, episode=7)
+    ft.learner.stats.updates, ft.learner.stats.swaps = 321, 4
+    got = ft.train_on_car(0.5 / 60.0, clock=car.clock, sleep=car.clock.sleep)
+    ft.learner._drain()
+    ft.learner.checkpoint()
+    ft.recorder.close()
+    mark = Learner.read_mark(tmp_path / "one" / "learner")
+    assert mark["steps"] == 1234 + got["steps"] and mark["episode"] == 7
+    assert (mark["updates"], mark["swaps"]) == (321, 4)
+    assert mark["received"] == mark["transitions"] == got["steps"] - 1
+    args = finetune_args(tmp_path, layout.width, resume=str(tmp_path / "one" / "learner"))
+    start = load_start_model(car.parts, args)
+    again = Finetune(car.parts, car.ports, args, tmp_path / "two", start)
+    again.recorder.close()
+    assert again.progress == {"steps": 1234 + got["steps"], "episode": 7}
+    st = again.learner.stats
+    assert (st.updates, st.swaps, st.transitions) == (321, 4, got["steps"] - 1)
+    assert again.start_transitions == got["steps"] - 1
