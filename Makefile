@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 DENSITY ?= crowd
 STAMP := $(VENV)/.installed
 
-.PHONY: demo demo-expert test lint models router routers selective crossq paper-tables bench \
+.PHONY: demo demo-expert test test-kills lint models router routers selective crossq paper-tables bench \
 	clean venv
 
 venv: $(STAMP)
@@ -26,6 +26,12 @@ demo-expert: $(STAMP)
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q -p no:cacheprovider
+
+# SIGKILL a checkpointing learner at 100 random moments; every resume must be one whole
+# checkpoint (opt-in: each kill restarts a torch process, minutes on 2 cores)
+KILLS ?= 100
+test-kills: $(STAMP)
+	UNILCD_KILLS=$(KILLS) $(PY) -m pytest -q -p no:cacheprovider -m optin tests/onboard/test_checkpoint.py
 
 # Reproduce models/default from scratch (docs/models.md): expert data from the twin, imitation
 # learning (round 1, exported to runs/round1), one DAgger round (round 1's cloud policy drives,

@@ -15,7 +15,9 @@ statistics, and a model shared across threads corrupts itself). The thread:
    fault: non-finite weights, outputs or losses, a parity miss) to ``on_swap``; the guard
    (``onboard.swap_guard``) decides whether the car drives it, and may ``rollback`` the
    learner to the weights of the best router it kept;
-4. saves the model and the replay buffer every ``checkpoint_s`` seconds (``resume`` loads them).
+4. every ``checkpoint_s`` seconds commits a checkpoint (``onboard.checkpoint``: the replay rows
+   that arrived since the last one, the weights, one manifest written last; ``resume`` loads
+   them), piece by piece in the loop's slack.
 
 Sizes for a car: actor [64, 64], critic [256, 256], batch 64 (the default [256, 256] / [1024,
 1024] at batch 256 manages ~6 updates/s on one core here; these ~70, enough for 20 Hz).
@@ -225,6 +227,13 @@ def model_weights(model) -> dict:
     return w
 
 
+def model_bytes(model) -> bytes:
+    """The whole model as sb3 saves it (a zip), in memory."""
+    buf = io.BytesIO()
+    model.save(buf)
+    return buf.getvalue()
+
+
 def load_weights(model, w: dict) -> None:
     """Put ``model_weights`` back (the learner thread only)."""
     import torch
@@ -280,6 +289,11 @@ class Learner(threading.Thread):
         self._rollback: tuple[dict, int] | None = None  # set by the loop, applied here
         self._rollback_lock = threading.Lock()
         self._fault: str | None = None  # training broke: no updates until a rollback
+        from onboard.checkpoint import CheckpointWriter, arrived
+
+        self.writer = CheckpointWriter(self.folder, rb=model.replay_buffer)
+        # the arrival index of the next row: as the folder's series counts, when it goes on
+        self._arrived = self.writer.saved or arrived(model.replay_buffer)
         model.set_logger(Logger(folder=None, output_formats=[]))  # train() without learn()
         model.policy.set_training_mode(False)
 
@@ -356,6 +370,7 @@ class Learner(threading.Thread):
                 return n
             rb.add(obs[None], nxt[None], np.array([[a]], np.float32), np.array([r]),
                    np.array([term]), [{"TimeLimit.truncated": trunc}])
+            self._arrived += 1
             self.stats.transitions += 1
             n += 1
 
@@ -394,24 +409,34 @@ class Learner(threading.Thread):
         self.on_swap(RouterSnapshot(self.stats.swaps, session, weights, self.generation), fault)
 
     def checkpoint(self) -> None:
-        """Model and replay buffer, each written to a temporary file and renamed, then
-        ``checkpoint.json``: a SIGKILL at any moment leaves the previous checkpoint whole."""
-        import json
-        import os
+        """Commit a checkpoint (``onboard.checkpoint``): the rows that arrived since the last
+        one, the weights, then the manifest with the counters; a SIGKILL at any moment leaves
+        the last committed checkpoint whole. Between its pieces it waits for the loop's
+        slack."""
+        import torch
 
-        f = self.folder
-        self.model.save(str(f / "crossq.tmp.zip"))
-        os.replace(f / "crossq.tmp.zip", f / MODEL_FILE)
-        self.model.save_replay_buffer(str(f / "replay.tmp.pkl"))
-        os.replace(f / "replay.tmp.pkl", f / BUFFER_FILE)
-        mark = {**(self.counters() if self.counters else {}),
-                "transitions": int(self.model.replay_buffer.size()),
-                "received": self.stats.transitions, "updates": self.stats.updates,
-                "swaps": self.stats.swaps, "time": time.time()}
-        (f / "checkpoint.tmp").write_text(json.dumps(mark))
-        os.replace(f / "checkpoint.tmp", f / MARK_FILE)
+        from onboard.checkpoint import rows_since
+
+        self._pause()
+        buf = io.BytesIO()
+        torch.save(model_weights(self.model), buf)
+        self._pause()
+        rb = self.model.replay_buffer
+        rows = rows_since(rb, self.writer.saved, self._arrived)
+        counters = {**(self.counters() if self.counters else {}),
+                    "transitions": int(rb.size()), "received": self.stats.transitions,
+                    "updates": self.stats.updates, "swaps": self.stats.swaps,
+                    "time": time.time()}
+        self.writer.commit(lambda: model_bytes(self.model), buf.getvalue(), rows,
+                           self._arrived, counters, rb.buffer_size, self._pause)
         self._last_ckpt = time.monotonic()
         self.stats.checkpoints += 1
+
+    def _pause(self) -> None:
+        """Between the pieces of a checkpoint: wait until a tick has ended and a piece fits
+        before the next (at most 0.25 s, then go on)."""
+        if self.slack is not None:
+            self.slack.wait(0.02, 0.25)
 
     def restore_stats(self, mark: dict) -> None:
         """Counters of a resumed run, from its ``checkpoint.json`` (``read_mark``): the update
@@ -422,14 +447,20 @@ class Learner(threading.Thread):
 
     @staticmethod
     def read_mark(folder: str | Path) -> dict:
-        """The counters of the checkpoint in ``folder``; a ``CheckpointError`` if unreadable."""
+        """The counters of the checkpoint in ``folder`` (its manifest's, or a 929bccb-era
+        ``checkpoint.json``); a ``CheckpointError`` if there is none or it is unreadable."""
         import json
 
+        from onboard.checkpoint import MANIFEST, read_manifest
+
+        manifest = read_manifest(Path(folder))
+        if manifest is not None:
+            return dict(manifest["counters"])
         path = Path(folder) / MARK_FILE
         try:
             mark = json.loads(path.read_text())
         except FileNotFoundError:
-            raise CheckpointError(f"{folder} holds no learner checkpoint ({MARK_FILE} is "
+            raise CheckpointError(f"{folder} holds no learner checkpoint ({MANIFEST} is "
                                   "missing: give the run's learner/ folder)") from None
         except (OSError, ValueError) as e:
             raise CheckpointError(f"{path} is unreadable: {e}") from None
@@ -439,10 +470,15 @@ class Learner(threading.Thread):
 
     @staticmethod
     def resume(folder: str | Path, width: int) -> Any:
-        """The model saved in ``folder`` with its replay buffer; one ``CheckpointError``
-        naming the file that is missing or corrupt."""
+        """The model saved in ``folder`` with its replay buffer, all from one checkpoint; one
+        ``CheckpointError`` naming the file that is missing or damaged."""
+        from onboard import checkpoint
+
         folder = Path(folder)
-        Learner.read_mark(folder)
+        manifest = checkpoint.read_manifest(folder)
+        if manifest is not None:
+            return checkpoint.load(folder, width, manifest)
+        Learner.read_mark(folder)  # a checkpoint of the earlier layout (crossq.zip, replay.pkl)
         model = load_crossq(folder / MODEL_FILE, width)
         buffer = folder / BUFFER_FILE
         try:

@@ -216,12 +216,12 @@ def test_a_bad_warm_start_or_damaged_checkpoint_is_one_error_before_arming(tmp_p
         learner.offer(x, 0.0, 0.0, x, False, False)
     learner._drain()
     learner.checkpoint()
-    buf = ck / "replay.pkl"
-    buf.write_bytes(buf.read_bytes()[:1000])
+    seg = ck / "replay-000001.npy"
+    seg.write_bytes(seg.read_bytes()[:1000])  # truncated
     out = run("finetune", "--profile", str(profile), "--resume", str(ck))
     errors = [ln for ln in out.stderr.splitlines() if ln.startswith("error:")]
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-2000:]
-    assert len(errors) == 1 and "replay.pkl: the replay buffer is unreadable" in errors[0]
+    assert len(errors) == 1 and "replay-000001.npy: its checksum differs" in errors[0]
     shutil.rmtree(ck)
     out = run("finetune", "--profile", str(profile), "--resume", str(ck))
     assert out.returncode == 2 and "holds no learner checkpoint" in out.stderr

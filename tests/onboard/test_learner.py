@@ -98,7 +98,7 @@ def test_a_stopped_learner_keeps_what_was_queued_before_the_stop(tmp_path):
     learner.start()
     learner.join(30)
     assert learner.stats.error is None and learner.stats.transitions == 7
-    assert json.loads((tmp_path / "checkpoint.json").read_text())["transitions"] == 7
+    assert json.loads((tmp_path / "manifest.json").read_text())["counters"]["transitions"] == 7
     assert Learner.resume(tmp_path, WIDTH).replay_buffer.size() == 7
 
 
@@ -210,16 +210,39 @@ def test_a_damaged_checkpoint_or_warm_start_is_one_clear_error(tmp_path):
     learner, _ = drained_learner(tmp_path / "ck", 80)
     learner.checkpoint()
     assert Learner.resume(tmp_path / "ck", WIDTH).replay_buffer.size() == 80
-    buf = tmp_path / "ck" / "replay.pkl"
-    buf.write_bytes(buf.read_bytes()[: buf.stat().st_size // 2])  # truncated
-    with pytest.raises(CheckpointError, match=r"replay\.pkl: the replay buffer is unreadable"):
+    seg = tmp_path / "ck" / "replay-000001.npy"
+    seg.write_bytes(seg.read_bytes()[: seg.stat().st_size // 2])  # truncated
+    with pytest.raises(CheckpointError, match=r"replay-000001\.npy: its checksum differs"):
         Learner.resume(tmp_path / "ck", WIDTH)
-    (tmp_path / "ck" / "checkpoint.json").unlink()
-    with pytest.raises(CheckpointError, match="checkpoint.json is missing"):
+    (tmp_path / "ck" / "manifest.json").write_text("{")
+    with pytest.raises(CheckpointError, match=r"manifest\.json is unreadable"):
+        Learner.resume(tmp_path / "ck", WIDTH)
+    (tmp_path / "ck" / "manifest.json").unlink()
+    with pytest.raises(CheckpointError, match="manifest.json is missing"):
         Learner.resume(tmp_path / "ck", WIDTH)
     bad = tmp_path / "not.zip"
     bad.write_text("hello")
     with pytest.raises(CheckpointError, match="not.zip is not a CrossQ model"):
         load_crossq(bad, WIDTH)
     with pytest.raises(CheckpointError, match="for a 9-wide input"):
-        load_crossq(tmp_path / "ck" / "crossq.zip", 9)
+        load_crossq(next((tmp_path / "ck").glob("base-*.zip")), 9)
+
+
+def test_a_checkpoint_of_the_earlier_layout_resumes_and_a_truncated_one_is_named(tmp_path):
+    """crossq.zip + replay.pkl + checkpoint.json, as runs before the manifest wrote them."""
+    import json
+
+    from onboard.learner import CheckpointError
+
+    learner, _ = drained_learner(tmp_path / "w", 90)
+    old = tmp_path / "old"
+    old.mkdir()
+    learner.model.save(str(old / "crossq.zip"))
+    learner.model.save_replay_buffer(str(old / "replay.pkl"))
+    (old / "checkpoint.json").write_text(json.dumps({"transitions": 90, "updates": 3}))
+    assert Learner.read_mark(old)["updates"] == 3
+    assert Learner.resume(old, WIDTH).replay_buffer.size() == 90
+    buf = old / "replay.pkl"
+    buf.write_bytes(buf.read_bytes()[: buf.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match=r"replay\.pkl: the replay buffer is unreadable"):
+        Learner.resume(old, WIDTH)

@@ -71,10 +71,10 @@ def test_a_killed_finetune_resumes_from_its_last_checkpoint(twin_profile, tmp_pa
                              "--out", str(out), "--minutes", "3", "--eval-episodes", "1",
                              "--checkpoint-s", "1", "--rate", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    mark = out / "learner" / "checkpoint.json"
+    mark = out / "learner" / "manifest.json"
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline:
-        if mark.exists() and json.loads(mark.read_text())["transitions"] > 100:
+        if mark.exists() and json.loads(mark.read_text())["counters"]["transitions"] > 100:
             break
         time.sleep(0.2)
     else:
@@ -89,8 +89,12 @@ def test_a_killed_finetune_resumes_from_its_last_checkpoint(twin_profile, tmp_pa
     bundle = load_bundle(load_profile(twin_profile).models.bundle)
     width = bundle.model("local_head").output("router_features").shape[-1] + 2 + 3 * 4
     saved = Learner.resume(out / "learner", width).replay_buffer.size()
-    assert saved >= json.loads(mark.read_text())["transitions"] > 100  # whole, not torn
+    counters = json.loads(mark.read_text())["counters"]
+    assert saved == counters["transitions"] > 100  # model, buffer and counters: one checkpoint
     got = finetune(twin_profile, tmp_path / "resumed", "--resume", str(out / "learner"),
                    "--minutes", "0.1", "--eval-episodes", "1", "--rate", "0")
     assert got["resumed_from"] == str(out / "learner") and got["start_transitions"] == saved
     assert got["updates"] > 0 and got["learner_error"] is None
+    # the counters go on from the checkpoint's
+    assert counters["steps"] > 100 and got["total_steps"] == counters["steps"] + got["steps"]
+    assert got["episode_index"] >= counters["episode"] + 1  # new training episodes, not replays
