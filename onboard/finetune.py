@@ -147,10 +147,15 @@ class Finetune:
         if step.drive is not None and step.drive.id != self.driving:
             self.router.swap(step.drive.model)
             self.driving = step.drive.id
-            if not any(v.kind == "rejected" for v in step.verdicts):
+            if step.drive is self.guard.trial:  # else back to a kept one (revert, run end)
                 self.trials += 1
                 self.recorder.scalars("/events/swap", t, {
                     "swap": step.drive.id, "updates": self.learner.stats.updates})
+
+    def end_training(self, t: float) -> None:
+        """After the last tick: a router still on trial is not what the run keeps (nor what
+        ``ens_after`` measures); the last kept router drives again."""
+        self._follow(t, self.guard.end())
 
     def store(self, t: float, prev: Decided, reward: float, next_obs: np.ndarray,
               terminated: bool, truncated: bool) -> None:
@@ -376,6 +381,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
             run.learner.start()
             trained = run.train_on_twin(args.minutes)
             run.learner.stop()
+            run.end_training(ports.now)
             after = run.evaluate(held_out)
             print(f"finetune: ENS after {after:.2f}", file=sys.stderr, flush=True)
         else:  # a car: no episodes to replay, the running reward tells
@@ -383,6 +389,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
             run.learner.start()
             trained = run.train_on_car(args.minutes)
             run.learner.stop()
+            run.end_training(time.monotonic())
     finally:
         if run is not None:
             if run.learner.is_alive():
@@ -398,6 +405,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
               "reverts": run.guard.reverts, "wall_s": round(time.monotonic() - t0, 1),
               "snapshots": st.swaps, "kept": run.guard.kept, "rollbacks": st.rollbacks,
               "snapshot_faults": st.faults, "dropped_transitions": run.dropped_transitions,
+              "nonfinite_rewards": run.guard.nonfinite_rewards,
               "driving_snapshot": run.driving, "total_steps": run.progress["steps"],
               "episode_index": run.progress["episode"],
               "updates_per_s": round(st.rate(learn_s), 2), "episodes": trained["episodes"],

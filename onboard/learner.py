@@ -213,17 +213,19 @@ def lower_thread_priority(nice: int) -> None:
                        min(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + nice, 19))
 
 
-def model_weights(model) -> dict:
-    """A copy of everything training changes (policy with BatchRenorm statistics, the
-    optimizers, the entropy coefficient): what a rollback restores."""
-    import copy
+def model_weights(model, copy: bool = True) -> dict:
+    """Everything training changes (policy with BatchRenorm statistics, the optimizers, the
+    entropy coefficient): what a rollback restores. ``copy=False``: the live tensors, to be
+    serialised at once by the thread that trains (a third of the time)."""
+    import copy as copying
 
-    w = {"policy": copy.deepcopy(model.policy.state_dict()),
-         "actor_opt": copy.deepcopy(model.actor.optimizer.state_dict()),
-         "critic_opt": copy.deepcopy(model.critic.optimizer.state_dict())}
+    keep = copying.deepcopy if copy else (lambda x: x)
+    w = {"policy": keep(model.policy.state_dict()),
+         "actor_opt": keep(model.actor.optimizer.state_dict()),
+         "critic_opt": keep(model.critic.optimizer.state_dict())}
     if getattr(model, "log_ent_coef", None) is not None:
         w["log_ent_coef"] = model.log_ent_coef.detach().clone()
-        w["ent_opt"] = copy.deepcopy(model.ent_coef_optimizer.state_dict())
+        w["ent_opt"] = keep(model.ent_coef_optimizer.state_dict())
     return w
 
 
@@ -419,7 +421,7 @@ class Learner(threading.Thread):
 
         self._pause()
         buf = io.BytesIO()
-        torch.save(model_weights(self.model), buf)
+        torch.save(model_weights(self.model, copy=False), buf)  # this thread trains: no copy
         self._pause()
         rb = self.model.replay_buffer
         rows = rows_since(rb, self.writer.saved, self._arrived)

@@ -72,6 +72,7 @@ class SwapGuard:
         self.margin, self.window = margin, window
         self.best: RouterSnapshot = start
         self.best_mean: float | None = None  # None until the start has driven a window
+        self.kept_router: RouterSnapshot = start  # what drives between trials
         self.trial: RouterSnapshot | None = None
         self.waiting: RouterSnapshot | None = None
         self.generation = start.generation
@@ -136,7 +137,7 @@ class SwapGuard:
         verdict = Verdict("kept", snap.id, "within the margin of the best kept router",
                           mean, self.best_mean, ticks)
         self.kept += 1
-        self.trial = None
+        self.trial, self.kept_router = None, snap
         if mean > self.best_mean:  # else it drives; the best stays reference and fallback
             self.best, self.best_mean = snap, mean
         return self._start_waiting(GuardStep(verdicts=[verdict]))
@@ -155,5 +156,17 @@ class SwapGuard:
                                         f"{self.best.id} (snapshot {snap.id}: {reason})",
                                         best_mean=self.best_mean, back_to=self.best.id))
         self.trial = self.waiting = None
+        self.kept_router = self.best
         self._rewards = []
         return GuardStep(drive=self.best, verdicts=verdicts)
+
+    def end(self) -> GuardStep:
+        """The run ends: a snapshot still on trial was never judged, so the car goes back to
+        the router kept before it (the learner is not rolled back: it stops)."""
+        if self.trial is None:
+            return GuardStep()
+        v = Verdict("abandoned", self.trial.id, "the run ended during its trial",
+                    best_mean=self.best_mean, ticks=len(self._rewards),
+                    back_to=self.kept_router.id)
+        self.trial, self._rewards = None, []
+        return GuardStep(drive=self.kept_router, verdicts=[v])

@@ -191,3 +191,19 @@ def test_the_guard_refuses_a_bad_configuration():
         SwapGuard(RouterSnapshot(0, None), 0.1, 0)
     with pytest.raises(ValueError, match="margin"):
         SwapGuard(RouterSnapshot(0, None), float("nan"), 10)
+
+
+def test_a_run_that_ends_during_a_trial_keeps_the_last_kept_router():
+    g = SwapGuard(RouterSnapshot(0, "start"), MARGIN, 4)
+    assert g.end().drive is None  # nothing on trial: nothing to do
+    for _ in range(4):
+        g.observe(0.0)
+    g.offer(RouterSnapshot(1, "one"))
+    for _ in range(4):
+        g.observe(-0.05)  # kept (within the margin), below the best: it drives, 0 is the best
+    assert g.kept_router.id == 1 and g.best.id == 0
+    g.offer(RouterSnapshot(2, "two"))
+    g.observe(1.0)
+    step = g.end()
+    assert step.drive.id == 1 and step.verdicts[0].kind == "abandoned"
+    assert step.verdicts[0].ticks == 1 and g.trial is None

@@ -94,7 +94,7 @@ def test_a_killed_finetune_resumes_from_its_last_checkpoint(twin_profile, tmp_pa
     got = finetune(twin_profile, tmp_path / "resumed", "--resume", str(out / "learner"),
                    "--minutes", "0.1", "--eval-episodes", "1", "--rate", "0")
     assert got["resumed_from"] == str(out / "learner") and got["start_transitions"] == saved
-    assert got["updates"] > 0 and got["learner_error"] is None
+    assert got["updates"] > counters["updates"] and got["learner_error"] is None, got
     # the counters go on from the checkpoint's
     assert counters["steps"] > 100 and got["total_steps"] == counters["steps"] + got["steps"]
     assert got["episode_index"] >= counters["episode"] + 1  # new training episodes, not replays
