@@ -131,6 +131,14 @@ class Finetune:
         if decided.router_version == self.router.version:
             self._follow(t, self.guard.observe(reward, bool(np.isfinite(decided.action))))
 
+    def decided(self, t: float, decisions: DecisionLog) -> Decided | None:
+        """The decision of the tick just run (None: none was made); a non-finite output of a
+        router on trial is rejected at once, not a tick later with its reward."""
+        d = decisions.after_tick(self.loop)
+        if d is not None and d.router_version == self.router.version:
+            self._follow(t, self.guard.output(bool(np.isfinite(d.action))))
+        return d
+
     def _follow(self, t: float, step: GuardStep) -> None:
         """Do what the guard says: drive its router, roll the learner back, explain."""
         for v in step.verdicts:
@@ -258,7 +266,7 @@ class Finetune:
                 wait_sent(0.1)
             # the twin simulates this period while the learner has the slack
             ports.request(loop.sent)
-            state["prev"] = decisions.after_tick(loop)  # None: stale, failed or holding
+            state["prev"] = self.decided(ports.now, decisions)  # None: stale, failed, holding
             state["sent"] = (loop.sent, loop.energy_J)
             state["k"] += 1
             state["steps"] += 1
@@ -304,7 +312,7 @@ class Finetune:
             self.apply_swap(now)
             loop.tick(k, now)
             snap = loop.snapshot
-            decided = decisions.after_tick(loop)  # None: stale or failed, the car stopped
+            decided = self.decided(now, decisions)  # None: stale or failed, the car stopped
             prev, state["prev"] = state["prev"], decided
             if prev is not None and decided is not None:
                 terms, _ = sr.step(now, snap.pose, snap.scan, snap.speed_mps or 0.0,

@@ -99,6 +99,14 @@ class SwapGuard:
 
     # -- the loop's side -----------------------------------------------------------------------
 
+    def output(self, finite: bool) -> GuardStep:
+        """This tick's router output, as soon as it is made (its reward comes a tick later):
+        a non-finite one on trial rejects the snapshot at once."""
+        if finite or self.trial is None:
+            return GuardStep()
+        return self._reject(self.trial, "non-finite router output on trial",
+                            ticks=len(self._rewards) + 1)
+
     def observe(self, reward: float, output_finite: bool = True) -> GuardStep:
         """This tick's reward of the router now driving, and whether its output was finite."""
         if self.trial is not None and not (output_finite and math.isfinite(reward)):

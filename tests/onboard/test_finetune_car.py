@@ -254,3 +254,41 @@ def test_resume_restores_the_step_counters_and_the_episode_index(car, tmp_path):
     st = again.learner.stats
     assert (st.updates, st.swaps, st.transitions) == (321, 4, got["steps"] - 1)
     assert again.start_transitions == got["steps"] - 1
+
+
+class NaNSession:
+    """An exported actor gone bad: NaN mu and log_std for every input."""
+
+    def run(self, feeds):
+        n = len(feeds["features"])
+        return {"mu": np.full((n, 1), np.nan, np.float32),
+                "log_std": np.full((n, 1), np.nan, np.float32)}
+
+
+def test_a_nan_router_on_trial_is_reverted_the_learner_rolled_back_and_the_run_says_so(
+        car, tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    from onboard.finetune import Finetune, router_layout
+    from onboard.swap_guard import RouterSnapshot
+
+    layout = router_layout(car.parts, SimpleNamespace(network=False))
+    ft = Finetune(car.parts, car.ports, finetune_args(tmp_path, layout.width, guard_window=5),
+                  tmp_path / "out")
+    start_model, start_weights = ft.router.model, ft.guard.best.weights
+    ft._on_swap(RouterSnapshot(1, NaNSession(), {"policy": {}}, 0), None)  # the learner's
+    ft.train_on_car(1.0 / 60.0, clock=car.clock, sleep=car.clock.sleep)
+    ft.recorder.close()
+    assert ft.router.model is start_model and ft.driving == 0  # back on the kept router
+    assert ft.guard.reverts == 1 and ft.trials == 1
+    weights, generation = ft.learner._rollback  # the learner is told: back to those weights
+    assert weights is start_weights and generation == ft.guard.generation == 1
+    assert ft.dropped_transitions == {"action": 1}  # the NaN decision was not stored
+    stored_actions = [t[1] for t in stored(ft.learner)]
+    assert stored_actions and np.isfinite(stored_actions).all()
+    err = capsys.readouterr().err
+    assert "rejected snapshot 1 (non-finite router output on trial)" in err
+    assert "the learner rolls back" in err
+    with open(tmp_path / "out" / "run.mcap", "rb") as f:
+        reverts = [m for _, ch, m in make_reader(f).iter_messages(topics=["/events/revert"])]
+    assert len(reverts) == 1

@@ -207,3 +207,14 @@ def test_a_run_that_ends_during_a_trial_keeps_the_last_kept_router():
     step = g.end()
     assert step.drive.id == 1 and step.verdicts[0].kind == "abandoned"
     assert step.verdicts[0].ticks == 1 and g.trial is None
+
+
+def test_a_non_finite_output_rejects_a_trial_at_once_and_is_ignored_outside_one():
+    g = SwapGuard(RouterSnapshot(0, "start"), MARGIN, 4)
+    assert g.output(False).verdicts == []  # the kept router: nothing on trial to reject
+    for _ in range(4):
+        g.observe(0.0)
+    g.offer(RouterSnapshot(1, "one"))
+    assert g.output(True).drive is None
+    step = g.output(False)
+    assert step.drive.id == 0 and step.verdicts[0].reason == "non-finite router output on trial"
