@@ -51,7 +51,7 @@ def finetune(profile, out, *extra, timeout=600):
 
 def test_finetune_learns_in_the_loop_and_reports(twin_profile, tmp_path):
     got = finetune(twin_profile, tmp_path / "ft", "--minutes", "0.3", "--eval-episodes", "1",
-                   "--swap-every", "20", "--rate", "0")
+                   "--swap-every", "20", "--guard-window", "50", "--rate", "0")
     for key in ("ens_before", "ens_after", "steps", "updates", "swaps", "reverts", "wall_s"):
         assert key in got
     assert got["steps"] > 100 and got["updates"] > 20 and got["swaps"] >= 1
