@@ -38,6 +38,10 @@ MANIFEST = "manifest.json"
 FORMAT = "unilcd-learner-checkpoint/1"
 
 
+class CheckpointError(ValueError):
+    """A CrossQ model or learner checkpoint that cannot be used (named, with why)."""
+
+
 class Files:
     """The filesystem operations of a checkpoint (a test swaps in one that crashes at each)."""
 
@@ -123,8 +127,6 @@ def put_rows(rb, rows: list[Rows], total: int) -> None:
 def read_manifest(folder: Path) -> dict | None:
     """The manifest in ``folder``, or None when there is none; a ``CheckpointError`` when it
     is unreadable."""
-    from onboard.learner import CheckpointError
-
     path = folder / MANIFEST
     try:
         doc = json.loads(path.read_text())
@@ -204,8 +206,6 @@ class CheckpointWriter:
 
 
 def _read_checked(path: Path, crc: int) -> bytes:
-    from onboard.learner import CheckpointError
-
     try:
         data = path.read_bytes()
     except OSError as e:
@@ -217,26 +217,27 @@ def _read_checked(path: Path, crc: int) -> bytes:
     return data
 
 
-def load(folder: str | Path, width: int, manifest: dict | None = None):
-    """The model of the checkpoint ``manifest`` (default: the folder's) with its weights and
-    replay buffer; one ``CheckpointError`` naming a missing or damaged file."""
-    import torch
+@dataclass(frozen=True)
+class Checkpoint:
+    """What one manifest names, read and checked: the base model file, the weights' bytes,
+    the replay rows, and the arrival index of the next row."""
 
-    from onboard.learner import CheckpointError, load_crossq, load_weights
+    base: Path
+    weights: bytes
+    rows: list[Rows]
+    total: int
+    origin: tuple[str, int]  # (folder, total): lets a writer go on with this series
 
+
+def read(folder: str | Path, width: int, manifest: dict | None = None) -> Checkpoint:
+    """The files of the checkpoint ``manifest`` (default: the folder's), each checked against
+    its crc32; one ``CheckpointError`` naming a missing or damaged file."""
     folder = Path(folder)
     m = manifest or read_manifest(folder)
     if m is None:
         raise CheckpointError(f"{folder} holds no learner checkpoint ({MANIFEST} is missing: "
                               "give the run's learner/ folder)")
-    model = load_crossq(folder / m["base"], width)
-    data = _read_checked(folder / m["weights"], m["weights_crc32"])
-    try:
-        weights = torch.load(io.BytesIO(data), weights_only=True)
-        load_weights(model, weights)
-    except Exception as e:
-        raise CheckpointError(f"{folder / m['weights']}: not the weights of this model "
-                              f"({type(e).__name__}: {e})") from None
+    weights = _read_checked(folder / m["weights"], m["weights_crc32"])
     rows = []
     for s in m["segments"]:
         a = np.load(io.BytesIO(_read_checked(folder / s["file"], s["crc32"])))
@@ -244,7 +245,6 @@ def load(folder: str | Path, width: int, manifest: dict | None = None):
             raise CheckpointError(f"{folder / s['file']}: {a.shape} rows, the manifest says "
                                   f"{s['rows']} of {2 * width + 4} values")
         rows.append(Rows.unpack(s["first"], a, width))
-    put_rows(model.replay_buffer, rows, int(m["total"]))
-    # a learner writing into this folder again goes on with its series (``CheckpointWriter``)
-    model.replay_buffer.checkpoint_origin = (str(folder.resolve()), int(m["total"]))
-    return model
+    total = int(m["total"])
+    return Checkpoint(folder / m["base"], weights, rows, total,
+                      (str(folder.resolve()), total))

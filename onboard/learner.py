@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from onboard.checkpoint import CheckpointError
+
 NET_ARCH = {"pi": [64, 64], "qf": [256, 256]}
 PARITY_TOL = 1e-5
 MODEL_FILE, BUFFER_FILE, MARK_FILE = "crossq.zip", "replay.pkl", "checkpoint.json"
@@ -117,10 +119,6 @@ def make_crossq(width: int, seed: int = 0, config: LearnerConfig | None = None, 
                   buffer_size=cfg.buffer_size,
                   learning_starts=cfg.learning_starts, gamma=cfg.gamma, seed=seed, device="cpu",
                   policy_kwargs={"net_arch": NET_ARCH}, tensorboard_log=tensorboard_log)
-
-
-class CheckpointError(ValueError):
-    """A CrossQ model or learner checkpoint that cannot be used (named, with why)."""
 
 
 def load_crossq(path: str | Path, width: int):
@@ -227,6 +225,24 @@ def model_weights(model, copy: bool = True) -> dict:
         w["log_ent_coef"] = model.log_ent_coef.detach().clone()
         w["ent_opt"] = keep(model.ent_coef_optimizer.state_dict())
     return w
+
+
+def load_checkpoint(ck, width: int):
+    """The model of an ``onboard.checkpoint.Checkpoint``: base, weights, replay rows."""
+    import torch
+
+    from onboard.checkpoint import put_rows
+
+    model = load_crossq(ck.base, width)
+    try:
+        load_weights(model, torch.load(io.BytesIO(ck.weights), weights_only=True))
+    except Exception as e:
+        raise CheckpointError(f"{ck.base.parent}: its weights are not those of this model "
+                              f"({type(e).__name__}: {e})") from None
+    put_rows(model.replay_buffer, ck.rows, ck.total)
+    # a learner writing into this folder again goes on with its series (``CheckpointWriter``)
+    model.replay_buffer.checkpoint_origin = ck.origin
+    return model
 
 
 def model_bytes(model) -> bytes:
@@ -479,7 +495,7 @@ class Learner(threading.Thread):
         folder = Path(folder)
         manifest = checkpoint.read_manifest(folder)
         if manifest is not None:
-            return checkpoint.load(folder, width, manifest)
+            return load_checkpoint(checkpoint.read(folder, width, manifest), width)
         Learner.read_mark(folder)  # a checkpoint of the earlier layout (crossq.zip, replay.pkl)
         model = load_crossq(folder / MODEL_FILE, width)
         buffer = folder / BUFFER_FILE
