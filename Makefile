@@ -5,8 +5,9 @@ PY := $(VENV)/bin/python
 DENSITY ?= crowd
 STAMP := $(VENV)/.installed
 
-.PHONY: demo demo-expert test test-sitl test-base-install lint models router routers selective \
-	crossq baselines paper-tables bench clean venv triton-venv kserve-venv test-triton test-kserve
+.PHONY: demo demo-expert test test-sitl test-base-install test-kills lint models router routers \
+	selective crossq baselines paper-tables bench clean venv triton-venv kserve-venv test-triton \
+	test-kserve
 
 venv: $(STAMP)
 
@@ -37,6 +38,12 @@ test-sitl: $(STAMP)
 # `onboard drive --help` and one tick against a fake vehicle (minutes: it downloads the wheels).
 test-base-install: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider -m baseinstall tests/base_install
+
+# SIGKILL a checkpointing learner at 100 random moments; every resume must be one whole
+# checkpoint (opt-in: each kill restarts a torch process, minutes on 2 cores)
+KILLS ?= 100
+test-kills: $(STAMP)
+	UNILCD_KILLS=$(KILLS) $(PY) -m pytest -q -p no:cacheprovider -m optin tests/onboard/test_checkpoint.py
 
 # Reproduce models/default from scratch (docs/models.md): expert data from the twin, imitation
 # learning (round 1, exported to runs/round1), one DAgger round (round 1's cloud policy drives,

@@ -74,7 +74,8 @@ def car_profile(tmp_path, sitl_url: str, lidar_port: int) -> str:
     doc = tomlkit.parse(path.read_text())
     doc["vehicle"]["url"] = sitl_url
     doc["camera"]["source"] = str(video)
-    doc["camera"]["stale_after_s"] = 0.5  # a 10 fps file
+    doc["camera"]["fps"] = 10.0  # a file plays at camera.fps: the file's own 10 fps
+    doc["camera"]["stale_after_s"] = 0.5
     doc["lidar"]["source"] = f"socket://127.0.0.1:{lidar_port}"
     doc["router"]["kind"] = "local"
     doc["control"]["route"] = str(route)
