@@ -105,6 +105,9 @@ def test_onboard_drive_with_an_ardupilot_profile_for_60s(sitl, tmp_path):
     assert counts["ticks"] >= 0.9 * SECONDS * 20  # 20 Hz on the wall clock
     assert counts["stale"] <= 0.05 * counts["ticks"]  # the sensors kept up
     speeds = sitl.listener.speeds(t0)
-    assert max(v for _, v in speeds) > 0.3  # the agent drove the real firmware's rover
+    distance = sum(v * (t1 - t0_) for (t0_, v), (t1, _) in zip(speeds, speeds[1:], strict=False))
+    print(f"the rover drove {distance:.1f} m, top {max(v for _, v in speeds):.2f} m/s")
+    assert distance > 3.0  # the agent drove the real firmware's rover (the local head, shown a
+    # checkerboard, asks for ~0.25 m/s)
     assert (tmp_path / "run" / "run.mcap").stat().st_size > 100_000
     assert sitl.listener.wait(lambda x: not x.armed, 5.0)  # disarmed on the way out
