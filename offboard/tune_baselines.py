@@ -27,7 +27,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from offboard.tune_router import DEFAULT_EPISODES, DEFAULT_SEED, SPLIT
+from offboard.tune_router import SPLIT, add_plan_args, check_plan
 
 PERIODS = tuple(range(2, 31))
 LIDAR_GRID_M = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0)
@@ -164,7 +164,6 @@ def _floats(text: str) -> list[float]:
 
 
 def register(sub) -> None:
-    from sim.config import DENSITIES
 
     p = sub.add_parser("tune-baselines", help="tune every baseline on the validation split",
                        description=__doc__.split("\n\n")[0])
@@ -181,30 +180,15 @@ def register(sub) -> None:
     p.add_argument("--max-extensions", type=int, default=MAX_EXTENSIONS,
                    help="rounds of growing a grid whose peak is on its edge (default "
                         "%(default)s)")
-    p.add_argument("--density", default=["high", "crowd"],
-                   type=lambda s: [d for d in s.split(",") if d],
-                   help=f"comma-separated densities ({', '.join(DENSITIES)})")
-    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
-                   help="validation episodes per density and candidate (default %(default)s, "
-                        "tune-router's)")
-    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
-                   help="the validation seed base (default %(default)s, tune-router's)")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--json", action="store_true")
+    add_plan_args(p, "validation episodes per density and candidate (default %(default)s, "
+                     "tune-router's)")
     p.set_defaults(func=cmd_tune)
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from sim.config import DENSITIES
-
-    bad = [d for d in args.density if d not in DENSITIES]
-    if bad:
-        raise ValueError(f"unknown density {', '.join(bad)}; choose from {', '.join(DENSITIES)}")
+    check_plan(args)
     for b in args.baselines:
         family(b)
-    if args.episodes < 1:
-        raise ValueError("--episodes must be >= 1")
     if args.periods and (min(args.periods) < 1 or any(v != int(v) for v in args.periods)):
         raise ValueError("--periods: whole numbers >= 1")
     if args.sq_grid and not all(0 <= v <= 1 for v in args.sq_grid):

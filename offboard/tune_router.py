@@ -91,7 +91,6 @@ def tune(models: str | Path, method: str, margins: list[float], densities: list[
 
 
 def register(sub) -> None:
-    from sim.config import DENSITIES
 
     p = sub.add_parser("tune-router", help="pick a learned router's decision margin by ENS",
                        description=__doc__.split("\n\n")[0])
@@ -101,20 +100,26 @@ def register(sub) -> None:
     p.add_argument("--margins", default=list(DEFAULT_MARGINS),
                    type=lambda s: [float(v) for v in s.split(",") if v],
                    help="comma-separated cloud-logit margins to try (default %(default)s)")
+    add_plan_args(p, "validation episodes per density (default %(default)s)")
+    p.set_defaults(func=cmd_tune)
+
+
+def add_plan_args(p: argparse.ArgumentParser, episodes_help: str) -> None:
+    """The validation plan every tuning command shares: densities, episodes, seed base."""
+    from sim.config import DENSITIES
+
     p.add_argument("--density", default=["high", "crowd"],
                    type=lambda s: [d for d in s.split(",") if d],
                    help=f"comma-separated densities ({', '.join(DENSITIES)})")
-    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
-                   help="validation episodes per density (default %(default)s)")
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help=episodes_help)
     p.add_argument("--seed", type=int, default=DEFAULT_SEED,
                    help="the validation seed base (episode seeds 1000 s + i; default %(default)s)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_tune)
 
 
-def cmd_tune(args: argparse.Namespace) -> int:
+def check_plan(args: argparse.Namespace) -> None:
     from sim.config import DENSITIES
 
     bad = [d for d in args.density if d not in DENSITIES]
@@ -122,6 +127,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise ValueError(f"unknown density {', '.join(bad)}; choose from {', '.join(DENSITIES)}")
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    check_plan(args)
     decision = tune(args.models, args.method, args.margins, args.density, args.episodes,
                     args.seed, args.workers, not args.no_progress)
     print(json.dumps(decision) if args.json else
