@@ -90,11 +90,6 @@ class Failsafes(_Model):
         1.0, ge=1.0, le=100.0,
         description="FS_TIMEOUT: how long the condition must last before FS_ACTION, s")
 
-    @property
-    def stop_after_s(self) -> float:
-        """When the firmware switches to Hold after the last heartbeat."""
-        return self.gcs_timeout_s + self.timeout_s
-
 
 class MavlinkConfig(_Model):
     """ArduPilot Rover over MAVLink: the bridge is a GCS (sysid 255 = Rover's MAV_GCS_SYSID)."""
