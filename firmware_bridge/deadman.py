@@ -57,9 +57,9 @@ def render_script(settings: DeadmanSettings) -> str:
     return text
 
 
-def _param(conn, name: str, timeout: float = 3.0) -> float | None:
-    conn.mav.param_request_read_send(conn.target_system, conn.target_component,
-                                     name.encode(), -1)
+def _param_reply(conn, name: str, send, timeout: float = 3.0) -> float | None:
+    """Send a parameter request and wait for that name's PARAM_VALUE (None: none came)."""
+    send()
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
@@ -68,15 +68,15 @@ def _param(conn, name: str, timeout: float = 3.0) -> float | None:
     return None
 
 
+def _param(conn, name: str) -> float | None:
+    return _param_reply(conn, name, lambda: conn.mav.param_request_read_send(
+        conn.target_system, conn.target_component, name.encode(), -1))
+
+
 def _set_param(conn, name: str, value: float) -> float | None:
-    conn.mav.param_set_send(conn.target_system, conn.target_component, name.encode(),
-                            float(value), mavlink.MAV_PARAM_TYPE_REAL32)
-    end = time.monotonic() + 3.0
-    while time.monotonic() < end:
-        m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.2)
-        if m is not None and str(m.param_id).rstrip("\x00") == name:
-            return float(m.param_value)
-    return None
+    return _param_reply(conn, name, lambda: conn.mav.param_set_send(
+        conn.target_system, conn.target_component, name.encode(), float(value),
+        mavlink.MAV_PARAM_TYPE_REAL32))
 
 
 def _command(conn, command: int, *params: float, timeout: float = 3.0) -> int | None:
