@@ -110,9 +110,14 @@ class OverspeedMonitor:
         return (f"overspeed: measured {abs(speed_mps):.2f} m/s for {held:.2f} s, above "
                 f"{what} + margin ({bound:.2f} m/s)")
 
-    def reset(self) -> None:
+    def reset(self, now: float | None = None, speed_mps: float | None = None) -> None:
+        """Forget the past; with ``speed_mps`` (the car's speed when armed), that speed counts
+        as a command of ``now``: a car still rolling when armed (pushed, or coasting after its
+        last driver died) may slow down over the window without tripping."""
         self._commands.clear()
         self._over_since = None
+        if now is not None and speed_mps is not None:
+            self._commands.append((now, abs(speed_mps)))
 
 
 def trip_log_path() -> Path:
@@ -219,10 +224,14 @@ class SafeVehicle:
             self._target = self._target_t = None  # only commands sent after arming count
             self._limiter.reset()
         self.link.arm()  # raises ArmRefusedError with the vehicle's reason
+        st = self.link.state()
         with self._lock:
             self._needs_arm = False
             self._disarm_pending = False
             self._watchdog_tripped = False
+            now = self._clock()
+            fresh = st.speed_t is not None and now - st.speed_t <= self.cfg.overspeed.stale_s
+            self._overspeed.reset(now, st.speed_mps if fresh else None)
 
     def disarm(self) -> None:
         with self._lock:

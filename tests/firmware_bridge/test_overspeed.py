@@ -175,3 +175,32 @@ def test_a_trip_latches_the_estop_disarms_and_is_reported(caplog):
     assert trip["reason"] == tel.estop_reason and trip["url"] == "fake:"
     with pytest.raises(NotReadyError, match="e-stop"):
         v.command(0.0, 1.0)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_a_car_still_rolling_when_armed_may_slow_down(seed):
+    """Armed while it coasts (its last driver was killed, or it was pushed): the speed at arming
+    bounds it like a command, so coasting down over the window is not a runaway."""
+    rng = np.random.default_rng(400 + seed)
+    v0 = rng.uniform(0.9, 1.5)
+    n = int(GUARD.window_s / DT)
+    speeds = v0 * np.exp(-DT * np.arange(n) / rng.uniform(0.5, 2.0))
+    m = OverspeedMonitor(GUARD, LIMITS)
+    m.reset(0.0, v0)
+    assert all(m.update(k * DT, 0.0, v, k * DT) is None for k, v in enumerate(speeds))
+    m = OverspeedMonitor(GUARD, LIMITS)  # without the speed at arming it would trip
+    assert any(m.update(k * DT, 0.0, v, k * DT) for k, v in enumerate(speeds))
+
+
+def test_arming_a_rolling_car_does_not_trip_the_guard():
+    clock = Clock()
+    link = SpeedLink(clock)
+    link.speed = 1.0  # coasting when the new bridge arms
+    v = SafeVehicle(link, BridgeConfig(), clock=clock)
+    v._connected = v._link_was_ok = True
+    v.arm()
+    for _ in range(100):  # 2 s of coasting down while the agent asks for nothing
+        clock.t += DT
+        link.speed *= 0.98
+        v._tick(clock.t, DT)
+    assert not v.telemetry().estop
