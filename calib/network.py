@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.common import CalibError, print_json, progress, progress_enabled, rounded
+from firmware_bridge.schedule import Deadlines
 
 JSON_KEYS = ("p50_ms", "p99_ms", "loss", "gaussian", "pareto", "samples")
 MODELS = ("best", "gaussian", "pareto", "trace")
@@ -101,17 +102,17 @@ def measure(infer: Callable[[], bool], seconds: float, rate_hz: float, warmup: i
         deadline.check(infer())
     samples: list[float | None] = []
     planned = max(1, round(seconds * rate_hz))
-    start = slot = clock()
+    slots = Deadlines(period, clock())
     bar = progress(total=planned, desc="round trips", enabled=show, unit="req")
     try:
-        for k in range(planned):
-            slot = max(start + k * period, clock() if k else slot)
-            wait = slot - clock()
+        for _ in range(planned):
+            wait = slots.next_t - clock()
             if wait > 0:
                 sleep(wait)
             t0 = clock()
             ok = infer()
             samples.append(clock() - t0 if ok else None)
+            slots.advance(clock())
             deadline.check(ok)
             bar.update(1)
     finally:

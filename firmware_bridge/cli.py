@@ -19,6 +19,7 @@ from firmware_bridge.config import BridgeConfig, CommandStyle, load_config
 from firmware_bridge.connect import LINKS, make_link, open_vehicle
 from firmware_bridge.errors import BridgeError, NotReadyError
 from firmware_bridge.safety import last_trip, sigterm_to_exit
+from firmware_bridge.schedule import RateLoop
 
 PROBE_KEYS = ("vehicle_type", "mode", "armed", "speed_mps", "battery_V", "link_ok", "failsafes",
               "gcs_sysid", "deadman", "overspeed_guard", "last_trip")
@@ -132,8 +133,12 @@ def drive(args: argparse.Namespace) -> int:
         if args.keyboard:
             return _keyboard(vehicle, period, args.quiet)
         end = time.monotonic() + args.seconds
-        next_t = next_print = time.monotonic()
-        while time.monotonic() < end:
+        next_print = time.monotonic()
+
+        def tick(_k: int, now: float) -> bool:
+            nonlocal next_print
+            if now >= end:
+                return False
             try:
                 vehicle.command(args.steering, args.speed)
             except NotReadyError:
@@ -144,8 +149,9 @@ def drive(args: argparse.Namespace) -> int:
             if not args.quiet and time.monotonic() >= next_print:
                 print(_line(vehicle), flush=True)
                 next_print += 0.5
-            next_t += period
-            time.sleep(max(0.0, next_t - time.monotonic()))
+            return True
+
+        RateLoop(1.0 / period).run(tick)
     return 0
 
 

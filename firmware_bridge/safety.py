@@ -26,6 +26,7 @@ from pathlib import Path
 from firmware_bridge.backend import Link
 from firmware_bridge.config import BridgeConfig, Limits, OverspeedGuard
 from firmware_bridge.errors import ArmRefusedError, NotReadyError
+from firmware_bridge.schedule import Deadlines
 from firmware_bridge.vehicle import NEUTRAL, Setpoint, Telemetry
 
 log = logging.getLogger(__name__)
@@ -347,9 +348,8 @@ class SafeVehicle:
             log.warning("%s", self.last_fault)
 
     def _run(self) -> None:
-        period = 1.0 / self.cfg.rate_hz
-        next_t = self._clock()
-        last = next_t
+        due = Deadlines(1.0 / self.cfg.rate_hz, self._clock())
+        last = due.next_t
         while not self._stop.is_set():
             now = self._clock()
             try:
@@ -363,16 +363,14 @@ class SafeVehicle:
                     self._limiter.reset()
                 self._best_effort(lambda: self.link.send(NEUTRAL), "fault neutral")
             last = now
-            next_t += period
-            if next_t < now:  # overran: skip the missed ticks instead of bursting
-                next_t = now + period
-            wake = next_t
+            due.advance(self._clock())  # overran: skip the missed ticks instead of bursting
+            wake = due.next_t
             with self._lock:  # wake exactly when the watchdog expires, not a tick later
                 if self._target_t is not None and not self._watchdog_tripped:
                     wake = min(wake, self._target_t + self.cfg.watchdog_s + 1e-4)
             if self._wake.wait(max(0.0, wake - self._clock())):
                 self._wake.clear()  # a fresh command goes out now; the stream restarts from it
-                next_t = self._clock()
+                due.restart(self._clock())
 
     def _tick(self, now: float, dt: float) -> None:
         st = self.link.state()

@@ -29,6 +29,7 @@ from typing import Protocol
 from firmware_bridge.errors import BridgeError
 from firmware_bridge.geometry import DEFAULT_GEOMETRY
 from firmware_bridge.geometry import yaw_rate as bicycle_yaw_rate
+from firmware_bridge.schedule import Deadlines
 from sim.devices.device import Device
 from sim.types import NEUTRAL, Command, Pose2D, VehicleState
 
@@ -169,21 +170,19 @@ class Server:
         if self._t0 is None:
             self._t0 = start
         t0 = self._t0
-        next_ctrl = start
+        due = Deadlines(period, start)
         while not stop.is_set():
             now = self._clock()
             if duration_s is not None and now - start >= duration_s:
                 return
-            if now >= next_ctrl:
+            if now >= due.next_t:
                 self._control(now - t0)
-                next_ctrl += period
-                if next_ctrl <= now:  # late by a whole period: skip ahead, never burst
+                if due.advance(self._clock()) is not None:  # skip ahead, never burst
                     self.overruns += 1
-                    next_ctrl = now + period
             else:
                 self.device.poll(now - t0)
                 self.device.publish(now - t0, self.state)
-            wake = min(next_ctrl, self._clock() + self.io_period)
+            wake = min(due.next_t, self._clock() + self.io_period)
             stop.wait(max(0.0, wake - self._clock()))
 
 

@@ -26,6 +26,7 @@ from typing import Any
 import grpc
 import numpy as np
 
+from firmware_bridge.schedule import Deadlines
 from onboard.cloud.client import CloudClient
 from onboard.cloud.oip import open_inference_grpc_pb2 as pb
 from onboard.cloud.oip import serving_metrics_pb2 as mpb
@@ -261,16 +262,16 @@ def _run(cfg: BenchConfig, address: str, progress,
         x = rng.random(shape, dtype=np.float32)
         goal = rng.uniform(-1, 1, 2).astype(np.float32)
         period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0
-        next_t = t_start + rng.uniform(0, period)
+        slots = Deadlines(period, t_start + rng.uniform(0, period)) if period else None
         base = None
         while True:
             now = time.monotonic()
             if now >= t_end:
                 break
-            if period:
-                if now < next_t:
-                    time.sleep(next_t - now)
-                next_t = max(next_t + period, time.monotonic())
+            if slots is not None:
+                if now < slots.next_t:
+                    time.sleep(slots.next_t - now)
+                slots.advance(time.monotonic())
             measuring = time.monotonic() >= t_measure
             if measuring and base is None:
                 base = (c.stats.timeouts + c.stats.failed + c.stats.invalid, c.stats.rejected)

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from firmware_bridge.schedule import Deadlines
 from onboard.sensors.camera_source import source_kind
 from onboard.sensors.latest import Latest
 from onboard.types import Image
@@ -195,13 +196,13 @@ class Camera:
 
     def _run(self) -> None:
         cap = self._cap
-        next_due = time.monotonic()
+        due = Deadlines(self._period, time.monotonic()) if self._period else None
         while not self._stop.is_set():
-            if self._period:  # a file plays at its frame rate, like a camera would
-                delay = next_due - time.monotonic()
+            if due is not None:  # a file plays at its frame rate, like a camera would
+                delay = due.next_t - time.monotonic()
                 if delay > 0 and self._stop.wait(delay):
                     break
-                next_due = max(next_due + self._period, time.monotonic() - self._period)
+                due.advance(time.monotonic())
             try:
                 ok = cap.grab()
                 t = self._clock()

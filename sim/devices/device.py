@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Protocol
 
+from firmware_bridge.schedule import Deadlines
 from sim.types import Command, VehicleState
 
 
@@ -36,24 +37,24 @@ class Device(Protocol):
 
 
 class Every:
-    """Drift-free periodic schedule: ``due(now)`` is true once per period, never in bursts."""
+    """Drift-free periodic schedule (``firmware_bridge.schedule.Deadlines``): ``due(now)`` is true
+    once per period, never in bursts; rate 0 is never due."""
 
     def __init__(self, rate_hz: float, start_s: float | None = None) -> None:
-        self.period = 0.0 if rate_hz <= 0 else 1.0 / rate_hz
-        self.next = start_s
+        self._rate, self._start = rate_hz, start_s
+        self._deadlines: Deadlines | None = None
+
+    @property
+    def period(self) -> float:
+        return 0.0 if self._rate <= 0 else 1.0 / self._rate
 
     def set_rate(self, rate_hz: float, now_s: float) -> None:
-        self.period = 0.0 if rate_hz <= 0 else 1.0 / rate_hz
-        self.next = now_s
+        self._rate, self._start, self._deadlines = rate_hz, now_s, None
 
     def due(self, now_s: float) -> bool:
-        if self.period <= 0:
+        if self._rate <= 0:
             return False
-        if self.next is None:
-            self.next = now_s
-        if now_s + 1e-9 < self.next:
-            return False
-        self.next += self.period
-        if self.next <= now_s:  # fell behind by more than a period: skip, don't burst
-            self.next = now_s + self.period
-        return True
+        if self._deadlines is None:
+            start = now_s if self._start is None else self._start
+            self._deadlines = Deadlines(self.period, start)
+        return self._deadlines.take(now_s)

@@ -66,3 +66,33 @@ def test_the_router_sidecar_has_one_reader():
     reads = re.compile(r"json\.loads\([^\n]*(side|sidecar|with_suffix\(\"\.json\"\))")
     found = [f"{rel}: {code.strip()}" for rel, i, code in source_lines() if reads.search(code)]
     assert found == ["onboard/loop/routers.py: doc = json.loads(side.read_text())"], found
+
+
+SCHEDULE_HOME = "firmware_bridge/schedule.py"
+SCHEDULE = re.compile(r"\+=\s*[\w.]*period\b|max\([^\n]*period\b|=\s*now\s*\+\s*[\w.]*period\b")
+
+
+def schedule_copies(lines) -> list[str]:
+    return [f"{rel}:{i}: {code.strip()}" for rel, i, code in lines
+            if rel != SCHEDULE_HOME and SCHEDULE.search(code)]
+
+
+def test_the_rate_scheduler_is_written_once():
+    """Deadline arithmetic (``next_t += period``, ``max(next + period, now)``, ``now + period``)
+    lives only in ``firmware_bridge.schedule``: the bridge's sender, ``firmware_bridge drive``,
+    the twin's real-time server, the camera's file playback, the serving bench, ``calib
+    network`` and the onboard loop all use its ``Deadlines`` / ``RateLoop``."""
+    found = schedule_copies(source_lines())
+    assert not found, "rate-scheduler arithmetic outside firmware_bridge/schedule.py:\n" + \
+        "\n".join(found)
+    home = [("elsewhere.py", i, c) for rel, i, c in source_lines() if rel == SCHEDULE_HOME]
+    assert len(schedule_copies(home)) >= 2  # the pattern bites on the one copy
+
+
+def test_a_re_typed_scheduler_is_found():
+    planted = [("firmware_bridge/safety.py", 366, "            next_t += period"),
+               ("sim/serve.py", 182, "                    next_ctrl = now + period"),
+               ("offboard/serving/bench.py", 273, "  next_t = max(next_t + period, time.monotonic())"),
+               ("onboard/sensors/camera.py", 204,
+                "  next_due = max(next_due + self._period, time.monotonic() - self._period)")]
+    assert len(schedule_copies(planted)) == 4
