@@ -25,7 +25,7 @@ def main() -> None:
     from onboard.cloud.link import EmulatedCloud
     from onboard.inference import OnnxModel
     from onboard.loop.agent import Agent
-    from onboard.loop.routers import LidarProximityRouter
+    from onboard.loop.routers import make_router
     from onboard.loop.safety import SafetySupervisor
     from onboard.loop.schedule import Profiler
     from onboard.types import Command
@@ -41,7 +41,7 @@ def main() -> None:
     world.close()
     bundle = load_bundle(args.models)
     cloud = EmulatedCloud(OnnxModel.load(bundle.model("cloud_head")))
-    agent = Agent(bundle, LidarProximityRouter(2.0), cloud, SafetySupervisor())
+    agent = Agent(bundle, make_router("lidar", lidar_threshold_m=2.0), cloud, SafetySupervisor())
     prof = Profiler()
     for k in range(args.ticks):
         o = frames[k % len(frames)]

@@ -263,7 +263,7 @@ def train(args: argparse.Namespace) -> dict:
         install_router(args.models, onnx_path, layout, {"training": summary}, args.install_as)
         if not args.no_tune:
             from offboard.tune_router import DEFAULT_EPISODES, DEFAULT_MARGINS, DEFAULT_SEED, tune
-            from sim.eval_suite import LEARNED
+            from onboard.loop.routers import LEARNED
 
             method = "unilcd-history" if args.install_as == "router" else args.install_as
             if method in LEARNED:

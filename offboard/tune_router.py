@@ -29,7 +29,7 @@ SPLIT = "validation"  # where every choice is made
 
 
 def _sidecar(models: Path, method: str) -> Path:
-    from sim.eval_suite import LEARNED
+    from onboard.loop.routers import LEARNED
 
     if method not in LEARNED:
         raise ValueError(f"unknown learned router {method!r}; choose from {', '.join(LEARNED)}")

@@ -44,9 +44,9 @@ class PatientGoTeacher:
     privileged = True
 
     def __init__(self) -> None:
-        from onboard.loop.routers import patient_probe
+        from onboard.loop.routers import make_router
 
-        self.schedule = patient_probe()
+        self.schedule = make_router("patient-probe")
 
     def reset(self) -> None:
         pass
@@ -83,12 +83,10 @@ def merge(a: Demonstrations, b: Demonstrations, vecnorm) -> Demonstrations:
 
 
 def teacher(name: str):
-    from onboard.loop.routers import StallProbeRouter, patient_probe
+    from onboard.loop.routers import make_router
 
-    if name == "stall-probe":
-        return StallProbeRouter()
-    if name == "patient-probe":  # decides on the stall clock: the layout must carry it
-        return patient_probe()
+    if name in ("stall-probe", "patient-probe"):  # patient: the layout must carry the stall clock
+        return make_router(name)
     if name == "patient-go":  # the stall clock, and the cloud head's answer
         return PatientGoTeacher()
     raise ValueError(f"unknown warm-start teacher {name!r}; choose from {', '.join(TEACHERS)}")

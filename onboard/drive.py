@@ -22,6 +22,8 @@ import threading
 import time
 from pathlib import Path
 
+from onboard.loop.routers import ROUTERS
+
 STAMP_FORMAT = "%Y%m%d-%H%M%S"
 # flag -> profile setting it overrides
 OVERRIDES = {"router": "router.kind", "period": "router.period", "models": "models.bundle",
@@ -196,7 +198,7 @@ def register(sub) -> None:
                     "--link`, commands over the real bus). Flags override profile settings.")
     p.add_argument("--profile", required=True, help="car profile TOML (`python -m onboard init`)")
     g = p.add_argument_group("overrides of profile settings")
-    g.add_argument("--router", choices=["local", "cloud", "periodic", "lidar", "onnx"],
+    g.add_argument("--router", choices=ROUTERS,
                    help="router.kind")
     g.add_argument("--period", type=int, help="router.period (periodic router)")
     g.add_argument("--models", help="models.bundle: the model bundle folder")

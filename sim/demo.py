@@ -21,12 +21,13 @@ import sys
 import time
 from pathlib import Path
 
+from onboard.loop.routers import ROUTERS
 from sim.args import non_negative_int
 
-DEMO_ROUTERS = ("local", "cloud", "periodic", "lidar", "onnx")
+DEMO_ROUTERS = ROUTERS
 # Crowd, where the routers differ (at High the local head alone reaches nearly every goal); the
 # LiDAR router is left to --routers so that the default runs within 10 minutes here
-DEFAULT_ROUTERS = ("local", "cloud", "periodic", "onnx")
+DEFAULT_ROUTERS = tuple(r for r in ROUTERS if r != "lidar")
 
 
 def free_port() -> int:

@@ -47,8 +47,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
+from onboard.loop.routers import LEARNED, TUNED, make_router
 from sim.args import non_negative_int
 
 METHODS = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10",
@@ -60,13 +59,8 @@ METHODS = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10"
 BASELINES = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10",
              "periodic-tuned", "random", "lidar1.5m", "lidar3m", "lidar-tuned",
              "selective-query", "stall-probe", "patient-probe")  # not oracle: a ceiling
-TUNED = {"periodic-tuned": "periodic", "lidar-tuned": "lidar"}  # method -> manifest baselines key
 CANDIDATE = re.compile(r"^(periodic)(\d+)$|^(lidar)(\d+(?:\.\d+)?)m$|^(selective-query)@"
                        r"(0?\.\d+|1(?:\.0*)?|0)$")  # what tuning runs: a family and a value
-LEARNED = {"unilcd": "routers/unilcd.onnx", "unilcd-history": "router.onnx",
-           "unilcd-additive": "routers/unilcd-additive.onnx",
-           "unilcd-network": "routers/unilcd-network.onnx"}
-ORACLE_MARGIN = 0.15  # |a_cloud - a_local|_1 in normalised action units
 COLUMNS = ("ENS", "NS", "SR", "RC", "infractions_per_m", "energy_J_per_m", "fps",
            "cloud_fraction")
 
@@ -85,18 +79,6 @@ def family(method: str) -> str:
             "selective-query": "selective-query"}[next(g for g in m.groups()[::2] if g)]
 
 
-def resolve(method: str, bundle) -> str:
-    """The router a method runs: a tuned baseline's name becomes its candidate's
-    (``periodic-tuned`` -> ``periodic7`` when the bundle's tuning picked 7)."""
-    if method not in TUNED:
-        return method
-    tuned = bundle.manifest.get("baselines", {}).get(TUNED[method])
-    if tuned is None:
-        raise ValueError(f"method {method}: the bundle has no tuned {TUNED[method]} baseline "
-                         "(`python -m offboard tune-baselines`)")
-    return tuned["method"]
-
-
 @dataclass(frozen=True)
 class Setting:
     """What every episode of a run shares."""
@@ -109,63 +91,6 @@ class Setting:
     deadline_s: float
     random_p: float = 0.0
     supervisor: bool = False  # the paper's routers carry their own safety (see the docstring)
-
-
-class OracleRouter:
-    """Cloud exactly when the cloud's action differs from the local one by more than
-    ``margin`` (it asks the cloud head first: privileged, a ceiling for any router)."""
-
-    def __init__(self, cloud, margin: float = ORACLE_MARGIN) -> None:
-        self.cloud, self.margin = cloud, margin  # the agent's EmulatedCloud
-        self.name = f"oracle{margin:g}"
-
-    def reset(self) -> None:
-        pass
-
-    def decide(self, x) -> bool:
-        a_cloud = self.cloud.answer(x.embedding, x.goal)  # as the cloud would get it
-        return float(np.abs(a_cloud - x.local_action).sum()) > self.margin
-
-
-def make_router(method: str, bundle, cloud, setting: Setting):
-    from onboard.loop.routers import (
-        CloudRouter,
-        LidarProximityRouter,
-        LocalRouter,
-        OnnxRouter,
-        PeriodicRouter,
-        RandomRouter,
-        SelectiveQueryRouter,
-        StallProbeRouter,
-        patient_probe,
-    )
-
-    method = resolve(method, bundle)
-    if method in ("local",):
-        return LocalRouter()
-    if method in ("cloud", "cloud-raw"):
-        return CloudRouter()
-    if method.startswith("periodic"):
-        return PeriodicRouter(int(method[len("periodic"):]))
-    if method.startswith("lidar"):
-        return LidarProximityRouter(float(method[len("lidar"):-1]))
-    if method == "random":
-        return RandomRouter(setting.random_p)
-    if method.startswith("selective-query"):
-        entry = bundle.manifest["models"]["selective_query"]
-        _, at, value = method.partition("@")
-        return SelectiveQueryRouter(bundle.model("selective_query"),
-                                    float(value) if at else entry.get("threshold", 0.5))
-    if method == "oracle":
-        return OracleRouter(cloud)
-    if method == "stall-probe":
-        return StallProbeRouter()
-    if method == "patient-probe":
-        return patient_probe()
-    if method in LEARNED:
-        path = bundle.root / LEARNED[method]
-        return OnnxRouter.from_file(path)
-    raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
 
 
 def missing_models(method: str, bundle) -> str | None:
@@ -209,7 +134,8 @@ def _policy(method: str, setting: Setting):
             history = side["observation"]["history"]
         payload = "image" if method == "cloud-raw" else "embedding"
         _POLICIES[key] = AgentPolicy(
-            setting.models, router=lambda b, m: make_router(method, b, m, setting),
+            setting.models, router=lambda b, m: make_router(
+                method, bundle=b, cloud=m, random_p=setting.random_p),
             payload=payload, supervisor=setting.supervisor, latency=setting.latency,
             mode=setting.mode,
             deadline_s=setting.deadline_s, history=history, name=method)

@@ -16,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from onboard.loop.routers import ROUTERS
 from sim.demo import Processes, start_cloud, start_twin, write_twin_profile
 
 
@@ -68,7 +69,7 @@ def register(sub) -> None:
                                          "against the real-time twin and a local cloud server")
     p.add_argument("--models", default="models/default")
     p.add_argument("--router", default="periodic",
-                   choices=["local", "cloud", "periodic", "lidar", "onnx"])
+                   choices=ROUTERS)
     p.add_argument("--period", type=int, default=2, help="periodic router: cloud every N ticks")
     p.add_argument("--deadline-ms", type=float, default=30.0)
     p.add_argument("--seconds", type=float, default=20.0, help="measured seconds")

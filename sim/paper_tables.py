@@ -194,8 +194,7 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
 def method_inputs(method: str, bundle) -> dict[str, str]:
     """What a method's episodes read beyond the code: bundle files by sha256, and the rule
     parameters a file does not hold. A row made from other inputs is not kept by --reuse."""
-    from onboard.loop.routers import PATIENT_PROBE
-    from sim.eval_suite import LEARNED, ORACLE_MARGIN, TUNED
+    from onboard.loop.routers import LEARNED, ORACLE_MARGIN, PATIENT_PROBE, TUNED
 
     if method == "random":  # it runs at the learned router's cloud fraction
         return {"random_p_from": "unilcd-history", **method_inputs("unilcd-history", bundle)}

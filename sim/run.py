@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 
+from onboard.loop.routers import ROUTERS
 from sim.args import add_world_args, non_negative_int, pedestrians_of, world_config
 
 POLICIES = ("expert", "local", "cloud", "cloud-raw", "agent")
@@ -77,7 +78,7 @@ def register(sub) -> None:
                      help="emulated cloud latency in simulated time, e.g. gaussian:0.5,0.1 (the "
                           "paper's), pareto, trace:FILE; default none (the policies' own quality)")
     run.add_argument("--router", default="periodic",
-                     choices=["local", "cloud", "periodic", "lidar", "onnx"],
+                     choices=ROUTERS,
                      help="the router of --policy agent")
     run.add_argument("--period", type=int, default=5, help="period of the periodic router")
     run.add_argument("--cloud-mode", choices=["blocking", "deadline"], default="blocking",

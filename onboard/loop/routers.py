@@ -16,6 +16,7 @@ so a router sees on the car exactly what it was trained on.
 from __future__ import annotations
 
 import math
+import re
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -501,29 +502,109 @@ class SelectiveQueryRouter:
         return self.probability(x) > self.threshold
 
 
+ROUTERS = ("local", "cloud", "periodic", "lidar", "onnx")  # a profile's kinds, the CLIs' choices
+LEARNED = {"unilcd": "routers/unilcd.onnx", "unilcd-history": "router.onnx",
+           "unilcd-additive": "routers/unilcd-additive.onnx",
+           "unilcd-network": "routers/unilcd-network.onnx"}  # learned routers in a bundle
+TUNED = {"periodic-tuned": "periodic", "lidar-tuned": "lidar"}  # name -> manifest baselines key
+ORACLE_MARGIN = 0.15  # |a_cloud - a_local|_1 in normalised action units
+_PERIODIC = re.compile(r"^periodic(\d+)$")
+_LIDAR = re.compile(r"^lidar(\d+(?:\.\d+)?)m$")
+
+
+class OracleRouter:
+    """Cloud exactly when the cloud's action differs from the local one by more than
+    ``margin`` (it asks the cloud head first: privileged, a ceiling for any router)."""
+
+    def __init__(self, cloud, margin: float = ORACLE_MARGIN) -> None:
+        self.cloud, self.margin = cloud, margin  # the agent's EmulatedCloud
+        self.name = f"oracle{margin:g}"
+
+    def reset(self) -> None:
+        pass
+
+    def decide(self, x) -> bool:
+        a_cloud = self.cloud.answer(x.embedding, x.goal)  # as the cloud would get it
+        return float(np.abs(a_cloud - x.local_action).sum()) > self.margin
+
+
+def resolve_tuned(name: str, bundle) -> str:
+    """The router a tuned baseline's name runs (``periodic-tuned`` -> ``periodic7`` when the
+    bundle's tuning picked 7); any other name as it is."""
+    if name not in TUNED:
+        return name
+    tuned = bundle.manifest.get("baselines", {}).get(TUNED[name]) if bundle else None
+    if tuned is None:
+        raise ValueError(f"method {name}: the bundle has no tuned {TUNED[name]} baseline "
+                         "(`python -m offboard tune-baselines`)")
+    return tuned["method"]
+
+
 def make_router(kind: str, *, period: int = 5, lidar_threshold_m: float = 2.0, bundle=None,
-                providers=("cpu",), threads: int = 1, onnx_file: str | Path | None = None
-                ) -> Router:
-    """Routers by name: local, cloud, periodic, lidar, onnx (``onnx_file``, else the bundle's
-    router model)."""
-    if kind == "local":
-        return LocalRouter()
-    if kind == "cloud":
-        return CloudRouter()
+                providers=("cpu",), threads: int = 1, onnx_file: str | Path | None = None,
+                random_p: float = 0.0, cloud=None) -> Router:
+    """Every router by name, so the car, the twin and the evaluation build them alike.
+
+    A profile's kinds (``ROUTERS``): local, cloud, periodic (``period``), lidar
+    (``lidar_threshold_m``), onnx (``onnx_file``, else the bundle's router model). The
+    evaluation's names: ``periodicN``, ``lidarXm``, ``*-tuned`` (the bundle's tuned baseline),
+    ``cloud-raw`` (a cloud router; the raw payload is the agent's business), ``random``
+    (``random_p``), ``selective-query[@T]``, ``oracle`` (asks ``cloud``), ``stall-probe``,
+    ``patient-probe`` and the bundle's learned routers (``LEARNED``)."""
+    kind = resolve_tuned(kind, bundle)
+    simple = {"local": LocalRouter, "cloud": CloudRouter, "cloud-raw": CloudRouter,
+              "stall-probe": StallProbeRouter, "patient-probe": patient_probe}
+    if kind in simple:
+        return simple[kind]()
     if kind == "periodic":
         return PeriodicRouter(period)
+    if m := _PERIODIC.match(kind):
+        return PeriodicRouter(int(m.group(1)))
     if kind == "lidar":
         return LidarProximityRouter(lidar_threshold_m)
+    if m := _LIDAR.match(kind):
+        return LidarProximityRouter(float(m.group(1)))
+    if kind == "random":
+        return RandomRouter(random_p)
+    if kind == "oracle":
+        if cloud is None:
+            raise ValueError("the oracle router needs the cloud it asks")
+        return OracleRouter(cloud)
+    if kind == "selective-query" or kind.startswith("selective-query@"):
+        return _selective_query(kind, _need(bundle, kind), providers, threads)
+    if kind in LEARNED:
+        return OnnxRouter.from_file(_need(bundle, kind).root / LEARNED[kind], providers, threads)
     if kind == "onnx":
-        if onnx_file is not None:
-            if _is_gaussian(onnx_file):
-                return GaussianRouter.from_file(onnx_file, providers, threads)
-            return OnnxRouter.from_file(onnx_file, providers, threads)
-        if bundle is None:
-            raise ValueError("the onnx router needs a model bundle with a router model")
-        return OnnxRouter(bundle.model("router"), bundle_router_layout(bundle), providers,
-                          threads, bundle_router_margin(bundle))
-    raise ValueError(f"unknown router {kind!r}; choose local, cloud, periodic, lidar or onnx")
+        return _onnx(onnx_file, bundle, providers, threads)
+    raise ValueError(f"unknown router {kind!r}; choose local, cloud, periodic, lidar or onnx, "
+                     "or an evaluation method: periodicN, lidarXm, periodic-tuned, lidar-tuned, "
+                     "cloud-raw, random, selective-query[@T], oracle, stall-probe, "
+                     f"patient-probe, {', '.join(LEARNED)}")
+
+
+def _need(bundle, kind: str):
+    if bundle is None:
+        raise ValueError(f"the {kind} router needs a model bundle")
+    return bundle
+
+
+def _selective_query(kind: str, bundle, providers, threads: int) -> SelectiveQueryRouter:
+    entry = bundle.manifest["models"]["selective_query"]
+    _, at, value = kind.partition("@")
+    return SelectiveQueryRouter(bundle.model("selective_query"),
+                                float(value) if at else entry.get("threshold", 0.5),
+                                providers, threads)
+
+
+def _onnx(onnx_file, bundle, providers, threads: int) -> Router:
+    if onnx_file is not None:
+        if _is_gaussian(onnx_file):
+            return GaussianRouter.from_file(onnx_file, providers, threads)
+        return OnnxRouter.from_file(onnx_file, providers, threads)
+    if bundle is None:
+        raise ValueError("the onnx router needs a model bundle with a router model")
+    return OnnxRouter(bundle.model("router"), bundle_router_layout(bundle), providers,
+                      threads, bundle_router_margin(bundle))
 
 
 def _is_gaussian(path: str | Path) -> bool:
@@ -559,5 +640,3 @@ def bundle_router_margin(bundle) -> float:
     except (ValueError, TypeError) as e:
         raise BundleError(f"bundle {bundle.root}: the router entry: {e}") from None
 
-
-ROUTERS = ("local", "cloud", "periodic", "lidar", "onnx")

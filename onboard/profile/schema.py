@@ -29,6 +29,7 @@ from pydantic import (
 from firmware_bridge.config import BridgeConfig, MavlinkConfig, VescConfig
 from firmware_bridge.geometry import CarGeometry
 from onboard.cloud.tokens import is_loopback
+from onboard.loop.routers import ROUTERS
 from onboard.sensors.camera_source import TWIN, source_kind
 
 PROFILE_NAME = "car.toml"
@@ -352,7 +353,7 @@ class ModelsConfig(_Model):
 
 
 class RouterConfig(_Model):
-    kind: Literal["local", "cloud", "periodic", "lidar", "onnx"] = Field(
+    kind: Literal[ROUTERS] = Field(
         "local", description='"local", "cloud", "periodic", "lidar" (cloud near obstacles) or '
                              '"onnx" (learned)')
     period: int = Field(5, ge=1, description="periodic router: one cloud step every period steps")

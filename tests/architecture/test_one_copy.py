@@ -96,3 +96,52 @@ def test_a_re_typed_scheduler_is_found():
                ("onboard/sensors/camera.py", 204,
                 "  next_due = max(next_due + self._period, time.monotonic() - self._period)")]
     assert len(schedule_copies(planted)) == 4
+
+
+ROUTER_HOME = "onboard/loop/routers.py"
+ROUTER_CLASSES = re.compile(r"\b(LocalRouter|CloudRouter|PeriodicRouter|LidarProximityRouter|"
+                            r"StallProbeRouter|OracleRouter|RandomRouter|SelectiveQueryRouter|"
+                            r"patient_probe)\(|def make_router\b|"
+                            r"[\[(]\"local\", \"cloud\", \"periodic\"")
+
+
+def router_copies(lines) -> list[str]:
+    return [f"{rel}:{i}: {code.strip()}" for rel, i, code in lines
+            if rel != ROUTER_HOME and ROUTER_CLASSES.search(code)]
+
+
+def test_routers_have_one_factory_and_one_list_of_kinds():
+    """Routers are built by name only in ``onboard.loop.routers.make_router`` (the car, the twin,
+    ``sim eval``, warm starts, benchmarks), and the profile's kinds are listed once
+    (``ROUTERS``): the CLIs' choices and the schema read it."""
+    found = router_copies(source_lines())
+    assert not found, "routers built or listed outside onboard/loop/routers.py:\n" + \
+        "\n".join(found)
+    home = [("elsewhere.py", i, c) for rel, i, c in source_lines() if rel == ROUTER_HOME]
+    assert len(router_copies(home)) >= 8  # the pattern bites on the one copy
+
+
+def test_a_second_router_factory_is_found():
+    planted = [("sim/eval_suite.py", 130, "def make_router(method: str, bundle, cloud, setting):"),
+               ("sim/eval_suite.py", 149, "        return PeriodicRouter(int(method[8:]))"),
+               ("sim/run.py", 80, '   choices=["local", "cloud", "periodic", "lidar", "onnx"],')]
+    assert len(router_copies(planted)) == 3
+
+
+def test_the_one_factory_knows_every_name_sim_eval_runs():
+    from onboard.loop import routers as r
+
+    class Bundle:  # a tuned baseline's record, as tune-baselines writes it
+        manifest = {"baselines": {"periodic": {"method": "periodic7"},
+                                  "lidar": {"method": "lidar1.5m"}}}
+
+    built = {name: r.make_router(name, bundle=Bundle(), cloud=object())
+             for name in ("local", "cloud", "cloud-raw", "periodic2", "periodic10", "random",
+                          "lidar1.5m", "lidar3m", "oracle", "stall-probe", "patient-probe",
+                          "periodic-tuned", "lidar-tuned", "periodic", "lidar")}
+    assert built["periodic10"].period == 10 and built["periodic-tuned"].period == 7
+    assert built["lidar1.5m"].threshold_m == 1.5 and built["lidar-tuned"].threshold_m == 1.5
+    assert built["periodic"].period == 5 and built["lidar"].threshold_m == 2.0
+    assert isinstance(built["cloud-raw"], r.CloudRouter)
+    assert isinstance(built["oracle"], r.OracleRouter)
+    assert built["patient-probe"].patience == r.PATIENT_PROBE["patience"]

@@ -10,6 +10,7 @@ import sys
 
 import pytest
 
+import onboard.loop.routers
 import sim.eval_suite
 from offboard.tune_baselines import family, tune
 
@@ -66,7 +67,7 @@ def test_the_peak_outside_the_first_grid_is_found_and_written(exported_bundle, t
     assert calls[0][2] == [("val_straight", 2000), ("val_s_tight", 2001)]
     written = load_bundle(bundle).manifest["baselines"]["lidar"]
     assert written["method"] == "lidar5m" and written["plan"]["split"] == "validation"
-    assert sim.eval_suite.resolve("lidar-tuned", load_bundle(bundle)) == "lidar5m"
+    assert onboard.loop.routers.resolve_tuned("lidar-tuned", load_bundle(bundle)) == "lidar5m"
 
 
 def test_a_peak_left_on_the_edge_is_said(exported_bundle, tmp_path, monkeypatch):

@@ -110,17 +110,15 @@ def test_a_tuned_baseline_the_bundle_lacks_is_one_clear_line(exported_bundle):
 
 def test_the_rule_references_are_the_routers_their_names_say(exported_bundle):
     from onboard.bundle import load_bundle
-    from onboard.loop.routers import PATIENT_PROBE, StallProbeRouter
-    from sim.eval_suite import Setting, make_router
+    from onboard.loop.routers import PATIENT_PROBE, StallProbeRouter, make_router
 
-    s = Setting(str(exported_bundle), 30, "eval", "none", "deadline", 0.05)
     b = load_bundle(exported_bundle)
-    plain, patient = (make_router(m, b, None, s) for m in ("stall-probe", "patient-probe"))
+    plain, patient = (make_router(m, bundle=b) for m in ("stall-probe", "patient-probe"))
     assert isinstance(plain, StallProbeRouter) and plain.patience == plain.busy_patience == 0
     assert (patient.patience, patient.busy_patience, patient.busy_rate) == \
         tuple(PATIENT_PROBE[k] for k in ("patience", "busy_patience", "busy_rate"))
-    with pytest.raises(ValueError, match="unknown method"):
-        make_router("patient", b, None, s)
+    with pytest.raises(ValueError, match="unknown router"):
+        make_router("patient", bundle=b)
 
 
 def test_by_default_every_method_the_bundle_can_run_and_the_rest_named(exported_bundle,
