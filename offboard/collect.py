@@ -42,6 +42,7 @@ from offboard.dataset import (
     write_episode,
     write_manifest,
 )
+from sim.pool import map_jobs
 
 
 @dataclass(frozen=True)
@@ -246,24 +247,17 @@ def collect(plan: CollectPlan, out: str | Path, workers: int = 1, progress: bool
         bar.update(1)
         bar.set_postfix(frames=manifest["frames"])
 
-    if workers <= 1:
-        _worker_init(plan, str(out), twin_config)
-        try:
-            for job in jobs:
-                finished(_worker_run(job))
-        finally:
-            _WORKER["world"].close()
-            _WORKER.clear()
-    else:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_worker_init,
-                      initargs=(plan, str(out), twin_config)) as pool:
-            for entry in pool.imap_unordered(_worker_run, jobs):
-                finished(entry)
+    for entry in map_jobs(_worker_run, jobs, workers, init=_worker_init,
+                          initargs=(plan, str(out), twin_config), finish=_worker_close,
+                          ordered=False):
+        finished(entry)
     bar.close()
     return manifest
+
+
+def _worker_close() -> None:
+    _WORKER["world"].close()
+    _WORKER.clear()
 
 
 def _check_driver(plan: CollectPlan) -> None:

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sim.pool import map_jobs
+
 POLICIES = ("local", "cloud", "cloud-raw")
 DEFAULT_DENSITIES = ("low", "medium", "high", "crowd")
 COST = {"low": 1.0, "medium": 1.2, "high": 1.5, "crowd": 2.0}  # rough episode cost: longest first
@@ -164,26 +166,19 @@ def run_jobs(bundle_dir: str | Path, jobs: Sequence[Job], routes: str = "eval", 
         bar.close()
         return {row: sorted(v, key=lambda x: x[0]) for row, v in out.items()}
 
-    if workers <= 1:
-        _init(str(bundle_dir), routes, seed, twin_config)
-        try:
-            for job in jobs:
-                done(_run(job))
-        finally:
-            _W["world"].close()
-            _W.clear()
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers, initializer=_init,
-                                          initargs=(str(bundle_dir), routes, seed,
-                                                    twin_config)) as pool:
-            for res in pool.imap_unordered(_run, jobs):
-                done(res)
+    for res in map_jobs(_run, jobs, workers, init=_init,
+                        initargs=(str(bundle_dir), routes, seed, twin_config), finish=_close,
+                        ordered=False):
+        done(res)
     bar.close()
     if sink is not None:
         sink.close()
     return {row: sorted(v, key=lambda x: x[0]) for row, v in out.items()}
+
+
+def _close() -> None:
+    _W["world"].close()
+    _W.clear()
 
 
 # -- figures ---------------------------------------------------------------------------------------

@@ -43,12 +43,12 @@ import os
 import re
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 from onboard.loop.routers import LEARNED, TUNED, make_router
 from sim.args import non_negative_int
+from sim.pool import map_jobs
 
 METHODS = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10",
            "periodic-tuned", "random", "lidar1.5m", "lidar3m", "lidar-tuned", "selective-query",
@@ -269,17 +269,10 @@ def _run(methods: list[str], setting: Setting, pairs, workers: int, progress: bo
         from tqdm import tqdm
 
         bar = tqdm(total=len(jobs), desc="episodes", unit="ep", file=sys.stderr)
-    if workers > 1:
-        with ProcessPoolExecutor(workers) as pool:
-            for r in pool.map(run_one, jobs, chunksize=1):
-                results.append(r)
-                if bar:
-                    bar.update()
-    else:
-        for j in jobs:
-            results.append(run_one(j))
-            if bar:
-                bar.update()
+    for r in map_jobs(run_one, jobs, workers):
+        results.append(r)
+        if bar:
+            bar.update()
     if bar:
         bar.close()
     return [row(m, [r for r in results if r["method"] == m], setting.routes) for m in methods]

@@ -145,3 +145,11 @@ def test_the_one_factory_knows_every_name_sim_eval_runs():
     assert isinstance(built["cloud-raw"], r.CloudRouter)
     assert isinstance(built["oracle"], r.OracleRouter)
     assert built["patient-probe"].patience == r.PATIENT_PROBE["patience"]
+
+
+def test_one_process_pool():
+    """Worker processes are started only by ``sim.pool.map_jobs`` (sim eval, offboard evaluate
+    and collect)."""
+    pools = re.compile(r"ProcessPool|multiprocessing|\.Pool\(|get_context\(")
+    found = sorted({rel for rel, _, code in source_lines() if pools.search(code)})
+    assert found == ["sim/pool.py"], found
