@@ -13,6 +13,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from firmware_bridge.errors import BridgeError
+from firmware_bridge.geometry import DEFAULT_LIMITS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -34,10 +35,14 @@ class _Model(BaseModel):
 
 
 class Limits(_Model):
-    """What the bridge lets through, whatever the agent asks: the last software line of safety."""
+    """What the bridge lets through, whatever the agent asks: the last software line of safety.
+    The range defaults to the car's own (``geometry.DEFAULT_LIMITS``); the slew, acceleration and
+    braking limits are the bridge's, gentler than what the car can do."""
 
-    steering_max_rad: float = Field(0.45, gt=0, le=1.0, description="largest wheel angle, rad")
-    speed_max_mps: float = Field(1.5, gt=0, le=20.0, description="highest forward speed, m/s")
+    steering_max_rad: float = Field(DEFAULT_LIMITS.steering_max_rad, gt=0, le=1.0,
+                                    description="largest wheel angle, rad")
+    speed_max_mps: float = Field(DEFAULT_LIMITS.speed_max_mps, gt=0, le=20.0,
+                                 description="highest forward speed, m/s")
     speed_min_mps: float = Field(
         0.0, le=0.0,
         description="most negative speed, m/s; 0 = no reverse")

@@ -75,6 +75,29 @@ class CarGeometry(BaseModel):
 DEFAULT_GEOMETRY = CarGeometry()
 
 
+class CarLimits(BaseModel):
+    """What the car itself can do, beside its geometry (the defaults: the twin's racecar): the
+    wheel angle and speed a normalised action spans, and how fast each can change. The bridge's
+    safety envelope (``firmware_bridge.config.Limits``) starts from the same range and may be
+    tighter."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    steering_max_rad: float = Field(0.45, gt=0, le=1.0, description="largest wheel angle, rad")
+    speed_max_mps: float = Field(1.5, gt=0, le=20.0, description="highest forward speed, m/s")
+    reverse_max_mps: float = Field(0.0, ge=0, description="highest reverse speed, m/s")
+    steering_rate_rad_s: float = Field(5.0, gt=0, description="servo slew, rad/s")
+    accel_mps2: float = Field(3.0, gt=0, description="speed magnitude growth, m/s^2")
+    decel_mps2: float = Field(6.0, gt=0, description="speed magnitude fall (braking), m/s^2")
+
+    def action_scale(self) -> dict[str, float]:
+        """A bundle manifest's ``action`` entry: what steering and speed 1.0 mean."""
+        return {"steering_max_rad": self.steering_max_rad, "speed_max_mps": self.speed_max_mps}
+
+
+DEFAULT_LIMITS = CarLimits()
+
+
 def curvature(steering_rad, wheelbase_m: float):
     """Bicycle model: the rear axle's path curvature (1/m, + = left) for a wheel angle (a float
     or an array)."""

@@ -28,6 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from firmware_bridge.geometry import DEFAULT_LIMITS
 from offboard.checkpoints import FILES, TrainedModels, load_models
 from offboard.models import ModelConfig, ParamCounts, count_params
 from onboard.bundle import Bundle, BundleError, TensorSpec, write_manifest
@@ -110,7 +111,7 @@ def export_bundle(checkpoints: str | Path, out: str | Path, name: str | None = N
     previous = _previous_manifest(out)
     merged_eval = {**previous.get("evaluation", {}), **(evaluation or {})}
     counts = params_of(models)
-    action = training.pop("action", None) or {"steering_max_rad": 0.45, "speed_max_mps": 1.5}
+    action = training.pop("action", None) or DEFAULT_LIMITS.action_scale()
     c, h, w = models.cfg.embedding_shape
     extra = {
         "params": {"local": counts.local, "cloud": counts.cloud, "cloud_raw": counts.cloud_raw,

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from firmware_bridge.geometry import DEFAULT_LIMITS
 from offboard.checkpoints import FILES, load_checkpoint, preprocessing_from_json, save_checkpoint
 from offboard.dataset import (
     AugmentConfig,
@@ -276,7 +277,7 @@ def train_policies(cfg: TrainConfig) -> dict[str, Any]:
                     "weight": data_weight},
         "versions": {"torch": torch.__version__, "numpy": np.__version__,
                      "python": platform.python_version()},
-        "action": manifest.get("action", {"steering_max_rad": 0.45, "speed_max_mps": 1.5}),
+        "action": manifest.get("action", DEFAULT_LIMITS.action_scale()),
         "device": str(device),
         "phases": previous.get("phases", {}) if cfg.resume else {},
     }

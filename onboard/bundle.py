@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from firmware_bridge.geometry import DEFAULT_LIMITS
+
 FORMAT = "unilcd-bundle/1"
 MODEL_KINDS = ("local_head", "cloud_head", "cloud_raw", "router", "selective_query",
                "router_crossq")
@@ -295,8 +297,8 @@ def load_bundle(root: str | Path, *, check_hashes: bool = True) -> Bundle:
             layout=str(pre.get("layout", "NCHW")),
             channels=str(pre.get("channels", "RGB")),
         ),
-        steering_max_rad=float(action.get("steering_max_rad", 0.45)),
-        speed_max_mps=float(action.get("speed_max_mps", 1.5)),
+        steering_max_rad=float(action.get("steering_max_rad", DEFAULT_LIMITS.steering_max_rad)),
+        speed_max_mps=float(action.get("speed_max_mps", DEFAULT_LIMITS.speed_max_mps)),
         models=models,
         manifest=manifest,
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry, Mount
+from firmware_bridge.geometry import DEFAULT_GEOMETRY, DEFAULT_LIMITS, CarGeometry, Mount
 from onboard.twin.protocol import DENSITIES  # the paper's pedestrian counts, one record
 
 MAX_RESOLUTION = 480
@@ -59,12 +59,12 @@ class LidarConfig:
 class CarConfig:
     """pybullet_data's racecar.urdf, a 1/10 RC car; its body is the geometry record's."""
 
-    max_speed_mps: float = 1.5
-    max_reverse_mps: float = 0.0
-    max_steering_rad: float = 0.45
-    steering_rate_rad_s: float = 5.0  # servo slew
-    accel_mps2: float = 3.0
-    decel_mps2: float = 6.0
+    max_speed_mps: float = DEFAULT_LIMITS.speed_max_mps
+    max_reverse_mps: float = DEFAULT_LIMITS.reverse_max_mps
+    max_steering_rad: float = DEFAULT_LIMITS.steering_max_rad
+    steering_rate_rad_s: float = DEFAULT_LIMITS.steering_rate_rad_s  # servo slew
+    accel_mps2: float = DEFAULT_LIMITS.accel_mps2
+    decel_mps2: float = DEFAULT_LIMITS.decel_mps2
     wheelbase_m: float = DEFAULT_GEOMETRY.wheelbase_m
     track_m: float = DEFAULT_GEOMETRY.track_m
     wheel_radius_m: float = DEFAULT_GEOMETRY.wheel_radius_m

@@ -27,7 +27,7 @@ from collections.abc import Callable
 from typing import Protocol
 
 from firmware_bridge.errors import BridgeError
-from firmware_bridge.geometry import DEFAULT_GEOMETRY
+from firmware_bridge.geometry import DEFAULT_GEOMETRY, DEFAULT_LIMITS
 from firmware_bridge.geometry import yaw_rate as bicycle_yaw_rate
 from firmware_bridge.schedule import Deadlines
 from sim.devices.device import Device
@@ -43,17 +43,23 @@ class TwinPort(Protocol):
     def step(self, cmd: Command) -> VehicleState: ...
 
 
+BUS_TWIN_REVERSE_MPS = 1.5  # the bus twin can reverse, unlike the racecar: kept as it was
+
+
 class KinematicTwin:
     """A bicycle model with slew-limited actuators: a light stand-in for ``TwinWorld``.
 
-    Use it where PyBullet is not wanted (bus tests, quick HIL checks); limits match the twin's
-    default ``CarConfig``.
+    Use it where PyBullet is not wanted (bus tests, quick HIL checks); its limits are the car's
+    (``DEFAULT_LIMITS``, as the twin's ``CarConfig``) except reverse.
     """
 
     def __init__(self, period_s: float = 0.05, wheelbase_m: float = DEFAULT_GEOMETRY.wheelbase_m,
-                 max_speed_mps: float = 1.5, max_reverse_mps: float = 1.5,
-                 max_steering_rad: float = 0.45, steering_rate_rad_s: float = 5.0,
-                 accel_mps2: float = 3.0, decel_mps2: float = 6.0, battery_V: float = 8.0) -> None:
+                 max_speed_mps: float = DEFAULT_LIMITS.speed_max_mps,
+                 max_reverse_mps: float = BUS_TWIN_REVERSE_MPS,
+                 max_steering_rad: float = DEFAULT_LIMITS.steering_max_rad,
+                 steering_rate_rad_s: float = DEFAULT_LIMITS.steering_rate_rad_s,
+                 accel_mps2: float = DEFAULT_LIMITS.accel_mps2,
+                 decel_mps2: float = DEFAULT_LIMITS.decel_mps2, battery_V: float = 8.0) -> None:
         self.period_s = period_s
         self.wheelbase_m, self.battery_V = wheelbase_m, battery_V
         self.max_speed, self.max_reverse, self.max_steer = max_speed_mps, max_reverse_mps, \

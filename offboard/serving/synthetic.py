@@ -19,6 +19,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from firmware_bridge.geometry import DEFAULT_LIMITS
 from onboard.bundle import FORMAT, sha256_file
 
 CLOUD_HEADS = {
@@ -142,7 +143,7 @@ def make_synthetic_bundle(root: str | Path, *, cloud_head: str = "small",
         "name": f"synthetic-{cloud_head}",
         "preprocessing": {"image_size": [h, w], "layout": "NCHW", "channels": "RGB",
                           "scale": 1.0 / 255.0, "mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]},
-        "action": {"steering_max_rad": 0.45, "speed_max_mps": 1.5},
+        "action": DEFAULT_LIMITS.action_scale(),
         "models": models,
         "training": {"note": "synthetic bundle with random weights (offboard.serving.synthetic)",
                      "seed": seed, "cloud_head": cloud_head},

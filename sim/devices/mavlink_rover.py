@@ -52,7 +52,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from pymavlink.mavutil import mode_mapping_rover
 
-from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry
+from firmware_bridge.geometry import DEFAULT_GEOMETRY, DEFAULT_LIMITS, CarGeometry
 from sim.devices.device import Every
 from sim.types import NEUTRAL, Command, Pose2D, VehicleState
 
@@ -128,7 +128,7 @@ class RoverConfig:
 
     sysid: int = 1
     compid: int = 1
-    steering_max_rad: float = 0.45  # wheel angle at full steering stick
+    steering_max_rad: float = DEFAULT_LIMITS.steering_max_rad  # wheel angle at full stick
     # Open-loop throttle (MANUAL, HOLD, disarmed): the speed relaxes toward throttle x
     # full_throttle_mps with time constant throttle_tau_s, so neutral throttle coasts. Fitted to
     # Rover SITL 4.7 (its SIM_Rover: max_speed 20 m/s, max_accel 10 m/s/s): throttle outputs of

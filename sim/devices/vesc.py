@@ -25,6 +25,7 @@ import can
 
 from firmware_bridge import vesc_codec as codec
 from firmware_bridge.can_backend import open_bus
+from firmware_bridge.geometry import DEFAULT_LIMITS
 from sim.devices.device import Every
 from sim.types import Command, VehicleState
 
@@ -42,8 +43,8 @@ class VescDeviceConfig:
     speed_at_full_duty_mps: float = 1.5
     servo_gain: float = -0.75
     servo_offset: float = 0.5
-    steering_max_rad: float = 0.45  # mechanical limit of the steering
-    speed_max_mps: float = 1.5  # current mode: the speed the integrator saturates at
+    steering_max_rad: float = DEFAULT_LIMITS.steering_max_rad  # mechanical limit of the steering
+    speed_max_mps: float = DEFAULT_LIMITS.speed_max_mps  # current mode: the speed the integrator saturates at
     accel_per_amp_mps2: float = 0.3  # current mode: torque -> acceleration of the car
     status_rates_hz: dict[int, float] = field(default_factory=lambda: {
         P.STATUS: 50.0, P.STATUS_4: 10.0, P.STATUS_5: 10.0})

@@ -153,3 +153,41 @@ def test_one_process_pool():
     pools = re.compile(r"ProcessPool|multiprocessing|\.Pool\(|get_context\(")
     found = sorted({rel for rel, _, code in source_lines() if pools.search(code)})
     assert found == ["sim/pool.py"], found
+
+
+LIMIT_NAMES = r"(steering_max_rad|speed_max_mps|max_speed_mps|max_steering_rad|max_reverse_mps)"
+# a default typed: `name: float = 1.5`, `name: float = Field(0.45`, `"name": 0.45`, `get("name", 1.5`
+LIMIT_TYPED = re.compile(LIMIT_NAMES + r"(?::\s*float\s*=\s*(?:Field\()?|[\"']\s*[:,]\s*)\d+\.\d+")
+# the bridge envelope's upper bound, lifted for a step test: not a car default
+LIMIT_OVERRIDES = {"calib/stepdrive.py"}
+
+
+def limit_copies(lines) -> list[str]:
+    return [f"{rel}:{i}: {code.strip()}" for rel, i, code in lines
+            if rel != HOME and rel not in LIMIT_OVERRIDES and LIMIT_TYPED.search(code)]
+
+
+def test_the_car_limits_are_typed_once():
+    """The car's speed and steering range (and its slew, acceleration, braking) are
+    ``firmware_bridge.geometry.CarLimits``, beside the geometry; the bridge's envelope, the
+    twin's CarConfig, the bus twin, the mock devices and the bundle's action scale read it."""
+    found = limit_copies(source_lines())
+    assert not found, "car limits typed outside firmware_bridge/geometry.py:\n" + "\n".join(found)
+    from firmware_bridge.config import Limits
+    from firmware_bridge.geometry import DEFAULT_LIMITS
+    from sim.config import CarConfig
+
+    car = CarConfig()
+    assert (Limits().steering_max_rad, Limits().speed_max_mps) == \
+        (car.max_steering_rad, car.max_speed_mps) == \
+        (DEFAULT_LIMITS.steering_max_rad, DEFAULT_LIMITS.speed_max_mps)
+    assert (car.accel_mps2, car.decel_mps2, car.steering_rate_rad_s) == \
+        (DEFAULT_LIMITS.accel_mps2, DEFAULT_LIMITS.decel_mps2, DEFAULT_LIMITS.steering_rate_rad_s)
+
+
+def test_a_re_typed_limit_is_found():
+    planted = [("sim/config.py", 62, "    max_speed_mps: float = 1.5"),
+               ("onboard/bundle.py", 298, '  steering_max_rad=float(action.get("steering_max_rad", 0.45)),'),
+               ("offboard/train.py", 279, '"action": {"steering_max_rad": 0.45, "speed_max_mps": 1.5}'),
+               ("sim/serve.py", 54, "     max_speed_mps: float = 1.5, max_reverse_mps: float = 1.5,")]
+    assert len(limit_copies(planted)) == 4
