@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def main() -> None:
+    from sim.conditions import SIM_RUN_DEADLINE_MS
     from sim.demo import Processes, start_cloud, start_twin, write_twin_profile
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -31,7 +32,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=5.0)
     ap.add_argument("--density", default="high")
     ap.add_argument("--latency", default="const:0.08")
-    ap.add_argument("--deadline-ms", type=float, default=30.0)
+    ap.add_argument("--deadline-ms", type=float, default=SIM_RUN_DEADLINE_MS)
     ap.add_argument("--eval-episodes", type=int, default=4)
     ap.add_argument("--rewards", default="onboard,privileged")
     ap.add_argument("--out", default=None)

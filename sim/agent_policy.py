@@ -23,6 +23,7 @@ from onboard.loop.safety import SafetySupervisor, SupervisorConfig
 from onboard.score.energy import EnergyModel
 from onboard.score.metrics import Decision
 from onboard.types import NEUTRAL, Command
+from sim.conditions import SIM_RUN_DEADLINE_MS
 from sim.types import Observation
 
 BUNDLE_POLICIES = {  # --policy -> (router, payload, supervisor)
@@ -59,7 +60,7 @@ class AgentPolicy:
 
     def __init__(self, bundle_dir: str | Path, router="local", payload: str = "embedding",
                  supervisor: bool = True, latency: str = "none", mode: str = "blocking",
-                 deadline_s: float = 0.03, seed: int = 0, period: int = 5,
+                 deadline_s: float = SIM_RUN_DEADLINE_MS / 1e3, seed: int = 0, period: int = 5,
                  lidar_threshold_m: float = 2.0, history: int = 4, name: str | None = None,
                  supervisor_config: SupervisorConfig | None = None,
                  energy: EnergyModel | None = None) -> None:

@@ -27,6 +27,10 @@ WIFI_TRACE = DATA / "wifi_rtt.txt"
 WIFI_PERCENTILES = ((0.0, 1.0), (0.5, 3.0), (0.9, 20.0), (0.99, 250.0), (0.999, 600.0))
 WIRED_AND_SERVER_MS = 2.0
 CAR_PERIOD_S = 0.05
+# `sim run`'s, `sim hil-bench`'s, bench_finetune's and AgentPolicy's own cloud deadline,
+# deliberately tighter than a car profile's (onboard.profile.schema.DEFAULT_DEADLINE_MS): their
+# recorded figures used it. The named conditions above use the car's period.
+SIM_RUN_DEADLINE_MS = 30.0
 
 
 @dataclass(frozen=True)

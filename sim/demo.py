@@ -23,6 +23,7 @@ from pathlib import Path
 
 from onboard.loop.routers import ROUTERS
 from sim.args import non_negative_int
+from sim.conditions import CAR_PERIOD_S
 
 DEMO_ROUTERS = ROUTERS
 # Crowd, where the routers differ (at High the local head alone reaches nearly every goal); the
@@ -114,7 +115,7 @@ def start_twin(procs: Processes, vehicle: str, routes: str, density: str,
 
 def write_twin_profile(path: Path, vehicle: str, bus: str, link: str, models: str,
                        cloud: str, lockstep: bool = True, supervisor: bool = True,
-                       deadline_ms: float = 50.0, latency: str = "none") -> Path:
+                       deadline_ms: float = CAR_PERIOD_S * 1e3, latency: str = "none") -> Path:
     """A twin car profile pointing at the processes just started (the cloud deadline is the
     car's period, as in the evaluation's conditions; ``latency`` is emulated on the car's real
     link, wall clock)."""

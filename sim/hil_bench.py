@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from onboard.loop.routers import ROUTERS
+from sim.conditions import SIM_RUN_DEADLINE_MS
 from sim.demo import Processes, start_cloud, start_twin, write_twin_profile
 
 
@@ -71,7 +72,7 @@ def register(sub) -> None:
     p.add_argument("--router", default="periodic",
                    choices=ROUTERS)
     p.add_argument("--period", type=int, default=2, help="periodic router: cloud every N ticks")
-    p.add_argument("--deadline-ms", type=float, default=30.0)
+    p.add_argument("--deadline-ms", type=float, default=SIM_RUN_DEADLINE_MS)
     p.add_argument("--seconds", type=float, default=20.0, help="measured seconds")
     p.add_argument("--warmup", type=float, default=1.0,
                    help="seconds run first and not measured (connections, caches)")

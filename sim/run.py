@@ -13,6 +13,7 @@ import sys
 
 from onboard.loop.routers import ROUTERS
 from sim.args import add_world_args, non_negative_int, pedestrians_of, world_config
+from sim.conditions import SIM_RUN_DEADLINE_MS
 
 POLICIES = ("expert", "local", "cloud", "cloud-raw", "agent")
 
@@ -84,7 +85,7 @@ def register(sub) -> None:
     run.add_argument("--cloud-mode", choices=["blocking", "deadline"], default="blocking",
                      help="blocking: the paper's (hold the previous command until the reply); "
                           "deadline: wait at most --deadline-ms, else act locally")
-    run.add_argument("--deadline-ms", type=float, default=30.0)
+    run.add_argument("--deadline-ms", type=float, default=SIM_RUN_DEADLINE_MS)
     run.add_argument("--no-supervisor", action="store_true",
                      help="--policy agent without the LiDAR safety supervisor")
     run.add_argument("--episodes", type=non_negative_int, default=6)

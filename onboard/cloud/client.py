@@ -49,6 +49,7 @@ from onboard.cloud.netem import NetworkEmulator
 from onboard.cloud.oip import open_inference_grpc_pb2 as pb
 from onboard.cloud.oip import open_inference_grpc_pb2_grpc as pb_grpc
 from onboard.cloud.tokens import is_loopback, read_tokens
+from onboard.profile.schema import DEFAULT_DEADLINE_MS
 
 _GRPC_PREFIX = 5  # compressed flag + 4-byte length in front of every gRPC message
 _WIRE = {"FP16": np.dtype("<f2"), "FP32": np.dtype("<f4")}
@@ -174,7 +175,7 @@ class CloudClient:
                  input_name: str | None = None, fp16: bool = True,
                  token: str | None = None, token_file: str | Path | None = None,
                  tls: bool = False, tls_ca: str | Path | None = None,
-                 tls_server_name: str | None = None, default_deadline_s: float = 0.1,
+                 tls_server_name: str | None = None, default_deadline_s: float = DEFAULT_DEADLINE_MS / 1e3,
                  breaker_failures: int = 5, breaker_open_s: float = 0.5,
                  max_backoff_s: float = 5.0, max_in_flight: int = 4,
                  cancel_superseded: bool = True, emulate: NetworkEmulator | None = None,

@@ -35,6 +35,7 @@ from onboard.cloud.link import CloudLink
 from onboard.inference import OnnxModel
 from onboard.loop.routers import History, Router, RouterInput, StallClock
 from onboard.loop.safety import SafetySupervisor, Verdict
+from onboard.profile.schema import DEFAULT_DEADLINE_MS
 from onboard.score.metrics import NOMINAL_LOCAL_S, Decision
 from onboard.types import NEUTRAL, Command, LaserScan
 
@@ -44,7 +45,7 @@ MODES = ("deadline", "blocking", "sync")
 @dataclass(frozen=True)
 class AgentConfig:
     mode: str = "deadline"  # "deadline" | "blocking" | "sync"
-    deadline_s: float = 0.030
+    deadline_s: float = DEFAULT_DEADLINE_MS / 1e3
     blocking_timeout_s: float = 2.0
     history: int = 4
     measure_time: bool = False  # decision and wait times from the wall clock, not the model

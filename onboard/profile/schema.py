@@ -258,6 +258,9 @@ def _host_port(value: str, example: str) -> str:
     return value
 
 
+DEFAULT_DEADLINE_MS = 150.0  # the cloud deadline: a reply later than this is not used
+
+
 class CloudConfig(_Model):
     """The offboard cloud head: address, credentials, deadline and the network profile."""
 
@@ -267,7 +270,7 @@ class CloudConfig(_Model):
     tls: bool = Field(False, description="use TLS with the system's roots (implied by tls_ca)")
     tls_ca: ProfilePath | None = Field(None, description="PEM file of the CA that signed the "
                                                          "server; turns TLS on")
-    deadline_ms: float = Field(150.0, gt=0, le=60000,
+    deadline_ms: float = Field(DEFAULT_DEADLINE_MS, gt=0, le=60000,
                                description="a cloud reply later than this is not used")
     mode: Literal["deadline", "blocking"] = Field(
         "deadline", description='"deadline" (act locally when the reply misses deadline_ms) or '

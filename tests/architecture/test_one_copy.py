@@ -191,3 +191,35 @@ def test_a_re_typed_limit_is_found():
                ("offboard/train.py", 279, '"action": {"steering_max_rad": 0.45, "speed_max_mps": 1.5}'),
                ("sim/serve.py", 54, "     max_speed_mps: float = 1.5, max_reverse_mps: float = 1.5,")]
     assert len(limit_copies(planted)) == 4
+
+
+DEADLINE_TYPED = re.compile(r"deadline\w*\s*(?::\s*float\s*)?=\s*(?:Field\()?\d|"
+                            r"deadline[-\w]*[\"'][^\n]*default=\d", re.I)
+DEADLINE_SETTINGS = {  # the one default, and the one experiment setting that states its own
+    ("onboard/profile/schema.py", "DEFAULT_DEADLINE_MS = 150.0"),
+    ("sim/conditions.py", "SIM_RUN_DEADLINE_MS = 30.0"),
+}
+
+
+def deadline_copies(lines) -> list[str]:
+    return [f"{rel}:{i}: {code.strip()}" for rel, i, code in lines
+            if DEADLINE_TYPED.search(code) and (rel, code.strip()) not in DEADLINE_SETTINGS]
+
+
+def test_the_cloud_deadline_default_is_typed_once():
+    """A car profile's cloud deadline (``DEFAULT_DEADLINE_MS``) is the agent's and the client's
+    default too; `sim run`/`hil-bench`/AgentPolicy's 30 ms is one named setting
+    (``sim.conditions.SIM_RUN_DEADLINE_MS``); the evaluation's conditions use the car's period."""
+    found = deadline_copies(source_lines())
+    assert not found, "cloud deadlines typed outside their two settings:\n" + "\n".join(found)
+    lines = [(rel, code.strip()) for rel, _, code in source_lines()]
+    assert set(lines) >= DEADLINE_SETTINGS
+
+
+def test_a_re_typed_deadline_is_found():
+    planted = [("onboard/loop/agent.py", 47, "    deadline_s: float = 0.030"),
+               ("onboard/profile/schema.py", 270, "    deadline_ms: float = Field(150.0, gt=0,"),
+               ("sim/run.py", 87, '    run.add_argument("--deadline-ms", type=float, default=30.0)'),
+               ("onboard/cloud/client.py", 177, "    default_deadline_s: float = 0.1,"),
+               ("sim/demo.py", 117, "      deadline_ms: float = 50.0, latency: str = \"none\")")]
+    assert len(deadline_copies(planted)) == 5
