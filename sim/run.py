@@ -11,7 +11,9 @@ import argparse
 import json
 import sys
 
+from onboard.loop.routers import ROUTERS
 from sim.args import add_world_args, non_negative_int, pedestrians_of, world_config
+from sim.conditions import SIM_RUN_DEADLINE_MS
 
 POLICIES = ("expert", "local", "cloud", "cloud-raw", "agent")
 
@@ -77,13 +79,13 @@ def register(sub) -> None:
                      help="emulated cloud latency in simulated time, e.g. gaussian:0.5,0.1 (the "
                           "paper's), pareto, trace:FILE; default none (the policies' own quality)")
     run.add_argument("--router", default="periodic",
-                     choices=["local", "cloud", "periodic", "lidar", "onnx"],
+                     choices=ROUTERS,
                      help="the router of --policy agent")
     run.add_argument("--period", type=int, default=5, help="period of the periodic router")
     run.add_argument("--cloud-mode", choices=["blocking", "deadline"], default="blocking",
                      help="blocking: the paper's (hold the previous command until the reply); "
                           "deadline: wait at most --deadline-ms, else act locally")
-    run.add_argument("--deadline-ms", type=float, default=30.0)
+    run.add_argument("--deadline-ms", type=float, default=SIM_RUN_DEADLINE_MS)
     run.add_argument("--no-supervisor", action="store_true",
                      help="--policy agent without the LiDAR safety supervisor")
     run.add_argument("--episodes", type=non_negative_int, default=6)

@@ -29,6 +29,7 @@ from pydantic import (
 from firmware_bridge.config import BridgeConfig, MavlinkConfig, VescConfig
 from firmware_bridge.geometry import CarGeometry
 from onboard.cloud.tokens import is_loopback
+from onboard.loop.routers import ROUTERS
 from onboard.sensors.camera_source import TWIN, source_kind
 
 PROFILE_NAME = "car.toml"
@@ -257,6 +258,9 @@ def _host_port(value: str, example: str) -> str:
     return value
 
 
+DEFAULT_DEADLINE_MS = 150.0  # the cloud deadline: a reply later than this is not used
+
+
 class CloudConfig(_Model):
     """The offboard cloud head: address, credentials, deadline and the network profile."""
 
@@ -266,7 +270,7 @@ class CloudConfig(_Model):
     tls: bool = Field(False, description="use TLS with the system's roots (implied by tls_ca)")
     tls_ca: ProfilePath | None = Field(None, description="PEM file of the CA that signed the "
                                                          "server; turns TLS on")
-    deadline_ms: float = Field(150.0, gt=0, le=60000,
+    deadline_ms: float = Field(DEFAULT_DEADLINE_MS, gt=0, le=60000,
                                description="a cloud reply later than this is not used")
     mode: Literal["deadline", "blocking"] = Field(
         "deadline", description='"deadline" (act locally when the reply misses deadline_ms) or '
@@ -352,7 +356,7 @@ class ModelsConfig(_Model):
 
 
 class RouterConfig(_Model):
-    kind: Literal["local", "cloud", "periodic", "lidar", "onnx"] = Field(
+    kind: Literal[ROUTERS] = Field(
         "local", description='"local", "cloud", "periodic", "lidar" (cloud near obstacles) or '
                              '"onnx" (learned)')
     period: int = Field(5, ge=1, description="periodic router: one cloud step every period steps")
