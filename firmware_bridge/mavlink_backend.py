@@ -431,41 +431,32 @@ class MavlinkLink:
             missing = [n for n in names if got[n] is None]
             if not missing:
                 break
-            with self._ack_cond:
-                for n in missing:
-                    self._params.pop(n, None)
-            for n in missing:
-                self._send(lambda mav, n=n: mav.param_request_read_send(
-                    self.target_system, self.target_component, n.encode(), -1))
-            deadline = self._clock() + self.cfg.ack_timeout_s
-            with self._ack_cond:
-                while any(n not in self._params for n in missing):
-                    left = deadline - self._clock()
-                    if left <= 0:
-                        break
-                    self._ack_cond.wait(left)
-                for n in missing:
-                    got[n] = self._params.get(n)
+            got |= self._param_exchange({n: lambda mav, n=n: mav.param_request_read_send(
+                self.target_system, self.target_component, n.encode(), -1) for n in missing})
         return got
 
     def set_param(self, name: str, value: float) -> float | None:
         """PARAM_SET and return the value the vehicle echoes (None: no PARAM_VALUE came)."""
-        return self._param_exchange(name, lambda mav: mav.param_set_send(
+        return self._param_exchange({name: lambda mav: mav.param_set_send(
             self.target_system, self.target_component, name.encode(), float(value),
-            mavlink.MAV_PARAM_TYPE_REAL32))
+            mavlink.MAV_PARAM_TYPE_REAL32)})[name]
 
-    def _param_exchange(self, name: str, send) -> float | None:
+    def _param_exchange(self, sends: dict) -> dict[str, float | None]:
+        """Send each name's request at once, then wait (one ack timeout in all) for their
+        PARAM_VALUEs; a name that got none maps to None."""
         with self._ack_cond:
-            self._params.pop(name, None)
-        self._send(send)
+            for n in sends:
+                self._params.pop(n, None)
+        for send in sends.values():
+            self._send(send)
         deadline = self._clock() + self.cfg.ack_timeout_s
         with self._ack_cond:
-            while name not in self._params:
+            while any(n not in self._params for n in sends):
                 left = deadline - self._clock()
                 if left <= 0:
-                    return None
+                    break
                 self._ack_cond.wait(left)
-            return self._params[name]
+            return {n: self._params.get(n) for n in sends}
 
     def _request_streams(self) -> None:
         fast, slow = 1e6 / self.cfg.telemetry_hz, 1e6 / self.cfg.battery_hz

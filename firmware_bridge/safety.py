@@ -92,14 +92,17 @@ class OverspeedMonitor:
         recent = max((v for _, v in self._commands), default=0.0)
         return min(self.limit_mps, recent) + self.guard.margin_mps
 
+    def fresh(self, now: float, speed_mps: float | None, speed_t: float | None) -> bool:
+        """A reading young enough to judge (``stale_s``)."""
+        return speed_mps is not None and speed_t is not None and now - speed_t <= self.guard.stale_s
+
     def update(self, now: float, command_mps: float, speed_mps: float | None,
                speed_t: float | None) -> str | None:
         """Feed one sender tick; returns the reason to trip, or None."""
         self._commands.append((now, abs(command_mps)))
         bound = self.bound(now)
-        fresh = speed_mps is not None and speed_t is not None and \
-            now - speed_t <= self.guard.stale_s
-        if not self.guard.enabled or not fresh or abs(speed_mps) <= bound:
+        if not self.guard.enabled or not self.fresh(now, speed_mps, speed_t) or \
+                abs(speed_mps) <= bound:
             self._over_since = None
             return None
         if self._over_since is None:
@@ -111,13 +114,14 @@ class OverspeedMonitor:
         return (f"overspeed: measured {abs(speed_mps):.2f} m/s for {held:.2f} s, above "
                 f"{what} + margin ({bound:.2f} m/s)")
 
-    def reset(self, now: float | None = None, speed_mps: float | None = None) -> None:
-        """Forget the past; with ``speed_mps`` (the car's speed when armed), that speed counts
-        as a command of ``now``: a car still rolling when armed (pushed, or coasting after its
-        last driver died) may slow down over the window without tripping."""
+    def reset(self, now: float | None = None, speed_mps: float | None = None,
+              speed_t: float | None = None) -> None:
+        """Forget the past; with a fresh ``speed_mps`` (the car's speed when armed), that speed
+        counts as a command of ``now``: a car still rolling when armed (pushed, or coasting after
+        its last driver died) may slow down over the window without tripping."""
         self._commands.clear()
         self._over_since = None
-        if now is not None and speed_mps is not None:
+        if now is not None and self.fresh(now, speed_mps, speed_t):
             self._commands.append((now, abs(speed_mps)))
 
 
@@ -230,9 +234,7 @@ class SafeVehicle:
             self._needs_arm = False
             self._disarm_pending = False
             self._watchdog_tripped = False
-            now = self._clock()
-            fresh = st.speed_t is not None and now - st.speed_t <= self.cfg.overspeed.stale_s
-            self._overspeed.reset(now, st.speed_mps if fresh else None)
+            self._overspeed.reset(self._clock(), st.speed_mps, st.speed_t)
 
     def disarm(self) -> None:
         with self._lock:

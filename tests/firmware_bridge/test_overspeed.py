@@ -186,7 +186,7 @@ def test_a_car_still_rolling_when_armed_may_slow_down(seed):
     n = int(GUARD.window_s / DT)
     speeds = v0 * np.exp(-DT * np.arange(n) / rng.uniform(0.5, 2.0))
     m = OverspeedMonitor(GUARD, LIMITS)
-    m.reset(0.0, v0)
+    m.reset(0.0, v0, 0.0)  # armed at t = 0 with a fresh reading of v0
     assert all(m.update(k * DT, 0.0, v, k * DT) is None for k, v in enumerate(speeds))
     m = OverspeedMonitor(GUARD, LIMITS)  # without the speed at arming it would trip
     assert any(m.update(k * DT, 0.0, v, k * DT) for k, v in enumerate(speeds))
