@@ -15,6 +15,22 @@ import json
 import numpy as np
 
 
+def record_frames(n: int = 200) -> list:
+    """One episode's first ``n`` observations at High, gently weaving at 1 m/s."""
+    from onboard.types import Command
+    from sim.routes import load_routes
+    from sim.world import TwinWorld
+
+    world = TwinWorld()
+    obs = world.reset(0, load_routes("eval")[0], 30)
+    frames = []
+    for k in range(n):
+        frames.append(obs)
+        obs = world.step(Command(0.05 * np.sin(k / 10), 1.0)).obs
+    world.close()
+    return frames
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default="models/default")
@@ -28,17 +44,8 @@ def main() -> None:
     from onboard.loop.routers import make_router
     from onboard.loop.safety import SafetySupervisor
     from onboard.loop.schedule import Profiler
-    from onboard.types import Command
-    from sim.routes import load_routes
-    from sim.world import TwinWorld
 
-    world = TwinWorld()
-    obs = world.reset(0, load_routes("eval")[0], 30)
-    frames = []
-    for k in range(200):
-        frames.append(obs)
-        obs = world.step(Command(0.05 * np.sin(k / 10), 1.0)).obs
-    world.close()
+    frames = record_frames()
     bundle = load_bundle(args.models)
     cloud = EmulatedCloud(OnnxModel.load(bundle.model("cloud_head")))
     agent = Agent(bundle, make_router("lidar", lidar_threshold_m=2.0), cloud, SafetySupervisor())

@@ -114,7 +114,7 @@ def record_episode(world: Any, plan: CollectPlan, job: dict[str, Any], routes: d
     """Drive one expert episode; returns the arrays and the episode's manifest entry."""
     from sim.config import pedestrian_count
     from sim.expert import Expert
-    from sim.runner import run_episode
+    from sim.runner import run_policy_episode
 
     car = world.cfg.car
     expert = Expert()
@@ -130,7 +130,8 @@ def record_episode(world: Any, plan: CollectPlan, job: dict[str, Any], routes: d
     learner_ticks = [0]
     tick = [0]
 
-    def on_step(obs: Any, decision: Any, result: Any) -> None:
+    def on_step(ep: Any) -> None:
+        obs = ep.previous  # what the expert decided on
         k = tick[0]
         tick[0] += 1
         learner_ticks[0] += policy.learner_drove
@@ -142,14 +143,15 @@ def record_episode(world: Any, plan: CollectPlan, job: dict[str, Any], routes: d
         rows["actions"].append((np.clip(label.steering_rad / car.max_steering_rad, -1, 1),
                                 np.clip(label.speed_mps / car.max_speed_mps, 0, 1)))
         rows["ranges"].append(obs.scan.ranges)
-        p = obs.truth.pose
+        p = obs.truth
         rows["poses"].append((p.x, p.y, p.yaw))
-        rows["speeds"].append(obs.truth.speed_mps)
+        rows["speeds"].append(p.speed_mps)
         rows["t"].append(obs.t)
         rows["blocked"].append(expert_blocked(expert))
 
     peds = pedestrian_count(job["density"], None)
-    rec = run_episode(world, policy, routes[job["route"]], job["seed"], peds, on_step=on_step)
+    rec = run_policy_episode(world, policy, routes[job["route"]], job["seed"], peds,
+                             on_step=on_step)
     arrays = {k: np.asarray(v) for k, v in rows.items()}
     m = rec.to_json()
     entry = {**job, "pedestrians": peds, "steps": len(arrays["images"]), "ticks": rec.steps,

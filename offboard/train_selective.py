@@ -37,7 +37,7 @@ def collect(models: str, episodes: int, densities: tuple[str, ...], cloud_p: flo
             env.reset(seed=seed + ep)
             done = False
             while not done:
-                o = env._obs
+                o = env.ports.obs
                 ri = env.agent.observe(o.t, o.image.rgb, o.goal, o.scan)
                 a_cloud = env.agent.cloud.answer(ri.embedding, ri.goal)
                 xs.append(np.concatenate([ri.features, ri.local_action]))

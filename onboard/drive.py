@@ -121,9 +121,10 @@ def drive_episodes(loop, ports, route: str | None, args, stop: threading.Event, 
     """Lockstep twin: the planned episodes (``route``, else every route of the twin in turn),
     each through ``ControlLoop.tick``."""
     from onboard.loop.episodes import (
-        drive_twin_episode,
+        LoopDriver,
         episode_plan,
         progress_printer,
+        run_episode,
         summarize_outcomes,
         write_trajectories,
     )
@@ -133,8 +134,9 @@ def drive_episodes(loop, ports, route: str | None, args, stop: threading.Event, 
     pedestrians = args.pedestrians if args.pedestrians is not None else welcome.pedestrians
     report = progress_printer(loop.agent.router.name)
     outcomes = []
+    driver = LoopDriver(loop)
     for route, seed in episode_plan(routes, args.episodes or 6, args.seed):
-        outcomes.append(drive_twin_episode(loop, ports, route, seed, pedestrians, stop))
+        outcomes.append(run_episode(ports, driver, route, seed, pedestrians, stop=stop))
         report(outcomes[-1])
         if stop.is_set():
             break

@@ -17,41 +17,21 @@ from onboard.bundle import load_bundle
 from onboard.cloud.link import EmulatedCloud
 from onboard.inference import OnnxModel
 from onboard.loop.agent import Agent, AgentConfig
-from onboard.loop.control import ControlLoop, DirectVehicle, Snapshot
+from onboard.loop.control import ControlLoop
+from onboard.loop.episodes import LoopDriver
 from onboard.loop.routers import make_router
 from onboard.loop.safety import SafetySupervisor, SupervisorConfig
 from onboard.score.energy import EnergyModel
 from onboard.score.metrics import Decision
-from onboard.types import NEUTRAL, Command
 from sim.conditions import SIM_RUN_DEADLINE_MS
 from sim.types import Observation
+from sim.world_ports import CommandSink, WorldPorts
 
 BUNDLE_POLICIES = {  # --policy -> (router, payload, supervisor)
     "local": ("local", "embedding", False),
     "cloud": ("cloud", "embedding", False),
     "cloud-raw": ("cloud", "image", False),
 }
-
-
-class ObservationPorts:
-    """The twin's observation of this tick, as the control loop's ports (in-process)."""
-
-    def __init__(self) -> None:
-        self.obs: Observation | None = None
-
-    def read(self, now: float) -> Snapshot:
-        o = self.obs
-        return Snapshot(o.image, o.scan, o.odom.speed_mps, o.odom.t, o.goal, pose=o.odom.pose)
-
-
-class CommandSink(DirectVehicle):
-    """The loop's vehicle: keeps the command for the runner, which steps the world with it."""
-
-    def __init__(self) -> None:
-        self.last: Command = NEUTRAL
-
-    def command(self, steering_rad: float, speed_mps: float) -> None:
-        self.last = Command(steering_rad, speed_mps)
 
 
 class AgentPolicy:
@@ -63,7 +43,7 @@ class AgentPolicy:
                  deadline_s: float = SIM_RUN_DEADLINE_MS / 1e3, seed: int = 0, period: int = 5,
                  lidar_threshold_m: float = 2.0, history: int = 4, name: str | None = None,
                  supervisor_config: SupervisorConfig | None = None,
-                 energy: EnergyModel | None = None) -> None:
+                 energy: EnergyModel | None = None, measure_time: bool = False) -> None:
         self.bundle = load_bundle(bundle_dir)
         kind = "cloud_head" if payload == "embedding" else "cloud_raw"
         cloud = None
@@ -78,10 +58,15 @@ class AgentPolicy:
         self.agent = Agent(
             self.bundle, router, cloud,
             SafetySupervisor(supervisor_config) if supervisor else None,
-            AgentConfig(mode=mode, deadline_s=deadline_s, history=history))
+            AgentConfig(mode=mode, deadline_s=deadline_s, history=history,
+                        measure_time=measure_time))
+        self.measure_time = measure_time
         self.energy = energy or EnergyModel()
-        self.ports, self.vehicle = ObservationPorts(), CommandSink()
+        self.ports, self.vehicle = WorldPorts(), CommandSink()
         self.loop = ControlLoop(self.agent, self.ports, self.vehicle, energy=self.energy)
+        # the one episode loop drives this loop; its network draws are seeded per episode
+        self.driver = LoopDriver(self.loop, agent_seed=lambda _: self._next_episode(),
+                                 fail_on_error=True)
         self.name = name or f"agent:{self.agent.router.name}"
         self.payload_bytes = cloud.bytes_per_request if cloud else 0
         self.seed = seed
@@ -93,25 +78,24 @@ class AgentPolicy:
         alone (an evaluation worker can then run any episode and get the same draws)."""
         self.seed, self._episode = seed, 0
 
-    def reset(self, world) -> None:
-        """Per episode; the network delays are seeded by (seed, episode number)."""
-        self.agent.reset(seed=self.seed * 100003 + self._episode)
-        self.loop.reset_episode()
+    def _next_episode(self) -> int:
+        """The agent's seed for the next episode: (seed, episode number), whatever route and
+        seed the episode has, so that an evaluation worker can run any episode alone."""
         self._episode += 1
         self._k = 0
+        return self.seed * 100003 + self._episode - 1
+
+    def reset(self, world) -> None:
+        """Per episode, when this agent rides along in another driver's episode (``offboard
+        collect``'s learner); its own episodes go through ``driver``."""
+        self.driver.reset(0)
 
     def act(self, obs: Observation) -> Decision:
-        if obs.image is None:
-            raise ValueError("the agent needs camera frames (the twin was built with render=False)")
+        """One tick on ``obs`` (nested in another driver's episode)."""
         self.ports.obs = obs
-        errors = self.loop.counts["errors"]
-        out = self.loop.tick(self._k, obs.t)
+        decision = self.driver.act(self._k, obs.t)
         self._k += 1
-        if self.loop.counts["errors"] > errors:  # on a car the loop stops and goes on; here,
-            raise RuntimeError(f"the agent failed: {self.loop.last_error}")  # fail loudly
-        if out is None:
-            return Decision(self.vehicle.last, new_decision=False, source="stale")
-        return out.decision()
+        return decision
 
 
 def make_bundle_policy(kind: str, bundle_dir: str | Path, latency: str = "none", seed: int = 0,

@@ -148,7 +148,7 @@ def run_one(job: tuple[str, Setting, str, int]) -> dict:
 
     from sim.config import TwinConfig
     from sim.routes import load_routes
-    from sim.runner import run_episode
+    from sim.runner import run_policy_episode
     from sim.world import TwinWorld
 
     method, setting, route_name, seed = job
@@ -158,7 +158,7 @@ def run_one(job: tuple[str, Setting, str, int]) -> dict:
     route = {r.name: r for r in load_routes(setting.routes)}[route_name]
     policy = _policy(method, setting)
     policy.seed_episodes(seed)
-    rec = run_episode(_WORLDS[lidar], policy, route, seed, setting.pedestrians)
+    rec = run_policy_episode(_WORLDS[lidar], policy, route, seed, setting.pedestrians)
     return {"method": method, "route": route_name, "seed": seed, "reason": rec.reason,
             "steps": rec.steps, "sim_time_s": rec.sim_time_s, **asdict(rec.stats)}
 

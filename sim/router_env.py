@@ -41,15 +41,16 @@ from onboard.inference import OnnxModel
 from onboard.learn.reward import ENERGY_CAPS, energy_cap_J, step_reward
 from onboard.loop.agent import Agent, AgentConfig
 from onboard.loop.control import ControlLoop
+from onboard.loop.episodes import Episode, LoopDriver
 from onboard.loop.routers import ExternalRouter, Hysteresis, ObservationLayout
 from onboard.loop.safety import SafetySupervisor
 from onboard.score.energy import EnergyModel
 from onboard.score.metrics import episode_metrics
-from sim.agent_policy import CommandSink, ObservationPorts
 from sim.conditions import condition
 from sim.config import DENSITIES, TwinConfig
 from sim.routes import load_routes
 from sim.world import TwinWorld
+from sim.world_ports import CommandSink, WorldPorts
 
 
 @dataclass(frozen=True)
@@ -108,8 +109,9 @@ class RouterEnv(gym.Env):
         self.agent = Agent(self.bundle, self.router, cloud,
                            SafetySupervisor() if cfg.supervisor else None,
                            AgentConfig(mode=mode, deadline_s=deadline_s, history=cfg.history))
-        self.ports, self.vehicle = ObservationPorts(), CommandSink()
+        self.ports, self.vehicle = WorldPorts(), CommandSink()
         self.loop = ControlLoop(self.agent, self.ports, self.vehicle, energy=cfg.energy)
+        self.driver = LoopDriver(self.loop, fail_on_error=True)
         features = self.bundle.model("local_head").output("router_features").shape[-1]
         self.layout = ObservationLayout(features, cfg.history, True, cfg.network, cfg.stall)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.layout.width,),
@@ -122,11 +124,11 @@ class RouterEnv(gym.Env):
         self.world = TwinWorld(replace(TwinConfig(), max_steps=cfg.max_steps,
                                        lidar_scans=cfg.supervisor))
         self.routes = load_routes(cfg.routes)
+        self.ports.attach(self.world, self.routes)
         # the reward's m_e (onboard/learn/reward.py)
         self.max_step_J = energy_cap_J(cfg.energy, cloud.bytes_per_request,
                                        self.world.cfg.dt if cfg.energy_cap == "period" else 0.0)
-        self._obs = None
-        self._k = 0
+        self.episode: Episode | None = None
         if seed is not None:
             self.reset(seed=seed)
 
@@ -140,11 +142,8 @@ class RouterEnv(gym.Env):
         density = self.cfg.densities[int(rng.integers(len(self.cfg.densities)))]
         peds = int(opts.get("pedestrians", DENSITIES[density]))
         episode_seed = int(opts.get("seed", rng.integers(2**31 - 1)))
-        self._obs = self.world.reset(episode_seed, route, peds)
-        self.agent.reset(seed=episode_seed)
         self.hysteresis.reset()
-        self.loop.reset_episode()
-        self._k = 0
+        self.episode = Episode(self.ports, self.driver, route.name, episode_seed, peds)
         self._episode = {"route": route.name, "seed": episode_seed, "pedestrians": peds}
         return self._vector(), dict(self._episode)
 
@@ -153,25 +152,21 @@ class RouterEnv(gym.Env):
             self.router.choice = self.hysteresis(float(np.asarray(action).ravel()[0]))
         else:
             self.router.choice = bool(int(action))
-        obs = self._obs
-        self.ports.obs = obs
-        out = self.loop.tick(self._k, obs.t)
-        self._k += 1
+        s = self.episode.step()
+        out = self.driver.output
         if out is None:
             raise RuntimeError(f"the agent could not tick: {self.loop.last_error}")
-        result = self.world.step(self.vehicle.last)
-        self._obs = result.obs
         terms = step_reward(
-            self.cfg.reward, self.world.progress.deviation_m, result.obs.truth.speed_mps,
+            self.cfg.reward, s.progress.deviation_m, s.truth.speed_mps,
             self.loop.energy_J, self.max_step_J,
             out.command.steering_rad / self.bundle.steering_max_rad, out.command.speed_mps,
-            result.reason == "collision")
-        terminated = result.done and result.reason != "timeout"
-        truncated = result.reason == "timeout"
+            s.reason == "collision")
+        terminated = s.done and s.reason != "timeout"
+        truncated = s.reason == "timeout"
         info = {"source": out.source, "reward_terms": terms.as_dict(), **self._episode}
-        if result.done:
-            info["reason"] = result.reason
-            info["episode_metrics"] = vars(episode_metrics(self.episode_stats(result.reason)))
+        if s.done:
+            info["reason"] = s.reason
+            info["episode_metrics"] = vars(episode_metrics(self.episode.outcome().stats))
         return self._vector(), float(terms.reward), terminated, truncated, info
 
     def close(self) -> None:
@@ -180,20 +175,12 @@ class RouterEnv(gym.Env):
     def cloud_action(self) -> np.ndarray:
         """What the cloud head would answer for the current observation (the embedding as it
         crosses the wire): privileged, for a teacher's labels."""
-        o = self._obs
+        o = self.ports.obs
         x = self.agent.observe(o.t, o.image.rgb, o.goal, o.scan)
         return self.agent.cloud.answer(x.embedding, x.goal)
 
     # -- helpers -----------------------------------------------------------------------------
 
     def _vector(self) -> np.ndarray:
-        o = self._obs
+        o = self.ports.obs
         return self.layout.vector(self.agent.observe(o.t, o.image.rgb, o.goal, o.scan))
-
-    def episode_stats(self, reason: str | None):
-        pr = self.world.progress
-        return self.loop.book.stats(
-            route_length_m=self.world.line.length, progress_m=pr.progress_m,
-            distance_m=pr.distance_m, collisions=pr.collisions,
-            max_deviation_m=pr.max_deviation_m, success=reason == "goal",
-            payload_bytes=self.agent.cloud.bytes_per_request)

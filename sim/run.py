@@ -31,9 +31,10 @@ def make_policy(args: argparse.Namespace):
         return AgentPolicy(args.models, router=args.router, latency=args.latency,
                            mode=args.cloud_mode, deadline_s=args.deadline_ms / 1000,
                            supervisor=not args.no_supervisor, seed=args.seed,
-                           period=args.period)
+                           period=args.period, measure_time=args.measure_time)
     return make_bundle_policy(args.policy, args.models, latency=args.latency, seed=args.seed,
-                              mode=args.cloud_mode, deadline_s=args.deadline_ms / 1000)
+                              mode=args.cloud_mode, deadline_s=args.deadline_ms / 1000,
+                              measure_time=args.measure_time)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

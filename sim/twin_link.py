@@ -27,11 +27,9 @@ from onboard.twin.protocol import (
     Hello,
     Latest,
     LinkError,
-    Progress,
     Reset,
     Sensors,
     Step,
-    Truth,
     Welcome,
     recv,
     send,
@@ -40,6 +38,7 @@ from sim.config import TwinConfig
 from sim.routes import Route
 from sim.types import Command, VehicleState
 from sim.world import StepResult, TwinWorld
+from sim.world_ports import world_sensors
 
 BARRIER_S = 0.25  # how long a lockstep step waits for the agent's command to reach the device
 
@@ -74,6 +73,11 @@ class LinkedWorld:
             self.state = obs.truth
             return self.result
 
+    def start_over(self) -> StepResult:
+        """The first route's start, the car at rest: where a lockstep session begins (a car
+        frozen mid-drive by an agent that died would otherwise still read its old speed)."""
+        return self.reset(self._seed, next(iter(self.routes)))
+
     def _pedestrian_ahead(self, seed: int):
         """Someone standing on the route 4-8 m ahead (the distance drawn from the seed, not
         from the episode's own stream, so the rest of the episode is unchanged)."""
@@ -97,16 +101,7 @@ class LinkedWorld:
 
     def sensors(self, barrier_timeouts: int = 0) -> Sensors:
         with self.lock:
-            r, w = self.result, self.world
-            o, pr = r.obs, w.progress
-            s = o.truth
-            return Sensors(
-                k=w.k, t=o.t, done=r.done, reason=r.reason, goal=o.goal, odom=o.odom,
-                image=o.image, scan=o.scan,
-                truth=Truth(s.pose.x, s.pose.y, s.pose.yaw, s.speed_mps),
-                progress=Progress(w.route.name, w.line.length, pr.progress_m, pr.distance_m,
-                                  pr.max_deviation_m, pr.collisions, pr.deviation_m),
-                barrier_timeouts=barrier_timeouts)
+            return world_sensors(self.world, self.result, barrier_timeouts)
 
     def welcome(self, lockstep: bool) -> Welcome:
         waypoints = {n: tuple(map(tuple, r.line.points.round(4).tolist()))
@@ -204,6 +199,9 @@ class TwinLinkServer:
     def _answer(self, msg) -> Welcome | Sensors | Error:
         try:
             if isinstance(msg, Hello):
+                if self.lockstep:  # a new agent finds the car at rest, whatever the last left
+                    with self._lock:
+                        self.world.start_over()
                 return self.world.welcome(self.lockstep)
             if isinstance(msg, Reset):
                 with self._lock:

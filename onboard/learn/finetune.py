@@ -190,13 +190,14 @@ class Finetune:
 
     def evaluate(self, plan) -> float:
         """Mean ENS of the deterministic router on ``plan`` (no learning)."""
-        from onboard.loop.episodes import drive_twin_episode
+        from onboard.loop.episodes import LoopDriver, run_episode
         from onboard.score.metrics import episode_metrics
 
         self.router.explore = False
         scores = []
+        driver = LoopDriver(self.loop)
         for route, seed in plan:
-            o = drive_twin_episode(self.loop, self.ports, route, seed, self.args.pedestrians)
+            o = run_episode(self.ports, driver, route, seed, self.args.pedestrians)
             scores.append(episode_metrics(o.stats).ENS)
         self.router.explore = True
         return float(np.mean(scores)) if scores else float("nan")
@@ -206,6 +207,7 @@ class Finetune:
         ``--rate``; returns the steps and the loop's jitter."""
         from onboard.learn.reward import energy_cap_J, step_reward
         from onboard.learn.self_reward import SelfReward
+        from onboard.loop.episodes import Episode, LoopDriver
         from onboard.loop.route import Polyline
         from onboard.loop.schedule import RateLoop
 
@@ -221,22 +223,21 @@ class Finetune:
         progress = self.progress
         decisions = DecisionLog(self.router)
 
+        driver = LoopDriver(loop)
+
         def new_episode():
             routes = list(welcome.routes)
             i = progress["episode"]
             route = routes[i % len(routes)]
-            ports.reset(TRAIN_SEED + i, route, a.pedestrians)
-            self.parts.agent.reset(TRAIN_SEED + i)
-            loop.reset_episode()
+            state["episode"] = Episode(ports, driver, route, TRAIN_SEED + i, a.pedestrians)
             progress["episode"] = i + 1
-            state.update(k=0, self_reward=SelfReward(
-                Polyline(np.asarray(welcome.waypoints[route])), max_step_J,
-                self.parts.profile.car))
+            state["self_reward"] = SelfReward(Polyline(np.asarray(welcome.waypoints[route])),
+                                              max_step_J, self.parts.profile.car)
 
         def settle(last: bool = False) -> None:
             """The twin's answer to the last tick's command completes that tick's transition:
             its reward, and the observation the router sees at the next tick."""
-            s = ports.receive()
+            s = state["episode"].settle()
             prev = state.pop("prev")  # None: the last tick made no decision, stores nothing
             cmd, energy_J = state.pop("sent")
             steer = cmd.steering_rad / steer_max
@@ -260,13 +261,11 @@ class Finetune:
             if "prev" in state:
                 settle()
             self.apply_swap(now)
-            loop.tick(state["k"], ports.now)
-            loop.vehicle.wait_sent(0.1)
-            # the twin simulates this period while the learner has the slack
-            ports.request(loop.sent)
+            ep = state["episode"]
+            ep.decide()
+            ep.send()  # the twin simulates this period while the learner has the slack
             state["prev"] = self.decided(ports.now, decisions)  # None: stale, failed, holding
             state["sent"] = (loop.sent, loop.energy_J)
-            state["k"] += 1
             state["steps"] += 1
             progress["steps"] += 1
             if state["steps"] % 100 == 0:

@@ -39,6 +39,38 @@ def pursuit(goal: np.ndarray, wheelbase_m: float, steering_max: float) -> float:
                          steering_max))
 
 
+class PursuitDriver:
+    """The forced collisions' driver: pure pursuit on the goal at a fixed speed, straight to
+    the vehicle (no agent, no supervisor), booked as local decisions."""
+
+    def __init__(self, vehicle, ports, energy, wheelbase_m: float, steering_max: float,
+                 speed_mps: float) -> None:
+        from onboard.score.metrics import DecisionBook
+
+        self.vehicle, self.ports, self.energy = vehicle, ports, energy
+        self.wheelbase_m, self.steering_max, self.speed_mps = wheelbase_m, steering_max, speed_mps
+        self.payload_bytes = 0
+        self.book = DecisionBook(energy)
+        self.energy_J = 0.0  # what the last tick cost
+
+    def reset(self, seed: int) -> None:
+        from onboard.score.metrics import DecisionBook
+
+        self.book = DecisionBook(self.energy)
+
+    def act(self, k: int, now: float):
+        from onboard.score.metrics import Decision
+        from onboard.types import Command
+
+        steer = pursuit(self.ports.sensors.goal, self.wheelbase_m, self.steering_max)
+        self.vehicle.command(steer, self.speed_mps)
+        sp = self.vehicle.limited(steer, self.speed_mps)
+        self.vehicle.wait_sent(0.1)
+        d = Decision(Command(sp.steering_rad, sp.speed_mps))
+        self.energy_J = self.book.add(d)
+        return d
+
+
 class RewardPair:
     """Both rewards of an episode, tick by tick, and the collision events of each."""
 
@@ -86,9 +118,8 @@ def match(detected: list[int], truth: list[int]) -> tuple[int, int, list[int]]:
 def run_check(parts, ports, args) -> dict:
     from onboard.learn.reward import energy_cap_J
     from onboard.learn.self_reward import SelfReward
-    from onboard.loop.episodes import episode_plan
+    from onboard.loop.episodes import LoopDriver, episode_plan, run_episode
     from onboard.loop.route import Polyline
-    from onboard.types import Command
 
     profile, agent = parts.profile, parts.agent
     welcome = ports.link.welcome
@@ -101,35 +132,21 @@ def run_check(parts, ports, args) -> dict:
     plan = [(r, s, None) for r, s in episode_plan(routes, args.episodes, args.seed)]
     plan += [(r, s, "pedestrian-ahead")
              for r, s in episode_plan(routes, args.collision_episodes, args.seed + 5000)]
+    drive, push = LoopDriver(loop), PursuitDriver(loop.vehicle, ports, parts.energy,
+                                                  profile.car.wheelbase_m, steer_max,
+                                                  args.collision_speed)
     for i, (route, seed, scenario) in enumerate(plan):
         sr = SelfReward(Polyline(np.asarray(welcome.waypoints[route])), max_step_J,
                         profile.car)
         pair = RewardPair(sr, max_step_J, steer_max)
-        ports.reset(seed, route, args.pedestrians, scenario)
-        agent.reset(seed)
-        loop.reset_episode()
-        k = 0
-        while True:
-            if scenario is None:
-                loop.tick(k, ports.now)
-                cmd, joules = loop.sent, loop.energy_J
-            else:
-                s = ports.sensors
-                cmd = Command(pursuit(s.goal, profile.car.wheelbase_m, steer_max),
-                              args.collision_speed)
-                loop.vehicle.command(cmd.steering_rad, cmd.speed_mps)
-                sp = loop.vehicle.limited(cmd.steering_rad, cmd.speed_mps)
-                cmd, joules = Command(sp.steering_rad, sp.speed_mps), parts.energy.step_J(False)
-            loop.vehicle.wait_sent(0.1)
-            sensors = ports.advance(cmd)
-            k += 1
-            pair.add(k, sensors, cmd, joules)
-            if sensors.done:
-                break
+        driver = drive if scenario is None else push
+        o = run_episode(ports, driver, route, seed, args.pedestrians, scenario,
+                    on_step=lambda ep, d=driver, p=pair: p.add(ep.k, ep.sensors,
+                                                               ep.decision.command, d.energy_J))
         pairs.append(pair)
         if not args.json:
             print(f"[reward-check] {i + 1}/{len(plan)} {route} {scenario or 'drive'}: "
-                  f"{sensors.reason}", file=sys.stderr, flush=True)
+                  f"{o.reason}", file=sys.stderr, flush=True)
     normal = pairs[:args.episodes]
     a = np.concatenate([p.onboard for p in normal]) if normal else np.zeros(0)
     b = np.concatenate([p.privileged for p in normal]) if normal else np.zeros(0)

@@ -56,7 +56,7 @@ class Snapshot:
 @runtime_checkable
 class Ports(Protocol):
     """Where a tick's inputs come from: ``CarPorts`` on a car, ``onboard.twin.ports.TwinPorts``
-    over the twin link, ``sim.agent_policy.ObservationPorts`` in-process."""
+    over the twin link, ``sim.world_ports.WorldPorts`` in-process."""
 
     def read(self, now: float) -> Snapshot: ...
 

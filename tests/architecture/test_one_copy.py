@@ -223,3 +223,58 @@ def test_a_re_typed_deadline_is_found():
                ("onboard/cloud/client.py", 177, "    default_deadline_s: float = 0.1,"),
                ("sim/demo.py", 117, "      deadline_ms: float = 50.0, latency: str = \"none\")")]
     assert len(deadline_copies(planted)) == 5
+
+
+EPISODE_HOME = "onboard/loop/episodes.py"
+
+
+def episode_loops(sources) -> list[str]:
+    """Functions (their nested functions included) that reset a twin and tick the loop: each is
+    an episode loop of its own."""
+    import ast
+
+    found = []
+    for rel, text in sources:
+        tree = ast.parse(text)
+        outer = [n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+                 and not any(n in ast.walk(o) for o in ast.walk(tree)
+                             if isinstance(o, (ast.FunctionDef, ast.AsyncFunctionDef)) and o is not n)]
+        for fn in outer:
+            calls = {c.func.attr for c in ast.walk(fn)
+                     if isinstance(c, ast.Call) and isinstance(c.func, ast.Attribute)}
+            if {"reset", "tick"} <= calls and rel != EPISODE_HOME:
+                found.append(f"{rel}:{fn.lineno}: {fn.name}")
+    return found
+
+
+def package_sources():
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            yield path.relative_to(ROOT).as_posix(), path.read_text()
+
+
+def test_the_episode_loop_exists_once():
+    found = episode_loops(package_sources())
+    assert not found, f"episode loops outside {EPISODE_HOME} (use run_episode / Episode):\n" + \
+        "\n".join(found)
+
+
+def test_a_second_episode_loop_is_found():
+    planted = '''
+def drive(loop, ports, n):
+    ports.reset(0, "r")
+    for k in range(n):
+        loop.tick(k, ports.now)
+        ports.advance(loop.sent)
+
+class Trainer:
+    def train(self):
+        def new_episode():
+            self.ports.reset(1, "r")
+        def step(k, now):
+            self.loop.tick(k, now)
+        new_episode()
+        self.sched.run(step)
+'''
+    assert [f.split(": ")[1] for f in episode_loops([("onboard/x.py", planted)])] == \
+        ["drive", "train"]

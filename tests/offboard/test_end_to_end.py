@@ -76,7 +76,7 @@ def test_collect_train_export_verify_drive(tmp_path: Path, tiny_cfg) -> None:
     from offboard.checkpoints import load_checkpoint
     from sim.agent_policy import make_bundle_policy
     from sim.routes import load_routes
-    from sim.runner import run_episode
+    from sim.runner import run_policy_episode
     from sim.world import TwinWorld
 
     data, models = tmp_path / "data", tmp_path / "models" / "tiny"
@@ -121,7 +121,7 @@ def test_collect_train_export_verify_drive(tmp_path: Path, tiny_cfg) -> None:
     route = load_routes("eval")[0]
     try:
         for kind in ("local", "cloud", "cloud-raw"):
-            rec = run_episode(world, make_bundle_policy(kind, models), route, seed=1,
+            rec = run_policy_episode(world, make_bundle_policy(kind, models), route, seed=1,
                               pedestrians=5)
             assert rec.steps > 0
             if kind == "local":

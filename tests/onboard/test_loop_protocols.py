@@ -11,7 +11,7 @@ import pytest
 from firmware_bridge.safety import SafeVehicle
 from onboard.loop.control import CarPorts, DirectVehicle, LoopVehicle, Ports
 from onboard.twin.ports import TwinPorts
-from sim.agent_policy import CommandSink, ObservationPorts
+from sim.world_ports import CommandSink, WorldPorts
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -21,7 +21,7 @@ def test_every_loop_vehicle_meets_the_protocol(cls):
     assert issubclass(cls, LoopVehicle)
 
 
-@pytest.mark.parametrize("cls", [CarPorts, TwinPorts, ObservationPorts])
+@pytest.mark.parametrize("cls", [CarPorts, TwinPorts, WorldPorts])
 def test_every_port_set_meets_the_protocol(cls):
     assert issubclass(cls, Ports)
 

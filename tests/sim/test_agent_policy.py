@@ -11,7 +11,7 @@ from onboard.score.energy import EnergyModel
 from sim.agent_policy import AgentPolicy, make_bundle_policy
 from sim.config import TwinConfig
 from sim.routes import load_routes
-from sim.runner import run_episode
+from sim.runner import run_policy_episode
 from sim.world import TwinWorld
 
 
@@ -24,7 +24,7 @@ def short_world():
 
 def test_periodic_agent_books_cloud_decisions_and_energy(short_world, exported_bundle):
     policy = AgentPolicy(exported_bundle, router="periodic", period=4, supervisor=True)
-    rec = run_episode(short_world, policy, load_routes("eval")[0], 0, 5)
+    rec = run_policy_episode(short_world, policy, load_routes("eval")[0], 0, 5)
     s = rec.stats
     assert s.n_local + s.n_cloud == rec.steps
     assert s.n_cloud == pytest.approx(rec.steps / 4, abs=1)
@@ -35,7 +35,7 @@ def test_periodic_agent_books_cloud_decisions_and_energy(short_world, exported_b
 
 def test_blocking_cloud_with_latency_counts_decisions_not_ticks(short_world, exported_bundle):
     policy = make_bundle_policy("cloud", exported_bundle, latency="const:0.2")
-    rec = run_episode(short_world, policy, load_routes("eval")[0], 0, 5)
+    rec = run_policy_episode(short_world, policy, load_routes("eval")[0], 0, 5)
     s = rec.stats
     # each decision waits 0.2 s = 4 ticks, so about a quarter of the ticks start a decision
     assert s.n_local == 0 and s.n_cloud == pytest.approx(rec.steps / 5, abs=2)
@@ -45,7 +45,7 @@ def test_blocking_cloud_with_latency_counts_decisions_not_ticks(short_world, exp
 def test_cloud_raw_sends_the_image(short_world, exported_bundle):
     policy = make_bundle_policy("cloud-raw", exported_bundle)
     assert policy.payload_bytes == 96 * 96 * 3 + 8
-    rec = run_episode(short_world, policy, load_routes("eval")[0], 0, 5)
+    rec = run_policy_episode(short_world, policy, load_routes("eval")[0], 0, 5)
     assert rec.stats.n_cloud == rec.steps
 
 

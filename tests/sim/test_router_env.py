@@ -35,7 +35,7 @@ def test_the_observation_is_the_layout_the_car_builds(env):
     assert obs.shape == env.observation_space.shape == (env.layout.width,)
     # what the car's router would see, computed here from the bundle's local head on the
     # twin's frame: its router features, its action, and an empty history (4 x 3 zeros)
-    o = env._obs
+    o = env.ports.obs
     local = OnnxModel.load(env.bundle.model("local_head")).run(
         {"image": preprocess(o.image.rgb, env.bundle.preprocessing),
          "goal": np.asarray(o.goal, np.float32).reshape(1, 2)})
@@ -182,7 +182,7 @@ def test_train_router_exports_what_the_car_runs(exported_bundle, tmp_path):
     agree = 0
     obs, _ = env.reset(seed=4)
     for _ in range(40):
-        o = env._obs
+        o = env.ports.obs
         ri = env.agent.observe(o.t, o.image.rgb, o.goal, o.scan)
         car = router.decide(ri)
         learned, _ = model.predict(vec.normalize_obs(obs[None]), deterministic=True)
@@ -205,7 +205,7 @@ def test_skipping_the_lidar_changes_nothing_the_router_or_the_metrics_see(export
     from sim.agent_policy import AgentPolicy
     from sim.config import TwinConfig
     from sim.routes import load_routes
-    from sim.runner import run_episode
+    from sim.runner import run_policy_episode
     from sim.world import TwinWorld
 
     route = load_routes("eval")[1]
@@ -213,7 +213,7 @@ def test_skipping_the_lidar_changes_nothing_the_router_or_the_metrics_see(export
     for lidar in (True, False):
         world = TwinWorld(replace(TwinConfig(), lidar_scans=lidar, max_steps=150))
         policy = AgentPolicy(exported_bundle, router="periodic", period=3, supervisor=False)
-        runs.append(run_episode(world, policy, route, 7, 30))
+        runs.append(run_policy_episode(world, policy, route, 7, 30))
         world.close()
     with_lidar, without = runs
     np.testing.assert_array_equal(with_lidar.trajectory, without.trajectory)

@@ -236,3 +236,18 @@ def test_a_client_of_another_protocol_version_is_told_so():
     with pytest.raises(LinkError, match="speaks unilcd-twin-link/1"):
         TwinLink(f"127.0.0.1:{port}")
     listener.close()
+
+
+def test_a_new_lockstep_session_finds_the_car_at_rest(rig):
+    """An agent killed mid-drive leaves the frozen twin's car at speed; the next agent's bridge
+    would read that speed forever (nothing steps the world) and trip its overspeed guard."""
+    rig.ports.reset(0, "test_straight")
+    for _ in range(30):
+        rig.vehicle.command(0.0, 1.0)
+        assert rig.vehicle.wait_sent(EVENT_WAIT_S)
+        moving = rig.ports.advance(Command(0.0, 1.0))
+    assert moving.truth.speed_mps > 0.3
+    rig.ports.close()  # the agent dies
+    rig.ports = TwinPorts(TwinLink(rig.link_server.address))  # the next one says Hello
+    assert rig.world.state.speed_mps == 0.0
+    assert rig.ports.link.latest().k == 0
