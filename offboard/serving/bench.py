@@ -32,7 +32,8 @@ from onboard.cloud.oip import open_inference_grpc_pb2 as pb
 from onboard.cloud.oip import serving_metrics_pb2 as mpb
 from onboard.cloud.oip import serving_metrics_pb2_grpc as mpb_grpc
 
-RESULT_KEYS = ("p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch")
+RESULT_KEYS = ("p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch",
+               "server_cpu_ms_per_reply")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -157,10 +158,10 @@ def run_bench(cfg: BenchConfig, progress: Callable[[float, int], None] | None = 
     if cfg.address is None and cfg.server == "triton":
         with _local_triton(cfg) as triton:
             return _run(cfg, triton.grpc_address, progress,
-                        lambda _probe: triton_metrics(triton.metrics_port))
+                        lambda _probe: triton_metrics(triton.metrics_port), triton.proc.pid)
     if cfg.address is None:
         with _local_server(cfg) as server:
-            return _run(cfg, server.address, progress)
+            return _run(cfg, server.address, progress, server_pid=server.proc.pid)
     return _run(cfg, cfg.address, progress)
 
 
@@ -230,8 +231,31 @@ def _local_server(cfg: BenchConfig) -> Iterator[LocalServer]:
             server.stop()
 
 
+def process_tree_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a process and all its descendants (Linux /proc), or None."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats: dict[int, tuple[int, float]] = {}  # pid -> (parent pid, cpu seconds)
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        stats[int(entry.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+    if pid not in stats:
+        return None
+    total, frontier = 0.0, [pid]
+    while frontier:
+        current = frontier.pop()
+        total += stats[current][1]
+        frontier += [p for p, (parent, _) in stats.items() if parent == current]
+    return total
+
+
 def _run(cfg: BenchConfig, address: str, progress,
-         metrics: Callable[[CloudClient], dict | None] | None = None) -> dict:
+         metrics: Callable[[CloudClient], dict | None] | None = None,
+         server_pid: int | None = None) -> dict:
     def client() -> CloudClient:
         return CloudClient(address, model=cfg.model, fp16=cfg.fp16, token=cfg.token,
                            tls_ca=cfg.tls_ca, tls=cfg.tls_ca is not None,
@@ -255,6 +279,7 @@ def _run(cfg: BenchConfig, address: str, progress,
     t_measure = t_start + cfg.warmup_s
     t_end = t_measure + cfg.seconds
     metrics_at: dict[str, dict | None] = {}
+    cpu_at: dict[str, float | None] = {}
 
     def car(i: int) -> None:
         c, res = clients[i], results[i]
@@ -285,6 +310,8 @@ def _run(cfg: BenchConfig, address: str, progress,
 
     def sample_metrics(key: str, at: float) -> None:
         time.sleep(max(0.0, at - time.monotonic()))
+        if server_pid is not None:
+            cpu_at[key] = process_tree_cpu_s(server_pid)
         try:
             metrics_at[key] = (metrics or fetch_metrics)(probe)
         except grpc.RpcError:
@@ -307,6 +334,8 @@ def _run(cfg: BenchConfig, address: str, progress,
     rtts = np.sort(np.concatenate([np.asarray(r.rtts) for r in results])) * 1e3
     errors = sum(r.errors for r in results)
     mean_batch = _mean_batch(metrics_at.get("start"), metrics_at.get("end"), cfg.model)
+    cpu_start, cpu_end = cpu_at.get("start"), cpu_at.get("end")
+    cpu_s = cpu_end - cpu_start if cpu_start is not None and cpu_end is not None else None
     out = {
         "p50_ms": round(float(np.percentile(rtts, 50)), 3) if rtts.size else None,
         "p99_ms": round(float(np.percentile(rtts, 99)), 3) if rtts.size else None,
@@ -314,6 +343,9 @@ def _run(cfg: BenchConfig, address: str, progress,
         "errors": int(errors),
         "rejected": int(sum(r.rejected for r in results)),
         "mean_batch": mean_batch,
+        # CPU time of the server's process tree (a server bench started) per measured reply
+        "server_cpu_ms_per_reply": round(1e3 * cpu_s / rtts.size, 3)
+        if cpu_s is not None and rtts.size else None,
     }
     last = next((r.last_error for r in results if r.last_error), None)
     out["info"] = {"address": address, "cars": cfg.cars, "rate_hz": cfg.rate_hz,
