@@ -146,6 +146,7 @@ def _input_shape(client: CloudClient, model: str, input_name: str) -> tuple[int,
 @dataclass
 class _CarResult:
     rtts: list[float] = field(default_factory=list)
+    replied_at: list[float] = field(default_factory=list)  # monotonic, every reply (warm-up too)
     errors: int = 0
     rejected: int = 0
     last_error: str | None = None
@@ -279,7 +280,7 @@ def _run(cfg: BenchConfig, address: str, progress,
     t_measure = t_start + cfg.warmup_s
     t_end = t_measure + cfg.seconds
     metrics_at: dict[str, dict | None] = {}
-    cpu_at: dict[str, float | None] = {}
+    cpu_at: dict[str, tuple[float, float | None]] = {}  # key -> (monotonic time, CPU seconds)
 
     def car(i: int) -> None:
         c, res = clients[i], results[i]
@@ -301,6 +302,8 @@ def _run(cfg: BenchConfig, address: str, progress,
             if measuring and base is None:
                 base = (c.stats.timeouts + c.stats.failed + c.stats.invalid, c.stats.rejected)
             reply = c.infer(x, goal, cfg.timeout_s)
+            if reply is not None:
+                res.replied_at.append(time.monotonic())
             if measuring and reply is not None:
                 res.rtts.append(reply.rtt)
         if base is not None:
@@ -311,7 +314,7 @@ def _run(cfg: BenchConfig, address: str, progress,
     def sample_metrics(key: str, at: float) -> None:
         time.sleep(max(0.0, at - time.monotonic()))
         if server_pid is not None:
-            cpu_at[key] = process_tree_cpu_s(server_pid)
+            cpu_at[key] = (time.monotonic(), process_tree_cpu_s(server_pid))
         try:
             metrics_at[key] = (metrics or fetch_metrics)(probe)
         except grpc.RpcError:
@@ -334,8 +337,6 @@ def _run(cfg: BenchConfig, address: str, progress,
     rtts = np.sort(np.concatenate([np.asarray(r.rtts) for r in results])) * 1e3
     errors = sum(r.errors for r in results)
     mean_batch = _mean_batch(metrics_at.get("start"), metrics_at.get("end"), cfg.model)
-    cpu_start, cpu_end = cpu_at.get("start"), cpu_at.get("end")
-    cpu_s = cpu_end - cpu_start if cpu_start is not None and cpu_end is not None else None
     out = {
         "p50_ms": round(float(np.percentile(rtts, 50)), 3) if rtts.size else None,
         "p99_ms": round(float(np.percentile(rtts, 99)), 3) if rtts.size else None,
@@ -344,8 +345,7 @@ def _run(cfg: BenchConfig, address: str, progress,
         "rejected": int(sum(r.rejected for r in results)),
         "mean_batch": mean_batch,
         # CPU time of the server's process tree (a server bench started) per measured reply
-        "server_cpu_ms_per_reply": round(1e3 * cpu_s / rtts.size, 3)
-        if cpu_s is not None and rtts.size else None,
+        "server_cpu_ms_per_reply": _cpu_ms_per_reply(cpu_at, results),
     }
     last = next((r.last_error for r in results if r.last_error), None)
     out["info"] = {"address": address, "cars": cfg.cars, "rate_hz": cfg.rate_hz,
@@ -354,6 +354,20 @@ def _run(cfg: BenchConfig, address: str, progress,
                    "replies": int(rtts.size), "last_error": last,
                    "server": (metrics_at.get("end") or {}).get("server")}
     return out
+
+
+def _cpu_ms_per_reply(cpu_at: dict[str, tuple[float, float | None]],
+                      results: list[_CarResult]) -> float | None:
+    """Server CPU between the two samples over the replies that came back between them (the
+    samplers may wake late on a loaded machine: the window is what they saw, not the plan)."""
+    if "start" not in cpu_at or "end" not in cpu_at:
+        return None
+    (t0, cpu0), (t1, cpu1) = cpu_at["start"], cpu_at["end"]
+    replies = sum(int(np.count_nonzero((np.asarray(r.replied_at) > t0)
+                                       & (np.asarray(r.replied_at) <= t1))) for r in results)
+    if cpu0 is None or cpu1 is None or replies == 0:
+        return None
+    return round(1e3 * (cpu1 - cpu0) / replies, 3)
 
 
 def _mean_batch(start: dict | None, end: dict | None, model: str) -> float | None:

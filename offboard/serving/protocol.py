@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import grpc
 import numpy as np
@@ -68,6 +69,31 @@ class Signature:
     def output_names(self) -> list[str]:
         return [t.name for t in self.outputs]
 
+    @cached_property
+    def input_table(self) -> dict[str, tuple[TensorSpec, tuple[str, ...], tuple[int, ...], type]]:
+        """name -> (spec, accepted wire datatypes, dims after the batch, graph dtype): built once,
+        so decoding a request does no per-request lookups beyond one dict access per tensor."""
+        return {t.name: (t, ACCEPTED_WIRE[t.dtype], tuple(t.shape[1:]), _GRAPH_DTYPES[t.dtype])
+                for t in self.inputs}
+
+    def response_template(self, names: tuple[str, ...], rows: int) -> pb.ModelInferResponse:
+        """A response with everything but the id and the tensor bytes (cached per outputs and
+        rows: a handful per model), so answering costs one CopyFrom."""
+        key = (names, rows)
+        cache = self._templates
+        if key not in cache:
+            response = pb.ModelInferResponse(model_name=self.name, model_version=MODEL_VERSION)
+            dims = {t.name: (MANIFEST_TO_WIRE[t.dtype], t.shape[1:]) for t in self.outputs}
+            for name in names:
+                wire, rest = dims[name]
+                response.outputs.add(name=name, datatype=wire, shape=[rows, *rest])
+            cache[key] = response
+        return cache[key]
+
+    @cached_property
+    def _templates(self) -> dict[tuple[tuple[str, ...], int], pb.ModelInferResponse]:
+        return {}
+
     def row_bytes(self, wire: str = "FP32") -> int:
         """Bytes of one batch row of all inputs on the wire."""
         return sum(math.prod(t.shape[1:]) * WIRE_DTYPES[wire].itemsize for t in self.inputs)
@@ -76,49 +102,51 @@ class Signature:
 def decode_inputs(request: pb.ModelInferRequest, sig: Signature, max_batch: int
                   ) -> tuple[dict[str, np.ndarray], int]:
     """Validate the request's tensors against ``sig``; returns (feeds in graph dtypes, rows)."""
-    got = [t.name for t in request.inputs]
-    if sorted(got) != sorted(sig.input_names):
+    inputs = request.inputs
+    table = sig.input_table
+    got = [t.name for t in inputs]
+    if len(got) != len(table) or set(got) != table.keys():
         raise invalid(f"model '{sig.name}' takes inputs {sig.input_names}, got {got}", "input_names")
     raw = request.raw_input_contents
-    if raw and len(raw) != len(request.inputs):
-        raise invalid(f"raw_input_contents has {len(raw)} entries for {len(request.inputs)} "
+    if raw and len(raw) != len(inputs):
+        raise invalid(f"raw_input_contents has {len(raw)} entries for {len(inputs)} "
                       "inputs: send one blob per input, in the order of 'inputs'", "raw_count")
-    specs = {t.name: t for t in sig.inputs}
     feeds: dict[str, np.ndarray] = {}
     rows = -1
-    for i, tensor in enumerate(request.inputs):
-        spec = specs[tensor.name]
-        where = f"input '{tensor.name}'"
-        accepted = ACCEPTED_WIRE[spec.dtype]
-        if tensor.datatype not in accepted:
-            raise invalid(f"{where}: datatype {tensor.datatype!r} not accepted; "
+    for i, tensor in enumerate(inputs):
+        spec, accepted, dims, graph_dtype = table[tensor.name]
+        datatype = tensor.datatype
+        if datatype not in accepted:
+            raise invalid(f"input '{tensor.name}': datatype {datatype!r} not accepted; "
                           f"send one of {list(accepted)}", "datatype")
         shape = tuple(tensor.shape)
-        if len(shape) != len(spec.shape) or shape[1:] != spec.shape[1:]:
-            raise invalid(f"{where}: shape {list(shape)} does not match {list(spec.shape)} "
-                          "(-1 is the batch)", "shape")
+        if shape[1:] != dims or len(shape) != len(spec.shape):
+            raise invalid(f"input '{tensor.name}': shape {list(shape)} does not match "
+                          f"{list(spec.shape)} (-1 is the batch)", "shape")
         if not 1 <= shape[0] <= max_batch:
-            raise invalid(f"{where}: batch {shape[0]} outside 1..{max_batch} "
+            raise invalid(f"input '{tensor.name}': batch {shape[0]} outside 1..{max_batch} "
                           "(the server's max batch)", "batch")
         if rows not in (-1, shape[0]):
-            raise invalid(f"{where}: batch {shape[0]} differs from the other inputs' {rows}", "batch")
+            raise invalid(f"input '{tensor.name}': batch {shape[0]} differs from the other "
+                          f"inputs' {rows}", "batch")
         rows = shape[0]
-        wire = WIRE_DTYPES[tensor.datatype]
+        wire = WIRE_DTYPES[datatype]
         count = math.prod(shape)
         if raw:
             if tensor.HasField("contents"):
-                raise invalid(f"{where}: both raw_input_contents and contents are set; use one", "contents")
-            blob = raw[i]
+                raise invalid(f"input '{tensor.name}': both raw_input_contents and contents are "
+                              "set; use one", "contents")
+            blob = raw[i]  # bytes: immutable, so the array may keep it without a copy
             if len(blob) != count * wire.itemsize:
-                raise invalid(f"{where}: {len(blob)} bytes of raw content, expected "
-                              f"{count * wire.itemsize} ({list(shape)} x {tensor.datatype})", "byte_count")
-            array = np.frombuffer(blob, dtype=wire, count=count)
+                raise invalid(f"input '{tensor.name}': {len(blob)} bytes of raw content, expected "
+                              f"{count * wire.itemsize} ({list(shape)} x {datatype})",
+                              "byte_count")
+            array = np.frombuffer(blob, dtype=wire, count=count).reshape(shape)
         else:
-            array = _typed_contents(tensor, wire, count, where)
-        array = array.reshape(shape).astype(_GRAPH_DTYPES[spec.dtype])  # a fresh, owned copy
+            array = _typed_contents(tensor, wire, count, f"input '{tensor.name}'").reshape(shape)
         if array.dtype.kind == "f" and not np.isfinite(array).all():
-            raise invalid(f"{where}: contains NaN or infinite values", "non_finite")
-        feeds[tensor.name] = array
+            raise invalid(f"input '{tensor.name}': contains NaN or infinite values", "non_finite")
+        feeds[tensor.name] = array.astype(graph_dtype, copy=False)
     return feeds, rows
 
 
@@ -147,17 +175,14 @@ def requested_outputs(request: pb.ModelInferRequest, sig: Signature) -> list[str
 
 def encode_response(request: pb.ModelInferRequest, sig: Signature, names: list[str],
                     outputs: dict[str, np.ndarray]) -> pb.ModelInferResponse:
-    response = pb.ModelInferResponse(model_name=sig.name, model_version=MODEL_VERSION,
-                                     id=request.id)
-    for name in names:
-        array = outputs[name]
-        wire = MANIFEST_TO_WIRE[array.dtype.name]
-        out = response.outputs.add()
-        out.name = name
-        out.datatype = wire
-        out.shape.extend(array.shape)
-        response.raw_output_contents.append(
-            np.ascontiguousarray(array, dtype=WIRE_DTYPES[wire]).tobytes())
+    rows = len(outputs[names[0]])
+    response = pb.ModelInferResponse()
+    response.CopyFrom(sig.response_template(tuple(names), rows))
+    response.id = request.id
+    raw = response.raw_output_contents
+    for out in response.outputs:
+        raw.append(np.ascontiguousarray(outputs[out.name], dtype=WIRE_DTYPES[out.datatype]
+                                        ).tobytes())
     return response
 
 
