@@ -2,8 +2,10 @@
 # `offboard serve` and Triton side by side, in one run, on the same machine, the same bundle and
 # the same client (`offboard bench`, FP16 embeddings, the car's CloudClient): 1 car at 20 Hz,
 # 16 cars at 20 Hz, 64 closed-loop clients. Each scenario runs ROUNDS times, alternating which
-# server goes first; every run starts its own server. Prints one line per run, then the medians
-# and the ratios (ours / Triton's: p50 <= 0.9 and throughput >= 1.0 are the issue's targets).
+# server goes first (A B, B A, ...); every run starts its own server. Prints one line per run,
+# then the medians and, per scenario, the ratios ours / Triton's of each round's pair: their
+# median and range (p50 <= 0.9 and throughput >= 1.0 are the issue's targets), with each server's
+# CPU per reply (/proc, its process tree) and the 1-minute load average.
 #
 #   benchmarks/bench_vs_triton.sh [--seconds S] [--rounds R] [--models DIR] [--max-batch N]
 #                                 [--instances N] [--out results.jsonl]
@@ -24,7 +26,7 @@ while [ $# -gt 0 ]; do
     --max-batch) MAX_BATCH=$2; shift 2 ;;
     --instances) INSTANCES=$2; shift 2 ;;
     --out) OUT=$2; shift 2 ;;
-    -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
     *) echo "unknown option $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -55,24 +57,40 @@ done
 "$PY" - "$RESULTS" <<'EOF'
 import json, statistics, sys
 rows = [json.loads(line) for line in open(sys.argv[1])]
+def values(scenario, server, key):
+    return [r["result"][key] for r in rows if r["scenario"] == scenario
+            and r["server"] == server and r["result"].get(key) is not None]
 def median(scenario, server, key):
-    values = [r["result"][key] for r in rows if r["scenario"] == scenario
-              and r["server"] == server and r["result"][key] is not None]
-    return round(statistics.median(values), 3) if values else None
+    v = values(scenario, server, key)
+    return round(statistics.median(v), 3) if v else None
+def pair_ratios(scenario, key):
+    """ours / Triton's within each round (the two runs next to each other in time)."""
+    out = []
+    for round_ in sorted({r["round"] for r in rows}):
+        got = {r["server"]: r["result"].get(key) for r in rows
+               if r["scenario"] == scenario and r["round"] == round_}
+        if got.get("offboard") and got.get("triton"):
+            out.append(got["offboard"] / got["triton"])
+    return out
 print(f"{'scenario':<10} {'server':<9} {'p50 ms':>8} {'p99 ms':>8} {'req/s':>8} {'errors':>6} "
-      f"{'mean batch':>10}")
+      f"{'mean batch':>10} {'CPU ms/reply':>12}")
 for scenario in dict.fromkeys(r["scenario"] for r in rows):
     for server in ("offboard", "triton"):
         errors = sum(r["result"]["errors"] for r in rows if r["scenario"] == scenario
                      and r["server"] == server)
-        print(f"{scenario:<10} {server:<9} {median(scenario, server, 'p50_ms'):>8} "
-              f"{median(scenario, server, 'p99_ms'):>8} "
-              f"{median(scenario, server, 'throughput_rps'):>8} {errors:>6} "
-              f"{median(scenario, server, 'mean_batch')!s:>10}")
-    p50 = median(scenario, "offboard", "p50_ms") / median(scenario, "triton", "p50_ms")
-    p99 = median(scenario, "offboard", "p99_ms") / median(scenario, "triton", "p99_ms")
-    rps = (median(scenario, "offboard", "throughput_rps")
-           / median(scenario, "triton", "throughput_rps"))
-    print(f"{scenario:<10} ratio     p50 {p50:.2f}x  p99 {p99:.2f}x  throughput {rps:.2f}x "
-          "(ours / Triton's)")
+        print(f"{scenario:<10} {server:<9} {median(scenario, server, 'p50_ms')!s:>8} "
+              f"{median(scenario, server, 'p99_ms')!s:>8} "
+              f"{median(scenario, server, 'throughput_rps')!s:>8} {errors:>6} "
+              f"{median(scenario, server, 'mean_batch')!s:>10} "
+              f"{median(scenario, server, 'server_cpu_ms_per_reply')!s:>12}")
+    parts = []
+    for key, label in (("p50_ms", "p50"), ("p99_ms", "p99"), ("throughput_rps", "throughput"),
+                       ("server_cpu_ms_per_reply", "CPU/reply")):
+        ratios = pair_ratios(scenario, key)
+        if ratios:
+            parts.append(f"{label} {statistics.median(ratios):.2f}x "
+                         f"({min(ratios):.2f}-{max(ratios):.2f})")
+    loads = [r["load"] for r in rows if r["scenario"] == scenario]
+    print(f"{scenario:<10} ours / Triton's, median of the per-round pairs (range): "
+          + ", ".join(parts) + f"; load {min(loads):.1f}-{max(loads):.1f}")
 EOF

@@ -1,4 +1,4 @@
-"""Bearer-token authentication for every RPC, as a gRPC (asyncio) server interceptor.
+"""Bearer-token authentication for every RPC, as a gRPC server interceptor.
 
 Clients send metadata ``authorization: Bearer <token>``. A call without a valid token is answered
 UNAUTHENTICATED before its request message is even parsed (the deny handler takes raw bytes).
@@ -16,7 +16,7 @@ from onboard.cloud.tokens import read_tokens
 __all__ = ["TokenAuthInterceptor", "read_tokens"]
 
 
-class TokenAuthInterceptor(grpc.aio.ServerInterceptor):
+class TokenAuthInterceptor(grpc.ServerInterceptor):
     def __init__(self, tokens: Iterable[str], on_reject: Callable[[], None] | None = None):
         self._tokens = [t.encode() for t in tokens]
         if not self._tokens:
@@ -33,20 +33,20 @@ class TokenAuthInterceptor(grpc.aio.ServerInterceptor):
             ok |= hmac.compare_digest(given, token)
         return ok
 
-    async def intercept_service(self, continuation, handler_call_details):
+    def intercept_service(self, continuation, handler_call_details):
         header = None
         for key, value in handler_call_details.invocation_metadata or ():
             if key == "authorization":
                 header = value if isinstance(value, str) else None
                 break
         if self._valid(header):
-            return await continuation(handler_call_details)
+            return continuation(handler_call_details)
         if self._on_reject:
             self._on_reject()
         return self._deny
 
     @staticmethod
-    async def _abort(request: bytes, context: grpc.aio.ServicerContext):
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED,
+    def _abort(request: bytes, context: grpc.ServicerContext):
+        context.abort(grpc.StatusCode.UNAUTHENTICATED,
                       "missing or invalid bearer token: send metadata "
                       "'authorization: Bearer <token>'")

@@ -4,22 +4,20 @@ Serves the bundle's ``cloud_head`` (and ``cloud_raw`` if present) with ONNX Runt
 batching across cars, a bounded queue that sheds load, per-request deadlines, bearer-token auth
 and optional TLS. See docs/serving.md for the wire contract.
 
-Concurrency: a ``grpc.aio`` server on one event loop in its own thread. Handlers decode, queue on
-the asyncio batcher of offboard/serving/batching.py and await; the batcher runs each batch in an
-executor thread and answers all its futures at once. No thread per RPC and no wake-up per
-request: on a CPU-bound machine the thread hand-offs of a synchronous server cost more than the
-model (docs/serving.md, BENCHMARKS.md issue 27).
+Concurrency: a synchronous ``grpc.server`` with a thread pool, one thread per in-flight RPC, and
+the leader/follower batcher of offboard/serving/batching.py, so a lone request pays no thread hop
+(``grpc.aio`` measured no better here: see docs/serving.md).
 """
 
 from __future__ import annotations
 
-import asyncio
 import ipaddress
 import json
 import logging
 import threading
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -147,9 +145,7 @@ class InferenceServer:
         self.workers = cfg.workers or min(512, cfg.max_queue + cfg.max_batch * cfg.instances + 8)
         self.ready = False
         self.port: int | None = None
-        self._server: grpc.aio.Server | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._loop_thread: threading.Thread | None = None
+        self._server: grpc.Server | None = None
         self._stop_logging = threading.Event()
         self.reject_log = RejectLog(log, cfg.reject_log_every_s)
 
@@ -169,31 +165,6 @@ class InferenceServer:
     def start(self) -> InferenceServer:
         cfg = self.config
         self._warm_up()
-        loop = asyncio.new_event_loop()
-        thread = threading.Thread(target=loop.run_forever, name="serve-loop", daemon=True)
-        thread.start()
-        try:
-            self._server, self.port = asyncio.run_coroutine_threadsafe(
-                self._start_grpc(), loop).result()
-        except BaseException:
-            loop.call_soon_threadsafe(loop.stop)
-            thread.join(5)
-            loop.close()
-            raise
-        self._loop, self._loop_thread = loop, thread
-        self.ready = True
-        self._warn_exposure()
-        log.info("serving %s on %s (tls=%s, auth=%s, max_batch=%d, max_delay_ms=%g, "
-                 "max_queue=%d, max concurrent RPCs=%d)", ",".join(self.models), self.address,
-                 cfg.tls_cert is not None, bool(cfg.tokens), cfg.max_batch, cfg.max_delay_ms,
-                 cfg.max_queue, self.workers)
-        if cfg.log_every_s > 0:
-            threading.Thread(target=self._log_loop, name="metrics-log", daemon=True).start()
-        return self
-
-    async def _start_grpc(self) -> tuple[grpc.aio.Server, int]:
-        """Build, bind and start the gRPC server (on the loop thread)."""
-        cfg = self.config
         options = [
             ("grpc.max_receive_message_length", self.max_message_bytes * _HARD_CAP_FACTOR),
             ("grpc.max_send_message_length", 16 * 1024 * 1024),
@@ -205,8 +176,9 @@ class InferenceServer:
         if cfg.tokens:
             interceptors.append(TokenAuthInterceptor(cfg.tokens, on_reject=lambda: self.rejected(
                 "unauthenticated", "unauthenticated", "missing or invalid bearer token")))
-        server = grpc.aio.server(interceptors=interceptors, options=options,
-                                 maximum_concurrent_rpcs=self.workers)
+        self._executor = ThreadPoolExecutor(self.workers, thread_name_prefix="rpc")
+        server = grpc.server(self._executor, interceptors=interceptors, options=options,
+                             maximum_concurrent_rpcs=self.workers)
         _add_service(server, pb, "GRPCInferenceService", _InferenceServicer(self), self)
         _add_service(server, mpb, "ServingMetrics", _MetricsServicer(self), self)
         bind = f"[{cfg.host}]:{cfg.port}" if ":" in cfg.host else f"{cfg.host}:{cfg.port}"
@@ -222,37 +194,35 @@ class InferenceServer:
                                "not an address of this machine?") from None
         if not port:
             raise ServingError(f"cannot listen on {bind}; is the port in use?")
-        await server.start()
-        return server, port
+        self.port = port
+        server.start()
+        self._server = server
+        self.ready = True
+        self._warn_exposure()
+        log.info("serving %s on %s (tls=%s, auth=%s, max_batch=%d, max_delay_ms=%g, "
+                 "max_queue=%d, workers=%d)", ",".join(self.models), self.address,
+                 cfg.tls_cert is not None, bool(cfg.tokens), cfg.max_batch, cfg.max_delay_ms,
+                 cfg.max_queue, self.workers)
+        if cfg.log_every_s > 0:
+            threading.Thread(target=self._log_loop, name="metrics-log", daemon=True).start()
+        return self
 
     def stop(self, grace: float = 1.0) -> None:
         """Refuse new RPCs, let running ones finish for up to ``grace`` seconds, then fail the
         rest (UNAVAILABLE)."""
         self.ready = False
         self._stop_logging.set()
-        loop = self._loop
-        if loop is not None:
-            asyncio.run_coroutine_threadsafe(self._stop_grpc(grace), loop).result()
-            loop.call_soon_threadsafe(loop.stop)
-            assert self._loop_thread is not None
-            self._loop_thread.join(10)
-            loop.close()
-            self._loop = self._loop_thread = self._server = None
+        if self._server is not None:
+            self._server.stop(grace).wait()
+            self._server = None
+            self._executor.shutdown(wait=False)
+        for b in self.batchers.values():
+            b.close()
         self.reject_log.flush()
         log.info("stopped; %s", self.metrics.summary_line())
 
-    async def _stop_grpc(self, grace: float) -> None:
-        assert self._server is not None
-        await self._server.stop(grace)
-        for b in self.batchers.values():
-            b.close()
-
     def wait(self, timeout: float | None = None) -> bool:
-        """Block until the server stops or ``timeout`` passes; True if it timed out."""
-        if self._server is None or self._loop is None:
-            return False
-        return asyncio.run_coroutine_threadsafe(
-            self._server.wait_for_termination(timeout), self._loop).result()
+        return self._server.wait_for_termination(timeout) if self._server else True
 
     def __enter__(self) -> InferenceServer:
         return self.start() if self._server is None else self
@@ -332,30 +302,30 @@ class _InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     def __init__(self, server: InferenceServer) -> None:
         self.s = server
 
-    async def ServerLive(self, request, context):
+    def ServerLive(self, request, context):
         self.s.metrics.control()
         return pb.ServerLiveResponse(live=True)
 
-    async def ServerReady(self, request, context):
+    def ServerReady(self, request, context):
         self.s.metrics.control()
         return pb.ServerReadyResponse(ready=self.s.ready)
 
-    async def ModelReady(self, request, context):
+    def ModelReady(self, request, context):
         self.s.metrics.control()
         ready = (self.s.ready and request.name in self.s.models
                  and request.version in ("", MODEL_VERSION))
         return pb.ModelReadyResponse(ready=ready)
 
-    async def ServerMetadata(self, request, context):
+    def ServerMetadata(self, request, context):
         self.s.metrics.control()
         return pb.ServerMetadataResponse(name=SERVER_NAME, version=_version(), extensions=[])
 
-    async def ModelMetadata(self, request, context):
+    def ModelMetadata(self, request, context):
         self.s.metrics.control()
         try:
             m = self.s.model(request.name, request.version)
         except InferError as e:
-            await context.abort(e.code, e.message)
+            context.abort(e.code, e.message)
         cfg = self.s.config
         return pb.ModelMetadataResponse(
             name=m.name, versions=[MODEL_VERSION], platform=m.platform,
@@ -366,7 +336,7 @@ class _InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
                         "max_message_bytes": str(self.s.max_message_bytes),
                         "sha256": m.spec.sha256})
 
-    async def ModelInfer(self, request, context):
+    def ModelInfer(self, request, context):
         s = self.s
         t0 = time.perf_counter()
         code, message = None, ""
@@ -380,7 +350,8 @@ class _InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             feeds, rows = decode_inputs(request, model.signature, s.config.max_batch)
             names = requested_outputs(request, model.signature)
             batcher = s.batchers[model.name]
-            outputs = await batcher.infer(feeds, rows, _deadline(context))
+            outputs = batcher.infer(feeds, rows, _deadline(context),
+                                    on_item=lambda item: _cancel_on_close(context, batcher, item))
             response = encode_response(request, model.signature, names, outputs)
         except InferError as e:
             s.rejected(e.reason, e.cause, e.message)
@@ -397,7 +368,7 @@ class _InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             s.metrics.error()
             code, message = grpc.StatusCode.INTERNAL, "internal server error (see server log)"
         if code is not None:
-            await context.abort(code, message)
+            context.abort(code, message)
         s.metrics.success(time.perf_counter() - t0)
         return response
 
@@ -406,7 +377,7 @@ class _MetricsServicer(mpb_grpc.ServingMetricsServicer):
     def __init__(self, server: InferenceServer) -> None:
         self.s = server
 
-    async def GetMetrics(self, request, context):
+    def GetMetrics(self, request, context):
         self.s.metrics.control()
         return mpb.MetricsResponse(json=json.dumps(self.s.snapshot()))
 
@@ -435,17 +406,17 @@ def _lenient(message_class) -> Callable[[bytes], object]:
 
 
 def _refusing_undecodable(method, server: InferenceServer):
-    async def handle(request, context):
+    def handle(request, context):
         if isinstance(request, _Undecodable):
             message = f"the request is not a valid {request.type_name} message"
             server.rejected("invalid_argument", "undecodable", message)
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, message)
-        return await method(request, context)
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, message)
+        return method(request, context)
 
     return handle
 
 
-def _add_service(grpc_server: grpc.aio.Server, module, service: str, servicer,
+def _add_service(grpc_server: grpc.Server, module, service: str, servicer,
                  server: InferenceServer) -> None:
     """Register every RPC of ``service`` (from the generated module's descriptor), as the
     generated add_*_to_server does, but with deserializers that do not raise."""
@@ -463,11 +434,17 @@ def _add_service(grpc_server: grpc.aio.Server, module, service: str, servicer,
     grpc_server.add_registered_method_handlers(descriptor.full_name, handlers)
 
 
-def _deadline(context: grpc.aio.ServicerContext) -> float | None:
+def _deadline(context: grpc.ServicerContext) -> float | None:
     remaining = context.time_remaining()
     if remaining is None or remaining > 1e6:  # no deadline set by the client
         return None
     return time.monotonic() + remaining
+
+
+def _cancel_on_close(context, batcher: batching.Batcher, item: batching.Item) -> None:
+    # runs when the RPC ends for any reason; a queued item of a cancelled RPC is dropped
+    if not context.add_callback(lambda: batcher.cancel(item)):
+        batcher.cancel(item)
 
 
 def _version() -> str:
