@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -135,3 +136,39 @@ def test_triton_metrics_reads_prometheus_counters():
     assert start["models"]["cloud_raw"] == {"rows": 3.0}
     assert _mean_batch(start, end, "cloud_head") == 3.0  # 120 rows in 40 executions
     assert triton_metrics(httpd.server_port, timeout_s=0.5) is None  # closed: no metrics
+
+
+def test_process_tree_cpu_counts_the_children():
+    """A child that burns 0.3 s of CPU (its own clock, not the wall's) shows in this process's
+    tree while it lives."""
+    import subprocess
+    import sys
+
+    from offboard.serving.bench import process_tree_cpu_s
+
+    burn = ("import sys, time\n"
+            "t = time.process_time()\n"
+            "while time.process_time() - t < 0.3: pass\n"
+            "print('done', flush=True)\n"
+            "sys.stdin.read()\n")
+    before = process_tree_cpu_s(os.getpid())
+    child = subprocess.Popen([sys.executable, "-c", burn], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "done"
+        after = process_tree_cpu_s(os.getpid())
+    finally:
+        child.communicate("")
+    assert after - before >= 0.25
+    assert process_tree_cpu_s(2**22 + 12345) is None  # no such process
+
+
+def test_cpu_per_reply_counts_only_the_replies_between_the_samples():
+    from offboard.serving.bench import _CarResult, _cpu_ms_per_reply
+
+    cars = [_CarResult(replied_at=[0.5, 1.5, 2.5, 3.5]), _CarResult(replied_at=[1.1, 2.9, 9.0])]
+    # 4 replies in (1, 3]; 0.2 CPU seconds between the samples -> 50 ms per reply
+    assert _cpu_ms_per_reply({"start": (1.0, 10.0), "end": (3.0, 10.2)}, cars) == 50.0
+    assert _cpu_ms_per_reply({"start": (4.0, 10.0), "end": (5.0, 10.2)}, cars) is None
+    assert _cpu_ms_per_reply({"start": (1.0, None), "end": (3.0, 10.2)}, cars) is None
+    assert _cpu_ms_per_reply({"end": (3.0, 10.2)}, cars) is None
