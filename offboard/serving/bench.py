@@ -280,7 +280,10 @@ def _run(cfg: BenchConfig, address: str, progress,
     t_measure = t_start + cfg.warmup_s
     t_end = t_measure + cfg.seconds
     metrics_at: dict[str, dict | None] = {}
-    cpu_at: dict[str, tuple[float, float | None]] = {}  # key -> (monotonic time, CPU seconds)
+    # (monotonic time, server CPU seconds) before the cars start and after they all stopped, from
+    # this thread while no car runs: a sampler thread among 64 busy cars can wait seconds for the
+    # GIL, and its window would be anything
+    cpu_at: dict[str, tuple[float, float | None]] = {}
 
     def car(i: int) -> None:
         c, res = clients[i], results[i]
@@ -313,8 +316,6 @@ def _run(cfg: BenchConfig, address: str, progress,
 
     def sample_metrics(key: str, at: float) -> None:
         time.sleep(max(0.0, at - time.monotonic()))
-        if server_pid is not None:
-            cpu_at[key] = (time.monotonic(), process_tree_cpu_s(server_pid))
         try:
             metrics_at[key] = (metrics or fetch_metrics)(probe)
         except grpc.RpcError:
@@ -323,6 +324,8 @@ def _run(cfg: BenchConfig, address: str, progress,
     threads = [threading.Thread(target=car, args=(i,), daemon=True) for i in range(cfg.cars)]
     threads += [threading.Thread(target=sample_metrics, args=(k, t), daemon=True)
                 for k, t in (("start", t_measure), ("end", t_end))]
+    if server_pid is not None:
+        cpu_at["start"] = (time.monotonic(), process_tree_cpu_s(server_pid))
     for t in threads:
         t.start()
     while any(t.is_alive() for t in threads):
@@ -330,6 +333,8 @@ def _run(cfg: BenchConfig, address: str, progress,
             done = (time.monotonic() - t_start) / (t_end - t_start)
             progress(min(1.0, max(0.0, done)), sum(len(r.rtts) for r in results))
         time.sleep(0.25)
+    if server_pid is not None:
+        cpu_at["end"] = (time.monotonic(), process_tree_cpu_s(server_pid))
     for c in clients:
         c.close()
     probe.close()
@@ -358,8 +363,9 @@ def _run(cfg: BenchConfig, address: str, progress,
 
 def _cpu_ms_per_reply(cpu_at: dict[str, tuple[float, float | None]],
                       results: list[_CarResult]) -> float | None:
-    """Server CPU between the two samples over the replies that came back between them (the
-    samplers may wake late on a loaded machine: the window is what they saw, not the plan)."""
+    """Server CPU between the two samples over the replies that came back between them: the
+    whole run, warm-up included, so that both samples are taken while no car competes for the
+    GIL."""
     if "start" not in cpu_at or "end" not in cpu_at:
         return None
     (t0, cpu0), (t1, cpu1) = cpu_at["start"], cpu_at["end"]
