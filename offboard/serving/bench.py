@@ -32,7 +32,8 @@ from onboard.cloud.oip import open_inference_grpc_pb2 as pb
 from onboard.cloud.oip import serving_metrics_pb2 as mpb
 from onboard.cloud.oip import serving_metrics_pb2_grpc as mpb_grpc
 
-RESULT_KEYS = ("p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch")
+RESULT_KEYS = ("p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch",
+               "server_cpu_ms_per_reply")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -145,6 +146,7 @@ def _input_shape(client: CloudClient, model: str, input_name: str) -> tuple[int,
 @dataclass
 class _CarResult:
     rtts: list[float] = field(default_factory=list)
+    replied_at: list[float] = field(default_factory=list)  # monotonic, every reply (warm-up too)
     errors: int = 0
     rejected: int = 0
     last_error: str | None = None
@@ -157,10 +159,10 @@ def run_bench(cfg: BenchConfig, progress: Callable[[float, int], None] | None = 
     if cfg.address is None and cfg.server == "triton":
         with _local_triton(cfg) as triton:
             return _run(cfg, triton.grpc_address, progress,
-                        lambda _probe: triton_metrics(triton.metrics_port))
+                        lambda _probe: triton_metrics(triton.metrics_port), triton.proc.pid)
     if cfg.address is None:
         with _local_server(cfg) as server:
-            return _run(cfg, server.address, progress)
+            return _run(cfg, server.address, progress, server_pid=server.proc.pid)
     return _run(cfg, cfg.address, progress)
 
 
@@ -230,8 +232,31 @@ def _local_server(cfg: BenchConfig) -> Iterator[LocalServer]:
             server.stop()
 
 
+def process_tree_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a process and all its descendants (Linux /proc), or None."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats: dict[int, tuple[int, float]] = {}  # pid -> (parent pid, cpu seconds)
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        stats[int(entry.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+    if pid not in stats:
+        return None
+    total, frontier = 0.0, [pid]
+    while frontier:
+        current = frontier.pop()
+        total += stats[current][1]
+        frontier += [p for p, (parent, _) in stats.items() if parent == current]
+    return total
+
+
 def _run(cfg: BenchConfig, address: str, progress,
-         metrics: Callable[[CloudClient], dict | None] | None = None) -> dict:
+         metrics: Callable[[CloudClient], dict | None] | None = None,
+         server_pid: int | None = None) -> dict:
     def client() -> CloudClient:
         return CloudClient(address, model=cfg.model, fp16=cfg.fp16, token=cfg.token,
                            tls_ca=cfg.tls_ca, tls=cfg.tls_ca is not None,
@@ -255,6 +280,10 @@ def _run(cfg: BenchConfig, address: str, progress,
     t_measure = t_start + cfg.warmup_s
     t_end = t_measure + cfg.seconds
     metrics_at: dict[str, dict | None] = {}
+    # (monotonic time, server CPU seconds) before the cars start and after they all stopped, from
+    # this thread while no car runs: a sampler thread among 64 busy cars can wait seconds for the
+    # GIL, and its window would be anything
+    cpu_at: dict[str, tuple[float, float | None]] = {}
 
     def car(i: int) -> None:
         c, res = clients[i], results[i]
@@ -276,6 +305,8 @@ def _run(cfg: BenchConfig, address: str, progress,
             if measuring and base is None:
                 base = (c.stats.timeouts + c.stats.failed + c.stats.invalid, c.stats.rejected)
             reply = c.infer(x, goal, cfg.timeout_s)
+            if reply is not None:
+                res.replied_at.append(time.monotonic())
             if measuring and reply is not None:
                 res.rtts.append(reply.rtt)
         if base is not None:
@@ -293,6 +324,8 @@ def _run(cfg: BenchConfig, address: str, progress,
     threads = [threading.Thread(target=car, args=(i,), daemon=True) for i in range(cfg.cars)]
     threads += [threading.Thread(target=sample_metrics, args=(k, t), daemon=True)
                 for k, t in (("start", t_measure), ("end", t_end))]
+    if server_pid is not None:
+        cpu_at["start"] = (time.monotonic(), process_tree_cpu_s(server_pid))
     for t in threads:
         t.start()
     while any(t.is_alive() for t in threads):
@@ -300,6 +333,8 @@ def _run(cfg: BenchConfig, address: str, progress,
             done = (time.monotonic() - t_start) / (t_end - t_start)
             progress(min(1.0, max(0.0, done)), sum(len(r.rtts) for r in results))
         time.sleep(0.25)
+    if server_pid is not None:
+        cpu_at["end"] = (time.monotonic(), process_tree_cpu_s(server_pid))
     for c in clients:
         c.close()
     probe.close()
@@ -314,6 +349,8 @@ def _run(cfg: BenchConfig, address: str, progress,
         "errors": int(errors),
         "rejected": int(sum(r.rejected for r in results)),
         "mean_batch": mean_batch,
+        # CPU time of the server's process tree (a server bench started) per measured reply
+        "server_cpu_ms_per_reply": _cpu_ms_per_reply(cpu_at, results),
     }
     last = next((r.last_error for r in results if r.last_error), None)
     out["info"] = {"address": address, "cars": cfg.cars, "rate_hz": cfg.rate_hz,
@@ -322,6 +359,21 @@ def _run(cfg: BenchConfig, address: str, progress,
                    "replies": int(rtts.size), "last_error": last,
                    "server": (metrics_at.get("end") or {}).get("server")}
     return out
+
+
+def _cpu_ms_per_reply(cpu_at: dict[str, tuple[float, float | None]],
+                      results: list[_CarResult]) -> float | None:
+    """Server CPU between the two samples over the replies that came back between them: the
+    whole run, warm-up included, so that both samples are taken while no car competes for the
+    GIL."""
+    if "start" not in cpu_at or "end" not in cpu_at:
+        return None
+    (t0, cpu0), (t1, cpu1) = cpu_at["start"], cpu_at["end"]
+    replies = sum(int(np.count_nonzero((np.asarray(r.replied_at) > t0)
+                                       & (np.asarray(r.replied_at) <= t1))) for r in results)
+    if cpu0 is None or cpu1 is None or replies == 0:
+        return None
+    return round(1e3 * (cpu1 - cpu0) / replies, 3)
 
 
 def _mean_batch(start: dict | None, end: dict | None, model: str) -> float | None:
