@@ -33,6 +33,7 @@ COMMAND_MODULES = {
     "train-router": "offboard.train_router",
     "train-selective-query": "offboard.train_selective",
     "tune-router": "offboard.tune_router",
+    "router-progress": "offboard.router_progress",
     "tune-baselines": "offboard.tune_baselines",
 }
 

@@ -189,12 +189,84 @@ def _previous_warm_start(out: Path) -> dict | None:
     return json.loads(f.read_text()) if f.is_file() else None
 
 
+def ppo_params(args: argparse.Namespace) -> dict:
+    """PPO_PARAMS with the fine-tune's overrides (the flags left at None keep the default)."""
+    over = {"learning_rate": args.learning_rate, "clip_range": args.clip_range,
+            "ent_coef": args.ent_coef, "n_steps": args.n_steps, "n_epochs": args.n_epochs}
+    return {**PPO_PARAMS, **{k: v for k, v in over.items() if v is not None},
+            "target_kl": args.target_kl}
+
+
+def finetune_schedule(args: argparse.Namespace):
+    from offboard.ppo_finetune import FinetuneSchedule
+
+    return FinetuneSchedule(args.critic_steps, args.lr_warmup_steps, args.anchor_coef,
+                            args.anchor_decay_steps)
+
+
+def load_init(folder: Path, vecnorm_env, params: dict, seed: int, tb: str):
+    """A FinetunePPO with the weights of a saved router (``--init-from``: a bundle's
+    checkpoints/ or a run folder) and its VecNormalize over ``vecnorm_env``."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from offboard.ppo_finetune import finetune_ppo_class
+    from offboard.router_export import ROUTER_MODEL, ROUTER_NORM
+
+    zips, norm = folder / ROUTER_MODEL, folder / ROUTER_NORM
+    if not zips.is_file() or not norm.is_file():
+        raise ValueError(f"--init-from {folder}: needs {ROUTER_MODEL} and {ROUTER_NORM} "
+                         "(a bundle's checkpoints/ or a train-router run folder)")
+    vecnorm = VecNormalize.load(str(norm), vecnorm_env)
+    old = PPO.load(str(zips), device="cpu")
+    width = vecnorm_env.observation_space.shape[0]
+    if old.observation_space.shape != (width,):
+        raise ValueError(f"--init-from {folder}: its router reads {old.observation_space.shape}"
+                         f" inputs, this environment gives ({width},): match --history, "
+                         "--stall-clock and --network to the saved router's layout")
+    model = finetune_ppo_class()("MlpPolicy", vecnorm, seed=seed, verbose=0, tensorboard_log=tb,
+                                 policy_kwargs={"net_arch": NET_ARCH}, **params)
+    model.policy.load_state_dict(old.policy.state_dict())
+    return model, vecnorm
+
+
+class Progress:
+    """A callback printing one line per ``every`` steps: steps, rate, finished episodes' ENS,
+    SR (a long job shows progress also where no progress bar renders, e.g. in a log file)."""
+
+    def __new__(cls, every: int, total: int):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class _Progress(BaseCallback):
+            def _on_training_start(self) -> None:
+                self.t0, self.next, self.ens, self.sr = time.monotonic(), every, [], []
+
+            def _on_step(self) -> bool:
+                for info in self.locals.get("infos", []):
+                    m = info.get("episode_metrics")
+                    if m:
+                        self.ens.append(m["ENS"])
+                        self.sr.append(m["SR"])
+                if self.num_timesteps >= self.next:
+                    self.next += every
+                    rate = self.num_timesteps / max(time.monotonic() - self.t0, 1e-9)
+                    ens = f"{np.mean(self.ens):.1f}" if self.ens else "-"
+                    sr = f"{np.mean(self.sr):.0f}" if self.sr else "-"
+                    print(f"train-router: {self.num_timesteps}/{total} PPO steps, "
+                          f"{rate:.0f} steps/s; {len(self.ens)} episodes since the last line: "
+                          f"ENS {ens}, SR {sr} %", flush=True)
+                    self.ens, self.sr = [], []
+                return True
+
+        return _Progress()
+
+
 def train(args: argparse.Namespace) -> dict:
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from offboard.ppo_finetune import finetune_ppo_class
     from offboard.router_export import (
         PARITY_TOL,
         ROUTER_MODEL,
@@ -215,25 +287,35 @@ def train(args: argparse.Namespace) -> dict:
         raise ValueError(f"--resume: no checkpoint in {ckpt}")
     t0 = time.monotonic()
     warm = None
+    params, schedule = ppo_params(args), finetune_schedule(args)
+    ppo_class, tb = finetune_ppo_class(), str(out / "tb")
     if resumed:
         vecnorm = VecNormalize.load(str(resumed[1]), venv)
-        model = PPO.load(str(resumed[0]), env=vecnorm, tensorboard_log=str(out / "tb"))
+        model = ppo_class.load(str(resumed[0]), env=vecnorm, tensorboard_log=tb)
+    elif args.init_from:
+        model, vecnorm = load_init(Path(args.init_from), venv, params, args.seed, tb)
     else:
         vecnorm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0,
                                gamma=PPO_PARAMS["gamma"])
-        model = PPO("MlpPolicy", vecnorm, seed=args.seed, verbose=0,
-                    tensorboard_log=str(out / "tb"), policy_kwargs={"net_arch": NET_ARCH},
-                    **PPO_PARAMS)
+        model = ppo_class("MlpPolicy", vecnorm, seed=args.seed, verbose=0, tensorboard_log=tb,
+                          policy_kwargs={"net_arch": NET_ARCH}, **params)
         if args.warm_start:
             warm = warm_start(model, vecnorm, cfg, args)
             (out / "warm_start.json").write_text(json.dumps(warm, indent=1))
-            ckpt.mkdir(parents=True, exist_ok=True)  # --resume goes on from the imitation
-            model.save(str(ckpt / "router_0_steps.zip"))
-            vecnorm.save(str(ckpt / "router_vecnormalize_0_steps.pkl"))
+    if not resumed and (args.warm_start or args.init_from):
+        ckpt.mkdir(parents=True, exist_ok=True)  # --resume goes on from here; the KL anchor
+        model.save(str(ckpt / "router_0_steps.zip"))
+        vecnorm.save(str(ckpt / "router_vecnormalize_0_steps.pkl"))
+    finetuning = bool(args.warm_start or args.init_from)
+    if finetuning:
+        # the warm start's policy and critic were fit in these units: keep them still
+        vecnorm.training = False
+        anchor = ppo_class.load(str(ckpt / "router_0_steps.zip"), device="cpu").policy
+        model.configure_finetune(schedule, anchor)
     callbacks = CallbackList([
         CheckpointCallback(max(args.checkpoint_every // args.envs, 1), str(ckpt), "router",
                            save_vecnormalize=True),
-        EpisodeFigures()])
+        EpisodeFigures(), Progress(args.checkpoint_every // 4 or 1, args.timesteps)])
     left = args.timesteps - (model.num_timesteps if resumed else 0)
     if left > 0:
         model.learn(left, callback=callbacks, progress_bar=not args.no_progress,
@@ -253,7 +335,9 @@ def train(args: argparse.Namespace) -> dict:
     algo = "ppo" if model.num_timesteps else "imitation"  # --warm-start, --timesteps 0
     summary = {"algo": algo, "timesteps": int(model.num_timesteps), "envs": args.envs,
                "seed": args.seed, "env": {**asdict(cfg), "energy": asdict(cfg.energy)},
-               "ppo": PPO_PARAMS, "net_arch": NET_ARCH, "train_s": round(train_s, 1),
+               "ppo": params, "net_arch": NET_ARCH, "train_s": round(train_s, 1),
+               "finetune": {**schedule.to_json(), "frozen_normalization": finetuning,
+                            "init_from": args.init_from} if finetuning else None,
                "steps_per_s": round(max(left, 0) / train_s, 1) if train_s > 0 else None,
                "parity_max_abs": worst, "resumed_from": str(resumed[0]) if resumed else None,
                "warm_start": warm or _previous_warm_start(out)}
@@ -319,6 +403,33 @@ def register(sub) -> None:
     p.add_argument("--dagger-rounds", type=int, default=0, metavar="N",
                    help="after the warm start, N rounds in which the router drives "
                         "--warm-start-steps transitions and the teacher labels them (DAgger)")
+    p.add_argument("--init-from", default=None, metavar="DIR",
+                   help="fine-tune a saved router (DIR holds router_model.zip and "
+                        "router_vecnormalize.pkl: e.g. models/default/checkpoints, the shipped "
+                        "imitation) instead of a new one; its normalisation stays frozen")
+    ft = p.add_argument_group("fine-tuning a warm start (offboard/ppo_finetune.py)")
+    ft.add_argument("--critic-steps", type=int, default=0, metavar="STEPS",
+                    help="the first STEPS PPO steps train the value head only (policy frozen)")
+    ft.add_argument("--lr-warmup-steps", type=int, default=0, metavar="STEPS",
+                    help="then the policy's learning rate rises linearly from 0 over STEPS")
+    ft.add_argument("--anchor-coef", type=float, default=0.0, metavar="BETA",
+                    help="weight of KL(warm start || policy) on the rollout's states (a "
+                         "behaviour-cloning pull to the warm start)")
+    ft.add_argument("--anchor-decay-steps", type=int, default=0, metavar="STEPS",
+                    help="the anchor weight falls linearly to 0 at STEPS (0: constant)")
+    ft.add_argument("--learning-rate", type=float, default=None,
+                    help=f"PPO learning rate (default {PPO_PARAMS['learning_rate']})")
+    ft.add_argument("--clip-range", type=float, default=None,
+                    help=f"PPO clip range (default {PPO_PARAMS['clip_range']})")
+    ft.add_argument("--target-kl", type=float, default=None,
+                    help="stop an update's epochs once the approximate KL to the rollout's "
+                         "policy passes 1.5x this (default: no limit)")
+    ft.add_argument("--ent-coef", type=float, default=None,
+                    help=f"entropy bonus (default {PPO_PARAMS['ent_coef']})")
+    ft.add_argument("--n-steps", type=int, default=None,
+                    help=f"rollout steps per env and update (default {PPO_PARAMS['n_steps']})")
+    ft.add_argument("--n-epochs", type=int, default=None,
+                    help=f"epochs per update (default {PPO_PARAMS['n_epochs']})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=20_000, metavar="STEPS")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
@@ -345,6 +456,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ValueError("--warm-start needs --algo ppo and --warm-start-steps >= 1")
     if args.dagger_rounds < 0 or (args.dagger_rounds and not args.warm_start):
         raise ValueError("--dagger-rounds must be >= 0, and needs a --warm-start teacher")
+    if args.init_from and (args.warm_start or args.algo != "ppo" or args.timesteps < 1):
+        raise ValueError("--init-from fine-tunes a saved PPO router: it needs --algo ppo, "
+                         "--timesteps >= 1 and no --warm-start teacher")
+    if args.init_from and args.resume:
+        raise ValueError("--init-from starts a run; --resume continues one: pick one")
     if args.warm_start in STALL_CLOCK_TEACHERS and not args.stall_clock:
         raise ValueError(f"--warm-start {args.warm_start} decides on the stall clock: add "
                          "--stall-clock")

@@ -1,0 +1,47 @@
+"""router-progress's bookkeeping: which checkpoints it finds, the paired comparison it records
+(matched by episode, never by position) and the reuse of a longer validation row."""
+
+from __future__ import annotations
+
+import pytest
+
+from offboard.router_progress import checkpoints, compare, restrict
+
+
+def _rows(values: dict[tuple[str, int], tuple[float, float]]) -> dict:
+    return {"method": "unilcd-history", "per_episode": [
+        {"route": r, "seed": s, "ENS": e, "SR": sr, "reason": "goal" if sr else "timeout",
+         "cloud_fraction": 0.1} for (r, s), (e, sr) in values.items()]}
+
+
+def test_checkpoints_are_the_saved_pairs_past_the_warm_start_in_step_order(tmp_path):
+    c = tmp_path / "checkpoints"
+    c.mkdir()
+    for n in (0, 40000, 20000, 60000):
+        (c / f"router_{n}_steps.zip").write_bytes(b"z")
+        if n != 60000:  # no VecNormalize beside it: not a usable checkpoint
+            (c / f"router_vecnormalize_{n}_steps.pkl").write_bytes(b"p")
+    (c / "router_x_steps.zip").write_bytes(b"z")
+    assert [s for s, _, _ in checkpoints(tmp_path)] == [20000, 40000]
+
+
+def test_compare_pairs_by_episode_and_bounds_the_difference():
+    before = _rows({("a", 1): (50.0, 0.0), ("b", 2): (60.0, 100.0), ("c", 3): (40.0, 0.0)})
+    # the same episodes listed in another order: pairing must follow (route, seed)
+    after = _rows({("c", 3): (46.0, 100.0), ("a", 1): (52.0, 0.0), ("b", 2): (64.0, 100.0)})
+    v = compare(after, before)
+    assert v["episodes"] == 3 and v["diff"] == pytest.approx(4.0)
+    assert v["before"] == {"ENS": 50.0, "SR": pytest.approx(33.333, abs=1e-3)}
+    assert v["after"]["SR"] == pytest.approx(66.667, abs=1e-3)
+    lo, hi = v["diff_ci95"]
+    assert 2.0 <= lo <= 4.0 <= hi <= 6.0  # every paired difference is 2, 4 or 6
+    with pytest.raises(ValueError, match="different episodes"):
+        compare(_rows({("a", 1): (1.0, 0.0), ("z", 9): (1.0, 0.0), ("c", 3): (1.0, 0.0)}), before)
+
+
+def test_restrict_keeps_the_plans_episodes_and_refuses_a_row_missing_some():
+    row = _rows({("a", 1): (1.0, 0.0), ("b", 2): (2.0, 0.0), ("c", 3): (3.0, 0.0)})
+    kept = restrict(row, [("c", 3), ("a", 1)])
+    assert sorted((e["route"], e["seed"]) for e in kept["per_episode"]) == [("a", 1), ("c", 3)]
+    with pytest.raises(ValueError, match="holds 1 of the 2"):
+        restrict(row, [("a", 1), ("q", 7)])
