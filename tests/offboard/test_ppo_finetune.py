@@ -116,6 +116,11 @@ def test_the_critic_only_phase_moves_the_value_head_and_never_the_actor():
     model.configure_finetune(FinetuneSchedule(critic_steps=300, lr_warmup_steps=512))
     actor0, critic0 = _flat(actor_parameters(model.policy)), _flat(critic_parameters(model.policy))
     model.learn(256)  # two updates (at 128 and 256 steps), both before critic_steps
+    loss, _ = model.minibatch_loss(next(model.rollout_buffer.get(32)), 0.2, 0)
+    model.policy.optimizer.zero_grad()
+    loss.backward()  # the critic-only loss reaches the value head alone
+    assert all(p.grad is None or not p.grad.any() for p in actor_parameters(model.policy))
+    assert any(p.grad is not None and p.grad.any() for p in critic_parameters(model.policy))
     assert torch.equal(_flat(actor_parameters(model.policy)), actor0)
     assert not torch.allclose(_flat(critic_parameters(model.policy)), critic0)
     actor_group, critic_group = model.policy.optimizer.param_groups
