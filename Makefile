@@ -6,7 +6,7 @@ DENSITY ?= crowd
 STAMP := $(VENV)/.installed
 
 .PHONY: demo demo-expert test test-sitl test-base-install test-kills lint models router routers \
-	selective crossq baselines paper-tables bench clean venv triton-venv kserve-venv test-triton \
+	router-ppo selective crossq baselines paper-tables bench clean venv triton-venv kserve-venv test-triton \
 	test-kserve
 
 venv: $(STAMP)
@@ -69,6 +69,16 @@ ROUTER_PPO_STEPS ?= 0
 router: $(STAMP)
 	$(PY) -m offboard train-router --models models/default --warm-start patient-go --stall-clock --warm-start-steps 40000 --dagger-rounds 2 --timesteps $(ROUTER_PPO_STEPS) --envs 2 --density high,crowd --history 4 --out runs/router --install
 	$(PY) -m offboard verify-models models/default --json
+
+# PPO fine-tuning of the shipped router from its own weights (docs/router.md, "PPO from the
+# shipped warm start"): critic-only for 10k steps, then the actor's learning rate warmed over 10k,
+# clip 0.1, target KL 0.02, a KL anchor to the warm start decaying to 0 at the end, 4 twins at
+# Crowd; then every checkpoint against the warm start on the validation split (paired, 12
+# episodes) and the plot. Not shipped: it has not beaten its warm start there (docs/router.md).
+ROUTER_FT_STEPS ?= 100000
+router-ppo: $(STAMP)
+	$(PY) -m offboard train-router --models models/default --init-from models/default/checkpoints --stall-clock --history 4 --density crowd --timesteps $(ROUTER_FT_STEPS) --envs 4 --n-steps 512 --critic-steps 10000 --lr-warmup-steps 10000 --learning-rate 1e-4 --clip-range 0.1 --target-kl 0.02 --ent-coef 0 --anchor-coef 1.0 --anchor-decay-steps $(ROUTER_FT_STEPS) --checkpoint-every 20000 --out runs/router-ppo --no-progress
+	$(PY) -m offboard router-progress --run runs/router-ppo --models models/default --density crowd --episodes 6 --workers 2 --out docs/results/router-ppo-validation.json --plot docs/router_ppo_validation.png
 
 # What `make paper-tables` compares against (docs/results.md): the ablation routers, the
 # selective-query baseline, and the CrossQ warm start of on-car fine-tuning.

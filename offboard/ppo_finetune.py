@@ -8,7 +8,8 @@ known causes when PPO fine-tunes an imitation policy, and what this module does 
 - an untrained critic: its first advantages are noise, and the first policy steps follow the
   noise. ``critic_steps``: the first PPO updates train the value head only (the actor's
   learning rate is 0, its parameters receive no gradient), then the actor's learning rate rises
-  linearly from 0 over ``lr_warmup_steps``;
+  linearly from 0 over ``lr_warmup_steps`` (``scaled_step``: the actor's steps scaled, so the
+  optimizer keeps SB3's one parameter group and a fine-tuned router loads as a plain PPO);
 - steps too large: the clip range and ``target_kl`` (SB3's early stop of an update's epochs)
   are flags of ``train-router``;
 - drift: ``anchor_coef`` adds KL(pi_warm || pi) over the rollout's states, the warm start's
@@ -92,6 +93,22 @@ def critic_parameters(policy) -> list:
     return [p for p in policy.parameters() if id(p) not in actor]
 
 
+def scaled_step(optimizer, params: list, scale: float) -> None:
+    """``optimizer.step()`` with the step of ``params`` scaled by ``scale``: the same as their
+    learning rate times ``scale`` (an Adam step is linear in its learning rate), while the
+    optimizer keeps the one parameter group a plain SB3 PPO saves and loads."""
+    import torch
+
+    if scale >= 1.0:
+        optimizer.step()
+        return
+    before = [p.detach().clone() for p in params]
+    optimizer.step()
+    with torch.no_grad():
+        for p, b in zip(params, before, strict=True):
+            p.copy_(b + scale * (p - b))
+
+
 def _ppo_class():
     import torch as th
     from stable_baselines3 import PPO
@@ -106,14 +123,6 @@ def _ppo_class():
         schedule = FinetuneSchedule()
         anchor = None  # the warm start's policy (frozen), for the KL term
 
-        def _setup_model(self) -> None:
-            super()._setup_model()
-            # two groups: the critic learns at the full rate while the actor is held or warming
-            self.policy.optimizer = self.policy.optimizer_class(
-                [{"params": actor_parameters(self.policy)},
-                 {"params": critic_parameters(self.policy)}],
-                lr=self.lr_schedule(1), **self.policy.optimizer_kwargs)
-
         def configure_finetune(self, schedule: FinetuneSchedule, anchor_policy=None) -> None:
             """The schedule, and the warm start's policy to anchor to (taken over: frozen and
             in eval mode; pass a policy nothing else trains, e.g. one loaded for this)."""
@@ -125,11 +134,10 @@ def _ppo_class():
                     p.requires_grad_(False)
 
         def _set_rates(self, step: int) -> float:
-            lr = self.lr_schedule(self._current_progress_remaining)
+            """SB3's learning rate for the optimizer (one group, as plain PPO saves and loads
+            it); the actor's share of it, applied to its steps by ``scaled_step``."""
+            self._update_learning_rate(self.policy.optimizer)
             scale = self.schedule.actor_lr_scale(step)
-            actor_group, critic_group = self.policy.optimizer.param_groups
-            actor_group["lr"], critic_group["lr"] = lr * scale, lr
-            self.logger.record("train/learning_rate", lr)
             self.logger.record("finetune/actor_lr_scale", scale)
             return scale
 
@@ -166,7 +174,7 @@ def _ppo_class():
         def train(self) -> None:
             step = self.num_timesteps
             self.policy.set_training_mode(True)
-            self._set_rates(step)
+            scale = self._set_rates(step)
             clip_range = self.clip_range(self._current_progress_remaining)
             logs: dict[str, list[float]] = {}
             stop = False
@@ -182,7 +190,7 @@ def _ppo_class():
                     self.policy.optimizer.zero_grad()
                     loss.backward()
                     th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
-                    self.policy.optimizer.step()
+                    scaled_step(self.policy.optimizer, actor_parameters(self.policy), scale)
                 self._n_updates += 1
                 if stop:
                     break

@@ -114,8 +114,7 @@ def plot(doc: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     steps = [0] + [c["steps"] for c in doc["checkpoints"]]
-    base = doc["checkpoints"][0]["vs_warm_start"]["before"] if doc["checkpoints"] else \
-        summary_row(doc["warm_start"])
+    base = doc["warm_start"]
     ens = [base["ENS"]] + [c["vs_warm_start"]["after"]["ENS"] for c in doc["checkpoints"]]
     sr = [base["SR"]] + [c["vs_warm_start"]["after"]["SR"] for c in doc["checkpoints"]]
     lo = [0.0] + [c["vs_warm_start"]["diff"] - c["vs_warm_start"]["diff_ci95"][0]
@@ -154,13 +153,9 @@ def progress_report(args: argparse.Namespace) -> dict:
                          f"{doc.get('episodes')} episodes): pick another --out")
     doc.update({"run": str(run), "models": str(models), "split": SPLIT,
                 "density": args.density, "episodes": len(pairs), "condition": "none"})
-    if "warm_start" not in doc:
-        if args.before:
-            rows = json.loads(Path(args.before).read_text())["rows"]
-            doc["warm_start"] = restrict(next(r for r in rows if r["method"] == METHOD), pairs)
-        else:
-            doc["warm_start"] = restrict(evaluate_router(models, args.density, pairs,
-                                                         args.workers, args.progress), pairs)
+    if "warm_start" not in doc and args.before:
+        rows = json.loads(Path(args.before).read_text())["rows"]
+        doc["warm_start"] = restrict(next(r for r in rows if r["method"] == METHOD), pairs)
     done = {c["steps"] for c in doc.get("checkpoints", [])}
     doc.setdefault("checkpoints", [])
     for steps, zip_path, norm in checkpoints(run):
@@ -171,20 +166,31 @@ def progress_report(args: argparse.Namespace) -> dict:
             row = restrict(evaluate_router(bundle, args.density, pairs, args.workers,
                                            args.progress), pairs)
         c = {"steps": steps, "checkpoint": str(zip_path), **summary_row(row),
-             "vs_warm_start": compare(row, doc["warm_start"]), "per_episode": row["per_episode"]}
+             "per_episode": row["per_episode"]}
         doc["checkpoints"] = sorted(doc["checkpoints"] + [c], key=lambda x: x["steps"])
-        v = c["vs_warm_start"]
-        print(f"router-progress: {steps} steps: ENS {v['after']['ENS']:.2f} vs warm start "
-              f"{v['before']['ENS']:.2f}, diff {v['diff']:+.2f} [{v['diff_ci95'][0]:+.2f}, "
-              f"{v['diff_ci95'][1]:+.2f}], SR {v['after']['SR']:.1f} vs {v['before']['SR']:.1f}",
-              file=sys.stderr, flush=True)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(doc, indent=1))  # after each: a long job loses nothing
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=1))
+        print(f"router-progress: {steps} steps: ENS {c['ENS']:.2f}, SR {c['SR']:.1f}, cloud "
+              f"{c['cloud_fraction']:.1%}", file=sys.stderr, flush=True)
+        _save(out, doc)  # after each: a long job loses nothing
+    if "warm_start" not in doc and args.later:
+        _save(out, doc)  # compared on a later run (with --before, or evaluating it then)
+        return doc
+    if "warm_start" not in doc:  # the bundle's own router on the same episodes
+        doc["warm_start"] = restrict(evaluate_router(models, args.density, pairs,
+                                                     args.workers, args.progress), pairs)
+    doc["warm_start"].update(summary_row(doc["warm_start"]))
+    for c in doc["checkpoints"]:
+        c["vs_warm_start"] = compare(c, doc["warm_start"])
+    _save(out, doc)
     if args.plot:
         plot(doc, Path(args.plot))
     return doc
+
+
+def _save(out: Path, doc: dict) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    tmp.replace(out)
 
 
 def register(sub) -> None:
@@ -204,6 +210,9 @@ def register(sub) -> None:
     p.add_argument("--before", default=None, metavar="EVAL.json",
                    help="reuse the warm start's row from a `sim eval --split validation --json` "
                         "of the same bundle and density (its episodes must cover the plan)")
+    p.add_argument("--later", action="store_true",
+                   help="evaluate the checkpoints only; compare with the warm start on a later "
+                        "run (when --before's evaluation has finished)")
     p.add_argument("--out", required=True, help="JSON kept as results come (rerun: resumes)")
     p.add_argument("--plot", default=None, metavar="FILE.png")
     p.add_argument("--workers", type=int, default=1)

@@ -41,9 +41,9 @@ def _model(**kw):
 
     torch.manual_seed(0)
     venv = DummyVecEnv([Toy, Toy])
-    return finetune_ppo_class()("MlpPolicy", venv, n_steps=64, batch_size=32, n_epochs=4,
-                                seed=0, policy_kwargs={"net_arch": {"pi": [8], "vf": [8]}},
-                                **kw)
+    params = {"n_steps": 64, "batch_size": 32, "n_epochs": 4, **kw}
+    return finetune_ppo_class()("MlpPolicy", venv, seed=0,
+                                policy_kwargs={"net_arch": {"pi": [8], "vf": [8]}}, **params)
 
 
 def _flat(params) -> torch.Tensor:
@@ -123,12 +123,50 @@ def test_the_critic_only_phase_moves_the_value_head_and_never_the_actor():
     assert any(p.grad is not None and p.grad.any() for p in critic_parameters(model.policy))
     assert torch.equal(_flat(actor_parameters(model.policy)), actor0)
     assert not torch.allclose(_flat(critic_parameters(model.policy)), critic0)
-    actor_group, critic_group = model.policy.optimizer.param_groups
-    assert actor_group["lr"] == 0.0 and critic_group["lr"] == 3e-3
     model.learn(128, reset_num_timesteps=False)  # past it: the actor learns, warming up
     assert not torch.equal(_flat(actor_parameters(model.policy)), actor0)
-    assert actor_group["lr"] == pytest.approx(3e-3 * (384 - 300 + 1) / 512)
-    assert critic_group["lr"] == 3e-3
+
+
+def test_the_warm_up_scales_the_actors_step_and_leaves_the_critics():
+    model = _model(learning_rate=3e-3, batch_size=128, n_epochs=1)  # one step per update
+    model.learn(128)
+    state = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    opt = model.policy.optimizer.state_dict()
+
+    def one_update(schedule: FinetuneSchedule) -> tuple[torch.Tensor, torch.Tensor]:
+        import copy
+
+        model.policy.load_state_dict(state)
+        model.policy.optimizer.load_state_dict(copy.deepcopy(opt))
+        model.configure_finetune(schedule)
+        model.num_timesteps = 124
+        model.train()
+        return (_flat(actor_parameters(model.policy)) - _flat(
+            [state[k] for k in _actor_keys(model.policy)]),
+            _flat(critic_parameters(model.policy)))
+
+    full_actor, full_critic = one_update(FinetuneSchedule())
+    warm_actor, warm_critic = one_update(FinetuneSchedule(critic_steps=100, lr_warmup_steps=50))
+    assert FinetuneSchedule(critic_steps=100, lr_warmup_steps=50).actor_lr_scale(124) == 0.5
+    torch.testing.assert_close(warm_actor, 0.5 * full_actor, rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(warm_critic, full_critic)  # the critic at the full rate
+    assert full_actor.abs().max() > 0
+
+
+def test_a_fine_tuned_router_loads_as_a_plain_ppo(tmp_path):
+    from stable_baselines3 import PPO
+
+    model = _model()
+    model.configure_finetune(FinetuneSchedule(critic_steps=64, lr_warmup_steps=64))
+    model.learn(256)
+    model.save(tmp_path / "m.zip")
+    PPO.load(tmp_path / "m.zip")  # verify-models and the export load it so
+    finetune_ppo_class().load(tmp_path / "m.zip")  # and --resume
+
+
+def _actor_keys(policy) -> list[str]:
+    ids = {id(p) for p in actor_parameters(policy)}
+    return [k for k, p in policy.named_parameters() if id(p) in ids]
 
 
 def test_the_actor_and_critic_groups_split_the_parameters():
