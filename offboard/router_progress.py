@@ -227,6 +227,10 @@ def cmd_progress(args: argparse.Namespace) -> int:
         raise ValueError(f"--run {args.run}: no checkpoints/ folder (a train-router run)")
     doc = progress_report(args)
     for c in doc["checkpoints"]:
+        if "vs_warm_start" not in c:  # --later: compared on the next run
+            print(f"{c['steps']:>7} steps  ENS {c['ENS']:6.2f}  SR {c['SR']:5.1f}  cloud "
+                  f"{c['cloud_fraction']:.1%}  (not yet compared)")
+            continue
         v = c["vs_warm_start"]
         print(f"{c['steps']:>7} steps  ENS {v['after']['ENS']:6.2f} (warm {v['before']['ENS']:6.2f})"
               f"  diff {v['diff']:+6.2f} [{v['diff_ci95'][0]:+6.2f}, {v['diff_ci95'][1]:+6.2f}]"
