@@ -1,4 +1,7 @@
 """``python -m offboard train-router``: learn the local/cloud router with PPO in the twin.
+The shipped router (`make router`) is an imitation, with DAgger, of the privileged patient-go
+teacher and 0 PPO steps; PPO fine-tuning from it (`make router-ppo`) has not yet beaten it on
+the validation split (docs/router.md).
 
 The environment is ``sim.router_env.RouterEnv``: the car's own control loop and agent over the
 twin, the paper's reward (or the additive ablation), the paper's history of k actions.
