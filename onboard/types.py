@@ -43,11 +43,18 @@ class LaserScan:
     range_max: float
     ranges: np.ndarray  # float32 (n_beams,), metres; 0.0 = no valid return
 
+    def valid(self) -> np.ndarray:
+        """Which beams hold a real return: > 0 (0 is "none") and >= ``range_min`` (under it is
+        the blind zone, where the car's own mount posts answer) and finite (NaN from a bad
+        driver). The one rule every reader of a scan applies."""
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(self.ranges) & (self.ranges > 0) & (self.ranges >= self.range_min)
+
     def points(self, mount) -> np.ndarray:
-        """Valid returns (> 0 and >= ``range_min``) as (x, y) in the car's base frame, for a
-        LiDAR at ``mount`` (``firmware_bridge.geometry.Mount``): the one transform the safety
+        """Valid returns (``valid``) as (x, y) in the car's base frame, for a LiDAR at
+        ``mount`` (``firmware_bridge.geometry.Mount``): the one transform the safety
         supervisor and the car's own reward share."""
-        valid = (self.ranges > 0) & (self.ranges >= self.range_min)
+        valid = self.valid()
         r = self.ranges[valid].astype(np.float64)
         a = self.angle_min + np.nonzero(valid)[0] * self.angle_increment + mount.yaw
         return np.stack([mount.x + r * np.cos(a), mount.y + r * np.sin(a)], 1)

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 from firmware_bridge.geometry import DEFAULT_GEOMETRY, DEFAULT_LIMITS, CarGeometry, Mount
 from onboard.twin.protocol import DENSITIES  # the paper's pedestrian counts, one record
 
 MAX_RESOLUTION = 480
+# four mount posts of the LiDAR deck, 5-7 cm from the scanner's centre, each ~3.5 degrees wide
+BODY_RETURNS = ((0.75, 0.03, 0.055), (-0.75, 0.03, 0.055), (2.4, 0.03, 0.065),
+                (-2.4, 0.03, 0.065))
 
 
 class ConfigError(ValueError):
@@ -47,12 +51,33 @@ class LidarConfig:
     noise_floor_m: float = 0.005
     dropout: float = 0.01  # probability that a valid return is reported invalid
     mount: MountPose = DEFAULT_GEOMETRY.lidar_mount
+    # The car's own parts in the scan plane (mount posts, cable loom): (bearing in the mount
+    # frame, half width, range), rad, rad, m. They lie inside the X2's blind zone and come back
+    # as short returns under range_min, which every consumer must drop (LaserScan.valid).
+    body_returns: tuple[tuple[float, float, float], ...] = BODY_RETURNS
+    # The beam's full width: a beam whose footprint straddles an object's edge returns a range
+    # between the foreground and the background ("mixed pixels"); 0 turns that off.
+    beam_width_rad: float = 0.0087
 
     def __post_init__(self) -> None:
         if not isinstance(self.beams, int) or not 8 <= self.beams <= 4096:
             raise ConfigError(f"lidar beams must be an int in [8, 4096], got {self.beams!r}")
         if not 0 < self.range_min_m < self.range_max_m:
             raise ConfigError("lidar needs 0 < range_min_m < range_max_m")
+        for bearing, half, r in self.body_returns:
+            if not (0 < half < 0.5 and 0 < r < self.range_min_m):
+                raise ConfigError(
+                    f"lidar body_returns ({bearing}, {half}, {r}): the half width must be in "
+                    f"(0, 0.5) rad and the range in (0, range_min_m={self.range_min_m}) m; a part "
+                    "of the car beyond the blind zone would read as an obstacle on every scan")
+        if not 0 <= self.beam_width_rad < 2 * math.pi / self.beams:
+            raise ConfigError(f"lidar beam_width_rad must be in [0, the beam spacing), got "
+                              f"{self.beam_width_rad}")
+
+    def without_artefacts(self) -> LidarConfig:
+        """This scanner with neither body returns nor mixed pixels (the twin before issue 25:
+        the golden digests of tests/sim/test_twin_speed_equivalence.py were recorded so)."""
+        return replace(self, body_returns=(), beam_width_rad=0.0)
 
 
 @dataclass(frozen=True)

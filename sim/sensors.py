@@ -255,7 +255,13 @@ class Lidar:
     today's on most pedestrian beams (tests/sim/test_sensors_analytic.py measures by how much).
     Only the scene's solids are seen: the car's own links, which the beams pass over (no ray
     cast from the mount has hit them), and bodies added to the PyBullet world directly are not.
-    A future ``LidarConfig.caster`` field would be picked up here."""
+    A future ``LidarConfig.caster`` field would be picked up here.
+
+    Besides noise, quantisation and dropouts, a scan has the X2's two artefacts
+    (``measured_ranges``): the car's own parts in the scan plane (``LidarConfig.body_returns``)
+    return short ranges inside the blind zone, reported as they come (under ``range_min``, so
+    ``LaserScan.valid`` drops them, as the real driver's range_min does), and beams straddling
+    an edge return a range between the two surfaces (``mix_edges``)."""
 
     def __init__(self, client, cfg: LidarConfig, caster: str | None = None) -> None:
         self._p = client
@@ -268,6 +274,7 @@ class Lidar:
                                np.zeros(cfg.beams)], 1)
         self._mount = mount_in_body(cfg.mount)
         self._ray_batch = bind(client, "rayTestBatch")
+        self._body = body_ranges(self.angles, cfg.body_returns)
 
     def true_ranges(self, pos, orn, scene: LidarScene | None = None) -> np.ndarray:
         """Distances to the first hit (inf for no hit within range_max), by ``caster``."""
@@ -279,6 +286,28 @@ class Lidar:
         frac = np.array([h[2] if h[0] >= 0 else np.inf for h in hits])
         return frac * self.cfg.range_max_m
 
+    def measured_ranges(self, pos, orn, scene: LidarScene | None = None) -> np.ndarray:
+        """What the scanner measures before noise: ``true_ranges`` with mixed pixels at the
+        scene's edges, and the car's own parts (inside the blind zone) on their beams."""
+        r = self.true_ranges(pos, orn, scene)
+        if self.cfg.beam_width_rad > 0:
+            origin, rot = _place(pos, orn, *self._mount)
+            r = mix_edges(r, self.angles, self.cfg.beam_width_rad / 2,
+                          lambda a: self._cast(origin, rot, a, scene))
+        return np.minimum(r, self._body)
+
+    def _cast(self, origin: np.ndarray, rot: np.ndarray, angles: np.ndarray,
+              scene: LidarScene | None) -> np.ndarray:
+        """True ranges along any bearings of the mount frame (a beam's sub-rays): intersected
+        with the scene whenever there is one, whatever the caster (sub-rays graze edges, where
+        PyBullet's convex casts iterate longest: 15x the time of the analytic intersection)."""
+        dirs = np.stack([np.cos(angles), np.sin(angles), np.zeros(len(angles))], 1)
+        ends = origin + (dirs @ rot.T) * self.cfg.range_max_m
+        if scene is not None:
+            return first_hits(origin, ends, scene, uniform=False) * self.cfg.range_max_m
+        hits = self._ray_batch([origin.tolist()] * len(ends), ends.tolist())
+        return np.array([h[2] if h[0] >= 0 else np.inf for h in hits]) * self.cfg.range_max_m
+
     def blank(self, t: float) -> LaserScan:
         """A scan with no returns, without casting or drawing noise: for runs in which nothing
         reads the LiDAR (the episode's random stream is then not consumed by it)."""
@@ -289,14 +318,18 @@ class Lidar:
 
     def scan(self, t: float, pos, orn, rng: np.random.Generator,
              scene: LidarScene | None = None) -> LaserScan:
-        """One noisy scan; ``rng`` is drawn from identically whatever the caster."""
+        """One noisy scan; ``rng`` is drawn from identically whatever the caster, and the
+        artefacts (body returns, mixed pixels) draw nothing: geometry decides them."""
         cfg = self.cfg
-        r = self.true_ranges(pos, orn, scene)
+        r = self.measured_ranges(pos, orn, scene)
+        body = self._body <= r  # the car's own parts come back from inside the blind zone
         valid = np.isfinite(r)
         noisy = np.where(valid, r, 0.0)
         noisy = noisy + rng.normal(0, 1, cfg.beams) * (cfg.noise_floor_m + cfg.noise_frac * noisy)
         noisy = np.round(noisy / X2_QUANTUM_M) * X2_QUANTUM_M
-        valid &= (noisy >= cfg.range_min_m) & (noisy <= cfg.range_max_m)
+        noisy = np.where(body, np.clip(noisy, X2_QUANTUM_M, cfg.range_min_m - X2_QUANTUM_M),
+                         noisy)
+        valid &= ((noisy >= cfg.range_min_m) | body) & (noisy <= cfg.range_max_m)
         valid &= rng.random(cfg.beams) >= cfg.dropout
         ranges = np.where(valid, noisy, 0.0).astype(np.float32)
         return LaserScan(t=t, angle_min=float(self.angles[0]),
@@ -304,19 +337,73 @@ class Lidar:
                          range_min=cfg.range_min_m, range_max=cfg.range_max_m, ranges=ranges)
 
 
-def first_hits(origin: np.ndarray, ends: np.ndarray, scene: LidarScene) -> np.ndarray:
+def body_ranges(angles: np.ndarray, parts) -> np.ndarray:
+    """Per beam, the range of the car's own part it hits (inf: none); ``parts`` as
+    ``LidarConfig.body_returns``."""
+    r = np.full(len(angles), np.inf)
+    for bearing, half, dist in parts:
+        off = np.abs((angles - bearing + np.pi) % (2 * np.pi) - np.pi)
+        r = np.where(off <= half, np.minimum(r, dist), r)
+    return r
+
+
+EDGE_JUMP_M, EDGE_JUMP_FRAC = 0.05, 0.05  # a range step this large is a different surface
+SUB_RAYS = 4  # per probed half footprint: the edge's place to 1/8 of the beam's width
+
+
+def is_other_surface(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Where ranges ``a`` and ``b`` (inf: no return) come from different surfaces: one has a
+    return and the other not, or they differ by more than a grazing surface's step."""
+    fa, fb = np.isfinite(a), np.isfinite(b)
+    with np.errstate(invalid="ignore"):
+        step = np.abs(a - b) > EDGE_JUMP_M + EDGE_JUMP_FRAC * np.minimum(a, b)
+    return (fa != fb) | (fa & fb & step)
+
+
+def mix_edges(r: np.ndarray, angles: np.ndarray, half_width: float, cast) -> np.ndarray:
+    """Mixed pixels: a beam of footprint [a - half_width, a + half_width] whose footprint
+    straddles an edge returns the ranges of both surfaces weighted by the footprint's share on
+    each (a triangulation scanner's spot centroid). Only beams next to a range step are probed,
+    towards that neighbour, with ``SUB_RAYS`` sub-rays across that half of the footprint in one
+    ``cast(bearings)`` (true ranges); the sub-rays on the other surface give its share. Where
+    one side has no return the beam keeps its own (a partial spot still reads its surface)."""
+    step = np.flatnonzero(is_other_surface(r, np.roll(r, -1)))  # an edge between i and i + 1
+    beam = np.concatenate([step, (step + 1) % len(r)])
+    if not len(beam):
+        return r
+    side = np.repeat([1.0, -1.0], len(step))  # each probes towards the other beam of its step
+    offsets = half_width * np.arange(1, SUB_RAYS + 1) / SUB_RAYS
+    sub = cast((angles[beam, None] + side[:, None] * offsets[None]).ravel()).reshape(
+        len(beam), SUB_RAYS)
+    beyond = is_other_surface(np.repeat(r[beam], SUB_RAYS), sub.ravel()).reshape(sub.shape)
+    far = sub[:, -1]
+    keep = beyond[:, -1] & np.isfinite(r[beam]) & np.isfinite(far)
+    share = (beyond.sum(axis=1) - 0.5) / (2 * SUB_RAYS)  # of the footprint beyond the edge
+    beam, far, share = beam[keep], far[keep], share[keep]
+    total, weighted = np.zeros(len(r)), np.zeros(len(r))
+    np.add.at(total, beam, share)
+    np.add.at(weighted, beam, share * far)
+    out = r.copy()
+    out[beam] = (1 - total[beam]) * r[beam] + weighted[beam]
+    return out
+
+
+def first_hits(origin: np.ndarray, ends: np.ndarray, scene: LidarScene,
+               uniform: bool = True) -> np.ndarray:
     """Fractions along ``origin`` -> ``ends`` (rays, (b, 3)) of the first hit with the scene's
     cylinders, boxes or the ground (inf: none). Each solid is an upright prism: the ray's
     ground track gives an interval (quadratic for a disc, slabs for a box), its height another
     (the solid spans 0..height), and the ray enters where both hold. Only pairs whose bearing
-    is within a solid's angular extent are computed (beams are equally spaced)."""
+    is within a solid's angular extent are computed (``uniform``: the rays are the equally
+    spaced beams of a scan; otherwise any rays, e.g. a beam's sub-rays)."""
     r = ends - origin
     lam = np.full(len(r), np.inf)
     down = r[:, 2] < 0
     lam[down] = np.where(-origin[2] / r[down, 2] <= 1.0, -origin[2] / r[down, 2], np.inf)
     centres = np.concatenate([scene.discs[:, :2], scene.boxes[:, :2]])
     reach = np.concatenate([scene.discs[:, 2], np.hypot(scene.boxes[:, 4], scene.boxes[:, 5])])
-    beam, solid = _bearing_pairs(origin, r, centres, reach)
+    pairs = _bearing_pairs if uniform else _any_bearing_pairs
+    beam, solid = pairs(origin, r, centres, reach)
     disc = solid < len(scene.discs)
     for kind, sel in (("disc", disc), ("box", ~disc)):
         b, j = beam[sel], solid[sel] - (0 if kind == "disc" else len(scene.discs))
@@ -360,6 +447,22 @@ def _bearing_pairs(origin: np.ndarray, r: np.ndarray, centres: np.ndarray, reach
     solid = np.repeat(np.arange(len(centres)), count)
     offset = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
     beam = (np.repeat(lo, count) + offset) % n_beams
+    return beam, solid
+
+
+def _any_bearing_pairs(origin: np.ndarray, r: np.ndarray, centres: np.ndarray,
+                       reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``_bearing_pairs`` for rays at any bearings: every (ray, solid) pair whose bearings
+    differ by at most the solid's angular half extent (plus a margin)."""
+    rel = centres - origin[:2]
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    length = np.hypot(r[:, 0], r[:, 1])
+    half = np.where(dist <= reach * 1.5 + 1e-9, np.pi,
+                    np.arcsin(np.minimum(reach / np.maximum(dist, 1e-12), 1.0)))
+    diff = np.arctan2(r[:, 1], r[:, 0])[:, None] - np.arctan2(rel[:, 1], rel[:, 0])[None]
+    diff = np.abs((diff + np.pi) % (2 * np.pi) - np.pi)
+    ok = (diff <= half[None] + 1e-3) & ((dist - reach)[None] <= length[:, None])
+    beam, solid = np.nonzero(ok)
     return beam, solid
 
 

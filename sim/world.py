@@ -379,8 +379,9 @@ class TwinWorld:
                            goal=self.goal_vector(state.pose), truth=state)
 
     def _lidar_scene(self) -> LidarScene | None:
-        """The solids the analytic LiDAR caster intersects (None for PyBullet's ray casts)."""
-        if self.lidar.caster != "analytic":
+        """The solids the analytic LiDAR caster, and the mixed pixels' sub-rays, intersect
+        (None when neither is used)."""
+        if self.lidar.caster != "analytic" and self.lidar.cfg.beam_width_rad <= 0:
             return None
         people = self.crowd.positions()
         scene = self._scene

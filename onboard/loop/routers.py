@@ -225,7 +225,7 @@ class LidarProximityRouter:
         if s is None:
             return False
         angles = s.angle_min + np.arange(len(s.ranges)) * s.angle_increment
-        front = (np.abs(angles) <= self.half_fov_rad) & (s.ranges > 0)
+        front = (np.abs(angles) <= self.half_fov_rad) & s.valid()
         return bool(front.any() and s.ranges[front].min() < self.threshold_m)
 
 

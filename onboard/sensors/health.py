@@ -32,8 +32,9 @@ class FrozenFrame:
 
 
 def blind(scan: LaserScan) -> bool:
-    """No valid return in the whole scan (invalid beams are 0, or NaN from a bad driver)."""
-    return not bool((np.nan_to_num(scan.ranges, nan=0.0) > 0).any())
+    """No valid return in the whole scan (``LaserScan.valid``: invalid beams are 0, NaN from a
+    bad driver, or the car's own parts inside the blind zone)."""
+    return not bool(scan.valid().any())
 
 
 def sensor_faults(frozen: FrozenFrame, image: Image | None, scan: LaserScan | None,

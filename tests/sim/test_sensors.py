@@ -21,9 +21,11 @@ def test_lidar_range_to_a_wall_matches_geometry(exact_world):
     expected = (5.0 - 0.1 - origin_x) / np.cos(angles[near_front])
     assert len(scan.ranges) == 360
     np.testing.assert_allclose(scan.ranges[near_front], expected, atol=0.01)
-    # nothing else in the world: every other beam is an invalid return, reported as 0
+    # nothing else in the world: every other beam is no return (0) or one of the car's own
+    # mount posts, inside the blind zone (never a valid return)
     behind = np.abs(angles) > 2.0
-    assert np.all(scan.ranges[behind] == 0.0)
+    assert not scan.valid()[behind].any()
+    assert np.all((scan.ranges[behind] == 0.0) | (scan.ranges[behind] < scan.range_min))
 
 
 def test_lidar_range_to_a_cylinder_matches_geometry(exact_world):

@@ -32,7 +32,7 @@ import pytest
 if __name__ == "__main__":  # recording mode: run from the repository root of any checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from sim.config import TwinConfig
+from sim.config import LidarConfig, TwinConfig
 from sim.expert import Expert
 from sim.routes import Obstacle, load_routes
 from sim.types import Command
@@ -229,7 +229,8 @@ def _versions_match() -> bool:
 
 @pytest.fixture(scope="module")
 def twin():
-    w = TwinWorld()
+    """The twin as recorded: its LiDAR without the X2 artefacts added since (issue 25)."""
+    w = TwinWorld(TwinConfig(lidar=LidarConfig().without_artefacts()))
     yield w
     w.close()
 
