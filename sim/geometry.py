@@ -59,3 +59,23 @@ def boxes_overlap(a: Box2D, b: Box2D) -> bool:
     return True
 
 
+
+
+def box_push_out(box: Box2D, centers: np.ndarray, radius: float, clearance: np.ndarray
+                 ) -> np.ndarray:
+    """The shortest shifts (n, 2) that leave each disc at least ``clearance`` from the box
+    (zero for discs already that far): a person who keeps their distance as a car goes by."""
+    rel = np.atleast_2d(np.asarray(centers, dtype=np.float64)) - (box.x, box.y)
+    c, s = np.cos(box.yaw), np.sin(box.yaw)
+    lx, ly = c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]
+    nx, ny = np.clip(lx, -box.hx, box.hx), np.clip(ly, -box.hy, box.hy)
+    dx, dy = lx - nx, ly - ny
+    dist = np.hypot(dx, dy)
+    want = radius + np.asarray(clearance, dtype=np.float64)
+    inside = dist < 1e-9  # the centre on or in the box: out sideways, on its own side
+    side = np.where(ly >= 0, 1.0, -1.0)
+    tx = np.where(inside, lx, nx + dx / np.maximum(dist, 1e-9) * want)
+    ty = np.where(inside, side * (box.hy + want), ny + dy / np.maximum(dist, 1e-9) * want)
+    move = (dist < want) & (want > radius)
+    sx, sy = np.where(move, tx - lx, 0.0), np.where(move, ty - ly, 0.0)
+    return np.stack([c * sx - s * sy, s * sx + c * sy], 1)

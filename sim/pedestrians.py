@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.config import PedestrianConfig
-from sim.geometry import Box2D, Polyline, box_circle_distance
+from sim.geometry import Box2D, Polyline, box_circle_distance, box_push_out
 
 CROSSING, ALONG, STANDING = 0, 1, 2
 STOPPED_CAR_MPS = 0.3
@@ -43,6 +43,11 @@ class Crowd:
     offset: np.ndarray  # (n, 2) side-step displacement from avoiding a stopped car
     radius: float
     avoid_stopped_car: bool = True  # PedestrianConfig.avoid_stopped_car
+    # per person (None: everyone the crowd's rule): how close they walk up to the car before
+    # they wait (YIELD_GAP_M), and the gap they keep from its body as it goes by (0: none).
+    # A scenario's brushers walk on (yield 0) and keep a few centimetres (sim/scenarios.py).
+    yield_gap: np.ndarray | None = None
+    clearance: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -95,6 +100,8 @@ class Crowd:
         far = np.hypot(*(self.positions(unit) - car_xy).T) > 2 * AVOID_RADIUS_M
         decay = np.where(far, np.exp(-dt / 3.0), 1.0)[:, None]
         self.offset = self.offset * decay
+        if self.clearance is not None:
+            self._keep_clear(car, unit)
 
     def _avoid_stopped_car(self, dt: float, car_xy: np.ndarray, advance: np.ndarray,
                            unit: np.ndarray) -> np.ndarray:
@@ -119,8 +126,28 @@ class Crowd:
         step = unit * (self.direction * advance)[:, None]
         gap_now, gap_next = box_circle_distance(  # one call for both: the same values
             car, np.concatenate([now, now + step]), self.radius).reshape(2, -1)
-        hold = (gap_next < YIELD_GAP_M) & (gap_next < gap_now)
+        limit = YIELD_GAP_M if self.yield_gap is None else self.yield_gap
+        hold = (gap_next < limit) & (gap_next < gap_now)
         return np.where(hold, 0.0, advance)
+
+    def _keep_clear(self, car: Box2D, unit: np.ndarray) -> None:
+        """Those with a clearance step aside (their offset) to keep it from the car's body."""
+        shift = box_push_out(car, self.positions(unit), self.radius, self.clearance)
+        self.offset = self.offset + shift
+
+    def extended(self, kind: np.ndarray, a: np.ndarray, b: np.ndarray, speed: np.ndarray,
+                 timer: np.ndarray, yield_gap: np.ndarray, clearance: np.ndarray) -> Crowd:
+        """This crowd with more people (a scenario's): they walk A -> B once and stay."""
+        n, m = self.n, len(kind)
+        own_yield = np.full(n, YIELD_GAP_M) if self.yield_gap is None else self.yield_gap
+        own_clear = np.zeros(n) if self.clearance is None else self.clearance
+        return Crowd(kind=np.r_[self.kind, kind], a=np.r_[self.a, a], b=np.r_[self.b, b],
+                     speed=np.r_[self.speed, speed], wait=np.r_[self.wait, np.full(m, 1e9)],
+                     u=np.r_[self.u, np.zeros(m)], direction=np.r_[self.direction, np.ones(m)],
+                     timer=np.r_[self.timer, timer], offset=np.r_[self.offset, np.zeros((m, 2))],
+                     radius=self.radius, avoid_stopped_car=self.avoid_stopped_car,
+                     yield_gap=np.r_[own_yield, yield_gap],
+                     clearance=np.r_[own_clear, clearance])
 
 
 def spawn_crowd(line: Polyline, count: int, rng: np.random.Generator, cfg: PedestrianConfig

@@ -36,6 +36,7 @@ from onboard.twin.protocol import (
     recv,
     send,
 )
+from sim import scenarios
 from sim.config import TwinConfig
 from sim.routes import Route
 from sim.types import Command, VehicleState
@@ -58,6 +59,7 @@ class LinkedWorld:
         self.restart = restart  # real time: a finished episode is followed by the next route
         self.lock = threading.Lock()
         self.result: StepResult | None = None
+        self.scenario = None  # what a Reset's scenario runs before each step
         self._seed, self._episodes = seed, 0
         self.reset(seed, next(iter(self.routes)), pedestrians)
 
@@ -67,21 +69,13 @@ class LinkedWorld:
             raise ValueError(f"unknown route {route!r}; have {', '.join(self.routes)}")
         with self.lock:
             n = self.pedestrians if pedestrians is None else pedestrians
-            obs = self.world.reset(seed, self.routes[route], n)
-            if scenario == "pedestrian-ahead":
-                obs = self._pedestrian_ahead(seed)
+            staged = []
+            obs = self.world.reset(seed, self.routes[route], n, setup=lambda w: staged.append(
+                scenarios.start(w, scenario, seed)))
+            self.scenario = staged[0] if staged else None
             self.result = StepResult(obs, False, None, None)
             self.state = obs.truth
             return self.result
-
-    def _pedestrian_ahead(self, seed: int):
-        """Someone standing on the route 4-8 m ahead (the distance drawn from the seed, not
-        from the episode's own stream, so the rest of the episode is unchanged)."""
-        import numpy as np
-
-        s = float(np.random.default_rng([seed, 99]).uniform(4.0, 8.0))
-        self.world.add_pedestrians(self.world.line.point_at(s)[None])
-        return self.world.observe()
 
     def step(self, cmd: Command) -> VehicleState:
         if self.restart and self.result is not None and self.result.done:
@@ -91,6 +85,8 @@ class LinkedWorld:
         with self.lock:
             if self.result is not None and self.result.done:
                 return self.state  # the episode is over: hold still until the next reset
+            if self.scenario is not None:
+                self.scenario.step(self.world, self.state.speed_mps)
             self.result = self.world.step(cmd)
             self.state = self.result.obs.truth
             return self.state
@@ -105,7 +101,8 @@ class LinkedWorld:
                 image=o.image, scan=o.scan,
                 truth=Truth(s.pose.x, s.pose.y, s.pose.yaw, s.speed_mps),
                 progress=Progress(w.route.name, w.line.length, pr.progress_m, pr.distance_m,
-                                  pr.max_deviation_m, pr.collisions, pr.deviation_m),
+                                  pr.max_deviation_m, pr.collisions, pr.deviation_m,
+                                  pr.clearance_m),
                 barrier_timeouts=barrier_timeouts)
 
     def welcome(self, lockstep: bool) -> Welcome:

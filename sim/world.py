@@ -27,7 +27,7 @@ from onboard.loop.route import RouteTracker
 from sim.bullet import BulletClient, bind, p, pybullet_data, quiet_fds
 from sim.config import TwinConfig
 from sim.geometry import Box2D, box_circle_distance, boxes_overlap, wrap_angle
-from sim.pedestrians import CROSSING, STANDING, Crowd, spawn_crowd
+from sim.pedestrians import CROSSING, STANDING, YIELD_GAP_M, Crowd, spawn_crowd
 from sim.routes import Route
 from sim.sensors import Camera, Lidar, LidarScene
 from sim.types import Command, Image, Observation, Odometry, Pose2D, VehicleState
@@ -55,6 +55,7 @@ class EpisodeProgress:
     distance_m: float = 0.0
     collisions: int = 0
     steps: int = 0
+    clearance_m: float = float("inf")  # now: the gap from the car's body to the nearest person
 
 
 class TwinWorld:
@@ -82,7 +83,9 @@ class TwinWorld:
 
     # --- episode construction -----------------------------------------------------------------
 
-    def reset(self, seed: int, route: Route, pedestrians: int) -> Observation:
+    def reset(self, seed: int, route: Route, pedestrians: int, setup=None) -> Observation:
+        """A new episode; ``setup(world)`` (a scenario's people, sim/scenarios.py) runs once
+        the crowd stands, before the first observation."""
         if pedestrians < 0:
             raise ValueError(f"pedestrian count must be >= 0, got {pedestrians}")
         self.rng = episode_rng(seed)
@@ -113,6 +116,8 @@ class TwinWorld:
         self.progress = EpisodeProgress()
         self.tracker = RouteTracker(self.line, self.cfg.goal_lookahead_m)
         self._odom_speed = self._odom_yaw_rate = 0.0
+        if setup is not None:
+            setup(self)
         self._sync_pedestrians()
         if self.cfg.render:
             self.hidden_car_links = self.camera.hide_unseen_links(self.car)
@@ -161,24 +166,22 @@ class TwinWorld:
         return list(ids) if isinstance(ids, (list, tuple)) else [ids]
 
     def add_pedestrians(self, a: np.ndarray, b: np.ndarray | None = None, speed: float = 0.0,
-                        delay_s: float = 0.0) -> list[int]:
-        """Scenario hook: add people walking from a to b (standing if b is None) after reset."""
+                        delay_s: float = 0.0, yield_gap_m: float = YIELD_GAP_M,
+                        clearance_m: float = 0.0) -> list[int]:
+        """Scenario hook: add people walking from a to b (standing if b is None) after reset,
+        after ``delay_s``; ``yield_gap_m`` and ``clearance_m`` as ``Crowd``'s."""
         a = np.atleast_2d(np.asarray(a, dtype=np.float64))
         b = a.copy() if b is None else np.atleast_2d(np.asarray(b, dtype=np.float64))
         n = len(a)
         kind = np.full(n, STANDING if speed == 0 else CROSSING)
-        c = self.crowd
-        self.crowd = Crowd(kind=np.r_[c.kind, kind], a=np.r_[c.a, a], b=np.r_[c.b, b],
-                           speed=np.r_[c.speed, np.full(n, float(speed))],
-                           wait=np.r_[c.wait, np.full(n, 1e9)], u=np.r_[c.u, np.zeros(n)],
-                           direction=np.r_[c.direction, np.ones(n)],
-                           timer=np.r_[c.timer, np.full(n, float(delay_s))],
-                           offset=np.r_[c.offset, np.zeros((n, 2))], radius=c.radius,
-                           avoid_stopped_car=c.avoid_stopped_car)
+        first = self.crowd.n
+        self.crowd = self.crowd.extended(kind, a, b, np.full(n, float(speed)),
+                                         np.full(n, float(delay_s)), np.full(n, yield_gap_m),
+                                         np.full(n, clearance_m))
         new = self._build_pedestrians(n)
         self.ped_ids = self.ped_ids + new
         self._sync_pedestrians()
-        return list(range(c.n, c.n + n))
+        return list(range(first, first + n))
 
     def _randomize_appearance(self) -> None:
         """The paper's 'weather': ground tint, textured patches and clothing colours."""
@@ -316,8 +319,10 @@ class TwinWorld:
             gaps = box_circle_distance(box, np.concatenate([people, self._poles[:, :2]]),
                                        np.r_[np.full(len(people), self.crowd.radius),
                                              self._poles[:, 2]])
-            if len(people) and gaps[:len(people)].min() <= 0:
-                return "pedestrian"
+            if len(people):
+                self.progress.clearance_m = float(gaps[:len(people)].min())
+                if self.progress.clearance_m <= 0:
+                    return "pedestrian"
             if (gaps[len(people):] <= 0).any():
                 return "obstacle"
         if len(self._obstacle_boxes):

@@ -12,7 +12,9 @@ length, then the binary blobs whose sizes the header lists in ``"blobs"``.
 Conversation (agent -> twin, twin's reply):
 - ``Hello`` -> ``Welcome`` (protocol, lockstep or not, period, route names, pedestrians);
 - ``Reset(seed, route, pedestrians, scenario)`` -> ``Sensors`` (a new episode; the scenario
-  ``pedestrian-ahead`` stands someone on the route a few metres ahead, for collision tests);
+  ``pedestrian-ahead`` stands someone on the route a few metres ahead, ``pedestrian-crossing``
+  sends someone across it to meet the car, ``near-miss`` has someone brush past it: for the
+  reward's collision tests, sim/scenarios.py);
 - ``Step(command)`` -> ``Sensors``: lockstep only. The twin first waits (up to its barrier time,
   on the wall clock) until its vehicle device outputs ``command``, i.e. until the command the
   agent sent on the bus has arrived, then advances one period. A step whose command never
@@ -60,7 +62,7 @@ class Welcome:
     # each route's waypoints: the car's mission (a real car has its route file), not privileged
 
 
-SCENARIOS = ("pedestrian-ahead",)
+SCENARIOS = ("pedestrian-ahead", "pedestrian-crossing", "near-miss")  # sim/scenarios.py
 DENSITIES = {"low": 5, "medium": 15, "high": 30, "crowd": 70}  # the paper's pedestrian counts
 
 
@@ -69,7 +71,7 @@ class Reset:
     seed: int
     route: str
     pedestrians: int | None = None  # None: the twin's own default
-    scenario: str | None = None  # "pedestrian-ahead": someone stands on the route ahead
+    scenario: str | None = None  # one of SCENARIOS (sim/scenarios.py)
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,7 @@ class Progress:
     max_deviation_m: float
     collisions: int
     deviation_m: float = 0.0  # now: the distance from the route (the reward's d_geo)
+    clearance_m: float = float("inf")  # now: the car's body to the nearest person (near misses)
 
 
 @dataclass(frozen=True)
@@ -169,12 +172,18 @@ def _encode_sensors(s: Sensors) -> tuple[dict[str, Any], tuple[bytes, ...]]:
               "progress": {"route": pr.route, "route_length_m": pr.route_length_m,
                            "progress_m": pr.progress_m, "distance_m": pr.distance_m,
                            "max_deviation_m": pr.max_deviation_m, "collisions": pr.collisions,
-                           "deviation_m": pr.deviation_m},
+                           "deviation_m": pr.deviation_m,
+                           "clearance_m": _finite_or_none(pr.clearance_m)},
               "image": list(s.image.rgb.shape[:2]),
               "scan": [sc.angle_min, sc.angle_increment, sc.range_min, sc.range_max],
               "barrier_timeouts": s.barrier_timeouts}
     return header, (np.ascontiguousarray(s.image.rgb, np.uint8).tobytes(),
                     np.asarray(sc.ranges, "<f4").tobytes())
+
+
+def _finite_or_none(x: float) -> float | None:
+    """JSON has no infinity: None stands for it."""
+    return float(x) if np.isfinite(x) else None
 
 
 # -- decoding --------------------------------------------------------------------------------
@@ -236,7 +245,9 @@ def _decode_sensors(h: dict[str, Any], blobs: list[bytes]) -> Sensors:
         progress=Progress(str(pr["route"]), float(pr["route_length_m"]),
                           float(pr["progress_m"]), float(pr["distance_m"]),
                           float(pr["max_deviation_m"]), int(pr["collisions"]),
-                          float(pr.get("deviation_m", 0.0))),
+                          float(pr.get("deviation_m", 0.0)),
+                          float("inf") if pr.get("clearance_m") is None
+                          else float(pr["clearance_m"])),
         barrier_timeouts=int(h.get("barrier_timeouts", 0)))
 
 
