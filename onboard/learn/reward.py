@@ -105,3 +105,11 @@ def step_reward(kind: str, d_geo_m: float, speed_mps: float, energy_J: float,
     else:
         raise ValueError(f"unknown reward {kind!r}; choose one of {', '.join(REWARDS)}")
     return RewardTerms(geo, speed, energy, action, collision, r)
+
+
+def navigation_reward(t: RewardTerms) -> float:
+    """The part of a paper reward that the car senses for itself and the twin knows from its
+    state, (r_geo * r_speed)^(1/2) - r_collision. Energy and action come from the car's books
+    and its command, the same numbers on both sides of reward-check, so a correlation over the
+    whole reward credits the car's sensing with their agreement."""
+    return math.sqrt(t.geo * t.speed) - t.collision
