@@ -1,70 +1,156 @@
-"""On-car fine-tuning under a shifted condition, against the lockstep twin, wall clock.
+"""On-car fine-tuning under a shift in which the router's choice changes the driving.
 
-    .venv/bin/python benchmarks/bench_finetune.py [--minutes 5] [--density high]
-        [--latency const:0.08] [--deadline-ms 30] [--rewards onboard,privileged]
+    .venv/bin/python benchmarks/bench_finetune.py [--shift dense] [--seeds 3] [--minutes 5]
+        [--eval-episodes 10] [--rewards onboard] [--json]
 
-Starts `offboard serve` and `sim serve` (lockstep), writes a twin profile whose cloud is slower
-than its deadline (every reply arrives after the car gave up on it: a router trained with a fast
-cloud keeps paying for requests that cannot help), and runs `onboard finetune` once per reward
-kind on the same held-out episodes. Prints one JSON line per run (ens_before, ens_after, the
-relative gain, updates/s, loop jitter at 20 Hz while learning) and a summary line.
+Starts `offboard serve` and `sim serve` (lockstep) and writes a twin profile for the shift:
+
+- ``dense`` (default): 100 pedestrians per episode, more than the warm start saw (it was trained
+  at High and Crowd, 30 and 70), with the cloud answering well inside its deadline (10 ms of
+  emulated latency against the car's 30 ms), so a cloud decision changes what the car does;
+- ``slow-cloud``: 929bccb's condition, High with the cloud at 80 ms against 30 ms: every reply
+  misses and the car drives its local action whatever the router decides (the only gain there
+  is fewer requests), kept for comparison.
+
+On the held-out episodes finetune evaluates (``onboard.learn.finetune.HELD_OUT_SEED`` + i, the
+same routes and crowd), it drives local-only and cloud-only once (`onboard drive --router
+local|cloud`: the same plan, so the four ENS figures are paired), then per seed runs `onboard
+finetune --seed S` (ens_before: the warm start; ens_after: the fine-tuned router). Each run's
+lateness and overrun causes are read from finetune's JSON where it reports them (else null).
+With ``--json`` prints ``{"shift", "mean_gain", "runs": [{"seed", "ens_before", "ens_after",
+"ens_local_only", "ens_cloud_only", "gain", "lateness_ms": {"p99", "max"},
+"overruns_by_cause"}]}`` plus the baselines' NS and SR and the gains' spread; progress goes to
+stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+@dataclass(frozen=True)
+class Shift:
+    density: str  # the twin's density (its default crowd)
+    pedestrians: int | None  # an explicit count for every episode, or the density's
+    latency: str  # the cloud's emulated latency
+    deadline_ms: float
+    about: str
+
+
+SHIFTS = {
+    "dense": Shift("crowd", 100, "const:0.01", 30.0,
+                   "100 pedestrians (the warm start saw 30 and 70); cloud 10 ms of a 30 ms deadline"),
+    "slow-cloud": Shift("high", None, "const:0.08", 30.0,
+                        "High; cloud 80 ms against a 30 ms deadline (every reply misses)"),
+}
+
+
+def log(msg: str) -> None:
+    print(f"[bench_finetune] {msg}", file=sys.stderr, flush=True)
+
+
+def run_json(cmd: list[str], what: str) -> dict:
+    """The last stdout line of a command that prints JSON; its stderr tail if it fails."""
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if r.returncode != 0:
+        raise SystemExit(f"{what} failed:\n{r.stderr[-3000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def crowd_args(shift: Shift) -> list[str]:
+    return [] if shift.pedestrians is None else ["--pedestrians", str(shift.pedestrians)]
+
+
+def baseline(profile: Path, router: str, shift: Shift, episodes: int, out: Path) -> dict:
+    """ENS, NS and SR of a fixed router on the held-out plan, each the mean over episodes (as
+    finetune's ``evaluate`` averages per-episode ENS)."""
+    from onboard.learn.finetune import HELD_OUT_SEED
+
+    doc = run_json([sys.executable, "-m", "onboard", "drive", "--profile", str(profile),
+                    "--router", router, "--episodes", str(episodes), "--seed",
+                    str(HELD_OUT_SEED), *crowd_args(shift), "--out", str(out), "--json"],
+                   f"drive --router {router}")
+    eps = doc["episodes"]
+    return {k: round(statistics.fmean(e[k] for e in eps), 4) for k in ("ENS", "NS", "SR")} | {
+        "episodes": len(eps)}
+
+
+def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out: Path) -> dict:
+    doc = run_json([sys.executable, "-m", "onboard", "finetune", "--profile", str(profile),
+                    "--minutes", str(args.minutes), "--reward", reward, "--seed", str(seed),
+                    "--eval-episodes", str(args.eval_episodes), *crowd_args(shift),
+                    "--out", str(out), "--json"], f"finetune (seed {seed}, {reward})")
+    before, after = doc["ens_before"], doc["ens_after"]
+    lateness = doc.get("lateness_ms")
+    return {"ens_before": before, "ens_after": after,
+            "gain": round(after / before - 1.0, 4) if before else None,
+            "lateness_ms": ({"p99": lateness.get("p99"), "max": lateness.get("max")}
+                            if isinstance(lateness, dict) else None),
+            "overruns_by_cause": doc.get("overruns_by_cause"),
+            "updates": doc.get("updates"), "swaps": doc.get("swaps"),
+            "reverts": doc.get("reverts"), "steps": doc.get("steps")}
+
+
 def main() -> None:
-    from sim.conditions import SIM_RUN_DEADLINE_MS
     from sim.demo import Processes, start_cloud, start_twin, write_twin_profile
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default="models/default")
-    ap.add_argument("--minutes", type=float, default=5.0)
-    ap.add_argument("--density", default="high")
-    ap.add_argument("--latency", default="const:0.08")
-    ap.add_argument("--deadline-ms", type=float, default=SIM_RUN_DEADLINE_MS)
-    ap.add_argument("--eval-episodes", type=int, default=4)
-    ap.add_argument("--rewards", default="onboard,privileged")
+    ap.add_argument("--shift", choices=list(SHIFTS), default="dense")
+    ap.add_argument("--seeds", type=int, default=3, help="finetune runs, seeds 0..N-1")
+    ap.add_argument("--minutes", type=float, default=5.0, help="fine-tuning per run")
+    ap.add_argument("--eval-episodes", type=int, default=10, help="paired held-out episodes")
+    ap.add_argument("--rewards", default="onboard",
+                    help="comma-separated: onboard, privileged (each a run per seed)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
     args = ap.parse_args()
+    shift = SHIFTS[args.shift]
     out = Path(args.out or tempfile.mkdtemp(prefix="bench-finetune-"))
     procs = Processes()
-    results = {}
+    runs = []
     try:
         cloud = start_cloud(procs, args.models)
-        bus, link = start_twin(procs, "mavlink", "eval", args.density)
+        bus, link = start_twin(procs, "mavlink", "eval", shift.density)
         profile = write_twin_profile(out / "twin.toml", "mavlink", bus, link, args.models, cloud,
-                                     deadline_ms=args.deadline_ms, latency=args.latency)
-        for reward in args.rewards.split(","):
-            r = subprocess.run(
-                [sys.executable, "-m", "onboard", "finetune", "--profile", str(profile),
-                 "--minutes", str(args.minutes), "--reward", reward,
-                 "--eval-episodes", str(args.eval_episodes), "--out", str(out / reward),
-                 "--json"], capture_output=True, text=True, cwd=ROOT)
-            if r.returncode != 0:
-                raise SystemExit(f"finetune ({reward}) failed:\n{r.stderr[-3000:]}")
-            doc = json.loads(r.stdout.strip().splitlines()[-1])
-            doc["gain_relative"] = round(doc["ens_after"] / doc["ens_before"] - 1.0, 4) \
-                if doc["ens_before"] else None
-            results[reward] = doc
-            print(json.dumps({"reward": reward, **doc}), flush=True)
+                                     deadline_ms=shift.deadline_ms, latency=shift.latency)
+        log(f"shift {args.shift}: {shift.about}; {args.eval_episodes} held-out episodes")
+        base = {r: baseline(profile, r, shift, args.eval_episodes, out / f"only-{r}")
+                for r in ("local", "cloud")}
+        log(f"local-only {base['local']}, cloud-only {base['cloud']}")
+        for seed in range(args.seeds):
+            for reward in args.rewards.split(","):
+                run = finetune_run(profile, seed, reward, args, shift, out / f"{reward}-{seed}")
+                runs.append({"seed": seed, "reward": reward, **run,
+                             "ens_local_only": base["local"]["ENS"],
+                             "ens_cloud_only": base["cloud"]["ENS"]})
+                log(json.dumps(runs[-1]))
     finally:
         procs.stop_all()
-    print(json.dumps({"latency": args.latency, "deadline_ms": args.deadline_ms,
-                      "density": args.density, "minutes": args.minutes,
-                      "gain_relative": {k: v["gain_relative"] for k, v in results.items()},
-                      "jitter_p99_ms": {k: (v["jitter_ms"] or {}).get("p99")
-                                        for k, v in results.items()}}))
+    main_runs = [r for r in runs if r["reward"] == "onboard"] or runs
+    gains = [r["gain"] for r in main_runs if r["gain"] is not None]
+    result = {"shift": args.shift, "about": shift.about,
+              "mean_gain": round(statistics.fmean(gains), 4) if gains else None,
+              "gain_sd": round(statistics.stdev(gains), 4) if len(gains) > 1 else None,
+              "min_gain": min(gains) if gains else None, "runs": runs,
+              "local_only": base["local"], "cloud_only": base["cloud"],
+              "minutes": args.minutes, "eval_episodes": args.eval_episodes, "out": str(out)}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"shift {args.shift}: local-only ENS {base['local']['ENS']} (NS "
+              f"{base['local']['NS']}), cloud-only {base['cloud']['ENS']} (NS "
+              f"{base['cloud']['NS']}); mean gain {result['mean_gain']} over {len(gains)} runs")
 
 
 if __name__ == "__main__":
