@@ -137,6 +137,11 @@ def pearson(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1])
 
 
+def rounded(x: float) -> float | None:
+    """4 decimals; None for NaN (JSON has no NaN: a check without normal episodes)."""
+    return None if math.isnan(x) else round(x, 4)
+
+
 def score(pairs: list[RewardPair], normal: int) -> dict:
     """The figures of a check: correlations over the first ``normal`` pairs (the agent's
     episodes), collision recall and precision and near misses over all of them."""
@@ -152,8 +157,8 @@ def score(pairs: list[RewardPair], normal: int) -> dict:
         lags += lg
         events = near_miss_events(p.clearance, p.truth)
         near, alarms = near + len(events), alarms + alarmed(events, p.detected)
-    return {"corr": round(pearson(joined("onboard"), joined("privileged")), 4),
-            "corr_navigation": round(pearson(joined("onboard_nav"), joined("privileged_nav")), 4),
+    return {"corr": rounded(pearson(joined("onboard"), joined("privileged"))),
+            "corr_navigation": rounded(pearson(joined("onboard_nav"), joined("privileged_nav"))),
             "collision_recall": round(tp / n_true, 4) if n_true else None,
             "collision_precision": round(good / n_det, 4) if n_det else None,
             "lag_ticks": max(lags) if lags else None, "collisions": n_true,
