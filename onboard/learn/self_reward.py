@@ -36,7 +36,11 @@ STOPPED_MPS = 0.05
 
 @dataclass(frozen=True)
 class SelfRewardConfig:
-    margin_m: float = 0.03  # the footprint grown by this: less than a tick of travel at 1 m/s
+    # The footprint grown by this: one noise sigma of the X2 at the body's range (5 mm + 1 %).
+    # Not more: contact is the nearest of the 10-50 returns a body in contact gives, already
+    # about a sigma nearer than the surface, and at 3 cm (929bccb) a slow approach (a person
+    # creeping at 1-2 cm a tick, a car at 0.5 m/s) read as contact 2-4 ticks early (BENCHMARKS.md).
+    margin_m: float = 0.01
     stuck_s: float = 1.0
     stuck_speed_mps: float = 0.3
     ttc_s: float = 0.0  # > 0: near-miss term below this time to collision

@@ -29,12 +29,12 @@ def sr():
 
 
 @pytest.mark.parametrize("point, hit", [
-    ((0.45, 0.0), True),  # 2 cm ahead of the bumper: within the 3 cm margin
-    ((0.47, 0.0), False),  # 4 cm ahead
-    ((0.2, 0.18), True),  # against the left flank
-    ((0.2, 0.2), False),
-    ((-0.1, 0.0), True),  # at the rear bumper
-    ((-0.12, 0.0), False),
+    ((0.435, 0.0), True),  # 5 mm ahead of the bumper: within the 1 cm margin
+    ((0.45, 0.0), False),  # 2 cm ahead
+    ((0.2, 0.16), True),  # against the left flank
+    ((0.2, 0.175), False),
+    ((-0.085, 0.0), True),  # at the rear bumper
+    ((-0.1, 0.0), False),
 ])
 def test_contact_is_a_return_inside_the_grown_footprint(sr, point, hit):
     assert sr.contact(scan_at([point])) is hit
