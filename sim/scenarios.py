@@ -11,7 +11,9 @@ the car's own collision evidence, on top of the episode's crowd.
 Each draws from its own stream of the seed (``[seed, 99]``), not the episode's, so the rest of
 the episode (crowd, noise) is the one the same seed gives without a scenario. What happened is
 the twin's to say (collisions, ``EpisodeProgress.clearance_m``), not the scenario's intent:
-the car may pass a crossing person or come closer to a brusher than planned."""
+the car may pass a crossing person or come closer to a brusher than planned. Every person is
+placed within ``onboard.twin.protocol.SCENARIO_ZONE_M`` of route from the start (9 m at most),
+where reward-check ends a forced episode."""
 
 from __future__ import annotations
 
@@ -24,7 +26,6 @@ CROSSING_ANGLE_DEG = (30.0, 150.0)
 CROSSING_SPEED_MPS = (0.5, 1.5)
 CROSSING_RUN_M = 3.0  # a crosser starts this far from the route point
 NEAR_MISS_WALK_M = 4.0
-SCENARIO_ZONE_M = 10.0  # every scenario's person stands within this much route of the start
 MIN_CAR_MPS = 0.3  # a crosser's timing assumes at least this speed (the car may still be slow)
 
 

@@ -188,7 +188,7 @@ def forced_speed(args, seed: int) -> float:
 
 def forced_over(scenario: str | None, sensors) -> bool:
     """A forced episode is over once the car is past every scenario's person."""
-    from sim.scenarios import SCENARIO_ZONE_M
+    from onboard.twin.protocol import SCENARIO_ZONE_M
 
     return scenario is not None and sensors.progress.progress_m > SCENARIO_ZONE_M
 

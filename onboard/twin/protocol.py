@@ -63,6 +63,7 @@ class Welcome:
 
 
 SCENARIOS = ("pedestrian-ahead", "pedestrian-crossing", "near-miss")  # sim/scenarios.py
+SCENARIO_ZONE_M = 10.0  # every scenario's person stands within this much route of the start
 DENSITIES = {"low": 5, "medium": 15, "high": 30, "crowd": 70}  # the paper's pedestrian counts
 
 
