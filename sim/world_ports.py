@@ -47,7 +47,7 @@ def world_sensors(world: TwinWorld, result: StepResult, barrier_timeouts: int = 
                    truth=Truth(s.pose.x, s.pose.y, s.pose.yaw, s.speed_mps),
                    progress=Progress(world.route.name, world.line.length, pr.progress_m,
                                      pr.distance_m, pr.max_deviation_m, pr.collisions,
-                                     pr.deviation_m),
+                                     pr.deviation_m, pr.clearance_m),
                    barrier_timeouts=barrier_timeouts)
 
 
