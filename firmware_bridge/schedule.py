@@ -1,17 +1,20 @@
 """The one fixed-rate scheduler: absolute deadlines (no drift), overruns counted, missed periods
 skipped rather than burst. Donkey Car's vehicle loop sleeps the rest of each period and logs
-"jitter violations"; this one also records the period actually achieved so jitter can be
-reported. It sits at the bottom of the stack so the bridge's sender, the drive command, the
-twin's real-time server, the camera's file playback and the onboard loop share it.
+"jitter violations"; this one also records each tick's lateness against the schedule (its start
+minus its deadline) and, where the caller times a tick's phases (``TickPhases``) and a
+background worker marks its work (``LoopSlack.working``), puts every overrun down to a cause.
+It sits at the bottom of the stack so the bridge's sender, the drive command, the twin's
+real-time server, the camera's file playback and the onboard loop share it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,11 +34,18 @@ class LoopSlack:
     interval at every hand-off (each socket call, each bus frame), so sharing the ticks' time
     showed as the loop's jitter; sharing only the slack does not."""
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic,
+                 block: Callable[[threading.Condition, float], object] | None = None,
+                 keep: int = 4096) -> None:
         self.clock = clock
-        self._cv = threading.Condition()
+        self._cv = threading.Condition()  # an RLock: ``block`` may end or begin ticks itself
+        # how a waiter sleeps on the condition for at most s seconds (a test's fake clock
+        # advances itself here instead)
+        self._block = block or (lambda cv, s: cv.wait(s))
         self._busy = False
         self._next_at = 0.0
+        self._work: deque[tuple[float, float]] = deque(maxlen=keep)  # (start, end) on clock
+        self._work_since: float | None = None
 
     def begin_tick(self) -> None:
         with self._cv:
@@ -46,8 +56,14 @@ class LoopSlack:
             self._busy, self._next_at = False, next_at
             self._cv.notify_all()
 
+    def fits(self, need_s: float) -> bool:
+        """Does ``need_s`` of work fit now, before the next tick, with no tick running?"""
+        return not self._busy and self.clock() + need_s <= self._next_at
+
     def wait(self, need_s: float, timeout: float) -> bool:
-        """Block until ``need_s`` fits before the next tick; False after ``timeout`` s."""
+        """Block until ``need_s`` fits before the next tick; False once ``timeout`` s have
+        passed without room. The caller must then not do the work: it would run into a tick
+        (929bccb's learner updated anyway after the timeout)."""
         give_up = self.clock() + timeout
         with self._cv:
             while True:
@@ -57,7 +73,25 @@ class LoopSlack:
                 if now >= give_up:
                     return False
                 wake = self._next_at if not self._busy and now < self._next_at else give_up
-                self._cv.wait(max(min(wake, give_up) - now, 0.0005))
+                self._block(self._cv, max(min(wake, give_up) - now, 0.0005))
+
+    @contextlib.contextmanager
+    def working(self) -> Iterator[None]:
+        """Mark a piece of background work (from its start to its end, on ``clock``), so that
+        a tick it overlapped can be put down to it (``busy_between``)."""
+        t0 = self._work_since = self.clock()
+        try:
+            yield
+        finally:
+            self._work.append((t0, self.clock()))
+            self._work_since = None
+
+    def busy_between(self, a: float, b: float) -> float:
+        """Seconds of background work inside [a, b] (a piece still running counts up to b)."""
+        pieces = list(self._work)
+        if self._work_since is not None:
+            pieces.append((self._work_since, b))
+        return float(sum(max(0.0, min(e, b) - max(s, a)) for s, e in pieces))
 
 
 class Deadlines:
@@ -99,20 +133,84 @@ class Deadlines:
         self.next_t = now
 
 
+CAUSES = ("learner", "twin", "reset", "cloud", "other")
+
+
+class TickPhases:
+    """Where a tick's time goes, on the loop's clock: ``with phases("twin"): ...`` around each
+    named part (``add`` for a duration measured elsewhere); ``RateLoop`` takes them after each
+    tick to put an overrun down to its largest part."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self._now: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        t0 = self.clock()
+        try:
+            yield
+        finally:
+            self.add(name, self.clock() - t0)
+
+    def add(self, name: str, seconds: float) -> None:
+        self._now[name] = self._now.get(name, 0.0) + max(seconds, 0.0)
+
+    def take(self) -> dict[str, float]:
+        got, self._now = self._now, {}
+        return got
+
+
+def overrun_cause(scheduled: float, end: float, phases: dict[str, float],
+                  learner_s: float) -> str:
+    """Why a tick due at ``scheduled`` ended at ``end``, past its period: the learner if any
+    of its work overlapped the tick or the wait for it (the gate promises none does), else the
+    largest of the timed phases and the rest ("other": the start's own delay, untimed parts)."""
+    if learner_s > 0:
+        return "learner"
+    parts = {k: v for k, v in phases.items() if k in CAUSES}
+    parts["other"] = parts.get("other", 0.0) + max(end - scheduled - sum(parts.values()), 0.0)
+    return max(parts, key=parts.get)
+
+
+@dataclass
+class Lateness:
+    """Each tick's start minus its deadline (the schedule's, not the last tick's), and the
+    overruns by cause."""
+
+    keep: int = 100_000
+    late_s: deque = field(default_factory=deque)
+    overruns_by_cause: dict[str, int] = field(default_factory=lambda: dict.fromkeys(CAUSES, 0))
+
+    def __post_init__(self) -> None:
+        self.late_s = deque(maxlen=self.keep)
+
+    def ms(self) -> dict[str, float]:
+        """p50, p99 and max lateness in ms (zeros before any tick)."""
+        a = np.asarray(self.late_s) * 1e3
+        if not len(a):
+            return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                "max": float(a.max())}
+
+
 class RateLoop:
     """Call ``tick(k, t)`` every ``1 / rate_hz`` seconds on ``clock`` until it returns False;
-    with ``slack``, tell it when each tick starts and ends."""
+    with ``slack``, tell it when each tick starts and ends; with ``phases``, take the tick's
+    timed parts after each (the cause of an overrun)."""
 
     def __init__(self, rate_hz: float, clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep, keep: int = 100_000,
-                 slack: LoopSlack | None = None) -> None:
+                 slack: LoopSlack | None = None, phases: TickPhases | None = None) -> None:
         if rate_hz <= 0:
             raise ValueError(f"control rate must be > 0 Hz, got {rate_hz}")
         self.period = 1.0 / rate_hz
         self.clock, self.sleep = clock, sleep
         self.stats = LoopStats()
         self.starts: deque[float] = deque(maxlen=keep)
+        self.lateness = Lateness(keep)
         self.slack = slack
+        self.phases = phases
         self._stop = False
 
     def stop(self) -> None:
@@ -126,7 +224,9 @@ class RateLoop:
             if now < due.next_t:
                 self.sleep(due.next_t - now)
                 now = self.clock()
+            scheduled = due.next_t
             self.starts.append(now)
+            self.lateness.late_s.append(max(now - scheduled, 0.0))
             if self.slack is not None:
                 self.slack.begin_tick()
             try:
@@ -134,14 +234,19 @@ class RateLoop:
             finally:
                 if self.slack is not None:
                     self.slack.end_tick(due.next_t + self.period)
-            took = self.clock() - now
+            end = self.clock()
+            took = end - now
             self.stats.ticks += 1
             self.stats.longest_tick_s = max(self.stats.longest_tick_s, took)
             k += 1
-            skipped = due.advance(self.clock())
+            skipped = due.advance(end)
+            phases = self.phases.take() if self.phases is not None else {}
             if skipped is not None:
                 self.stats.overruns += 1
                 self.stats.skipped_periods += skipped
+                learner = self.slack.busy_between(scheduled, end) if self.slack else 0.0
+                self.lateness.overruns_by_cause[overrun_cause(scheduled, end, phases,
+                                                              learner)] += 1
             if keep_going is False:
                 break
 
@@ -153,3 +258,14 @@ class RateLoop:
         dev = np.abs(np.diff(starts) - self.period) * 1e3
         return {"p50": float(np.percentile(dev, 50)), "p99": float(np.percentile(dev, 99)),
                 "max": float(dev.max())}
+
+    def lateness_ms(self) -> dict[str, float]:
+        """Each tick's start against the schedule (its deadline), p50 / p99 / max in ms."""
+        return self.lateness.ms()
+
+    def report(self) -> dict:
+        """What a run's JSON says of its schedule (one place, for every command)."""
+        return {"jitter_ms": {k: round(v, 3) for k, v in self.jitter_ms().items()},
+                "lateness_ms": {k: round(v, 3) for k, v in self.lateness_ms().items()},
+                "overruns": self.stats.overruns,
+                "overruns_by_cause": dict(self.lateness.overruns_by_cause)}

@@ -9,15 +9,22 @@ statistics, and a model shared across threads corrupts itself). The thread:
 2. runs ``train(gradient_steps, batch_size)`` once ``learning_starts`` transitions are in,
    at most ``updates_per_step`` updates per transition received (so it cannot overfit a
    stalled loop's data);
-3. every ``swap_every`` updates snapshots the actor (a fresh actor with the state dict loaded,
-   in eval mode), exports it to ONNX (features -> mu, log_std), checks the ONNX against the
-   torch snapshot on a replay batch, and hands the new snapshot (session, weights, any
-   fault: non-finite weights, outputs or losses, a parity miss) to ``on_swap``; the guard
+3. every ``swap_every`` updates snapshots the actor's weights and hands them to the snapshot
+   worker (``onboard.learn.worker``, a spawned process), which exports the actor to ONNX
+   (features -> mu, log_std) and checks it against torch on a replay batch; the finished ONNX
+   comes back, is loaded into a session here, and the snapshot (session, weights, any fault:
+   non-finite weights, outputs or losses, a parity miss) goes to ``on_swap``; the guard
    (``onboard.learn.swap_guard``) decides whether the car drives it, and may ``rollback`` the
    learner to the weights of the best router it kept;
-4. every ``checkpoint_s`` seconds commits a checkpoint (``onboard.learn.checkpoint``: the replay rows
-   that arrived since the last one, the weights, one manifest written last; ``resume`` loads
-   them), piece by piece in the loop's slack.
+4. every ``checkpoint_s`` seconds hands the worker a checkpoint (``onboard.learn.checkpoint``:
+   the replay rows that arrived since the last one, the weights, one manifest written last;
+   ``resume`` loads them) to write and fsync.
+
+Every piece of work done here (an update, a weights copy, a session load) waits for the loop's
+slack (``LoopSlack``) and starts only if it fits before the next tick (its running cost
+estimate); when the wait times out the piece is not done (``slack_timeouts``), never done
+anyway. A worker that fails a job or dies is one ``stats.error``; the loop goes on with the
+router it has.
 
 Sizes for a car: actor [64, 64], critic [256, 256], batch 64 (the default [256, 256] / [1024,
 1024] at batch 256 manages ~6 updates/s on one core here; these ~70, enough for 20 Hz).
@@ -61,6 +68,11 @@ class LearnerConfig:
     # the learner thread's niceness: the scheduler then gives a shared core to the control loop
     # (and, on the twin, the simulator) first, and the learner the rest
     nice: int = 10
+    # export, parity and checkpoint writes in a spawned process (``onboard.learn.worker``);
+    # False: in this thread, each piece in the slack (tests that call ``_swap`` directly)
+    worker: bool = True
+    # how long a piece of work waits for room in the loop's slack before it is put off
+    slack_wait_s: float = 0.25
 
 
 @dataclass
@@ -76,6 +88,9 @@ class LearnerStats:
     last_swap_parity: float | None = None
     losses: dict[str, float] = field(default_factory=dict)
     error: str | None = None
+    slack_timeouts: int = 0  # pieces put off: no room in the loop's slack before the timeout
+    worker_failures: int = 0  # export or checkpoint jobs the worker failed (each said)
+    worker_dead: bool = False
 
     def rate(self, seconds: float) -> float:
         return self.updates / seconds if seconds > 0 else 0.0
@@ -286,7 +301,7 @@ class Learner(threading.Thread):
 
     def __init__(self, model, width: int, folder: str | Path, on_swap,
                  config: LearnerConfig | None = None, queue_size: int = 4096,
-                 slack=None, counters=None) -> None:
+                 slack=None, counters=None, clock=time.monotonic) -> None:
         super().__init__(name="crossq-learner", daemon=True)
         from stable_baselines3.common.logger import Logger
 
@@ -298,15 +313,21 @@ class Learner(threading.Thread):
         self.stats = LearnerStats()
         self.inbox: queue.Queue = queue.Queue(queue_size)
         self._halt = threading.Event()
-        self.slack = slack  # an onboard.loop.schedule.LoopSlack: update only between the loop's ticks
+        self.slack = slack  # an onboard.loop.schedule.LoopSlack: work only between the ticks
         self.counters = counters  # () -> the loop's counters a checkpoint keeps (steps, ...)
-        self._update_s = 0.005  # running estimate of one update's duration
+        self.clock = clock  # the slack's clock: pieces are timed on it
+        # running estimate of each piece's duration (s): it starts only if this fits
+        self.cost = {"update": 0.005, "snapshot": 0.005, "session": 0.005,
+                     "checkpoint": 0.005}
         self._since_swap = 0
-        self._last_ckpt = time.monotonic()
+        self._last_ckpt = clock()
         self.generation = 0  # of the kept weights the learner trains from (the guard's)
         self._rollback: tuple[dict, int] | None = None  # set by the loop, applied here
         self._rollback_lock = threading.Lock()
         self._fault: str | None = None  # training broke: no updates until a rollback
+        self.worker = None  # onboard.learn.worker.SnapshotWorker while the thread runs
+        self._exporting: dict | None = None  # the snapshot the worker is exporting
+        self._exported = None  # its finished export, waiting for room to load its session
         from onboard.learn.checkpoint import CheckpointWriter, arrived
 
         self.writer = CheckpointWriter(self.folder, rb=model.replay_buffer)
@@ -334,7 +355,14 @@ class Learner(threading.Thread):
         with self._rollback_lock:
             self._rollback = (weights, generation)
 
-    def stop(self, timeout: float = 10.0) -> None:
+    def start(self) -> None:
+        """Start the thread (and first, here on the caller's thread, before the loop runs, the
+        snapshot worker: serialising the model holds the interpreter ~50 ms)."""
+        if self.cfg.worker and self.worker is None:
+            self.start_worker()
+        super().start()
+
+    def stop(self, timeout: float = 90.0) -> None:
         self._halt.set()
         self.join(timeout)
 
@@ -345,29 +373,65 @@ class Learner(threading.Thread):
 
         torch.set_num_threads(self.cfg.torch_threads)
         lower_thread_priority(self.cfg.nice)
-        self._last_ckpt = time.monotonic()
+        self._last_ckpt = self.clock()
         try:
             while not self._halt.is_set():
-                got = self._drain()
-                self._apply_rollback()
-                budget = self.stats.transitions * self.cfg.updates_per_step - self.stats.updates
-                if self._fault is None and budget >= 1 and \
-                        self.model.replay_buffer.size() >= self.cfg.learning_starts:
-                    # between ticks only; after 0.25 s without room (ticks longer than their
-                    # period), update anyway rather than stop learning
-                    if self.slack is not None:
-                        self.slack.wait(1.2 * self._update_s, 0.25)
-                    t0 = time.monotonic()
-                    self._update()
-                    self._update_s = 0.9 * self._update_s + 0.1 * (time.monotonic() - t0)
-                elif not got:
+                if not self.run_once():
                     time.sleep(0.002)
-                if time.monotonic() - self._last_ckpt >= self.cfg.checkpoint_s:
-                    self.checkpoint()
             self._drain()  # what the loop handed over before the stop is kept too
-            self.checkpoint()
+            self.final_checkpoint()
         except Exception as e:  # the loop must go on with the router it has
-            self.stats.error = f"{type(e).__name__}: {e}"
+            self._say(f"{type(e).__name__}: {e}")
+        finally:
+            if self.worker is not None:
+                self.worker.close()
+
+    def start_worker(self) -> None:
+        """Spawn the snapshot worker with the model as it is now (hyperparameters, spaces: the
+        base of a checkpoint series) and the checkpoint folder's state."""
+        from onboard.learn.worker import Init, SnapshotWorker
+
+        self.worker = SnapshotWorker(Init(model_bytes(self.model), self.width, str(self.folder),
+                                          self.writer.fresh, self.writer.manifest))
+
+    def run_once(self) -> bool:
+        """One pass of the thread: take transitions, apply a rollback, collect the worker's
+        replies, then at most one update, a snapshot and a checkpoint, each only in the loop's
+        slack. True if it did anything."""
+        did = self._drain() > 0
+        self._apply_rollback()
+        did |= self._collect()
+        budget = self.stats.transitions * self.cfg.updates_per_step - self.stats.updates
+        if self._fault is None and budget >= 1 and \
+                self.model.replay_buffer.size() >= self.cfg.learning_starts:
+            did |= self._in_slack("update", self._update)
+        if self._since_swap >= self.cfg.swap_every and self._exporting is None:
+            did |= self._in_slack("snapshot", self._swap)
+        if self.clock() - self._last_ckpt >= self.cfg.checkpoint_s and self._ckpt_idle():
+            did |= self._in_slack("checkpoint", self._send_checkpoint)
+        return did
+
+    def _in_slack(self, piece: str, work) -> bool:
+        """Do ``work`` if the loop's slack has room for it (its cost estimate, +20 %) within
+        ``slack_wait_s``; else put it off (False). Marked on the slack, so a tick it
+        overlapped is put down to the learner."""
+        if self.slack is None:
+            work()
+            return True
+        if not self.slack.wait(1.2 * self.cost[piece], self.cfg.slack_wait_s):
+            self.stats.slack_timeouts += 1
+            return False
+        with self.slack.working():
+            t0 = self.clock()
+            work()
+            took = self.clock() - t0
+        # up at once to a longer piece, down slowly: one fast piece does not make room for a
+        # slow one
+        self.cost[piece] = max(0.95 * self.cost[piece], took)
+        return True
+
+    def _say(self, error: str) -> None:
+        self.stats.error = error
 
     def _apply_rollback(self) -> None:
         with self._rollback_lock:
@@ -401,60 +465,152 @@ class Learner(threading.Thread):
         self.stats.losses = {k.split("/")[-1]: float(v) for k, v in values.items()
                              if k.startswith("train/")}
         fault = nonfinite_losses(self.stats.losses)
-        if fault is not None or self._since_swap >= self.cfg.swap_every:
-            self._swap(fault)
+        if fault is not None:  # at once: no more updates from these weights
+            self._fault = fault
+            if self._exporting is None:
+                self._swap(fault)
 
     def _swap(self, fault: str | None = None) -> None:
-        """Snapshot, export and check the actor; hand it over, with the first fault found."""
-        from onboard.learn.swap_guard import RouterSnapshot
+        """Snapshot the actor (its weights for a rollback, a replay batch to check it on) and
+        have it exported: by the worker, or here when there is none."""
+        import torch
+
+        from onboard.learn.worker import ExportJob
 
         weights = model_weights(self.model)
         fault = fault or nonfinite_weights(weights)
         batch = self.model.replay_buffer.sample(256).observations.cpu().numpy()
-        data, worst = export_actor(self.model, self.width, batch)
-        self.stats.last_swap_parity = worst
         self._since_swap = 0
-        session = SessionModel(data)
-        if fault is None:
-            fault = nonfinite_outputs(session, batch)
-        if fault is None and not worst <= PARITY_TOL:  # NaN > tol is False: ask it this way
-            fault = f"exported actor differs from the torch one by {worst:.2e}"
-        self.stats.swaps += 1
         if fault is not None:
             self._fault = fault  # no more updates from these weights until a rollback
-            self.stats.faults += 1
-            self.stats.error = f"snapshot {self.stats.swaps}: {fault}"
-        self.on_swap(RouterSnapshot(self.stats.swaps, session, weights, self.generation), fault)
+        self.stats.swaps += 1
+        snap = {"id": self.stats.swaps, "weights": weights, "fault": fault,
+                "generation": self.generation}
+        if self.worker is None:
+            from onboard.learn.worker import check_export
 
-    def checkpoint(self) -> None:
-        """Commit a checkpoint (``onboard.learn.checkpoint``): the rows that arrived since the last
-        one, the weights, then the manifest with the counters; a SIGKILL at any moment leaves
-        the last committed checkpoint whole. Between its pieces it waits for the loop's
-        slack."""
+            self._hand_over(snap, check_export(self.model, self.width, batch))
+            return
+        buf = io.BytesIO()
+        torch.save(self.model.actor.state_dict(), buf)
+        self._exporting = snap
+        self.worker.submit(ExportJob(snap["id"], buf.getvalue(), batch))
+
+    def _hand_over(self, snap: dict, exported) -> None:
+        """A finished export: its session (what the car runs), with the first fault found."""
+        from onboard.learn.swap_guard import RouterSnapshot
+
+        self.stats.last_swap_parity = exported.worst
+        fault = snap["fault"] or exported.fault
+        if fault is not None:
+            self._fault = fault
+            self.stats.faults += 1
+            self.stats.error = f"snapshot {snap['id']}: {fault}"
+        session = SessionModel(exported.onnx)
+        self.on_swap(RouterSnapshot(snap["id"], session, snap["weights"], snap["generation"]),
+                     fault)
+
+    def _collect(self, timeout: float = 0.0) -> bool:
+        """The worker's replies: an export's session is loaded in the slack, a commit
+        advances the series, a failure is said (and the job is retried when next due)."""
+        from onboard.learn.worker import Committed, Exported, Failed, WorkerDied
+
+        did = False
+        if self._exported is not None:  # an export waiting for room to load its session
+            if not self._in_slack("session", self._load_exported):
+                return False
+            did = True
+        if self.worker is None or self.stats.worker_dead:
+            return did
+        try:
+            reply = self.worker.poll(timeout)
+        except WorkerDied as e:
+            self.stats.worker_dead = True
+            self._exporting = None
+            self._say(str(e))
+            return did
+        if isinstance(reply, Exported):
+            self._exported = reply
+            did |= self._in_slack("session", self._load_exported)
+        elif isinstance(reply, Committed):
+            self._committed(reply)
+        elif isinstance(reply, Failed):
+            self.stats.worker_failures += 1
+            self._say(f"snapshot worker: the {reply.kind} job failed: {reply.message}")
+            if reply.kind == "export":
+                self._exporting = None
+            did = True
+        return did
+
+    def _load_exported(self) -> None:
+        exported, self._exported = self._exported, None
+        snap, self._exporting = self._exporting, None
+        if snap is not None and snap["id"] == exported.id:
+            self._hand_over(snap, exported)
+
+    def _committed(self, reply) -> None:
+        """The worker's checkpoint is durable: the series goes on from its manifest."""
+        self.writer.manifest, self.writer.fresh = reply.manifest, False
+        self.stats.checkpoints += 1
+
+    def _ckpt_idle(self) -> bool:
+        return self.worker is None or (not self.stats.worker_dead
+                                       and "checkpoint" not in self.worker.busy)
+
+    def checkpoint_job(self):
+        """What a checkpoint writes: the weights' bytes, the rows since the last committed
+        one, the counters (a ``worker.CheckpointJob``)."""
         import torch
 
         from onboard.learn.checkpoint import rows_since
+        from onboard.learn.worker import CheckpointJob
 
-        self._pause()
         buf = io.BytesIO()
         torch.save(model_weights(self.model, copy=False), buf)  # this thread trains: no copy
-        self._pause()
         rb = self.model.replay_buffer
         rows = rows_since(rb, self.writer.saved, self._arrived)
         counters = {**(self.counters() if self.counters else {}),
                     "transitions": int(rb.size()), "received": self.stats.transitions,
                     "updates": self.stats.updates, "swaps": self.stats.swaps,
                     "time": time.time()}
-        self.writer.commit(lambda: model_bytes(self.model), buf.getvalue(), rows,
-                           self._arrived, counters, rb.buffer_size, self._pause)
-        self._last_ckpt = time.monotonic()
+        return CheckpointJob(buf.getvalue(), rows, self._arrived, counters, rb.buffer_size)
+
+    def _send_checkpoint(self) -> None:
+        self._last_ckpt = self.clock()
+        if self.worker is None:
+            self.checkpoint()
+        else:
+            self.worker.submit(self.checkpoint_job())
+
+    def checkpoint(self) -> None:
+        """Commit a checkpoint here and now (``onboard.learn.checkpoint``): the rows that
+        arrived since the last one, the weights, then the manifest with the counters; a SIGKILL
+        at any moment leaves the last committed checkpoint whole. The running thread hands
+        this to its worker instead (``_send_checkpoint``)."""
+        job = self.checkpoint_job()
+        self.writer.commit(lambda: model_bytes(self.model), job.weights, job.rows, job.total,
+                           job.counters, job.size)
+        self._last_ckpt = self.clock()
         self.stats.checkpoints += 1
 
-    def _pause(self) -> None:
-        """Between the pieces of a checkpoint: wait until a tick has ended and a piece fits
-        before the next (at most 0.25 s, then go on)."""
-        if self.slack is not None:
-            self.slack.wait(0.02, 0.25)
+    def final_checkpoint(self, timeout: float = 60.0) -> None:
+        """After the loop: wait out the worker's jobs in flight, then commit the last
+        checkpoint (by the worker, or here if it is gone) and wait for it."""
+        if self.worker is None or self.stats.worker_dead:
+            self.checkpoint()
+            return
+        give_up = time.monotonic() + timeout
+        while self.worker.busy and time.monotonic() < give_up and not self.stats.worker_dead:
+            self._collect(0.05)
+        if not self.stats.worker_dead and not self.worker.busy:
+            self.worker.submit(self.checkpoint_job())
+            while "checkpoint" in self.worker.busy and time.monotonic() < give_up \
+                    and not self.stats.worker_dead:
+                self._collect(0.05)
+        if self.stats.worker_dead:
+            self.checkpoint()  # the worker is gone: the run's last rows are kept anyway
+        elif self.worker.busy:  # never two writers in one folder: leave it to the last one
+            self._say(f"the last checkpoint did not finish within {timeout:g} s")
 
     def restore_stats(self, mark: dict) -> None:
         """Counters of a resumed run, from its ``checkpoint.json`` (``read_mark``): the update

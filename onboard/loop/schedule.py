@@ -7,9 +7,9 @@ from collections import defaultdict, deque
 
 import numpy as np
 
-from firmware_bridge.schedule import Deadlines, LoopSlack, LoopStats, RateLoop
+from firmware_bridge.schedule import CAUSES, Deadlines, LoopSlack, LoopStats, RateLoop, TickPhases
 
-__all__ = ["Deadlines", "LoopSlack", "LoopStats", "Profiler", "RateLoop"]
+__all__ = ["CAUSES", "Deadlines", "LoopSlack", "LoopStats", "Profiler", "RateLoop", "TickPhases"]
 
 
 class Profiler:
