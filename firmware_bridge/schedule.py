@@ -73,7 +73,8 @@ class LoopSlack:
                 if now >= give_up:
                     return False
                 wake = self._next_at if not self._busy and now < self._next_at else give_up
-                self._block(self._cv, max(min(wake, give_up) - now, 0.0005))
+                # at least 0.5 ms (no spinning), never past the timeout (it was, by up to that)
+                self._block(self._cv, min(max(min(wake, give_up) - now, 0.0005), give_up - now))
 
     @contextlib.contextmanager
     def working(self) -> Iterator[None]:

@@ -114,6 +114,7 @@ class Finetune:
         self.loop = parts.loop(ports, self.recorder)
         self._lock = threading.Lock()
         self._pending: list = []  # snapshots the learner made, judged between ticks
+        self._said_error: str | None = None
 
     def _on_swap(self, snap: RouterSnapshot, fault: str | None) -> None:  # the learner thread
         with self._lock:
@@ -204,10 +205,11 @@ class Finetune:
     def train_on_twin(self, minutes: float) -> dict:
         """Fine-tune on training episodes for ``minutes`` of wall-clock time, paced at
         ``--rate``; returns the steps and the loop's jitter."""
+        from onboard.learn.own_episode import OwnEpisode, OwnGoalPorts, twin_end
         from onboard.learn.reward import energy_cap_J, step_reward
         from onboard.learn.self_reward import SelfReward
         from onboard.loop.route import Polyline
-        from onboard.loop.schedule import RateLoop
+        from onboard.loop.schedule import RateLoop, TickPhases
 
         a, ports, loop = self.args, self.ports, self.loop
         welcome = ports.link.welcome
@@ -216,8 +218,10 @@ class Finetune:
                                   welcome.period_s)
         steer_max = self.parts.agent.bundle.steering_max_rad
         end = time.monotonic() + 60.0 * minutes
-        sched = RateLoop(a.rate, slack=self.slack) if a.rate > 0 else None
+        phases = TickPhases()
+        sched = RateLoop(a.rate, slack=self.slack, phases=phases) if a.rate > 0 else None
         state: dict = {"steps": 0}
+        own = a.reward == "onboard"  # goal input and episode ends: the car's own knowledge
         progress = self.progress
         decisions = DecisionLog(self.router)
 
@@ -229,14 +233,17 @@ class Finetune:
             self.parts.agent.reset(TRAIN_SEED + i)
             loop.reset_episode()
             progress["episode"] = i + 1
-            state.update(k=0, self_reward=SelfReward(
-                Polyline(np.asarray(welcome.waypoints[route])), max_step_J,
-                self.parts.profile.car))
+            sr = SelfReward(Polyline(np.asarray(welcome.waypoints[route])), max_step_J,
+                            self.parts.profile.car)
+            state.update(k=0, self_reward=sr, own=OwnEpisode(sr) if own else None)
+            if own:
+                loop.ports = OwnGoalPorts(ports, state["own"])
 
         def settle(last: bool = False) -> None:
             """The twin's answer to the last tick's command completes that tick's transition:
             its reward, and the observation the router sees at the next tick."""
-            s = ports.receive()
+            with phases("twin"):
+                s = ports.receive()
             prev = state.pop("prev")  # None: the last tick made no decision, stores nothing
             cmd, energy_J = state.pop("sent")
             steer = cmd.steering_rad / steer_max
@@ -244,26 +251,30 @@ class Finetune:
                 hit = s.done and s.reason == "collision"
                 terms = step_reward("paper", s.progress.deviation_m, s.truth.speed_mps,
                                     energy_J, max_step_J, steer, cmd.speed_mps, hit)
+                ended, seen = twin_end(s), s
             else:
-                terms, _ = state["self_reward"].step(s.t, s.odom.pose, s.scan,
-                                                     s.odom.speed_mps, cmd.speed_mps, steer,
-                                                     energy_J)
+                terms, evidence = state["self_reward"].step(s.t, s.odom.pose, s.scan,
+                                                            s.odom.speed_mps, cmd.speed_mps,
+                                                            steer, energy_J)
+                ended, seen = state["own"].end(s, evidence), state["own"].view(s)
             self.recorder.scalars("/reward", s.t, terms.as_dict())
-            terminated = s.done and s.reason != "timeout"
             if prev is not None:
-                self.store(s.t, prev, terms.reward, self.vector(s), terminated,
-                           s.reason == "timeout")
-            if s.done and not last:
-                new_episode()
+                self.store(s.t, prev, terms.reward, self.vector(seen), ended.terminated,
+                           ended.truncated)
+            if ended.over and not last:
+                with phases("reset"):
+                    new_episode()
 
         def step(k_global: int, now: float) -> bool:
             if "prev" in state:
                 settle()
             self.apply_swap(now)
             loop.tick(state["k"], ports.now)
-            loop.vehicle.wait_sent(0.1)
-            # the twin simulates this period while the learner has the slack
-            ports.request(loop.sent)
+            phases.add("cloud", cloud_wait_s(loop))
+            with phases("twin"):
+                loop.vehicle.wait_sent(0.1)
+                # the twin simulates this period while the learner has the slack
+                ports.request(loop.sent)
             state["prev"] = self.decided(ports.now, decisions)  # None: stale, failed, holding
             state["sent"] = (loop.sent, loop.energy_J)
             state["k"] += 1
@@ -274,17 +285,18 @@ class Finetune:
             return time.monotonic() < end
 
         new_episode()
-        if sched is not None:
-            sched.run(step)
-            jitter = {k: round(v, 3) for k, v in sched.jitter_ms().items()}
-        else:
-            k = 0
-            while step(k, time.monotonic()):
-                k += 1
-            jitter = None
-        settle(last=True)
-        return {"steps": state["steps"], "episodes": progress["episode"], "jitter_ms": jitter,
-                "overruns": sched.stats.overruns if sched else None}
+        try:
+            if sched is not None:
+                sched.run(step)
+            else:
+                k = 0
+                while step(k, time.monotonic()):
+                    k += 1
+            settle(last=True)
+        finally:
+            loop.ports = ports  # evaluation measures on the twin's own terms
+        return {"steps": state["steps"], "episodes": progress["episode"],
+                **schedule_report(sched)}
 
     # -- a car ---------------------------------------------------------------------------------
 
@@ -295,7 +307,7 @@ class Finetune:
         in that next tick as its next observation."""
         from onboard.learn.reward import energy_cap_J
         from onboard.learn.self_reward import SelfReward
-        from onboard.loop.schedule import RateLoop
+        from onboard.loop.schedule import RateLoop, TickPhases
 
         loop, agent, energy = self.loop, self.parts.agent, self.parts.energy
         max_step_J = energy_cap_J(energy, agent.cloud.bytes_per_request,
@@ -306,9 +318,12 @@ class Finetune:
         state: dict = {"prev": None, "steps": 0, "rewards": []}
         decisions = DecisionLog(self.router)
 
+        phases = TickPhases(clock)
+
         def step(k: int, now: float) -> bool:
             self.apply_swap(now)
             loop.tick(k, now)
+            phases.add("cloud", cloud_wait_s(loop))
             snap = loop.snapshot
             decided = self.decided(now, decisions)  # None: stale or failed, the car stopped
             prev, state["prev"] = state["prev"], decided
@@ -325,19 +340,29 @@ class Finetune:
                 self._record_learner(now)
             return clock() < end and not (snap is not None and snap.done)
 
-        sched = RateLoop(self.parts.rate_hz, clock=clock, sleep=sleep, slack=self.slack)
+        sched = RateLoop(self.parts.rate_hz, clock=clock, sleep=sleep, slack=self.slack,
+                         phases=phases)
         sched.run(step)
         r = state["rewards"]
         third = max(len(r) // 3, 1)
-        return {"steps": state["steps"], "episodes": 1,
-                "jitter_ms": {k: round(v, 3) for k, v in sched.jitter_ms().items()},
-                "overruns": sched.stats.overruns,
+        return {"steps": state["steps"], "episodes": 1, **schedule_report(sched),
                 "reward_first_third": float(np.mean(r[:third])) if r else None,
                 "reward_last_third": float(np.mean(r[-third:])) if r else None}
+
+    def _say_learner_error(self, t: float) -> None:
+        """A learner or snapshot-worker error (a failed export or checkpoint, a dead worker),
+        once each: on stderr and in ``/events/learner``; the loop goes on with its router."""
+        err = self.learner.stats.error
+        if err is None or err == self._said_error:
+            return
+        self._said_error = err
+        self.recorder.scalars("/events/learner", t, {"error": err})
+        print(f"finetune: learner: {err}", file=sys.stderr, flush=True)
 
     def _record_learner(self, t: float) -> None:
         """Learner figures: updates (and per second), losses, the entropy coefficient, and the
         entropy of the router's Gaussian (before the tanh) on the last decision."""
+        self._say_learner_error(t)
         st = self.learner.stats
         now = time.monotonic()
         last = self._last_rec
@@ -348,6 +373,21 @@ class Finetune:
                                               "swaps": st.swaps, "transitions": st.transitions,
                                               "dropped": st.dropped, "entropy": entropy,
                                               **st.losses})
+
+
+def cloud_wait_s(loop) -> float:
+    """How long the tick just run waited for the cloud (0: none asked, or a stopped tick)."""
+    out = loop.output
+    return float(out.timings.get("cloud", 0.0)) if out is not None else 0.0
+
+
+def schedule_report(sched) -> dict:
+    """The loop's schedule in the JSON: jitter (spread of the achieved period), lateness
+    against the schedule, overruns and their causes; None each when unpaced."""
+    if sched is None:
+        return {"jitter_ms": None, "lateness_ms": None, "overruns": None,
+                "overruns_by_cause": None}
+    return sched.report()
 
 
 def cmd_finetune(args: argparse.Namespace) -> int:
@@ -416,6 +456,9 @@ def cmd_finetune(args: argparse.Namespace) -> int:
               "episode_index": run.progress["episode"],
               "updates_per_s": round(st.rate(learn_s), 2), "episodes": trained["episodes"],
               "jitter_ms": trained["jitter_ms"], "overruns": trained["overruns"],
+              "lateness_ms": trained["lateness_ms"],
+              "overruns_by_cause": trained["overruns_by_cause"],
+              "slack_timeouts": st.slack_timeouts, "worker_failures": st.worker_failures,
               "reward": args.reward, "transitions": st.transitions, "dropped": st.dropped,
               "learner_error": st.error,
               "losses": st.losses, "eval_episodes": args.eval_episodes, "out": str(out),

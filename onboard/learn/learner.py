@@ -420,6 +420,9 @@ class Learner(threading.Thread):
             return True
         if not self.slack.wait(1.2 * self.cost[piece], self.cfg.slack_wait_s):
             self.stats.slack_timeouts += 1
+            # a slow outlier must not shut a piece out for good: its estimate comes down a
+            # little at each put-off (from 100 ms to fit a 40 ms slack: ~4 s of 0.25 s waits)
+            self.cost[piece] *= 0.95
             return False
         with self.slack.working():
             t0 = self.clock()

@@ -141,9 +141,7 @@ class CarPorts:
         pose = self._pose(tel, now)
         goal, done = None, False
         if pose is not None:
-            self.tracker.update(pose.x, pose.y)
-            goal = self.tracker.goal(pose.x, pose.y, pose.yaw)
-            done = self.tracker.s >= self.tracker.line.length - self.goal_tolerance_m
+            goal, done = self.tracker.follow(pose, self.goal_tolerance_m)
         from onboard.sensors.health import sensor_faults
 
         image, scan = self.camera.read(), self.lidar.read()

@@ -105,6 +105,16 @@ class RouteTracker:
         target = self.line.point_at(self.s + self.lookahead_m)
         return to_frame(target[None], x, y, yaw)[0].astype(np.float32)
 
+    def arrived(self, tolerance_m: float) -> bool:
+        """Is the progress point within ``tolerance_m`` of the route's end?"""
+        return self.s >= self.line.length - tolerance_m
+
+    def follow(self, pose, tolerance_m: float) -> tuple[np.ndarray, bool]:
+        """The goal vector from ``pose`` (x, y, yaw) after following it, and whether the route
+        is done: what a car knows of its route from its own pose estimate."""
+        self.update(pose.x, pose.y)
+        return self.goal(pose.x, pose.y, pose.yaw), self.arrived(tolerance_m)
+
 
 def load_route_line(route: str | Path) -> Polyline:
     """The first route of a unilcd-routes/1 file (waypoints in the odometry frame)."""
