@@ -6,9 +6,9 @@ series of ``onboard.learn.checkpoint`` (the rows since the last checkpoint, the 
         [--new-rows 600] [--repeats 5]
 
 A full buffer of ``--rows`` rows, ``--new-rows`` arriving between checkpoints (30 s at 20 Hz).
-Prints one JSON line: milliseconds per checkpoint (median, max) of each layout, the longest
-piece of a new checkpoint (the pieces wait for the loop's slack one by one), and the bytes
-written per checkpoint.
+Prints one JSON line: milliseconds per checkpoint (median, max) of each layout, the part of a
+new checkpoint left in the loop's process (one piece in its slack; the writes are the snapshot
+worker's, ``onboard.learn.worker``), and the bytes written per checkpoint.
 """
 
 from __future__ import annotations
@@ -64,24 +64,17 @@ def main() -> None:
     print(f"filling {args.rows} rows ...", file=sys.stderr, flush=True)
     fill(learner, args.rows, args.width, rng)
     learner.checkpoint()  # the series' first: the whole buffer once
-    pieces: list[float] = []
-    t_piece = [time.perf_counter()]
-
-    def pause() -> None:
-        now = time.perf_counter()
-        pieces.append(now - t_piece[0])
-        t_piece[0] = now
-
-    learner._pause = pause
     new_ms, written, split = [], [], []
     for i in range(args.repeats):
         fill(learner, args.new_rows, args.width, rng)
-        t0 = t_piece[0] = time.perf_counter()
-        first = len(pieces)
-        learner.checkpoint()
-        pause()
-        split.append([round(p * 1e3, 1) for p in pieces[first:]])
-        new_ms.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        job = learner.checkpoint_job()  # the loop's process: one piece in the slack
+        t1 = time.perf_counter()
+        learner.writer.commit(lambda: b"", job.weights, job.rows, job.total, job.counters,
+                              job.size)  # the snapshot worker's part
+        t2 = time.perf_counter()
+        split.append([round((t1 - t0) * 1e3, 1), round((t2 - t1) * 1e3, 1)])
+        new_ms.append((t2 - t0) * 1e3)
         written.append(written_bytes(out / "new"))
         print(f"new checkpoint {i + 1}/{args.repeats}: {new_ms[-1]:.1f} ms", file=sys.stderr,
               flush=True)
@@ -100,8 +93,10 @@ def main() -> None:
         "old_ms": {"median": round(float(np.median(old_ms)), 1), "max": round(max(old_ms), 1)},
         "old_bytes": old_bytes,
         "new_ms": {"median": round(float(np.median(new_ms)), 1), "max": round(max(new_ms), 1)},
-        "new_longest_piece_ms": round(max(pieces) * 1e3, 1),
-        # per checkpoint: (start), weights copy + save, segment, weights file, manifest
+        # the loop's process's part of a checkpoint (serialise the weights, take the rows): the
+        # one piece in its slack; the writes are the snapshot worker's
+        "new_longest_piece_ms": max(p[0] for p in split),
+        # per checkpoint: [the loop's process's piece, the worker's writes and fsyncs]
         "new_pieces_ms": split,
         "new_bytes": int(np.median(written))}))
 

@@ -1,7 +1,7 @@
 """The control loop's lateness while the CrossQ learner trains beside it, on the wall clock.
 
     .venv/bin/python benchmarks/bench_loop_lateness.py [--ticks 6000] [--rate 20]
-        [--models models/default] [--checkpoint-s 30] [--swap-every 500] [--json]
+        [--models models/default] [--checkpoint-s 30] [--swap-every 500] [--no-learner]
 
 One process, as on the car: a 20 Hz ``RateLoop`` whose tick runs the bundle's local head on a
 fresh camera frame and the CrossQ router's actor (its ONNX session, swapped in by the learner),
@@ -66,8 +66,10 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=20.0)
     ap.add_argument("--checkpoint-s", type=float, default=30.0)
     ap.add_argument("--swap-every", type=int, default=500)
+    ap.add_argument("--no-learner", action="store_true",
+                    help="the same loop without the learner: what the machine's load alone "
+                         "costs the schedule (a baseline for the figures above)")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--json", action="store_true", help="(the JSON line is always printed)")
     args = ap.parse_args()
     import torch
 
@@ -106,7 +108,10 @@ def main() -> None:
     learner = Learner(model, layout.width, out / "learner", on_swap, cfg, slack=slack)
     tick = Tick(bundle, router, learner, phases, np.random.default_rng(0))
     sched = RateLoop(args.rate, slack=slack, phases=phases)
-    learner.start()
+    if args.no_learner:
+        learner.offer = lambda *a: None
+    else:
+        learner.start()
     t0 = time.monotonic()
 
     def step(k: int, now: float) -> bool:
@@ -122,11 +127,12 @@ def main() -> None:
     try:
         sched.run(step)
     finally:
-        learner.stop()
+        if learner.is_alive():
+            learner.stop()
     st = learner.stats
     rep = sched.report()
     print(json.dumps({
-        "ticks": sched.stats.ticks, "rate_hz": args.rate,
+        "ticks": sched.stats.ticks, "rate_hz": args.rate, "learner": not args.no_learner,
         "wall_s": round(time.monotonic() - t0, 1), "lateness_ms": rep["lateness_ms"],
         "jitter_ms": rep["jitter_ms"], "overruns": rep["overruns"],
         "overruns_by_cause": rep["overruns_by_cause"], "updates": st.updates,

@@ -392,7 +392,8 @@ class Learner(threading.Thread):
         from onboard.learn.worker import Init, SnapshotWorker
 
         self.worker = SnapshotWorker(Init(model_bytes(self.model), self.width, str(self.folder),
-                                          self.writer.fresh, self.writer.manifest))
+                                          self.writer.fresh, self.writer.manifest,
+                                          parent=os.getpid()))
 
     def run_once(self) -> bool:
         """One pass of the thread: take transitions, apply a rollback, collect the worker's

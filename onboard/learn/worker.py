@@ -43,6 +43,7 @@ class Init:
     fresh: bool
     manifest: dict | None
     nice: int = 10
+    parent: int = 0  # the loop's process: the worker must not outlive it
 
 
 @dataclass(frozen=True)
@@ -129,8 +130,24 @@ class _Jobs:
         return Committed(job.total, self.writer.manifest)
 
 
+def die_with_parent(parent: int) -> None:
+    """Linux: the kernel kills this process when the loop's process dies (a SIGKILLed run must
+    not leave a writer in its checkpoint folder that a ``--resume`` would race); elsewhere the
+    closed pipe ends it after its job."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+    if parent and os.getppid() != parent:  # it died before the line above
+        os._exit(1)
+
+
 def serve(conn, init: Init) -> None:
     """The worker's main: answer jobs until the pipe closes or ``None`` comes."""
+    die_with_parent(init.parent)
     if init.nice > 0 and hasattr(os, "nice"):
         os.nice(init.nice)
     try:

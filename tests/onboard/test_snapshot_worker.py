@@ -1,0 +1,136 @@
+"""The learner's snapshot worker (export, parity, checkpoint writes in a spawned process): its
+exports are the trained actor, a failed job is one clear error and the learner goes on, a dead
+worker is detected and the run's last rows are still checkpointed, and it dies with the loop's
+process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from onboard.learn.learner import Learner, LearnerConfig, make_crossq
+from onboard.learn.worker import ExportJob
+
+WIDTH = 6
+
+
+def learner_with_worker(tmp_path, rows: int = 80):
+    swaps = []
+    cfg = LearnerConfig(learning_starts=16)
+    learner = Learner(make_crossq(WIDTH, 0, cfg), WIDTH, tmp_path / "learner",
+                      lambda s, f: swaps.append((s, f)), cfg)
+    rng = np.random.default_rng(0)
+    for _ in range(rows):
+        x = rng.normal(size=WIDTH).astype(np.float32)
+        learner.offer(x, 0.1, 0.0, x, False, False)
+    learner._drain()
+    learner.start_worker()
+    return learner, swaps
+
+
+def collect_until(learner, done, seconds: float = 120.0) -> None:
+    deadline = time.monotonic() + seconds
+    while not done() and time.monotonic() < deadline:
+        learner._collect(0.1)
+    assert done(), "the worker did not answer in time"
+
+
+def test_the_worker_exports_the_trained_actor_and_writes_the_checkpoint(tmp_path):
+    import torch
+
+    learner, swaps = learner_with_worker(tmp_path)
+    try:
+        learner._update()
+        learner._swap()
+        assert swaps == []  # the export is the worker's: nothing handed over yet
+        collect_until(learner, lambda: swaps)
+        (snap, fault), = swaps
+        assert fault is None and learner.stats.last_swap_parity <= 1e-5
+        x = np.random.default_rng(1).normal(size=(5, WIDTH)).astype(np.float32)
+        mu = snap.model.run({"features": x})["mu"][:, 0]
+        with torch.no_grad():
+            greedy = learner.model.actor(torch.as_tensor(x), deterministic=True).numpy()[:, 0]
+        assert np.allclose(np.tanh(mu), greedy, atol=1e-5)
+        learner._send_checkpoint()
+        collect_until(learner, lambda: learner.stats.checkpoints == 1)
+        assert Learner.resume(tmp_path / "learner", WIDTH).replay_buffer.size() == 80
+    finally:
+        learner.worker.close()
+
+
+def test_a_failed_job_is_one_error_and_the_learner_goes_on(tmp_path):
+    learner, swaps = learner_with_worker(tmp_path)
+    try:
+        learner._exporting = {"id": 7, "weights": {}, "fault": None, "generation": 0}
+        learner.worker.submit(ExportJob(7, b"not a state dict", np.zeros((4, WIDTH),
+                                                                        np.float32)))
+        collect_until(learner, lambda: learner.stats.worker_failures == 1)
+        assert learner.stats.error.startswith("snapshot worker: the export job failed: ")
+        assert swaps == [] and learner._exporting is None  # the next swap may go
+        learner._swap()
+        collect_until(learner, lambda: swaps)  # the worker took the next job
+        assert swaps[0][1] is None and not learner.stats.worker_dead
+    finally:
+        learner.worker.close()
+
+
+def test_a_dead_worker_is_detected_and_the_last_checkpoint_still_written(tmp_path):
+    learner, swaps = learner_with_worker(tmp_path)
+    os.kill(learner.worker.proc.pid, signal.SIGKILL)
+    learner.worker.proc.join(10)
+    learner._collect(0.1)
+    assert learner.stats.worker_dead
+    assert "snapshot worker (export, parity, checkpoints) died (exit code -9)" in \
+        learner.stats.error
+    learner.run_once()  # the thread's loop goes on (it raised at 929bccb's kind of fault)
+    assert learner.stats.worker_dead
+    learner.final_checkpoint()  # by the learner itself: the run's rows are kept
+    assert Learner.resume(tmp_path / "learner", WIDTH).replay_buffer.size() == 80
+    learner.worker.close()
+
+
+def alive(pid: int) -> bool:
+    """Running (a zombie waiting for its reaper is dead)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+CHILD = """
+import sys, time
+import numpy as np
+from onboard.learn.learner import Learner, LearnerConfig, make_crossq
+learner = Learner(make_crossq(6), 6, sys.argv[1], lambda s, f: None, LearnerConfig())
+learner.start_worker()
+print(learner.worker.proc.pid, flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_the_worker_dies_with_the_loops_process(tmp_path):
+    """A SIGKILLed run must not leave its worker writing into the folder a --resume reads."""
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path / "learner")],
+                            stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": os.getcwd()})
+    try:
+        worker = int(proc.stdout.readline())
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and alive(worker):
+            time.sleep(0.05)
+        if alive(worker):
+            os.kill(worker, signal.SIGKILL)
+            pytest.fail("the worker outlived its parent")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
