@@ -7,7 +7,8 @@ Starts `offboard serve` and `sim serve` (lockstep), writes a twin profile whose 
 than its deadline (every reply arrives after the car gave up on it: a router trained with a fast
 cloud keeps paying for requests that cannot help), and runs `onboard finetune` once per reward
 kind on the same held-out episodes. Prints one JSON line per run (ens_before, ens_after, the
-relative gain, updates/s, loop jitter at 20 Hz while learning) and a summary line.
+relative gain, updates/s, loop jitter, lateness against the schedule and overruns by cause at
+20 Hz while learning) and a summary line.
 """
 
 from __future__ import annotations
@@ -64,7 +65,10 @@ def main() -> None:
                       "density": args.density, "minutes": args.minutes,
                       "gain_relative": {k: v["gain_relative"] for k, v in results.items()},
                       "jitter_p99_ms": {k: (v["jitter_ms"] or {}).get("p99")
-                                        for k, v in results.items()}}))
+                                        for k, v in results.items()},
+                      "lateness_ms": {k: v.get("lateness_ms") for k, v in results.items()},
+                      "overruns_by_cause": {k: v.get("overruns_by_cause")
+                                            for k, v in results.items()}}))
 
 
 if __name__ == "__main__":

@@ -23,7 +23,13 @@ car's rate, so the loop's jitter is measured as on the car). On a car there are 
 replay: it fine-tunes for ``--minutes`` at the profile's rate and reports the running reward.
 
 ``--json`` prints ``{"ens_before", "ens_after", "steps", "updates", "swaps", "reverts",
-"wall_s"}`` and more (updates/s, loop jitter, the learner's last losses).
+"wall_s"}`` and more: updates/s, the learner's last losses, and the training loop's schedule
+(``lateness_ms``: each tick's start against its deadline, p50 / p99 / max; ``overruns_by_cause``:
+learner, twin, reset, cloud, other; ``jitter_ms``: the spread of the achieved period).
+
+With ``--reward onboard`` on the twin, the goal input and the episode ends are the car's own
+(``onboard.learn.own_episode``): its dead-reckoned pose on its route, its contact, stuck and
+arrival verdicts; the twin's truth and end flags never reach what is learned.
 """
 
 from __future__ import annotations
@@ -319,6 +325,8 @@ class Finetune:
         decisions = DecisionLog(self.router)
 
         phases = TickPhases(clock)
+        if self.slack is not None:  # the loop's clock is the slack's and the learner's
+            self.slack.clock = self.learner.clock = clock
 
         def step(k: int, now: float) -> bool:
             self.apply_swap(now)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from onboard.loop.schedule import CAUSES, LoopSlack, RateLoop, TickPhases
+from tests.onboard.test_finetune_car import car, finetune_args  # noqa: F401  (fixture)
 
 RATE = 20.0
 PERIOD = 1.0 / RATE
@@ -174,3 +175,37 @@ def test_without_the_gate_the_learner_makes_the_loop_late(tmp_path, monkeypatch)
     monkeypatch.setattr(LoopSlack, "wait", lambda self, need, timeout: True)
     loop, _ = run_with_learner(tmp_path, 600)
     assert loop.lateness_ms()["max"] > 5.0
+
+
+def test_train_on_car_at_20_hz_reports_lateness_and_causes_with_the_learner_in_the_slack(
+        car, tmp_path):  # noqa: F811
+    """``Finetune.train_on_car`` at the profile's 20 Hz on the injected clock, the learner
+    (its real gate, a 25 ms update on that clock) running in the loop's sleep: the JSON's
+    schedule says no tick was late and no overrun was the learner's, and it learned."""
+    from types import SimpleNamespace
+
+    from onboard.learn.finetune import Finetune, router_layout
+
+    layout = router_layout(car.parts, SimpleNamespace(network=False))
+    ft = Finetune(car.parts, car.ports, finetune_args(tmp_path, layout.width), tmp_path / "o")
+    learner, clock = ft.learner, car.clock
+    learner.cfg.learning_starts, learner.cfg.slack_wait_s = 8, 0.0
+
+    def update() -> None:
+        clock.t += 0.025
+        learner.stats.updates += 1
+
+    learner._update = update
+
+    def sleep(dt: float) -> None:
+        end = clock.t + dt
+        while clock.t < end:
+            if not learner.run_once():
+                clock.t = max(clock.t, end)
+
+    got = ft.train_on_car(3.0 / 60.0, clock=clock, sleep=sleep)
+    ft.recorder.close()
+    assert got["steps"] >= 60 and set(got["lateness_ms"]) == {"p50", "p99", "max"}
+    assert got["lateness_ms"]["max"] == 0.0 and got["overruns"] == 0
+    assert got["overruns_by_cause"] == dict.fromkeys(CAUSES, 0)
+    assert learner.stats.updates >= got["steps"] - 12  # one update in each period's slack
