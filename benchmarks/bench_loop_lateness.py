@@ -135,7 +135,8 @@ def main() -> None:
         "ticks": sched.stats.ticks, "rate_hz": args.rate, "learner": not args.no_learner,
         "wall_s": round(time.monotonic() - t0, 1), "lateness_ms": rep["lateness_ms"],
         "jitter_ms": rep["jitter_ms"], "overruns": rep["overruns"],
-        "overruns_by_cause": rep["overruns_by_cause"], "updates": st.updates,
+        "overruns_by_cause": rep["overruns_by_cause"],
+        "learner_overruns_by_piece": rep["learner_overruns_by_piece"], "updates": st.updates,
         "snapshots": st.swaps, "swapped_in": router.swaps, "checkpoints": st.checkpoints,
         "slack_timeouts": st.slack_timeouts, "learner_error": st.error,
         "loadavg": [round(v, 2) for v in os.getloadavg()], "cpus": os.cpu_count()}))

@@ -44,8 +44,9 @@ class LoopSlack:
         self._block = block or (lambda cv, s: cv.wait(s))
         self._busy = False
         self._next_at = 0.0
-        self._work: deque[tuple[float, float]] = deque(maxlen=keep)  # (start, end) on clock
-        self._work_since: float | None = None
+        # (start, end, what) of each piece of work, on clock
+        self._work: deque[tuple[float, float, str]] = deque(maxlen=keep)
+        self._work_since: tuple[float, str] | None = None
 
     def begin_tick(self) -> None:
         with self._cv:
@@ -77,22 +78,28 @@ class LoopSlack:
                 self._block(self._cv, min(max(min(wake, give_up) - now, 0.0005), give_up - now))
 
     @contextlib.contextmanager
-    def working(self) -> Iterator[None]:
+    def working(self, what: str = "work") -> Iterator[None]:
         """Mark a piece of background work (from its start to its end, on ``clock``), so that
         a tick it overlapped can be put down to it (``busy_between``)."""
-        t0 = self._work_since = self.clock()
+        t0 = self.clock()
+        self._work_since = (t0, what)
         try:
             yield
         finally:
-            self._work.append((t0, self.clock()))
+            self._work.append((t0, self.clock(), what))
             self._work_since = None
 
-    def busy_between(self, a: float, b: float) -> float:
-        """Seconds of background work inside [a, b] (a piece still running counts up to b)."""
+    def busy_between(self, a: float, b: float) -> dict[str, float]:
+        """Seconds of background work inside [a, b], by piece (one still running counts up to
+        b); empty when there was none."""
         pieces = list(self._work)
         if self._work_since is not None:
-            pieces.append((self._work_since, b))
-        return float(sum(max(0.0, min(e, b) - max(s, a)) for s, e in pieces))
+            pieces.append((*self._work_since[:1], b, self._work_since[1]))
+        busy: dict[str, float] = {}
+        for s, e, what in pieces:
+            if min(e, b) > max(s, a):
+                busy[what] = busy.get(what, 0.0) + min(e, b) - max(s, a)
+        return busy
 
 
 class Deadlines:
@@ -182,6 +189,7 @@ class Lateness:
     keep: int = 100_000
     late_s: deque = field(default_factory=deque)
     overruns_by_cause: dict[str, int] = field(default_factory=lambda: dict.fromkeys(CAUSES, 0))
+    learner_pieces: dict[str, int] = field(default_factory=dict)  # its overruns, by piece
 
     def __post_init__(self) -> None:
         self.late_s = deque(maxlen=self.keep)
@@ -245,9 +253,12 @@ class RateLoop:
             if skipped is not None:
                 self.stats.overruns += 1
                 self.stats.skipped_periods += skipped
-                learner = self.slack.busy_between(scheduled, end) if self.slack else 0.0
-                self.lateness.overruns_by_cause[overrun_cause(scheduled, end, phases,
-                                                              learner)] += 1
+                busy = self.slack.busy_between(scheduled, end) if self.slack else {}
+                cause = overrun_cause(scheduled, end, phases, sum(busy.values()))
+                self.lateness.overruns_by_cause[cause] += 1
+                for what in busy:
+                    self.lateness.learner_pieces[what] = \
+                        self.lateness.learner_pieces.get(what, 0) + 1
             if keep_going is False:
                 break
 
@@ -269,4 +280,6 @@ class RateLoop:
         return {"jitter_ms": {k: round(v, 3) for k, v in self.jitter_ms().items()},
                 "lateness_ms": {k: round(v, 3) for k, v in self.lateness_ms().items()},
                 "overruns": self.stats.overruns,
-                "overruns_by_cause": dict(self.lateness.overruns_by_cause)}
+                "overruns_by_cause": dict(self.lateness.overruns_by_cause),
+                # the learner's overruns by the piece of its work that overlapped each
+                "learner_overruns_by_piece": dict(self.lateness.learner_pieces)}

@@ -394,7 +394,7 @@ def schedule_report(sched) -> dict:
     against the schedule, overruns and their causes; None each when unpaced."""
     if sched is None:
         return {"jitter_ms": None, "lateness_ms": None, "overruns": None,
-                "overruns_by_cause": None}
+                "overruns_by_cause": None, "learner_overruns_by_piece": None}
     return sched.report()
 
 
@@ -466,6 +466,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
               "jitter_ms": trained["jitter_ms"], "overruns": trained["overruns"],
               "lateness_ms": trained["lateness_ms"],
               "overruns_by_cause": trained["overruns_by_cause"],
+              "learner_overruns_by_piece": trained["learner_overruns_by_piece"],
               "slack_timeouts": st.slack_timeouts, "worker_failures": st.worker_failures,
               "reward": args.reward, "transitions": st.transitions, "dropped": st.dropped,
               "learner_error": st.error,

@@ -425,7 +425,7 @@ class Learner(threading.Thread):
             # little at each put-off (from 100 ms to fit a 40 ms slack: ~4 s of 0.25 s waits)
             self.cost[piece] *= 0.95
             return False
-        with self.slack.working():
+        with self.slack.working(piece):
             t0 = self.clock()
             work()
             took = self.clock() - t0

@@ -107,6 +107,7 @@ def test_every_overrun_is_put_down_to_its_cause():
     loop = scripted_overruns(clock, slack, phases, script)
     assert loop.lateness.overruns_by_cause == want
     assert loop.stats.overruns == sum(want.values())
+    assert loop.report()["learner_overruns_by_piece"] == {"work": want["learner"]}
 
 
 class FakeUpdateLearner:
