@@ -434,9 +434,13 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
             run.learner.start()
             trained = run.train_on_twin(args.minutes)
-            run.learner.stop()
+            # the learner's last checkpoint (its worker's round trip) runs while the car drives
+            # the held-out episodes: waiting for it here left the lockstep twin's bridge
+            # without commands long enough for its watchdog and overspeed guard to trip
+            run.learner.halt()
             run.end_training(ports.now)
             after = run.evaluate(held_out)
+            run.learner.stop()
             print(f"finetune: ENS after {after:.2f}", file=sys.stderr, flush=True)
         else:  # a car: no episodes to replay, the running reward tells
             before = after = float("nan")

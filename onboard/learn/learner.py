@@ -362,6 +362,11 @@ class Learner(threading.Thread):
             self.start_worker()
         super().start()
 
+    def halt(self) -> None:
+        """Ask the thread to finish (take what is queued, commit its last checkpoint) without
+        waiting for it: the caller goes on driving; ``stop`` then waits."""
+        self._halt.set()
+
     def stop(self, timeout: float = 90.0) -> None:
         self._halt.set()
         self.join(timeout)
