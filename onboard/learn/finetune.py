@@ -426,6 +426,10 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         parts.vehicle.connect()
         parts.vehicle.arm()
         run = Finetune(parts, ports, args, out, start)
+        # spawned now, with the car at rest: starting a process (and handing it the model)
+        # blocks this thread for a second or more, which between two episodes left the bridge
+        # without commands against a twin frozen at its last speed (the overspeed e-stop)
+        run.learner.start_worker()
         if profile.is_twin:
             held_out = list(episode_plan(list(ports.link.welcome.routes), args.eval_episodes,
                                          HELD_OUT_SEED))

@@ -525,6 +525,8 @@ class Learner(threading.Thread):
         from onboard.learn.worker import Committed, Exported, Failed, WorkerDied
 
         did = False
+        if self._halt.is_set():  # the run is over: a snapshot finished now drives nothing
+            self._exported = self._exporting = None
         if self._exported is not None:  # an export waiting for room to load its session
             if not self._in_slack("session", self._load_exported):
                 return False
@@ -539,6 +541,8 @@ class Learner(threading.Thread):
             self._say(str(e))
             return did
         if isinstance(reply, Exported):
+            if self._halt.is_set():
+                return True
             self._exported = reply
             did |= self._in_slack("session", self._load_exported)
         elif isinstance(reply, Committed):

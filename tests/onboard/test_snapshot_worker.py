@@ -134,3 +134,23 @@ def test_the_worker_dies_with_the_loops_process(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_the_last_checkpoint_is_not_held_up_by_an_export_in_flight(tmp_path):
+    """At the run's end the loop no longer ticks (its slack is stale): an export finishing
+    then drives nothing, and must not keep the last checkpoint waiting for room to load its
+    session (it waited out its 60 s timeout and said the checkpoint had not finished)."""
+    from onboard.loop.schedule import LoopSlack
+
+    learner, swaps = learner_with_worker(tmp_path)
+    learner.slack = LoopSlack()  # no tick will end again: no room, ever
+    try:
+        learner._update()
+        learner._swap()  # an export in flight
+        learner.halt()
+        learner.final_checkpoint()
+        assert learner.stats.checkpoints == 1 and learner.stats.error is None
+        assert swaps == []  # the run is over: nothing handed over
+        assert Learner.resume(tmp_path / "learner", WIDTH).replay_buffer.size() == 80
+    finally:
+        learner.worker.close()
