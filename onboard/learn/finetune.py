@@ -419,6 +419,12 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     sys.setswitchinterval(0.001)
     parts = assemble(profile)
     start = load_start_model(parts, args)  # a bad checkpoint or warm start: before arming
+    from onboard.learn.worker import SnapshotWorker
+
+    # the snapshot worker is spawned before the car is armed: starting a process blocks this
+    # thread a second or more, which after arming left the bridge without commands against a
+    # twin frozen at its last speed (the watchdog's neutral, then the overspeed e-stop)
+    spawned = SnapshotWorker()
     ports = parts.open_ports()
     t0 = time.monotonic()
     run = None
@@ -426,10 +432,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         parts.vehicle.connect()
         parts.vehicle.arm()
         run = Finetune(parts, ports, args, out, start)
-        # spawned now, with the car at rest: starting a process (and handing it the model)
-        # blocks this thread for a second or more, which between two episodes left the bridge
-        # without commands against a twin frozen at its last speed (the overspeed e-stop)
-        run.learner.start_worker()
+        run.learner.start_worker(spawned)
         if profile.is_twin:
             held_out = list(episode_plan(list(ports.link.welcome.routes), args.eval_episodes,
                                          HELD_OUT_SEED))
@@ -459,6 +462,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
             run.recorder.close()
         parts.vehicle.close()
         ports.close()
+        spawned.close()  # (the learner closed it already, unless it never started)
     st = run.learner.stats
     learn_s = 60.0 * args.minutes
     result = {"ens_before": None if np.isnan(before) else round(before, 4),

@@ -328,6 +328,9 @@ class Learner(threading.Thread):
         self.worker = None  # onboard.learn.worker.SnapshotWorker while the thread runs
         self._exporting: dict | None = None  # the snapshot the worker is exporting
         self._exported = None  # its finished export, waiting for room to load its session
+        # jobs made in a slack piece, sent after it: a send blocks (the GIL released) until
+        # the worker reads, which is no work of the loop's process to mark on the slack
+        self._outbox: list = []
         from onboard.learn.checkpoint import CheckpointWriter, arrived
 
         self.writer = CheckpointWriter(self.folder, rb=model.replay_buffer)
@@ -391,14 +394,15 @@ class Learner(threading.Thread):
             if self.worker is not None:
                 self.worker.close()
 
-    def start_worker(self) -> None:
-        """Spawn the snapshot worker with the model as it is now (hyperparameters, spaces: the
-        base of a checkpoint series) and the checkpoint folder's state."""
+    def start_worker(self, spawned=None) -> None:
+        """Give the snapshot worker (``spawned``, started earlier, or one spawned now) the
+        model as it is now (hyperparameters, spaces: the base of a checkpoint series) and the
+        checkpoint folder's state."""
         from onboard.learn.worker import Init, SnapshotWorker
 
-        self.worker = SnapshotWorker(Init(model_bytes(self.model), self.width, str(self.folder),
-                                          self.writer.fresh, self.writer.manifest,
-                                          parent=os.getpid()))
+        self.worker = spawned or SnapshotWorker()
+        self.worker.send_init(Init(model_bytes(self.model), self.width, str(self.folder),
+                                   self.writer.fresh, self.writer.manifest))
 
     def run_once(self) -> bool:
         """One pass of the thread: take transitions, apply a rollback, collect the worker's
@@ -415,7 +419,18 @@ class Learner(threading.Thread):
             did |= self._in_slack("snapshot", self._swap)
         if self.clock() - self._last_ckpt >= self.cfg.checkpoint_s and self._ckpt_idle():
             did |= self._in_slack("checkpoint", self._send_checkpoint)
+        self._flush()
         return did
+
+    def _flush(self) -> None:
+        """Send the jobs the pieces made (outside the slack marks: see ``_outbox``)."""
+        from onboard.learn.worker import WorkerDied
+
+        while self._outbox and self.worker is not None and not self.stats.worker_dead:
+            try:
+                self.worker.submit(self._outbox.pop(0))
+            except WorkerDied as e:
+                self._worker_died(e)
 
     def _in_slack(self, piece: str, work) -> bool:
         """Do ``work`` if the loop's slack has room for it (its cost estimate, +20 %) within
@@ -503,7 +518,7 @@ class Learner(threading.Thread):
         buf = io.BytesIO()
         torch.save(self.model.actor.state_dict(), buf)
         self._exporting = snap
-        self.worker.submit(ExportJob(snap["id"], buf.getvalue(), batch))
+        self._outbox.append(ExportJob(snap["id"], buf.getvalue(), batch))
 
     def _hand_over(self, snap: dict, exported) -> None:
         """A finished export: its session (what the car runs), with the first fault found."""
@@ -524,6 +539,7 @@ class Learner(threading.Thread):
         advances the series, a failure is said (and the job is retried when next due)."""
         from onboard.learn.worker import Committed, Exported, Failed, WorkerDied
 
+        self._flush()
         did = False
         if self._halt.is_set():  # the run is over: a snapshot finished now drives nothing
             self._exported = self._exporting = None
@@ -536,9 +552,7 @@ class Learner(threading.Thread):
         try:
             reply = self.worker.poll(timeout)
         except WorkerDied as e:
-            self.stats.worker_dead = True
-            self._exporting = None
-            self._say(str(e))
+            self._worker_died(e)
             return did
         if isinstance(reply, Exported):
             if self._halt.is_set():
@@ -555,6 +569,11 @@ class Learner(threading.Thread):
             did = True
         return did
 
+    def _worker_died(self, e: Exception) -> None:
+        self.stats.worker_dead = True
+        self._exporting, self._outbox = None, []
+        self._say(str(e))
+
     def _load_exported(self) -> None:
         exported, self._exported = self._exported, None
         snap, self._exporting = self._exporting, None
@@ -568,7 +587,8 @@ class Learner(threading.Thread):
 
     def _ckpt_idle(self) -> bool:
         return self.worker is None or (not self.stats.worker_dead
-                                       and "checkpoint" not in self.worker.busy)
+                                       and "checkpoint" not in self.worker.busy
+                                       and not self._outbox)
 
     def checkpoint_job(self):
         """What a checkpoint writes: the weights' bytes, the rows since the last committed
@@ -593,7 +613,7 @@ class Learner(threading.Thread):
         if self.worker is None:
             self.checkpoint()
         else:
-            self.worker.submit(self.checkpoint_job())
+            self._outbox.append(self.checkpoint_job())
 
     def checkpoint(self) -> None:
         """Commit a checkpoint here and now (``onboard.learn.checkpoint``): the rows that
@@ -612,6 +632,11 @@ class Learner(threading.Thread):
         if self.worker is None or self.stats.worker_dead:
             self.checkpoint()
             return
+        from onboard.learn.worker import ExportJob
+
+        # the run is over: an export not yet sent drives nothing
+        self._outbox = [j for j in self._outbox if not isinstance(j, ExportJob)]
+        self._exporting = None
         give_up = time.monotonic() + timeout
         while self.worker.busy and time.monotonic() < give_up and not self.stats.worker_dead:
             self._collect(0.05)
@@ -622,7 +647,7 @@ class Learner(threading.Thread):
                 self._collect(0.05)
         if self.stats.worker_dead:
             self.checkpoint()  # the worker is gone: the run's last rows are kept anyway
-        elif self.worker.busy:  # never two writers in one folder: leave it to the last one
+        elif "checkpoint" in self.worker.busy:  # never two writers in one folder
             self._say(f"the last checkpoint did not finish within {timeout:g} s")
 
     def restore_stats(self, mark: dict) -> None:

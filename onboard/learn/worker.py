@@ -8,8 +8,9 @@ ONNX into a session.
 
 Protocol (one ``multiprocessing`` pipe, one job in flight of each kind):
 
-- start: ``Init(base, width, folder, fresh)``: the model as sb3 saves it (the worker's copy
-  builds actors from it) and the checkpoint folder's writer state;
+- spawned before the car is armed; then ``Init(base, width, folder, fresh, manifest)``: the
+  model as sb3 saves it (the worker's copy builds actors from it) and the checkpoint folder's
+  writer state;
 - ``ExportJob`` -> ``Exported(id, onnx, worst, fault)``;
 - ``CheckpointJob`` -> ``Committed(total, manifest)``;
 - a job that raises -> ``Failed(kind, id, message)``; the worker goes on with the next job.
@@ -42,8 +43,6 @@ class Init:
     folder: str
     fresh: bool
     manifest: dict | None
-    nice: int = 10
-    parent: int = 0  # the loop's process: the worker must not outlive it
 
 
 @dataclass(frozen=True)
@@ -145,11 +144,18 @@ def die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def serve(conn, init: Init) -> None:
-    """The worker's main: answer jobs until the pipe closes or ``None`` comes."""
-    die_with_parent(init.parent)
-    if init.nice > 0 and hasattr(os, "nice"):
-        os.nice(init.nice)
+def serve(conn, parent: int, nice: int) -> None:
+    """The worker's main: take its ``Init``, then answer jobs until the pipe closes or
+    ``None`` comes."""
+    die_with_parent(parent)
+    if nice > 0 and hasattr(os, "nice"):
+        os.nice(nice)
+    try:
+        init = conn.recv()
+    except (EOFError, OSError):
+        return
+    if init is None:
+        return
     try:
         jobs = _Jobs(init)
     except Exception as e:
@@ -172,16 +178,27 @@ def serve(conn, init: Init) -> None:
 
 class SnapshotWorker:
     """The learner's handle on the worker process (spawned: a fresh interpreter that shares
-    no lock or thread state with the loop's process)."""
+    no lock or thread state with the loop's process). Starting one blocks the caller until
+    the new interpreter has booted (a second or more on a loaded machine), so a run spawns it
+    before the car is armed and hands it its ``Init`` later (``send_init``: the worker is then
+    waiting for it, and a send returns at once)."""
 
-    def __init__(self, init: Init) -> None:
+    def __init__(self, init: Init | None = None, nice: int = 10) -> None:
         ctx = multiprocessing.get_context("spawn")
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=serve, args=(child, init), name="crossq-snapshots",
-                                daemon=True)
+        self.proc = ctx.Process(target=serve, args=(child, os.getpid(), nice),
+                                name="crossq-snapshots", daemon=True)
         self.proc.start()
         child.close()
         self.busy: set[str] = set()  # kinds of job in flight
+        if init is not None:
+            self.send_init(init)
+
+    def send_init(self, init: Init) -> None:
+        try:
+            self.conn.send(init)
+        except (OSError, ValueError) as e:
+            raise self._died(e) from None
 
     def submit(self, job: ExportJob | CheckpointJob) -> None:
         kind = "export" if isinstance(job, ExportJob) else "checkpoint"
