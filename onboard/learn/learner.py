@@ -331,6 +331,7 @@ class Learner(threading.Thread):
         # jobs made in a slack piece, sent after it: a send blocks (the GIL released) until
         # the worker reads, which is no work of the loop's process to mark on the slack
         self._outbox: list = []
+        self._init = None  # the worker's Init, until sent
         from onboard.learn.checkpoint import CheckpointWriter, arrived
 
         self.writer = CheckpointWriter(self.folder, rb=model.replay_buffer)
@@ -401,8 +402,10 @@ class Learner(threading.Thread):
         from onboard.learn.worker import Init, SnapshotWorker
 
         self.worker = spawned or SnapshotWorker()
-        self.worker.send_init(Init(model_bytes(self.model), self.width, str(self.folder),
-                                   self.writer.fresh, self.writer.manifest))
+        # sent with the first job (``_flush``), by the learner thread: a worker still booting
+        # reads it only once booted, and the send waits for that
+        self._init = Init(model_bytes(self.model), self.width, str(self.folder),
+                          self.writer.fresh, self.writer.manifest)
 
     def run_once(self) -> bool:
         """One pass of the thread: take transitions, apply a rollback, collect the worker's
@@ -426,11 +429,16 @@ class Learner(threading.Thread):
         """Send the jobs the pieces made (outside the slack marks: see ``_outbox``)."""
         from onboard.learn.worker import WorkerDied
 
-        while self._outbox and self.worker is not None and not self.stats.worker_dead:
-            try:
+        if self.worker is None or self.stats.worker_dead:
+            return
+        try:
+            if self._init is not None:
+                self.worker.send_init(self._init)
+                self._init = None
+            while self._outbox:
                 self.worker.submit(self._outbox.pop(0))
-            except WorkerDied as e:
-                self._worker_died(e)
+        except WorkerDied as e:
+            self._worker_died(e)
 
     def _in_slack(self, piece: str, work) -> bool:
         """Do ``work`` if the loop's slack has room for it (its cost estimate, +20 %) within
@@ -637,6 +645,10 @@ class Learner(threading.Thread):
         # the run is over: an export not yet sent drives nothing
         self._outbox = [j for j in self._outbox if not isinstance(j, ExportJob)]
         self._exporting = None
+        self._flush()
+        if self.stats.worker_dead:
+            self.checkpoint()
+            return
         give_up = time.monotonic() + timeout
         while self.worker.busy and time.monotonic() < give_up and not self.stats.worker_dead:
             self._collect(0.05)

@@ -31,6 +31,7 @@ def learner_with_worker(tmp_path, rows: int = 80):
         learner.offer(x, 0.1, 0.0, x, False, False)
     learner._drain()
     learner.start_worker()
+    learner._flush()  # its Init goes first (the learner thread's first pass does this)
     return learner, swaps
 
 
