@@ -124,7 +124,8 @@ def train_crossq(args: argparse.Namespace) -> dict:
     import torch
 
     from offboard.router_export import install_crossq
-    from onboard.learn.learner import LearnerConfig, export_actor, make_crossq
+    from onboard.learn.actor import export_actor
+    from onboard.learn.learner import LearnerConfig, make_crossq
 
     torch.set_num_threads(1)
     cfg = replace(env_config(args), continuous=True)

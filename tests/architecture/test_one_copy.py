@@ -148,11 +148,12 @@ def test_the_one_factory_knows_every_name_sim_eval_runs():
 
 
 def test_one_process_pool():
-    """Worker processes are started only by ``sim.pool.map_jobs`` (sim eval, offboard evaluate
-    and collect)."""
+    """Pools of worker processes are started only by ``sim.pool.map_jobs`` (sim eval, offboard
+    evaluate and collect); the one other process is the fine-tuning learner's snapshot worker
+    (``onboard.learn.worker``: export, parity and checkpoints off the loop's process)."""
     pools = re.compile(r"ProcessPool|multiprocessing|\.Pool\(|get_context\(")
     found = sorted({rel for rel, _, code in source_lines() if pools.search(code)})
-    assert found == ["sim/pool.py"], found
+    assert found == ["onboard/learn/worker.py", "sim/pool.py"], found
 
 
 LIMIT_NAMES = r"(steering_max_rad|speed_max_mps|max_speed_mps|max_steering_rad|max_reverse_mps)"

@@ -11,14 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from onboard.learn.learner import (
-    Learner,
-    LearnerConfig,
-    SessionModel,
-    actor_module,
-    export_actor,
-    make_crossq,
-)
+from onboard.learn.actor import SessionModel, actor_module, export_actor
+from onboard.learn.learner import Learner, LearnerConfig, make_crossq
 from onboard.loop.routers import GaussianRouter, Hysteresis, ObservationLayout, RouterInput
 
 LAYOUT = ObservationLayout(6, history=1)
