@@ -72,6 +72,11 @@ class RcChannel(_Model):
         return int(round(self.trim + n * ((self.max - self.trim) if n >= 0
                                           else (self.trim - self.min))))
 
+    def norm(self, pwm: int) -> float:
+        """PWM to -1..1 around trim: the inverse of ``pulse`` (a transmitter's stick)."""
+        span = (self.max - self.trim) if pwm >= self.trim else (self.trim - self.min)
+        return min(max((pwm - self.trim) / span, -1.0), 1.0)
+
 
 class Failsafes(_Model):
     """What the autopilot does by itself when the bridge goes silent: set at connect, read back.
@@ -184,6 +189,20 @@ class MavlinkConfig(_Model):
         else:
             n = speed_mps / speed_max_mps * self.uncalibrated_throttle_max
         return min(max(n, -1.0), 1.0)
+
+    def stick_speed(self, stick: float, speed_max_mps: float) -> float:
+        """The speed a -1..1 throttle stick asks for: the inverse of ``throttle_stick``."""
+        if self.rc_full_throttle_mps is not None:
+            return stick * self.rc_full_throttle_mps
+        return stick / self.uncalibrated_throttle_max * speed_max_mps
+
+    def sticks_command(self, steer_pwm: int, throttle_pwm: int, speed_max_mps: float
+                       ) -> tuple[float, float]:
+        """(steering_rad, speed_mps) of the transmitter's two sticks, through the profile's RC
+        calibration: the inverse of what the rc_override style sends (right stick = right turn,
+        a negative ``steering_rad``)."""
+        steering = -self.rc_steering.norm(steer_pwm) * self.rc_full_steering_rad
+        return steering, self.stick_speed(self.rc_throttle.norm(throttle_pwm), speed_max_mps)
 
 
 class VescConfig(_Model):

@@ -35,6 +35,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 
 os.environ.setdefault("MAVLINK20", "1")  # speak MAVLink 2 (ArduPilot's default on USB/UDP)
 
@@ -120,6 +121,28 @@ def manual_control_value(pwm: int, ch: RcChannel) -> int:
     return int(round(min(max(v, -1000.0), 1000.0)))
 
 
+@dataclass(frozen=True)
+class RcSticks:
+    """One RC_CHANNELS message: the transmitter's channels as the autopilot reads them."""
+
+    t: float  # when it arrived (the link's clock)
+    time_boot_ms: int
+    pwm: tuple[int, ...]  # chan1_raw..chan18_raw; 0 or UINT16_MAX: channel unused
+    chancount: int  # 0: no RC signal
+    rssi: int  # 0..254, 255 = unknown
+
+    def channel(self, n: int) -> int | None:
+        """Channel ``n`` (1-based) in microseconds, or None if the receiver does not send it."""
+        v = self.pwm[n - 1] if 1 <= n <= len(self.pwm) else 0
+        return None if v in (0, UINT16_MAX) or n > self.chancount else v
+
+
+def rc_sticks(msg, now: float) -> RcSticks:
+    return RcSticks(now, int(msg.time_boot_ms),
+                    tuple(int(getattr(msg, f"chan{i}_raw")) for i in range(1, 19)),
+                    int(msg.chancount), int(msg.rssi))
+
+
 def enu_yaw_from_ned(yaw_ned: float) -> float:
     return math.atan2(math.cos(yaw_ned), math.sin(yaw_ned))  # pi/2 - yaw, wrapped
 
@@ -169,6 +192,7 @@ class MavlinkLink:
         self._battery_t: float | None = None
         self._texts: deque[tuple[float, str]] = deque(maxlen=64)
         self._deadman: tuple[float, float] | None = None  # (received, state) from the script
+        self._rc: RcSticks | None = None  # the transmitter's newest RC_CHANNELS
 
     # --- connection ----------------------------------------------------------------------------
 
@@ -336,6 +360,9 @@ class MavlinkLink:
             if str(msg.name).rstrip("\x00") == DEADMAN_VALUE:
                 with self._lock:
                     self._deadman = (now, float(msg.value))
+        elif kind == "RC_CHANNELS":
+            with self._lock:
+                self._rc = rc_sticks(msg, now)
         elif kind == "STATUSTEXT":
             with self._lock:
                 self._texts.append((now, str(msg.text).rstrip("\x00").strip()))
@@ -457,6 +484,18 @@ class MavlinkLink:
                     break
                 self._ack_cond.wait(left)
             return {n: self._params.get(n) for n in sends}
+
+    def rc_sticks(self) -> RcSticks | None:
+        """The transmitter's newest RC_CHANNELS (None: none received yet)."""
+        with self._lock:
+            return self._rc
+
+    def request_rc_channels(self, rate_hz: float) -> None:
+        """Ask the autopilot to stream RC_CHANNELS at ``rate_hz`` (teleop by transmitter)."""
+        r = self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                              mavlink.MAVLINK_MSG_ID_RC_CHANNELS, 1e6 / rate_hz)
+        if r != mavlink.MAV_RESULT_ACCEPTED:
+            self.warnings.append(f"SET_MESSAGE_INTERVAL(RC_CHANNELS) {result_name(r)}")
 
     def _request_streams(self) -> None:
         fast, slow = 1e6 / self.cfg.telemetry_hz, 1e6 / self.cfg.battery_hz

@@ -34,6 +34,7 @@ COMMAND_MODULES = {
     "train-selective-query": "offboard.train_selective",
     "tune-router": "offboard.tune_router",
     "tune-baselines": "offboard.tune_baselines",
+    "teleop-roundtrip": "offboard.teleop_roundtrip",
 }
 
 

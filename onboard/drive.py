@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from onboard.loop.routers import ROUTERS
+from onboard.teleop import SOURCES
 
 STAMP_FORMAT = "%Y%m%d-%H%M%S"
 # flag -> profile setting it overrides
@@ -41,6 +42,8 @@ def load_run_profile(args: argparse.Namespace):
                  if getattr(args, flag, None) is not None}
     if args.no_supervisor:
         overrides["safety.enabled"] = False
+    if getattr(args, "teleop", None) and args.router is None:
+        overrides["router.kind"] = "local"  # a person drives: no router, no cloud client
     if overrides.get("models.bundle") is not None:
         overrides["models.bundle"] = str(Path(overrides["models.bundle"]).resolve())
     return with_overrides(load_profile(args.profile), overrides)
@@ -77,12 +80,15 @@ def cmd_drive(args: argparse.Namespace) -> int:
     if not profile.is_twin and (args.episodes is not None or args.pedestrians is not None):
         raise ValueError("--episodes and --pedestrians apply to the twin; a car drives its "
                          "route once")
+    if args.teleop == "scripted" and not profile.is_twin:
+        raise ValueError("--teleop scripted is the twin's expert driving: it needs a twin "
+                         "profile (`onboard init --twin`, `sim serve --link`)")
     out_dir = Path(args.out or Path(profile.telemetry.dir) / time.strftime(STAMP_FORMAT))
     parts = assemble(profile)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT,
                                                                       signal.SIGTERM)}
-    ports = recorder = None
+    ports = recorder = teleop = None
     try:
         ports = parts.open_ports()
         parts.vehicle.connect()
@@ -90,11 +96,23 @@ def cmd_drive(args: argparse.Namespace) -> int:
         out_dir.mkdir(parents=True, exist_ok=True)
         recorder = parts.open_recorder(out_dir / "run.mcap")
         loop = parts.loop(ports, recorder)
+        if args.teleop:
+            from onboard.teleop import make_source
+
+            teleop = loop.teleop = make_source(args.teleop, parts.vehicle,
+                                               profile.vehicle.bridge_config().limits)
+            loop.shadow = args.router is not None
+        budget = DrivingBudget(stop, loop, 60.0 * args.minutes if args.minutes else None)
         if profile.is_twin and ports.lockstep:
-            result = drive_episodes(loop, ports, profile.control.route, args, stop, out_dir)
+            result = drive_episodes(loop, ports, profile.control.route, args, budget, out_dir)
         else:
-            result = drive_realtime(loop, parts.rate_hz, args.seconds, stop, args.warmup)
+            seconds = budget.seconds if budget.seconds is not None else args.seconds
+            result = drive_realtime(loop, parts.rate_hz, seconds, budget, args.warmup)
+        if teleop is not None:
+            result["teleop"] = {"source": args.teleop, "driven_s": round(budget.driven_s, 2)}
     finally:
+        if teleop is not None:
+            teleop.close()
         if recorder is not None:
             recorder.close()
         parts.vehicle.close()
@@ -116,10 +134,34 @@ def cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
-def drive_episodes(loop, ports, route: str | None, args, stop: threading.Event, out_dir: Path
+class DrivingBudget:
+    """``stop`` for the drive loops: Ctrl-C / SIGTERM, a teleop source's quit, or ``--minutes``
+    of driving: in a lockstep twin simulated time (one period per tick, as many episodes as it
+    takes, the last one cut where the budget ends), else the wall clock."""
+
+    def __init__(self, stop: threading.Event, loop, seconds: float | None,
+                 clock=time.monotonic) -> None:
+        self.stop, self.loop, self.seconds, self.clock = stop, loop, seconds, clock
+        self.lockstep = bool(getattr(loop.ports, "lockstep", False))
+        self.period_s = loop.ports.link.welcome.period_s if self.lockstep else 0.0
+        self.t0 = clock()
+
+    @property
+    def driven_s(self) -> float:
+        if self.lockstep:
+            return self.loop.counts["ticks"] * self.period_s
+        return self.clock() - self.t0
+
+    def is_set(self) -> bool:
+        given = self.loop.teleop_input
+        return (self.stop.is_set() or (given is not None and given.quit)
+                or (self.seconds is not None and self.driven_s >= self.seconds))
+
+
+def drive_episodes(loop, ports, route: str | None, args, stop: DrivingBudget, out_dir: Path
                    ) -> dict:
     """Lockstep twin: the planned episodes (``route``, else every route of the twin in turn),
-    each through ``ControlLoop.tick``."""
+    each through ``ControlLoop.tick``; with ``--minutes``, as many as that much driving takes."""
     from onboard.loop.episodes import (
         drive_twin_episode,
         episode_plan,
@@ -133,7 +175,8 @@ def drive_episodes(loop, ports, route: str | None, args, stop: threading.Event, 
     pedestrians = args.pedestrians if args.pedestrians is not None else welcome.pedestrians
     report = progress_printer(loop.agent.router.name)
     outcomes = []
-    for route, seed in episode_plan(routes, args.episodes or 6, args.seed):
+    episodes = args.episodes or (10**6 if stop.seconds is not None else 6)
+    for route, seed in episode_plan(routes, episodes, args.seed):
         outcomes.append(drive_twin_episode(loop, ports, route, seed, pedestrians, stop))
         report(outcomes[-1])
         if stop.is_set():
@@ -215,6 +258,15 @@ def register(sub) -> None:
     t.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     t.add_argument("--pedestrians", type=int, default=None,
                    help="pedestrians per episode (default: the twin's --density)")
+    p.add_argument("--teleop", choices=SOURCES, default=None,
+                   help="a person drives and the loop records (rc: the transmitter through "
+                        "RC_CHANNELS, ArduPilot; keyboard; gamepad: evdev; scripted: the "
+                        "twin's expert); the supervisor still limits every command; router "
+                        "and cloud stay off unless --router is given (then the agent runs in "
+                        "shadow: recorded on /agent/shadow, never executed)")
+    p.add_argument("--minutes", type=float, default=None,
+                   help="drive this long: simulated minutes in a lockstep twin (as many "
+                        "episodes as it takes), wall-clock minutes otherwise")
     p.add_argument("--seconds", type=float, default=None,
                    help="a car or the real-time twin: stop after this long (default: until "
                         "Ctrl-C / SIGTERM or the route's end)")

@@ -37,6 +37,7 @@ from onboard.twin.protocol import (
     send,
 )
 from sim.config import TwinConfig
+from sim.expert import Expert
 from sim.routes import Route
 from sim.types import Command, VehicleState
 from sim.world import StepResult, TwinWorld
@@ -59,6 +60,8 @@ class LinkedWorld:
         self.lock = threading.Lock()
         self.result: StepResult | None = None
         self._seed, self._episodes = seed, 0
+        self.expert = Expert()  # privileged: its command rides along for scripted teleop
+        self.expert_cmd: Command | None = None
         self.reset(seed, next(iter(self.routes)), pedestrians)
 
     def reset(self, seed: int, route: str, pedestrians: int | None = None,
@@ -72,6 +75,8 @@ class LinkedWorld:
                 obs = self._pedestrian_ahead(seed)
             self.result = StepResult(obs, False, None, None)
             self.state = obs.truth
+            self.expert.reset(self.world)
+            self.expert_cmd = self.expert.act(obs).command
             return self.result
 
     def _pedestrian_ahead(self, seed: int):
@@ -93,6 +98,7 @@ class LinkedWorld:
                 return self.state  # the episode is over: hold still until the next reset
             self.result = self.world.step(cmd)
             self.state = self.result.obs.truth
+            self.expert_cmd = self.expert.act(self.result.obs).command
             return self.state
 
     def sensors(self, barrier_timeouts: int = 0) -> Sensors:
@@ -106,7 +112,7 @@ class LinkedWorld:
                 truth=Truth(s.pose.x, s.pose.y, s.pose.yaw, s.speed_mps),
                 progress=Progress(w.route.name, w.line.length, pr.progress_m, pr.distance_m,
                                   pr.max_deviation_m, pr.collisions, pr.deviation_m),
-                barrier_timeouts=barrier_timeouts)
+                barrier_timeouts=barrier_timeouts, expert=self.expert_cmd)
 
     def welcome(self, lockstep: bool) -> Welcome:
         waypoints = {n: tuple(map(tuple, r.line.points.round(4).tolist()))

@@ -51,6 +51,7 @@ class Snapshot:
     reason: str | None = None
     barrier_timeouts: int = 0
     extra: dict = field(default_factory=dict)
+    expert: Command | None = None  # the twin's privileged expert (scripted teleop only)
 
 
 @runtime_checkable
@@ -176,8 +177,11 @@ class ControlLoop:
     def __init__(self, agent: Agent, ports: Ports, vehicle: LoopVehicle,
                  staleness: Staleness | None = None,
                  recorder=None, energy: EnergyModel | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, teleop=None) -> None:
         self.agent, self.ports, self.vehicle = agent, ports, vehicle
+        self.teleop = teleop  # an onboard.teleop.TeleopSource drives instead of the agent
+        self.teleop_input = None  # its newest TeleopInput
+        self.shadow = False  # with teleop: the agent decides too, recorded, never executed
         self.staleness = staleness or Staleness()
         self.recorder = recorder
         self.energy = energy or EnergyModel()
@@ -221,7 +225,7 @@ class ControlLoop:
                 self.sources.append("stale")
                 return None
             self._say_stale({})
-            out = self.agent.tick(now, snap.image.rgb, snap.goal, snap.scan, snap.speed_mps)
+            out = self._decide(now, snap)
             self.profiler.add_all(out.timings)
             t2 = self.clock()
             self._command(out.command)
@@ -234,6 +238,10 @@ class ControlLoop:
             self._trace(now, snap, out)
             if self.recorder is not None:
                 record_tick(self.recorder, now, snap, out, joules)
+                if self.teleop_input is not None:
+                    from onboard.teleop import record_teleop
+
+                    record_teleop(self.recorder, now, self.teleop_input)
             return out
         except Exception as e:  # the loop must survive anything a stage throws
             self.counts["errors"] += 1
@@ -244,6 +252,21 @@ class ControlLoop:
             return None
         finally:
             self.profiler.add("tick", self.clock() - t0)
+
+    def _decide(self, now: float, snap: Snapshot) -> TickOutput:
+        """The agent's decision, or with ``teleop`` the person's command (supervised)."""
+        if self.teleop is None:
+            return self.agent.tick(now, snap.image.rgb, snap.goal, snap.scan, snap.speed_mps)
+        from onboard.teleop import teleop_tick
+
+        out, self.teleop_input = teleop_tick(self.agent, self.teleop, now, snap)
+        if self.shadow:
+            agent = self.agent.tick(now, snap.image.rgb, snap.goal, snap.scan, snap.speed_mps)
+            if self.recorder is not None:
+                self.recorder.scalars("/agent/shadow", now, {
+                    "source": agent.source, "steering_rad": agent.command.steering_rad,
+                    "speed_mps": agent.command.speed_mps})
+        return out
 
     def _say_stale(self, problems: dict[str, str]) -> None:
         """One log line when the set of inputs that stop the car changes (not one a tick)."""
@@ -301,6 +324,7 @@ def record_tick(recorder, t: float, snap: Snapshot, out: TickOutput, energy_J: f
         "local_steering": float(out.local_action[0]), "local_speed": float(out.local_action[1]),
         "decision_s": out.decision_s, "wait_s": out.wait_s, "energy_J": energy_J})
     recorder.scalars("/agent/timing_ms", t, {k: v * 1e3 for k, v in out.timings.items()})
+    recorder.scalars("/route", t, {"goal_x": float(snap.goal[0]), "goal_y": float(snap.goal[1])})
     if out.verdict is not None and out.verdict.intervened:
         recorder.scalars("/events/safety", t, {
             "reason": out.verdict.reason, "free_m": min(out.verdict.free_m, 1e3),

@@ -114,7 +114,7 @@ def snapshot(s: Sensors, t: float) -> Snapshot:
     image = s.image if s.image.t == t else Image(t, s.image.rgb)
     return Snapshot(image, scan, s.odom.speed_mps, t, s.goal, pose=s.odom.pose, truth=s.truth,
                     progress=s.progress, done=s.done, reason=s.reason,
-                    barrier_timeouts=s.barrier_timeouts)
+                    barrier_timeouts=s.barrier_timeouts, expert=s.expert)
 
 
 class TwinPorts:

@@ -128,6 +128,8 @@ class Sensors:
     truth: Truth
     progress: Progress
     barrier_timeouts: int = 0  # lockstep steps that advanced without the agent's command
+    expert: Command | None = None  # the twin's privileged expert's command for these sensors:
+    # what `onboard drive --teleop scripted` issues (a stand-in for a person), never the agent's
 
 
 Message = Hello | Welcome | Reset | Step | Latest | Bye | Error | Sensors
@@ -173,6 +175,8 @@ def _encode_sensors(s: Sensors) -> tuple[dict[str, Any], tuple[bytes, ...]]:
               "image": list(s.image.rgb.shape[:2]),
               "scan": [sc.angle_min, sc.angle_increment, sc.range_min, sc.range_max],
               "barrier_timeouts": s.barrier_timeouts}
+    if s.expert is not None:
+        header["expert"] = [float(s.expert.steering_rad), float(s.expert.speed_mps)]
     return header, (np.ascontiguousarray(s.image.rgb, np.uint8).tobytes(),
                     np.asarray(sc.ranges, "<f4").tobytes())
 
@@ -237,7 +241,8 @@ def _decode_sensors(h: dict[str, Any], blobs: list[bytes]) -> Sensors:
                           float(pr["progress_m"]), float(pr["distance_m"]),
                           float(pr["max_deviation_m"]), int(pr["collisions"]),
                           float(pr.get("deviation_m", 0.0))),
-        barrier_timeouts=int(h.get("barrier_timeouts", 0)))
+        barrier_timeouts=int(h.get("barrier_timeouts", 0)),
+        expert=None if h.get("expert") is None else Command(*(float(v) for v in h["expert"])))
 
 
 # -- the socket ------------------------------------------------------------------------------
