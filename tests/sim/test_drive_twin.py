@@ -181,3 +181,34 @@ def test_no_twin_at_the_profiles_address_is_one_clear_line(tmp_path, exported_bu
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "cannot reach the twin's sensor link at 127.0.0.1:9" in r.stderr
+
+
+def test_scripted_teleop_drives_the_twin_over_the_bus_and_records_it(twin, tmp_path):
+    """`--teleop scripted`: the twin's expert drives through the real MAVLink bus for the
+    asked minutes of twin time; /teleop holds its commands, the supervisor stays on."""
+    from mcap.reader import make_reader
+
+    got, _ = drive(twin(), tmp_path / "run", "--teleop", "scripted", "--minutes", "0.1")
+    assert got["teleop"] == {"source": "scripted", "driven_s": 6.0}
+    assert got["loop"]["ticks"]["ticks"] == 120 and got["loop"]["ticks"]["errors"] == 0
+    assert got["config"]["router"] == "local"  # no router, no cloud while a person drives
+    tele, decided = [], []
+    with open(tmp_path / "run" / "run.mcap", "rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages(topics=["/teleop", "/agent/decision"]):
+            (tele if ch.topic == "/teleop" else decided).append(json.loads(msg.data))
+    assert len(tele) == len(decided) == 120
+    assert {t["source"] for t in tele} == {"scripted"} and not any(t["lost"] for t in tele)
+    assert {d["source"] for d in decided} == {"teleop"}
+    assert max(t["speed_mps"] for t in tele) > 0.5  # the expert drove
+    assert got["summary"]["RC"] > 0
+
+
+def test_scripted_teleop_needs_the_twin(tmp_path, exported_bundle):
+    r = subprocess.run([PY, "-m", "onboard", "init", str(tmp_path / "car")], capture_output=True,
+                       text=True)
+    assert r.returncode == 0
+    r = subprocess.run([PY, "-m", "onboard", "drive", "--profile", str(tmp_path / "car" /
+                        "car.toml"), "--teleop", "scripted"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "needs a twin profile" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
