@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo demo-expert test test-sitl test-base-install test-kills lint models router routers \
 	selective crossq baselines paper-tables bench clean venv triton-venv kserve-venv test-triton \
-	test-kserve
+	test-kserve teleop-roundtrip test-roundtrip
 
 venv: $(STAMP)
 
@@ -44,6 +44,18 @@ test-base-install: $(STAMP)
 KILLS ?= 100
 test-kills: $(STAMP)
 	UNILCD_KILLS=$(KILLS) $(PY) -m pytest -q -p no:cacheprovider -m optin tests/onboard/test_checkpoint.py
+
+# A car owner's walk without hardware (docs/real-car.md): the twin's expert drives 20 simulated
+# minutes over the real MAVLink bus (`onboard drive --teleop scripted`), then dataset --from-mcap,
+# train-policies (from models/default), export, verify-models, and NS of the new heads against
+# models/default's on the same evaluation episodes at High (about 40 min on 2 shared cores).
+TELEOP_MINUTES ?= 20
+teleop-roundtrip: $(STAMP)
+	$(PY) -m offboard teleop-roundtrip --minutes $(TELEOP_MINUTES) --workers 2 --json
+
+# The same at 0.3 minutes and 1 epoch per head (opt-in: about 4 min on 2 cores)
+test-roundtrip: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider -m roundtrip tests/offboard/test_teleop_roundtrip.py
 
 # Reproduce models/default from scratch (docs/models.md): expert data from the twin, imitation
 # learning (round 1, exported to runs/round1), one DAgger round (round 1's cloud policy drives,

@@ -25,7 +25,8 @@ def _private_state_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 #: marker -> the make target that runs it; these tests need a peer or the network, so they run
 #: only when named in ``-m`` (pytest -m sitl, ...), never in the default suite
 OPT_IN = {"baseinstall": "make test-base-install", "sitl": "make test-sitl",
-          "triton": "make test-triton", "kserve": "make test-kserve"}
+          "triton": "make test-triton", "kserve": "make test-kserve",
+          "roundtrip": "make test-roundtrip"}
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
