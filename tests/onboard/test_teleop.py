@@ -281,3 +281,46 @@ def test_teleop_ticks_record_teleop_route_and_the_executed_label(agent, tmp_path
     drive = read_drive(tmp_path / "run.mcap")  # what `offboard dataset --from-mcap` reads
     assert drive.command_topic == "/agent/decision" and len(drive.frame_t) == 20
     assert drive.goals is not None and len(drive.goals) == 20
+
+
+def test_the_driving_budget_ends_a_drive_on_minutes_quit_or_stop():
+    """Property over random tick counts: a lockstep drive stops exactly when ticks x period
+    reach the budget; the wall clock ends a real-time one; a quit or a signal ends either."""
+    import threading
+
+    from onboard.drive import DrivingBudget
+    from onboard.teleop import TeleopInput
+
+    class Welcome:
+        period_s = 0.05
+
+    class LockstepPorts:
+        lockstep = True
+        link = type("Link", (), {"welcome": Welcome()})()
+
+    class Loop:
+        def __init__(self, ports):
+            self.ports, self.counts, self.teleop_input = ports, {"ticks": 0}, None
+
+    rng = np.random.default_rng(2)
+    for seconds in rng.uniform(0.05, 30.0, 50):
+        loop, stop = Loop(LockstepPorts()), threading.Event()
+        budget = DrivingBudget(stop, loop, float(seconds))
+        while not budget.is_set():
+            loop.counts["ticks"] += 1
+        assert loop.counts["ticks"] == int(np.ceil(round(seconds / 0.05, 9)))
+    clock = Clock(0.0)
+    loop, stop = Loop(object()), threading.Event()
+    wall = DrivingBudget(stop, loop, 60.0, clock=clock)
+    clock.t = 59.9
+    assert not wall.is_set()
+    clock.t = 60.0
+    assert wall.is_set()
+    open_ended = DrivingBudget(stop, loop, None, clock=clock)
+    clock.t = 1e6
+    assert not open_ended.is_set()
+    loop.teleop_input = TeleopInput("keyboard", Command(0.0, 0.0), 0.0, quit=True)
+    assert open_ended.is_set()
+    loop.teleop_input = None
+    stop.set()
+    assert open_ended.is_set()
