@@ -100,8 +100,10 @@ class RcTeleop:
     @classmethod
     def from_vehicle(cls, vehicle, clock: Callable[[], float] = time.monotonic) -> RcTeleop:
         """The bridge's MAVLink link; TeleopError where the sticks cannot be read."""
-        link = getattr(vehicle, "link", None)
-        if link is None or not hasattr(link, "rc_sticks"):
+        from firmware_bridge.mavlink_backend import MavlinkLink
+
+        link = vehicle.link
+        if not isinstance(link, MavlinkLink):
             raise TeleopError("--teleop rc reads the transmitter from ArduPilot's RC_CHANNELS: "
                               "it needs vehicle.backend = \"mavlink\"")
         cfg = link.cfg
