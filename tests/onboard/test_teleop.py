@@ -324,3 +324,24 @@ def test_the_driving_budget_ends_a_drive_on_minutes_quit_or_stop():
     loop.teleop_input = None
     stop.set()
     assert open_ended.is_set()
+
+
+def test_with_a_router_asked_for_the_agent_decides_in_shadow_never_executed(agent, tmp_path):
+    from mcap.reader import make_reader
+
+    from onboard.telemetry import Recorder
+
+    car = Car()
+    rec = Recorder(tmp_path / "run.mcap")
+    loop = ControlLoop(agent, Ports(5), car, recorder=rec,
+                       teleop=FixedSource([Command(0.3, 0.2)] * 5))
+    loop.shadow = True
+    for k in range(5):
+        loop.tick(k, 0.05 * k)
+    rec.close()
+    assert car.sent == [Command(0.3, 0.2)] * 5  # the person drove
+    with open(tmp_path / "run.mcap", "rb") as f:
+        shadow = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(
+            topics=["/agent/shadow"])]
+    assert len(shadow) == 5 and {s["source"] for s in shadow} == {"local"}
+    assert all(Command(s["steering_rad"], s["speed_mps"]) != Command(0.3, 0.2) for s in shadow)
