@@ -158,6 +158,40 @@ class DrivingBudget:
                 or (self.seconds is not None and self.driven_s >= self.seconds))
 
 
+EPISODE_GAP_S = 1.0  # recording time left between two lockstep episodes
+
+
+class EpisodeClock:
+    """The recorder of a lockstep drive, on one clock across episodes: the twin's time starts
+    at 0 in every episode, so each episode's stamps are shifted past the previous one's end
+    (plus ``EPISODE_GAP_S``). A recording's log times then never go back, and a converter
+    (``offboard dataset --from-mcap``) never pairs a frame with another episode's command."""
+
+    def __init__(self, recorder) -> None:
+        self.recorder = recorder
+        self.offset = 0.0
+        self.last = 0.0  # the newest shifted stamp
+
+    def next_episode(self) -> None:
+        self.offset = self.last + EPISODE_GAP_S
+
+    def _t(self, t: float) -> float:
+        self.last = max(self.last, t + self.offset)
+        return t + self.offset
+
+    def image(self, t, rgb):
+        return self.recorder.image(self._t(t), rgb)
+
+    def scan(self, t, scan):
+        return self.recorder.scan(self._t(t), scan)
+
+    def pose(self, t, pose):
+        return self.recorder.pose(self._t(t), pose)
+
+    def scalars(self, topic, t, values):
+        return self.recorder.scalars(topic, self._t(t), values)
+
+
 def drive_episodes(loop, ports, route: str | None, args, stop: DrivingBudget, out_dir: Path
                    ) -> dict:
     """Lockstep twin: the planned episodes (``route``, else every route of the twin in turn),
@@ -176,7 +210,10 @@ def drive_episodes(loop, ports, route: str | None, args, stop: DrivingBudget, ou
     report = progress_printer(loop.agent.router.name)
     outcomes = []
     episodes = args.episodes or (10**6 if stop.seconds is not None else 6)
+    clock = loop.recorder = EpisodeClock(loop.recorder) if loop.recorder is not None else None
     for route, seed in episode_plan(routes, episodes, args.seed):
+        if clock is not None and outcomes:
+            clock.next_episode()
         outcomes.append(drive_twin_episode(loop, ports, route, seed, pedestrians, stop))
         report(outcomes[-1])
         if stop.is_set():

@@ -345,3 +345,39 @@ def test_with_a_router_asked_for_the_agent_decides_in_shadow_never_executed(agen
             topics=["/agent/shadow"])]
     assert len(shadow) == 5 and {s["source"] for s in shadow} == {"local"}
     assert all(Command(s["steering_rad"], s["speed_mps"]) != Command(0.3, 0.2) for s in shadow)
+
+
+def test_a_lockstep_drive_records_on_one_clock_across_episodes():
+    """The twin's time restarts at 0 each episode; the recording's must not (a converter would
+    pair frames with another episode's commands). Property over random episode lengths."""
+    from onboard.drive import EPISODE_GAP_S, EpisodeClock
+
+    class Sink:
+        def __init__(self):
+            self.stamps = []
+
+        def image(self, t, rgb):
+            self.stamps.append(t)
+
+        scan = pose = image
+
+        def scalars(self, topic, t, values):
+            self.stamps.append(t)
+
+    sink = Sink()
+    clock = EpisodeClock(sink)
+    rng = np.random.default_rng(3)
+    ends = []
+    for episode in range(20):
+        if episode:
+            clock.next_episode()
+        for k in range(int(rng.integers(1, 200))):
+            t = 0.05 * k
+            clock.image(t, None)
+            clock.scan(t, None)
+            clock.scalars("/agent/decision", t, {})
+        ends.append(sink.stamps[-1])
+    assert all(b >= a for a, b in zip(sink.stamps, sink.stamps[1:], strict=False))
+    starts = [s for s, prev in zip(sink.stamps[1:], sink.stamps, strict=False) if s > prev + 0.5]
+    assert len(starts) == 19
+    assert all(s == pytest.approx(e + EPISODE_GAP_S) for s, e in zip(starts, ends, strict=False))
