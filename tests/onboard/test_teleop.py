@@ -381,3 +381,20 @@ def test_a_lockstep_drive_records_on_one_clock_across_episodes():
     starts = [s for s, prev in zip(sink.stamps[1:], sink.stamps, strict=False) if s > prev + 0.5]
     assert len(starts) == 19
     assert all(s == pytest.approx(e + EPISODE_GAP_S) for s, e in zip(starts, ends, strict=False))
+
+
+def test_the_twin_link_carries_the_experts_command_and_none_without_it():
+    """The twin's expert rides with the sensors (privileged, like the truth) for --teleop
+    scripted; an older twin's sensors decode with no expert."""
+    import dataclasses
+
+    from onboard.twin.protocol import LinkError, decode, encode
+    from tests.sim.test_twin_link import sensors
+
+    with_expert = dataclasses.replace(sensors(), expert=Command(-0.21, 1.3))
+    header, blobs = encode(with_expert)
+    assert decode(header, list(blobs)).expert == Command(-0.21, 1.3)
+    header, blobs = encode(sensors())
+    assert "expert" not in header and decode(header, list(blobs)).expert is None
+    with pytest.raises(LinkError, match="sensors"):
+        decode({**header, "expert": [0.1, "fast"]}, list(blobs))
