@@ -51,7 +51,7 @@ test-kills: $(STAMP)
 # models/default's on the same evaluation episodes at High (about 40 min on 2 shared cores).
 TELEOP_MINUTES ?= 20
 teleop-roundtrip: $(STAMP)
-	$(PY) -m offboard teleop-roundtrip --minutes $(TELEOP_MINUTES) --workers 2 --json
+	$(PY) -m offboard teleop-roundtrip --minutes $(TELEOP_MINUTES) --episodes 8 --workers 2 --json
 
 # The same at 0.3 minutes and 1 epoch per head (opt-in: about 4 min on 2 cores)
 test-roundtrip: $(STAMP)
