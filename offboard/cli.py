@@ -35,6 +35,7 @@ COMMAND_MODULES = {
     "tune-router": "offboard.tune_router",
     "router-progress": "offboard.router_progress",
     "tune-baselines": "offboard.tune_baselines",
+    "teleop-roundtrip": "offboard.teleop_roundtrip",
 }
 
 

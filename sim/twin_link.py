@@ -36,6 +36,7 @@ from onboard.twin.protocol import (
 )
 from sim import scenarios
 from sim.config import TwinConfig
+from sim.expert import Expert
 from sim.routes import Route
 from sim.types import Command, VehicleState
 from sim.world import StepResult, TwinWorld
@@ -60,6 +61,8 @@ class LinkedWorld:
         self.result: StepResult | None = None
         self.scenario = None  # what a Reset's scenario runs before each step
         self._seed, self._episodes = seed, 0
+        self.expert = Expert()  # privileged: its command rides along for scripted teleop
+        self.expert_cmd: Command | None = None
         self.reset(seed, next(iter(self.routes)), pedestrians)
 
     def reset(self, seed: int, route: str, pedestrians: int | None = None,
@@ -74,6 +77,8 @@ class LinkedWorld:
             self.scenario = staged[0] if staged else None
             self.result = StepResult(obs, False, None, None)
             self.state = obs.truth
+            self.expert.reset(self.world)
+            self.expert_cmd = self.expert.act(obs).command
             return self.result
 
     def start_over(self) -> StepResult:
@@ -93,11 +98,12 @@ class LinkedWorld:
                 self.scenario.step(self.world, self.state.speed_mps)
             self.result = self.world.step(cmd)
             self.state = self.result.obs.truth
+            self.expert_cmd = self.expert.act(self.result.obs).command
             return self.state
 
     def sensors(self, barrier_timeouts: int = 0) -> Sensors:
         with self.lock:
-            return world_sensors(self.world, self.result, barrier_timeouts)
+            return world_sensors(self.world, self.result, barrier_timeouts, self.expert_cmd)
 
     def welcome(self, lockstep: bool) -> Welcome:
         waypoints = {n: tuple(map(tuple, r.line.points.round(4).tolist()))

@@ -38,8 +38,10 @@ class Policy(Protocol):
     def act(self, obs: Observation) -> Decision: ...
 
 
-def world_sensors(world: TwinWorld, result: StepResult, barrier_timeouts: int = 0) -> Sensors:
-    """The twin's answer after a period, as the link carries it."""
+def world_sensors(world: TwinWorld, result: StepResult, barrier_timeouts: int = 0,
+                  expert: Command | None = None) -> Sensors:
+    """The twin's answer after a period, as the link carries it (``expert``: the privileged
+    expert's command, for scripted teleop)."""
     o, pr = result.obs, world.progress
     s = o.truth
     return Sensors(k=world.k, t=o.t, done=result.done, reason=result.reason, goal=o.goal,
@@ -48,7 +50,7 @@ def world_sensors(world: TwinWorld, result: StepResult, barrier_timeouts: int = 
                    progress=Progress(world.route.name, world.line.length, pr.progress_m,
                                      pr.distance_m, pr.max_deviation_m, pr.collisions,
                                      pr.deviation_m, pr.clearance_m),
-                   barrier_timeouts=barrier_timeouts)
+                   barrier_timeouts=barrier_timeouts, expert=expert)
 
 
 class WorldPorts:
