@@ -13,7 +13,6 @@ privileged progress the paper's metrics need comes with the twin's last sensors.
 from __future__ import annotations
 
 import json
-import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -113,6 +112,12 @@ class Driver(Protocol):
     def reset(self, seed: int) -> None: ...
 
     def act(self, k: int, now: float) -> Decision: ...
+
+
+class Stop(Protocol):
+    """What ends a run early: a ``threading.Event``, or ``onboard drive``'s driving budget."""
+
+    def is_set(self) -> bool: ...
 
 
 class LoopDriver:
@@ -224,7 +229,7 @@ class Episode:
 def run_episode(ports: EpisodePorts, driver: Driver, route: str, seed: int,
                 pedestrians: int | None = None, scenario: str | None = None,
                 on_step: Callable[[Episode], None] | None = None,
-                stop: threading.Event | None = None) -> EpisodeOutcome:
+                stop: Stop | None = None) -> EpisodeOutcome:
     """One whole episode (``Episode``); ``on_step`` sees it after each period, ``stop`` ends
     it early."""
     ep = Episode(ports, driver, route, seed, pedestrians, scenario)
