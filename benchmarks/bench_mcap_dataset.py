@@ -8,7 +8,8 @@ lag estimation, alignment, JPEG decoding, the agent's camera processing, compres
 writing; the report's plot is timed apart). Two cases:
 
 - ``agent``: 96x96 frames, what ``onboard drive`` records today (the agent's processed view);
-- ``raw``: 640x480 frames from a calibrated camera: undistortion + resize to 96x96 per frame.
+- ``raw``: 640x480 frames from a calibrated camera: undistortion + resize to 96x96 per frame
+  (``FrameProcessor`` undistorts at 320x240 after an integer area average; see its docstring).
 
 Target (issue 26): >= 200 frames/s on 2 cores. The load average is printed with the figures:
 on a shared machine it is what other work took; the CPU time the conversion used (all its

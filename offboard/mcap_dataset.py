@@ -58,6 +58,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -499,6 +500,18 @@ class Preprocess:
         return rgb
 
 
+@contextmanager
+def opencv_threads(n: int) -> Iterator[None]:
+    """OpenCV's own thread pool at ``n`` while converting: the decoding threads already fill the
+    cores, and OpenCV splitting each small remap/resize across them only adds hand-offs."""
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
 def preprocess_for(profile, image_size: tuple[int, int]) -> Preprocess:
     """``FrameProcessor`` with the arguments ``onboard.sensors.camera.open_camera`` gives it."""
     from onboard.sensors.camera import FrameProcessor
@@ -625,7 +638,7 @@ def _write_drive(out: Path, manifest: dict, drive: Drive, aligned: Aligned, pre:
     messages = (m for i, m in enumerate(camera_messages(drive.path)) if i in wanted)
     writing = None
     with ThreadPoolExecutor(max(1, settings.workers)) as pool, \
-            ThreadPoolExecutor(1) as writer:
+            ThreadPoolExecutor(1) as writer, opencv_threads(1):
         for start in range(0, len(kept), EPISODE_FRAMES):
             rows = kept[start:start + EPISODE_FRAMES]
             batch = [next(messages) for _ in rows]

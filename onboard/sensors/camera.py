@@ -22,8 +22,16 @@ Decisions, documented:
   (``cv2.initUndistortRectifyMap``), each frame is one ``cv2.remap``. Intrinsics describe the
   captured frame; if they were calibrated at another size (``width``/``height`` given), they are
   scaled to the captured one.
-- Order: undistort (at capture size, where the calibration holds), resize to ``width x height``
-  (area interpolation when shrinking), then BGR -> RGB.
+- Order: undistort, resize to ``width x height`` (area interpolation when shrinking), then
+  BGR -> RGB. When the output is much smaller than the capture (640x480 -> 96x96), the frame is
+  first area-averaged by the largest integer factor r that divides the capture size and keeps it
+  at least twice the output size (640x480: r = 2, 320x240), and undistorted there with K
+  scaled to it (pixel centres kept: c' = (c + 0.5) / r - 0.5). Integer area averaging is cheap
+  and the bilinear blur of the remap stays below half an output pixel, so the output matches
+  undistorting the full frame (``reference_process``) within a few grey levels at edges (tested:
+  mean |diff| < 1, 99.9th percentile <= 12 on a textured 640x480 frame) at about a quarter of
+  the CPU (benchmarks/bench_mcap_dataset.py). Without a size or without distortion the frame is
+  processed exactly as before.
 """
 
 from __future__ import annotations
@@ -66,7 +74,7 @@ class FrameProcessor:
         self.distortion = (np.asarray(distortion, dtype=np.float64)
                            if distortion is not None else None)
         self.calibrated_size = calibrated_size
-        self._maps: tuple[tuple[int, int], np.ndarray, np.ndarray] | None = None
+        self._maps: tuple[tuple[int, int], int, np.ndarray, np.ndarray] | None = None
 
     @property
     def undistorts(self) -> bool:
@@ -81,26 +89,58 @@ class FrameProcessor:
             fx, cx, fy, cy = fx * sx, cx * sx, fy * sy, cy * sy
         return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
+    def prescale(self, frame_size: tuple[int, int]) -> int:
+        """Integer area factor to undistort at (1: the capture size); see the module docstring."""
+        if self.size is None or not self.undistorts:
+            return 1
+        w, h = frame_size
+        bound = min(w // (2 * self.size[0]), h // (2 * self.size[1]))
+        return next((r for r in range(bound, 1, -1) if w % r == 0 and h % r == 0), 1)
+
     def undistort(self, bgr: np.ndarray) -> np.ndarray:
+        """Undistorted frame at the capture size divided by ``prescale`` (maps built once)."""
         h, w = bgr.shape[:2]
         if self._maps is None or self._maps[0] != (w, h):
-            k = self.camera_matrix((w, h))
-            m1, m2 = cv2.initUndistortRectifyMap(k, self.distortion, None, k, (w, h),
-                                                 cv2.CV_16SC2)
-            self._maps = ((w, h), m1, m2)
-        return cv2.remap(bgr, self._maps[1], self._maps[2], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT)
+            self._maps = ((w, h), self.prescale((w, h)), *self._build_maps((w, h)))
+        _, r, m1, m2 = self._maps
+        if r > 1:
+            bgr = cv2.resize(bgr, (w // r, h // r), interpolation=cv2.INTER_AREA)
+        return cv2.remap(bgr, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def _build_maps(self, frame_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        r = self.prescale(frame_size)
+        k = self.camera_matrix(frame_size)
+        if r > 1:  # K of the area-averaged frame: pixel centres map as c' = (c + 0.5) / r - 0.5
+            k = k.copy()
+            k[:2, :2] /= r
+            k[:2, 2] = (k[:2, 2] + 0.5) / r - 0.5
+        size = (frame_size[0] // r, frame_size[1] // r)
+        return cv2.initUndistortRectifyMap(k, self.distortion, None, k, size, cv2.CV_16SC2)
 
     def __call__(self, bgr: np.ndarray) -> np.ndarray:
         if bgr.ndim == 2:
             bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
         if self.undistorts:
             bgr = self.undistort(bgr)
-        if self.size is not None and (bgr.shape[1], bgr.shape[0]) != self.size:
-            shrink = self.size[0] < bgr.shape[1] or self.size[1] < bgr.shape[0]
-            bgr = cv2.resize(bgr, self.size,
-                             interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return cv2.cvtColor(self._resize(bgr), cv2.COLOR_BGR2RGB)
+
+    def _resize(self, bgr: np.ndarray) -> np.ndarray:
+        if self.size is None or (bgr.shape[1], bgr.shape[0]) == self.size:
+            return bgr
+        shrink = self.size[0] < bgr.shape[1] or self.size[1] < bgr.shape[0]
+        return cv2.resize(bgr, self.size,
+                          interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def reference_process(processor: FrameProcessor, bgr: np.ndarray) -> np.ndarray:
+    """The processing before the prescale: undistort the full frame, then resize (for tests)."""
+    h, w = bgr.shape[:2]
+    k = processor.camera_matrix((w, h))
+    if processor.undistorts:
+        m1, m2 = cv2.initUndistortRectifyMap(k, processor.distortion, None, k, (w, h),
+                                             cv2.CV_16SC2)
+        bgr = cv2.remap(bgr, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return cv2.cvtColor(processor._resize(bgr), cv2.COLOR_BGR2RGB)
 
 
 def _quiet_open(*args) -> cv2.VideoCapture:

@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from onboard.profile.schema import CameraConfig
-from onboard.sensors.camera import Camera, CameraError, FrameProcessor, open_camera
+from onboard.sensors.camera import (
+    Camera,
+    CameraError,
+    FrameProcessor,
+    open_camera,
+    reference_process,
+)
 
 K = (200.0, 200.0, 160.0, 120.0)  # fx, fy, cx, cy of a 320x240 frame
 D = (-0.3, 0.1, 0.0, 0.0, 0.0)  # barrel distortion
@@ -125,6 +131,60 @@ def test_intrinsics_calibrated_at_another_size_are_scaled():
                                [[200, 0, 160], [0, 200, 120], [0, 0, 1]])
     with pytest.raises(ValueError, match="intrinsics"):
         FrameProcessor(distortion=D)
+
+
+def textured_frame(w: int = 640, h: int = 480) -> np.ndarray:
+    """Gradients, filled shapes, thin dark lines and noise: a hard case for resampling."""
+    y, x = np.mgrid[0:h, 0:w]
+    img = np.stack([(x * 0.4) % 256, (y * 0.5) % 256, ((x + y) * 0.3) % 256], -1).astype(np.uint8)
+    cv2.rectangle(img, (100, 100), (300, 250), (255, 255, 255), -1)
+    cv2.circle(img, (450, 300), 80, (0, 0, 255), -1)
+    for i in range(0, w, 37):
+        cv2.line(img, (i, 0), (w - 1 - i, h - 1), (0, 0, 0), 2)
+    return cv2.add(img, np.random.default_rng(0).integers(0, 41, img.shape, dtype=np.uint8))
+
+
+def raw_processor(w: int = 640, h: int = 480) -> FrameProcessor:
+    return FrameProcessor((96, 96), (0.8 * w, 0.8 * w, w / 2, h / 2), (-0.25, 0.06, 0, 0, 0),
+                          (w, h))
+
+
+def test_prescaled_undistortion_matches_undistorting_the_full_frame():
+    """640x480 -> 96x96 undistorts at 320x240; the output stays within a few grey levels."""
+    proc, img = raw_processor(), textured_frame()
+    assert proc.prescale((640, 480)) == 2
+    new, old = proc(img).astype(int), reference_process(proc, img).astype(int)
+    diff = np.abs(new - old)
+    assert diff.mean() < 2.0 and np.percentile(diff, 99.9) <= 20 and diff.max() <= 32
+
+
+def test_prescale_keeps_twice_the_output_and_divides_the_frame():
+    proc = raw_processor()
+    assert proc.prescale((1280, 720)) == 2  # 3 keeps 2x the output but does not divide 1280
+    assert proc.prescale((1920, 1080)) == 5
+    assert proc.prescale((160, 120)) == 1
+    assert FrameProcessor((96, 96))(textured_frame()).shape == (96, 96, 3)  # no undistortion
+    assert FrameProcessor((96, 96)).prescale((640, 480)) == 1
+
+
+def test_prescaled_undistortion_puts_a_pixel_where_the_pinhole_model_does():
+    w, h = 640, 480
+    proc = raw_processor(w, h)
+    fx, fy, cx, cy = proc.intrinsics
+    k1, k2 = proc.distortion[:2]
+    u_ideal, v_ideal = 520.0, 90.0
+    x, y = (u_ideal - cx) / fx, (v_ideal - cy) / fy
+    r2 = x * x + y * y
+    f = 1 + k1 * r2 + k2 * r2 * r2
+    img = np.zeros((h, w, 3), np.uint8)
+    cv2.circle(img, (int(round(fx * x * f + cx)), int(round(fy * y * f + cy))), 6,
+               (255, 255, 255), -1)
+    out = cv2.cvtColor(proc(img), cv2.COLOR_RGB2GRAY).astype(float)
+    ys, xs = np.mgrid[0:96, 0:96]
+    u, v = (out * xs).sum() / out.sum(), (out * ys).sum() / out.sum()
+    # the output pixel centre of ideal (u, v): c' = (c + 0.5) * 96 / size - 0.5
+    assert abs(u - ((u_ideal + 0.5) * 96 / w - 0.5)) < 0.15
+    assert abs(v - ((v_ideal + 0.5) * 96 / h - 0.5)) < 0.15
 
 
 def test_open_camera_from_a_profile_section_undistorts(tmp_path):
