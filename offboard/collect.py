@@ -28,7 +28,7 @@ import json
 import platform
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -86,8 +86,6 @@ class _NoisyExpert:
         self.noise = 0.0
 
     def act(self, obs: Any) -> Any:
-        from dataclasses import replace
-
         decision = self.expert.act(obs)  # every tick: the expert's halt state must stay current
         self.label = decision.command
         self.learner_drove = False
@@ -210,6 +208,7 @@ def collect(plan: CollectPlan, out: str | Path, workers: int = 1, progress: bool
                 raise DatasetError(f"{out} was collected with {key}={old[key]!r}, not "
                                    f"{getattr(plan, key)!r}: use another --out, or the same "
                                    "settings to resume")
+        _check_same_twin(out, manifest, twin_config)
     else:
         manifest = new_manifest()
     cam = twin_config.camera
@@ -226,6 +225,7 @@ def collect(plan: CollectPlan, out: str | Path, workers: int = 1, progress: bool
                   "range_max_m": twin_config.lidar.range_max_m},
         "twin": {"camera": {"width": cam.width, "height": cam.height, "fov_deg": cam.fov_deg},
                  "randomize": twin_config.randomize,
+                 "appearance": _jsonable(asdict(twin_config.appearance)),
                  "goal_lookahead_m": twin_config.goal_lookahead_m,
                  "max_steps": twin_config.max_steps},
         "expert": asdict(ExpertParams()),
@@ -260,6 +260,30 @@ def collect(plan: CollectPlan, out: str | Path, workers: int = 1, progress: bool
 def _worker_close() -> None:
     _WORKER["world"].close()
     _WORKER.clear()
+
+
+def _check_same_twin(out: Path, manifest: dict[str, Any], twin_config: Any) -> None:
+    """A resumed set keeps its looks: episodes of two appearances would not be one set."""
+    old = manifest.get("twin", {}).get("appearance")
+    if old is not None and old != _jsonable(asdict(twin_config.appearance)):
+        raise DatasetError(f"{out} was collected with other appearance ranges (--randomize or "
+                           "not, --profile): use another --out, or the same settings to resume")
+
+
+def collect_twin(randomize: bool, profile_path: str | None) -> Any:
+    """The twin ``offboard collect`` records in: the weather (default) or, with ``randomize``,
+    ``sim.config.RANDOMIZED``; with a profile, that car's camera fov and mounts."""
+    from sim.config import RANDOMIZED, TwinConfig
+
+    cfg = TwinConfig()
+    if randomize:
+        cfg = replace(cfg, appearance=RANDOMIZED)
+    if profile_path is not None:
+        from onboard.profile import load_profile
+        from sim.appearance import twin_of_profile
+
+        cfg = twin_of_profile(cfg, load_profile(profile_path))
+    return cfg
 
 
 def _check_driver(plan: CollectPlan) -> None:
@@ -312,6 +336,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="which policy of --driver drives: local, cloud, cloud-raw (default cloud)")
     p.add_argument("--beta", type=float, default=0.5,
                    help="DAgger: probability that the expert drives a tick (default 0.5)")
+    p.add_argument("--randomize", action="store_true",
+                   help="draw the twin's looks from the wide ranges of sim.config.RANDOMIZED "
+                        "(light, floor, people, walls, exposure, blur, noise, fov, mount); "
+                        "default: the twin's usual weather")
+    p.add_argument("--profile", default=None, metavar="CAR_TOML",
+                   help="take the camera's fov (calibrated intrinsics) and mounts from this "
+                        "car profile")
     p.add_argument("--workers", type=int, default=1, help="parallel twin processes")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true", help="print a summary as JSON")
@@ -326,7 +357,8 @@ def _main(args: argparse.Namespace) -> int:
                        driver_policy=args.driver_policy, beta=args.beta)
     t0 = time.monotonic()
     try:
-        manifest = collect(plan, args.out, workers=args.workers, progress=not args.no_progress)
+        manifest = collect(plan, args.out, workers=args.workers, progress=not args.no_progress,
+                           twin_config=collect_twin(args.randomize, args.profile))
     except (ValueError, OSError) as e:
         print(f"collect failed: {e}", file=sys.stderr)
         return 1

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from sim.config import DENSITIES, TwinConfig
+from sim.config import APPEARANCES, DENSITIES, TwinConfig, appearance_named
 from sim.routes import ROUTE_SETS
 
 
@@ -47,9 +47,18 @@ def add_world_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-speed", type=float, default=1.5, help="car max speed, m/s")
 
 
+def add_appearance_arg(p: argparse.ArgumentParser) -> None:
+    """``--appearance NAME``: a fixed look for evaluation (``sim.config.APPEARANCES``)."""
+    p.add_argument("--appearance", default=None, metavar="NAME",
+                   help="evaluate under a fixed unseen look: " + ", ".join(APPEARANCES)
+                        + " (default: the twin's usual per-episode weather)")
+
+
 def world_config(args: argparse.Namespace) -> TwinConfig:
     cfg = TwinConfig().with_resolution(*args.camera)
-    return replace(cfg, car=replace(cfg.car, max_speed_mps=args.max_speed))
+    cfg = replace(cfg, car=replace(cfg.car, max_speed_mps=args.max_speed))
+    name = getattr(args, "appearance", None)
+    return replace(cfg, randomize=True, appearance=appearance_named(name)) if name else cfg
 
 
 def pedestrians_of(args: argparse.Namespace) -> int:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 from firmware_bridge.geometry import DEFAULT_GEOMETRY, DEFAULT_LIMITS, CarGeometry, Mount
 from onboard.twin.protocol import DENSITIES  # the paper's pedestrian counts, one record
 
@@ -90,6 +92,86 @@ class PedestrianConfig:
     avoid_stopped_car: bool = True  # people side-step around a car that has stopped
 
 
+Span = tuple[float, float]  # (lo, hi) of a uniform draw; lo == hi is a fixed value
+RGBSpan = tuple[tuple[float, float, float], tuple[float, float, float]]  # per channel
+
+
+@dataclass(frozen=True)
+class AppearanceRanges:
+    """How the twin looks, drawn per episode: every range of the randomization in one record.
+
+    The scene's draws (light, floor, people, walls) come from the episode's stream in a fixed
+    order whatever the ranges, so the same seed gives the same crowd and sensor noise under any
+    appearance; the camera's draws (exposure, blur, noise, intrinsics, mount) come from a stream
+    of their own (``sim.appearance``). A fixed appearance is one whose ranges are points."""
+
+    sun_elevation_rad: Span = (0.3, 1.4)
+    light_colour: RGBSpan = ((0.75, 0.75, 0.75), (1.0, 1.0, 1.0))
+    ambient: Span = (0.35, 0.75)
+    diffuse: Span = (0.25, 0.65)
+    specular: Span = (0.0, 0.2)
+    floor_tint: RGBSpan = ((0.45, 0.45, 0.45), (1.0, 1.0, 1.0))
+    floor_patches: tuple[int, int] = (4, 9)  # textured patches on the floor: [lo, hi)
+    patch_half_m: Span = (0.5, 2.5)
+    patch_colour: Span = (0.1, 0.9)
+    people_colour: Span = (0.05, 0.95)
+    wall_shade: Span = (0.3, 0.8)  # obstacles: walls, benches, poles
+    exposure: Span = (1.0, 1.0)  # gain on the rendered frame
+    blur_sigma_px: Span = (0.0, 0.0)  # Gaussian blur of the frame (defocus, motion)
+    noise_std: Span = (0.0, 0.0)  # per-pixel Gaussian noise, a fraction of full scale
+    fov_offset_deg: Span = (0.0, 0.0)  # added to the camera's fov (intrinsics' spread)
+    pitch_offset_rad: Span = (0.0, 0.0)  # added to the mount's pitch
+    height_offset_m: Span = (0.0, 0.0)  # added to the mount's height
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi) in vars(self).items():
+            if np.any(np.asarray(lo) > np.asarray(hi)):
+                raise ConfigError(f"appearance {name}: lo {lo} > hi {hi}")
+        if self.floor_patches[0] < 0 or self.floor_patches[1] <= self.floor_patches[0]:
+            raise ConfigError(f"appearance floor_patches must be 0 <= lo < hi, got "
+                              f"{self.floor_patches}")
+        if self.exposure[0] <= 0 or self.blur_sigma_px[0] < 0 or self.noise_std[0] < 0:
+            raise ConfigError("appearance exposure must be > 0, blur and noise >= 0")
+
+    @property
+    def has_camera_effects(self) -> bool:
+        """Whether rendered frames are post-processed (exposure, blur, noise)."""
+        return self.exposure != (1.0, 1.0) or self.blur_sigma_px[1] > 0 or self.noise_std[1] > 0
+
+
+WEATHER = AppearanceRanges()  # the twin's looks since issue 1: the paper's 'weather'
+RANDOMIZED = AppearanceRanges(  # ``offboard collect --randomize``: wide, meant to cover a real camera
+    sun_elevation_rad=(0.15, 1.5), light_colour=((0.55, 0.5, 0.45), (1.0, 1.0, 1.0)),
+    ambient=(0.2, 0.85), diffuse=(0.15, 0.8), specular=(0.0, 0.3),
+    floor_tint=((0.25, 0.25, 0.25), (1.0, 1.0, 1.0)), floor_patches=(2, 14),
+    patch_half_m=(0.3, 3.0), patch_colour=(0.05, 0.95), people_colour=(0.02, 0.98),
+    wall_shade=(0.15, 0.9), exposure=(0.6, 1.5), blur_sigma_px=(0.0, 1.2),
+    noise_std=(0.0, 0.04), fov_offset_deg=(-5.0, 5.0), pitch_offset_rad=(-0.05, 0.05),
+    height_offset_m=(-0.02, 0.02))
+
+
+def _fixed(**values) -> AppearanceRanges:
+    """A fixed appearance: the weather's ranges with ``values`` pinned (a value v is (v, v))."""
+    return replace(WEATHER, **{k: (v, v) for k, v in values.items()})
+
+
+# ``sim run --appearance NAME``: fixed looks for evaluation, each outside RANDOMIZED somewhere
+APPEARANCES: dict[str, AppearanceRanges] = {
+    "dusk": _fixed(sun_elevation_rad=0.08, light_colour=(1.0, 0.55, 0.3), ambient=0.15,
+                   diffuse=0.3, specular=0.0, floor_tint=(0.3, 0.27, 0.25)),
+    "overexposed": _fixed(exposure=1.8, ambient=0.8, diffuse=0.6),
+    "blurred": _fixed(blur_sigma_px=1.8),
+    "noisy": _fixed(noise_std=0.07),
+}
+
+
+def appearance_named(name: str) -> AppearanceRanges:
+    """The fixed appearance ``name``; one clear error listing the known ones otherwise."""
+    if name not in APPEARANCES:
+        raise ConfigError(f"unknown appearance {name!r}; known: {', '.join(APPEARANCES)}")
+    return APPEARANCES[name]
+
+
 @dataclass(frozen=True)
 class TwinConfig:
     control_hz: float = 20.0
@@ -101,6 +183,7 @@ class TwinConfig:
     render: bool = True
     lidar_scans: bool = True  # False: no ray casts, every beam "no return" (nothing reads it)
     randomize: bool = True  # lighting, colours and textures per episode (the paper's weather)
+    appearance: AppearanceRanges = WEATHER  # the ranges ``randomize`` draws from
     car: CarConfig = field(default_factory=CarConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)

@@ -12,7 +12,13 @@ import json
 import sys
 
 from onboard.loop.routers import ROUTERS
-from sim.args import add_world_args, non_negative_int, pedestrians_of, world_config
+from sim.args import (
+    add_appearance_arg,
+    add_world_args,
+    non_negative_int,
+    pedestrians_of,
+    world_config,
+)
 from sim.conditions import SIM_RUN_DEADLINE_MS
 
 POLICIES = ("expert", "local", "cloud", "cloud-raw", "agent")
@@ -46,7 +52,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     n_peds = pedestrians_of(args)
     routes = load_routes(args.routes)
     policy = make_policy(args)
-    world = TwinWorld(world_config(args))
+    world = TwinWorld(world_config(args))  # ConfigError (a ValueError) names a bad --appearance
     try:
         records = run_many(world, policy, routes, args.episodes, args.seed, n_peds,
                            progress=not args.no_progress and sys.stderr.isatty(),
@@ -57,7 +63,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     timing = "wall clock" if args.measure_time else "modelled"
     out["summary"]["timing"] = timing
     out["config"] = {"policy": args.policy, "routes": str(args.routes), "pedestrians": n_peds,
-                     "seed": args.seed, "episodes": args.episodes}
+                     "seed": args.seed, "episodes": args.episodes,
+                     "appearance": args.appearance}
     if args.trajectories:
         from onboard.loop.episodes import write_trajectories
 
@@ -98,4 +105,5 @@ def register(sub) -> None:
                           "(not reproducible)")
     run.add_argument("--no-progress", action="store_true")
     add_world_args(run)
+    add_appearance_arg(run)
     run.set_defaults(func=cmd_run)

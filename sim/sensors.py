@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.appearance import FrameLook, draw_camera
 from sim.bullet import bind, p
-from sim.config import CameraConfig, LidarConfig, MountPose
+from sim.config import WEATHER, AppearanceRanges, CameraConfig, LidarConfig, MountPose
 from sim.types import LaserScan
 
 X2_QUANTUM_M = 0.00025  # YDLIDAR X2 reports distance in quarter millimetres
@@ -107,26 +108,40 @@ class Camera:
 
     def __init__(self, client, cfg: CameraConfig) -> None:
         self._p = client
-        self.cfg = cfg
-        self.proj = client.computeProjectionMatrixFOV(cfg.fov_deg, cfg.width / cfg.height,
-                                                      cfg.near_m, cfg.far_m)
+        self.base_cfg = cfg  # the configured camera; ``cfg`` is this episode's
         self.light: dict = {}
-        self._mount = mount_in_body(cfg.mount)
+        self.look = FrameLook()
+        self._look_rng = np.random.default_rng(0)
         self._view_matrix = bind(client, "computeViewMatrix")
         self._image = bind(client, "getCameraImage")
+        self._set_camera(cfg)
 
-    def randomize(self, rng: np.random.Generator | None) -> None:
-        """Per-episode lighting: sun direction, colour and ambient/diffuse balance."""
+    def _set_camera(self, cfg: CameraConfig) -> None:
+        self.cfg = cfg
+        self.proj = self._p.computeProjectionMatrixFOV(cfg.fov_deg, cfg.width / cfg.height,
+                                                       cfg.near_m, cfg.far_m)
+        self._mount = mount_in_body(cfg.mount)
+
+    def randomize(self, rng: np.random.Generator | None, ranges: AppearanceRanges = WEATHER,
+                  own_rng: np.random.Generator | None = None) -> None:
+        """Per-episode lighting (sun direction, colour, ambient/diffuse balance) from the
+        episode's ``rng``; with ``own_rng`` (``sim.appearance.camera_rng``) also the frame look,
+        fov and mount offsets of ``ranges``."""
+        if own_rng is not None:
+            cfg, self.look = draw_camera(ranges, self.base_cfg, own_rng)
+            self._look_rng = own_rng
+            if cfg != self.cfg:
+                self._set_camera(cfg)
         if rng is None:
             self.light = {}
             return
-        az, el = rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.4)
+        az, el = rng.uniform(0, 2 * np.pi), rng.uniform(*ranges.sun_elevation_rad)
         self.light = dict(
             lightDirection=[np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)],
-            lightColor=rng.uniform(0.75, 1.0, 3).tolist(),
-            lightAmbientCoeff=float(rng.uniform(0.35, 0.75)),
-            lightDiffuseCoeff=float(rng.uniform(0.25, 0.65)),
-            lightSpecularCoeff=float(rng.uniform(0.0, 0.2)),
+            lightColor=rng.uniform(*ranges.light_colour).tolist(),
+            lightAmbientCoeff=float(rng.uniform(*ranges.ambient)),
+            lightDiffuseCoeff=float(rng.uniform(*ranges.diffuse)),
+            lightSpecularCoeff=float(rng.uniform(*ranges.specular)),
         )
 
     def frustum(self, origin: np.ndarray, rot: np.ndarray) -> Frustum:
@@ -143,8 +158,9 @@ class Camera:
         _, _, rgba, _, _ = self._image(
             self.cfg.width, self.cfg.height, view, self.proj, shadow=0,
             renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK, **self.light)
-        return np.asarray(rgba, dtype=np.uint8).reshape(self.cfg.height, self.cfg.width, 4)[
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(self.cfg.height, self.cfg.width, 4)[
             ..., :3].copy()
+        return self.look.apply(rgb, self._look_rng)
 
     def hide_unseen_links(self, body: int) -> list[int]:
         """Hide (zero alpha) the links of ``body``, the car this camera is mounted on, that can

@@ -24,6 +24,7 @@ import numpy as np
 
 from firmware_bridge.geometry import ackermann
 from onboard.loop.route import RouteTracker
+from sim.appearance import camera_rng
 from sim.bullet import BulletClient, bind, p, pybullet_data, quiet_fds
 from sim.config import TwinConfig
 from sim.geometry import Box2D, box_circle_distance, boxes_overlap, wrap_angle
@@ -99,7 +100,8 @@ class TwinWorld:
         self.crowd = spawn_crowd(self.line, pedestrians, self.rng, self.cfg.pedestrians)
         self.ped_ids = self._build_pedestrians(self.crowd.n)
         self._synced: tuple[np.ndarray, np.ndarray] | None = None
-        self.camera.randomize(self.rng if self.cfg.randomize else None)
+        self.camera.randomize(self.rng if self.cfg.randomize else None, self.cfg.appearance,
+                              camera_rng(seed) if self.cfg.randomize else None)
         if self.cfg.randomize:
             self._randomize_appearance()
         self._obstacle_boxes = [o.box() for o in route.obstacles if not o.is_round]
@@ -181,22 +183,24 @@ class TwinWorld:
         return list(range(c.n, c.n + n))
 
     def _randomize_appearance(self) -> None:
-        """The paper's 'weather': ground tint, textured patches and clothing colours."""
-        pc, rng = self._p, self.rng
-        tint = np.r_[rng.uniform(0.45, 1.0, 3), 1.0]
+        """The paper's 'weather': floor tint, textured patches, clothing and wall colours, from
+        ``cfg.appearance``'s ranges (the draws keep their order whatever the ranges)."""
+        pc, rng, look = self._p, self.rng, self.cfg.appearance
+        tint = np.r_[rng.uniform(*look.floor_tint), 1.0]
         pc.changeVisualShape(self.plane, -1, rgbaColor=tint.tolist())
-        for _ in range(int(rng.integers(4, 9))):
+        for _ in range(int(rng.integers(*look.floor_patches))):
             s = rng.uniform(0, self.line.length)
             c = self.line.point_at(s) + rng.normal(0, 2.5, 2)
-            half = [rng.uniform(0.5, 2.5), rng.uniform(0.5, 2.5), 0.002]
-            vis = pc.createVisualShape(p.GEOM_BOX, halfExtents=half,
-                                       rgbaColor=np.r_[rng.uniform(0.1, 0.9, 3), 1].tolist())
+            half = [rng.uniform(*look.patch_half_m), rng.uniform(*look.patch_half_m), 0.002]
+            vis = pc.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=np.r_[
+                rng.uniform(*look.patch_colour, 3), 1].tolist())
             pc.createMultiBody(0, -1, vis, [c[0], c[1], 0.002],
                                pc.getQuaternionFromEuler([0, 0, rng.uniform(0, np.pi)]))
         for pid in self.ped_ids:
-            pc.changeVisualShape(pid, -1, rgbaColor=np.r_[rng.uniform(0.05, 0.95, 3), 1].tolist())
+            pc.changeVisualShape(pid, -1, rgbaColor=np.r_[
+                rng.uniform(*look.people_colour, 3), 1].tolist())
         for oid in self.obstacle_ids:
-            shade = rng.uniform(0.3, 0.8)
+            shade = rng.uniform(*look.wall_shade)
             pc.changeVisualShape(oid, -1, rgbaColor=[shade, shade * rng.uniform(0.7, 1.0),
                                                      shade * rng.uniform(0.6, 1.0), 1])
 
