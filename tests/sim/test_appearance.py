@@ -70,6 +70,28 @@ def test_a_named_look_changes_the_frame_but_not_the_episode():
     assert dusk.truth == plain.truth
 
 
+def drive(appearance: AppearanceRanges, seed: int, ticks: int = 4) -> list:
+    from sim.types import Command
+
+    world = TwinWorld(TwinConfig(appearance=appearance))
+    try:
+        out = [world.reset(seed, straight_route(), PEOPLE)]
+        out += [world.step(Command(steering_rad=0.05, speed_mps=1.0)).obs for _ in range(ticks)]
+        return out
+    finally:
+        world.close()
+
+
+def test_frame_noise_does_not_move_the_episodes_own_noise():
+    """The noisy look draws per frame from the camera's stream: LiDAR and odometry noise and the
+    crowd of a seed stay those of the weather, tick after tick."""
+    plain, noisy = drive(WEATHER, 6), drive(appearance_named("noisy"), 6)
+    for a, b in zip(plain, noisy, strict=True):
+        np.testing.assert_array_equal(a.scan.ranges, b.scan.ranges)
+        assert a.odom == b.odom and a.truth == b.truth
+        assert np.abs(a.image.rgb.astype(int) - b.image.rgb).mean() > 5
+
+
 def test_randomized_looks_are_deterministic_per_seed_and_vary_across_seeds():
     a, light_a, cam_a = reset(RANDOMIZED, 4)
     b, light_b, cam_b = reset(RANDOMIZED, 4)
