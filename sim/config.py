@@ -157,9 +157,9 @@ def _fixed(**values) -> AppearanceRanges:
 
 # ``sim run --appearance NAME``: fixed looks for evaluation, each outside RANDOMIZED somewhere
 APPEARANCES: dict[str, AppearanceRanges] = {
-    "dusk": _fixed(sun_elevation_rad=0.08, light_colour=(1.0, 0.55, 0.3), ambient=0.15,
-                   diffuse=0.3, specular=0.0, floor_tint=(0.3, 0.27, 0.25)),
-    "overexposed": _fixed(exposure=1.8, ambient=0.8, diffuse=0.6),
+    "dusk": _fixed(sun_elevation_rad=0.08, light_colour=(1.0, 0.55, 0.3), ambient=0.3,
+                   diffuse=0.35, specular=0.0, floor_tint=(0.5, 0.45, 0.4)),
+    "overexposed": _fixed(exposure=1.6),
     "blurred": _fixed(blur_sigma_px=1.8),
     "noisy": _fixed(noise_std=0.07),
 }
