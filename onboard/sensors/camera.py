@@ -134,9 +134,11 @@ class FrameProcessor:
 
 def reference_process(processor: FrameProcessor, bgr: np.ndarray) -> np.ndarray:
     """The processing before the prescale: undistort the full frame, then resize (for tests)."""
-    h, w = bgr.shape[:2]
-    k = processor.camera_matrix((w, h))
+    if bgr.ndim == 2:
+        bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
     if processor.undistorts:
+        h, w = bgr.shape[:2]
+        k = processor.camera_matrix((w, h))
         m1, m2 = cv2.initUndistortRectifyMap(k, processor.distortion, None, k, (w, h),
                                              cv2.CV_16SC2)
         bgr = cv2.remap(bgr, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
