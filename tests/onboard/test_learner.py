@@ -178,12 +178,12 @@ def test_a_nan_loss_hands_over_a_faulty_snapshot_at_once(tmp_path):
 
 def test_the_parity_check_fails_a_nan_export(tmp_path, monkeypatch):
     """``nan > tol`` is False: the check must not let a NaN difference through."""
-    import onboard.learn.learner as L
+    import onboard.learn.actor as A
 
     learner, snaps = drained_learner(tmp_path)
-    real = L.export_actor
-    monkeypatch.setattr(L, "export_actor", lambda *a: (real(*a)[0], float("nan")))
-    monkeypatch.setattr(L, "nonfinite_outputs", lambda *a: None)
+    real = A.export_actor
+    monkeypatch.setattr(A, "export_actor", lambda *a: (real(*a)[0], float("nan")))
+    monkeypatch.setattr(A, "nonfinite_outputs", lambda *a: None)
     learner._swap()
     assert "differs from the torch one by nan" in snaps[-1][1]
 
