@@ -44,6 +44,7 @@ test-base-install: $(STAMP)
 KILLS ?= 100
 test-kills: $(STAMP)
 	UNILCD_KILLS=$(KILLS) $(PY) -m pytest -q -p no:cacheprovider -m optin tests/onboard/test_checkpoint.py
+	$(PY) -m pytest -q -p no:cacheprovider -m kills tests/sim/test_finetune.py
 
 # A car owner's walk without hardware (docs/real-car.md): the twin's expert drives 20 simulated
 # minutes over the real MAVLink bus (`onboard drive --teleop scripted`), then dataset --from-mcap,

@@ -26,7 +26,7 @@ def _private_state_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 #: only when named in ``-m`` (pytest -m sitl, ...), never in the default suite
 OPT_IN = {"baseinstall": "make test-base-install", "sitl": "make test-sitl",
           "triton": "make test-triton", "kserve": "make test-kserve",
-          "roundtrip": "make test-roundtrip"}
+          "roundtrip": "make test-roundtrip", "kills": "make test-kills"}
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

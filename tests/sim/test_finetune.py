@@ -65,6 +65,7 @@ def test_finetune_learns_in_the_loop_and_reports(twin_profile, tmp_path):
     assert {"/reward", "/learner", "/events/swap"} <= topics
 
 
+@pytest.mark.kills  # 3-4 min of real processes: opt-in (make test-kills)
 def test_a_killed_finetune_resumes_from_its_last_checkpoint(twin_profile, tmp_path):
     out = tmp_path / "killed"
     proc = subprocess.Popen([PY, "-m", "onboard", "finetune", "--profile", str(twin_profile),
