@@ -24,9 +24,12 @@ demo-expert: $(STAMP)
 	$(PY) -m sim run --policy expert --density high --routes eval --episodes 6 --trajectories runs/expert/trajectories.json
 	$(PY) -m sim plot --run runs/expert/trajectories.json --routes eval --out runs/expert/trajectories.png
 
+# Four pytest processes (pytest-xdist), a test file each at a time: many tests wait on real
+# processes (the twin, the cloud server, the bridge's timers), so four overlap on two cores.
+TEST_WORKERS ?= 4
 test: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q -p no:cacheprovider
+	$(PY) -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile
 
 # The bridge against real ArduPilot Rover firmware (SITL in ../shared/peers/ardupilot-sitl, or
 # UNILCD_SITL_DIR): each test skips with the reason when it is absent. About 8 min (two SITLs boot

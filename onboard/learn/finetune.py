@@ -19,7 +19,8 @@ checkpoint, with its step counters and episode index.
 On the twin (lockstep), ``ens_before`` and ``ens_after`` are measured by this command on the
 same held-out episodes (seeds 90000 + i, exploration and learning off); between them it
 fine-tunes for ``--minutes`` of wall-clock time on other episodes, paced at ``--rate`` Hz (the
-car's rate, so the loop's jitter is measured as on the car). On a car there are no episodes to
+car's rate, so the loop's jitter is measured as on the car). The minutes count from when the
+learner can swap routers (``TrainingClock``: its snapshot worker has booted). On a car there are no episodes to
 replay: it fine-tunes for ``--minutes`` at the profile's rate and reports the running reward.
 
 ``--json`` prints ``{"ens_before", "ens_after", "steps", "updates", "swaps", "reverts",
@@ -48,6 +49,26 @@ from onboard.learn.transitions import Decided, DecisionLog, transition
 
 HELD_OUT_SEED = 90000
 TRAIN_SEED = 100
+
+
+READY_WAIT_S = 120.0  # the longest the training time waits for the snapshot worker to boot
+
+
+class TrainingClock:
+    """``minutes`` of fine-tuning, counted from when the learner can swap routers (its
+    snapshot worker booted: tens of seconds for a niced process on a busy core). Until then
+    the car drives and the learner trains on what it sees; after ``wait_s`` the time counts
+    anyway."""
+
+    def __init__(self, minutes: float, ready: threading.Event, start: float,
+                 wait_s: float = READY_WAIT_S) -> None:
+        self.seconds, self.ready, self.wait_until = 60.0 * minutes, ready, start + wait_s
+        self.end: float | None = None
+
+    def running(self, now: float) -> bool:
+        if self.end is None and (self.ready.is_set() or now >= self.wait_until):
+            self.end = now + self.seconds
+        return self.end is None or now < self.end
 
 
 def router_layout(parts, args):
@@ -225,7 +246,7 @@ class Finetune:
         max_step_J = energy_cap_J(energy, self.parts.agent.cloud.bytes_per_request,
                                   welcome.period_s)
         steer_max = self.parts.agent.bundle.steering_max_rad
-        end = time.monotonic() + 60.0 * minutes
+        clock = TrainingClock(minutes, self.learner.ready, time.monotonic())
         phases = TickPhases()
         sched = RateLoop(a.rate, slack=self.slack, phases=phases) if a.rate > 0 else None
         state: dict = {"steps": 0}
@@ -288,7 +309,7 @@ class Finetune:
             progress["steps"] += 1
             if state["steps"] % 100 == 0:
                 self._record_learner(ports.now)
-            return time.monotonic() < end
+            return clock.running(time.monotonic())
 
         new_episode()
         try:
@@ -320,7 +341,7 @@ class Finetune:
                                   1.0 / self.parts.rate_hz)
         sr = SelfReward(self.ports.tracker.line, max_step_J, self.parts.profile.car)
         steer_max = agent.bundle.steering_max_rad
-        end = clock() + 60.0 * minutes
+        training = TrainingClock(minutes, self.learner.ready, clock())
         state: dict = {"prev": None, "steps": 0, "rewards": []}
         decisions = DecisionLog(self.router)
 
@@ -346,7 +367,7 @@ class Finetune:
             self.progress["steps"] += 1
             if state["steps"] % 100 == 0:
                 self._record_learner(now)
-            return clock() < end and not (snap is not None and snap.done)
+            return training.running(clock()) and not (snap is not None and snap.done)
 
         sched = RateLoop(self.parts.rate_hz, clock=clock, sleep=sleep, slack=self.slack,
                          phases=phases)
@@ -499,7 +520,8 @@ def register(sub) -> None:
     p = sub.add_parser("finetune", help="fine-tune the router online with CrossQ in the loop",
                        description=__doc__.split("\n\n")[0])
     add_twin_args(p)
-    p.add_argument("--minutes", type=float, default=5.0, help="wall-clock fine-tuning time")
+    p.add_argument("--minutes", type=float, default=5.0,
+                   help="wall-clock fine-tuning time, from when the learner's worker is up")
     p.add_argument("--reward", choices=["onboard", "privileged"], default="onboard")
     p.add_argument("--resume", default=None, metavar="DIR",
                    help="continue from the learner checkpoint in DIR (its learner/ folder)")

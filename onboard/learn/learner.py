@@ -59,6 +59,9 @@ class LearnerConfig:
     updates_per_step: float = 2.0  # at most this many updates per transition received
     swap_every: int = 500  # updates between router swaps
     checkpoint_s: float = 30.0
+    # how long the run's end waits for the worker's jobs in flight and its last checkpoint
+    # (the worker is niced: on a core shared with busy processes it gets a tenth of it)
+    final_checkpoint_s: float = 60.0
     learning_rate: float = 1e-3
     gamma: float = 0.99
     # torch's intra-op pool is the process's: more than one thread here takes the cores the
@@ -235,6 +238,10 @@ class Learner(threading.Thread):
         self._rollback_lock = threading.Lock()
         self._fault: str | None = None  # training broke: no updates until a rollback
         self.worker = None  # onboard.learn.worker.SnapshotWorker while the thread runs
+        # clear while a snapshot worker boots (until its first reply, or its death): a run's
+        # training time counts from when snapshots can be exported (``finetune.TrainingClock``)
+        self.ready = threading.Event()
+        self.ready.set()
         self._exporting: dict | None = None  # the snapshot the worker is exporting
         self._exported = None  # its finished export, waiting for room to load its session
         # jobs made in a slack piece, sent after it: a send blocks (the GIL released) until
@@ -311,6 +318,7 @@ class Learner(threading.Thread):
         from onboard.learn.worker import Init, SnapshotWorker
 
         self.worker = spawned or SnapshotWorker()
+        self.ready.clear()
         # sent with the first job (``_flush``), by the learner thread: a worker still booting
         # reads it only once booted, and the send waits for that
         self._init = Init(model_bytes(self.model), self.width, str(self.folder),
@@ -454,7 +462,7 @@ class Learner(threading.Thread):
     def _collect(self, timeout: float = 0.0) -> bool:
         """The worker's replies: an export's session is loaded in the slack, a commit
         advances the series, a failure is said (and the job is retried when next due)."""
-        from onboard.learn.worker import Committed, Exported, Failed, WorkerDied
+        from onboard.learn.worker import Committed, Exported, Failed, Ready, WorkerDied
 
         self._flush()
         did = False
@@ -478,7 +486,11 @@ class Learner(threading.Thread):
             did |= self._in_slack("session", self._load_exported)
         elif isinstance(reply, Committed):
             self._committed(reply)
+        elif isinstance(reply, Ready):
+            self.ready.set()
         elif isinstance(reply, Failed):
+            if reply.kind == "init":
+                self.ready.set()  # no exports will come: nothing to wait for
             self.stats.worker_failures += 1
             self._say(f"snapshot worker: the {reply.kind} job failed: {reply.message}")
             if reply.kind == "export":
@@ -488,6 +500,7 @@ class Learner(threading.Thread):
 
     def _worker_died(self, e: Exception) -> None:
         self.stats.worker_dead = True
+        self.ready.set()  # exports end here: nothing to wait for
         self._exporting, self._outbox = None, []
         self._say(str(e))
 
@@ -543,9 +556,11 @@ class Learner(threading.Thread):
         self._last_ckpt = self.clock()
         self.stats.checkpoints += 1
 
-    def final_checkpoint(self, timeout: float = 60.0) -> None:
+    def final_checkpoint(self, timeout: float | None = None) -> None:
         """After the loop: wait out the worker's jobs in flight, then commit the last
-        checkpoint (by the worker, or here if it is gone) and wait for it."""
+        checkpoint (by the worker, or here if it is gone) and wait for it (``timeout``, by
+        default the config's ``final_checkpoint_s``)."""
+        timeout = self.cfg.final_checkpoint_s if timeout is None else timeout
         if self.worker is None or self.stats.worker_dead:
             self.checkpoint()
             return

@@ -76,6 +76,11 @@ class Committed:
 
 
 @dataclass(frozen=True)
+class Ready:
+    """The worker has its model copy (torch imported, the base loaded): exports can start."""
+
+
+@dataclass(frozen=True)
 class Failed:
     kind: str  # "export" | "checkpoint" | "init"
     id: int | None
@@ -161,6 +166,7 @@ def serve(conn, parent: int, nice: int) -> None:
     except Exception as e:
         conn.send(Failed("init", None, f"{type(e).__name__}: {e}"))
         return
+    conn.send(Ready())
     while True:
         try:
             job = conn.recv()
@@ -208,7 +214,7 @@ class SnapshotWorker:
             raise self._died(e) from None
         self.busy.add(kind)
 
-    def poll(self, timeout: float = 0.0) -> Exported | Committed | Failed | None:
+    def poll(self, timeout: float = 0.0) -> Exported | Committed | Failed | Ready | None:
         """A reply if one is there (waiting at most ``timeout`` s), else None; ``WorkerDied``
         when the process is gone."""
         try:
@@ -221,7 +227,7 @@ class SnapshotWorker:
             raise self._died(e) from None
         if isinstance(reply, Failed):
             self.busy.discard(reply.kind)
-        else:
+        elif not isinstance(reply, Ready):
             self.busy.discard("export" if isinstance(reply, Exported) else "checkpoint")
         return reply
 

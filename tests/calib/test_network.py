@@ -63,7 +63,9 @@ def test_estimators_recover_known_distributions():
 
 
 def test_gaussian_delay_is_measured_and_written(proxy, rover_profile, tmp_path, capsys):
-    mean, std, n, rate = 0.030, 0.008, 60, 15.0
+    # delays long beside a loaded machine's scheduling hiccups (a few ms): the fit's 10 %
+    # tolerance is then the estimator's, not the scheduler's
+    mean, std, n, rate = 0.090, 0.024, 60, 15.0
     link = base_rtt(proxy)
     proxy.set_delays(delays(stratified(gaussian_quantile(mean, std), n, seed=3)))
     trace = tmp_path / "car" / "rtt.txt"
@@ -112,7 +114,7 @@ def twin_profile_file(folder):
 
 def test_pareto_delay_is_measured_and_written(proxy, tmp_path, capsys):
     twin = twin_profile_file(tmp_path / "twin")
-    shape, scale, n, rate = 3.0, 0.060, 40, 12.0
+    shape, scale, n, rate = 3.0, 0.120, 40, 12.0  # long delays: see the Gaussian's test
     link = float(np.median(base_rtt(proxy)))
     proxy.set_delays(delays(stratified(pareto_quantile(shape, scale), n, seed=4)))
     code, out, _ = run_cli(capsys, "network", "--address", proxy.address, "--seconds",

@@ -292,3 +292,33 @@ def test_a_nan_router_on_trial_is_reverted_the_learner_rolled_back_and_the_run_s
     with open(tmp_path / "out" / "run.mcap", "rb") as f:
         reverts = [m for _, ch, m in make_reader(f).iter_messages(topics=["/events/revert"])]
     assert len(reverts) == 1
+
+
+def test_training_time_counts_from_the_learners_readiness_or_the_wait_bound():
+    """Property over random readiness times and clocks: the clock runs until exactly
+    ``minutes`` after the first tick that saw the learner ready (or the wait bound passed),
+    and never stops before."""
+    import threading
+
+    from onboard.learn.finetune import TrainingClock
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        minutes, wait_s = rng.uniform(0.01, 2.0), rng.uniform(1.0, 200.0)
+        ready_at = rng.uniform(0.0, 300.0) if rng.random() < 0.8 else np.inf
+        ready = threading.Event()
+        t0 = rng.uniform(0.0, 1e5)
+        clock = TrainingClock(minutes, ready, t0, wait_s)
+        t, started = t0, None
+        while True:
+            if t - t0 >= ready_at:
+                ready.set()
+            going = clock.running(t)
+            if started is None and (ready.is_set() or t >= t0 + wait_s):
+                started = t
+            if not going:
+                break
+            assert started is None or t < started + 60 * minutes
+            t += rng.uniform(0.001, 0.5)
+        assert started is not None and t >= started + 60 * minutes
+        assert started <= min(t0 + ready_at, t0 + wait_s) + 0.5

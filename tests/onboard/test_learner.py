@@ -44,8 +44,11 @@ def test_the_learner_trains_swaps_checkpoints_and_resumes(tmp_path):
     learner.start()
     rng = np.random.default_rng(0)
     feed(learner, 400, rng)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and (len(swaps) < 2 or learner.stats.checkpoints < 1):
+    # the learner is paced by the CPU it gets (a niced thread, a worker process): wait for what
+    # is asserted, with a bound that holds on a loaded 2-core machine
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and (len(swaps) < 2 or learner.stats.checkpoints < 1
+                                           or learner.stats.updates < 80):
         time.sleep(0.05)
     learner.stop()
     st = learner.stats
@@ -86,11 +89,13 @@ def test_the_learner_thread_alone_yields_the_cpu(tmp_path):
 def test_a_stopped_learner_keeps_what_was_queued_before_the_stop(tmp_path):
     import json
 
-    learner = Learner(make_crossq(WIDTH), WIDTH, tmp_path, lambda m, n: None)
+    learner = Learner(make_crossq(WIDTH), WIDTH, tmp_path, lambda m, n: None,
+                      LearnerConfig(final_checkpoint_s=300))  # a bound for a loaded machine
     feed(learner, 7, np.random.default_rng(2))  # queued, nothing drained yet
     learner._halt.set()  # stopped before its loop runs once: only the final drain is left
     learner.start()
-    learner.join(30)
+    learner.join(300)  # a bound only: the worker boots (imports torch) on a loaded machine
+    assert not learner.is_alive()
     assert learner.stats.error is None and learner.stats.transitions == 7
     assert json.loads((tmp_path / "manifest.json").read_text())["counters"]["transitions"] == 7
     assert Learner.resume(tmp_path, WIDTH).replay_buffer.size() == 7

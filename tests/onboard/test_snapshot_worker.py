@@ -65,6 +65,22 @@ def test_the_worker_exports_the_trained_actor_and_writes_the_checkpoint(tmp_path
         learner.worker.close()
 
 
+def test_the_learner_is_ready_once_its_worker_has_booted(tmp_path):
+    """A run's training time counts from ``ready``: set by the worker's first reply, and by
+    its death (nothing left to wait for), never before either."""
+    learner, _ = learner_with_worker(tmp_path)
+    try:
+        assert not learner.ready.is_set()  # Init sent, the worker still loading torch
+        collect_until(learner, learner.ready.is_set)
+    finally:
+        learner.worker.close()
+    learner, _ = learner_with_worker(tmp_path / "dead")
+    learner.worker.proc.kill()
+    learner.worker.proc.join(10)
+    collect_until(learner, learner.ready.is_set)
+    assert learner.stats.worker_dead
+
+
 def test_a_failed_job_is_one_error_and_the_learner_goes_on(tmp_path):
     learner, swaps = learner_with_worker(tmp_path)
     try:
@@ -149,7 +165,7 @@ def test_the_last_checkpoint_is_not_held_up_by_an_export_in_flight(tmp_path):
         learner._update()
         learner._swap()  # an export in flight
         learner.halt()
-        learner.final_checkpoint()
+        learner.final_checkpoint(300)  # a bound only: the worker is niced, the machine may be busy
         assert learner.stats.checkpoints == 1 and learner.stats.error is None
         assert swaps == []  # the run is over: nothing handed over
         assert Learner.resume(tmp_path / "learner", WIDTH).replay_buffer.size() == 80
