@@ -115,18 +115,20 @@ class LinkedWorld:
         self.world.close()
 
 
-SPEED_TOL_MPS = 0.006  # > half the coarsest speed quantum on a bus (1 us of RC PWM: 3.75 mm/s)
-STEER_TOL_RAD = 0.004  # > half the coarsest steering quantum (1 us of PWM, the VESC's servo)
-
-
-def command_reached(device_cmd: Command, sent: Command) -> bool:
-    """Has the device picked up the agent's command? Steering is unobservable at standstill on
+def command_reached(device_cmd: Command, sent: Command, quantum: Command) -> bool:
+    """Does the device hold the agent's command? Exactly: within half the wire's resolution
+    (``Device.command_quantum``; the bridge's encoders round to nearest), so a device still
+    holding the previous, nearly equal command is not taken for it (a tolerance of a whole
+    quantum let slew timing into lockstep runs). Steering is unobservable at standstill on
     some command styles (a yaw rate means nothing at zero speed), so it is compared only when
-    moving; the tolerances cover the wire's quantisation, no more."""
-    if abs(device_cmd.speed_mps - sent.speed_mps) > SPEED_TOL_MPS:
+    moving; an infinite quantum (an output that is the car's dynamics) is not compared."""
+    def near(got: float, want: float, q: float) -> bool:
+        return abs(got - want) <= 0.5 * q + 1e-9
+
+    if not near(device_cmd.speed_mps, sent.speed_mps, quantum.speed_mps):
         return False
-    return abs(sent.speed_mps) < 1e-3 or abs(device_cmd.steering_rad - sent.steering_rad) <= \
-        STEER_TOL_RAD
+    return abs(sent.speed_mps) < 1e-3 or near(device_cmd.steering_rad, sent.steering_rad,
+                                              quantum.steering_rad)
 
 
 class TwinLinkServer:
@@ -226,7 +228,7 @@ class TwinLinkServer:
             dev, srv = self.server.device, self.server
             while True:
                 dev.poll(srv.device_t)
-                if command_reached(dev.output(srv.device_t), sent):
+                if command_reached(dev.output(srv.device_t), sent, dev.command_quantum()):
                     break
                 if time.monotonic() > deadline:
                     self.barrier_timeouts += 1

@@ -32,6 +32,11 @@ class Device(Protocol):
     def publish(self, now_s: float, state: VehicleState) -> None:
         """Send whatever telemetry is due, computed from the twin's ground truth."""
 
+    def command_quantum(self) -> Command:
+        """The resolution of the command the device holds now, as its wire carries it (the
+        steering and speed one step of the encoded value is worth; 0 where the speed output
+        is the car's own dynamics, not the command): the lockstep barrier's exactness."""
+
     def close(self) -> None:
         """Release the socket or bus."""
 

@@ -58,6 +58,7 @@ from sim.types import NEUTRAL, Command, Pose2D, VehicleState
 
 MODE_NAMES: dict[int, str] = dict(mode_mapping_rover)
 MODES: dict[str, int] = {v: k for k, v in MODE_NAMES.items()}
+F32_QUANTUM = 2e-5  # what a float32 field and its conversions can move a command by, at most
 MANUAL_MODES = {MODES["MANUAL"], MODES["ACRO"], MODES["STEERING"]}  # driven by the sticks
 SPEED_STICK_MODES = {MODES["ACRO"], MODES["STEERING"]}  # throttle stick -> a speed target
 SIMULATED_MODES = MANUAL_MODES | {MODES["HOLD"], MODES["GUIDED"]}
@@ -243,6 +244,22 @@ class MavlinkRover:
         self._update_failsafe(now_s)
         self.last_output = self._output(now_s)
         return self.last_output
+
+    def command_quantum(self) -> Command:
+        """GUIDED targets are float32 (a speed and a yaw rate turned back into steering: a few
+        parts in 1e7 of values under 10); in the stick modes the steering is one microsecond of
+        its channel, and the speed follows the throttle (open loop or the speed controller),
+        not a commanded value: not comparable (inf). A heading target steers by the car's
+        own heading error: not comparable either."""
+        if self.mode in MANUAL_MODES:
+            ch = int(self.params["RCMAP_ROLL"])
+            lo, trim, hi = self._rc(ch)
+            dz = self.params.get(f"RC{ch}_DZ", 0.0)
+            steer = self.cfg.steering_max_rad / max(min(hi - trim, trim - lo) - dz, 1.0)
+            return Command(steer, math.inf)
+        g = self._guided
+        steer = F32_QUANTUM if g is None or g.yaw_rate is not None else math.inf
+        return Command(steer, F32_QUANTUM)
 
     def publish(self, now_s: float, state: VehicleState) -> None:
         self._clock(now_s)

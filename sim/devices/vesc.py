@@ -121,6 +121,17 @@ class MockVesc:
         self.last_output = Command(steer, speed)
         return self.last_output
 
+    def command_quantum(self) -> Command:
+        """A servo position is sent in thousandths; SET_RPM in whole ERPM, SET_DUTY in units
+        of 1e-5 (``firmware_bridge.vesc_codec.SCALES``); SET_CURRENT drives an acceleration."""
+        cfg, m = self.cfg, self._motor
+        steer = 1e-3 / abs(cfg.servo_gain)
+        if m is not None and m.packet == P.SET_RPM:
+            return Command(steer, 1.0 / (codec.SCALES[P.SET_RPM] * cfg.erpm_per_mps))
+        if m is not None and m.packet == P.SET_DUTY:
+            return Command(steer, cfg.speed_at_full_duty_mps / codec.SCALES[P.SET_DUTY])
+        return Command(steer, 0.0)
+
     def publish(self, now_s: float, state: VehicleState) -> None:
         cfg, vid = self.cfg, self.cfg.vesc_id
         erpm = state.speed_mps * cfg.erpm_per_mps

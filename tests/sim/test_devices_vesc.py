@@ -103,3 +103,36 @@ def test_status_frames_rates_and_content(buses):
     # 6 steps per electrical revolution: 4614 ERPM for 0.9 s (first frame at t=0)
     assert s5.tachometer == pytest.approx(6 * 4614 / 60 * 0.9, abs=2)
     assert all(f.is_extended_id and len(f.data) == 8 for f in frames)
+
+
+def test_the_lockstep_barrier_tells_the_new_command_from_the_one_before(buses):
+    """Property over random commands through the real codec: the device's output for the
+    command just sent passes the barrier (``command_reached`` at the device's quantum), and
+    the output for a previous command one wire step away or more never does (a whole quantum
+    of tolerance, as before, took the previous for it: the demo's runs then differed)."""
+    import numpy as np
+
+    from sim.twin_link import command_reached
+    from sim.types import Command
+
+    dev, host = buses
+    cfg = dev.cfg
+    rng = np.random.default_rng(11)
+
+    def hold(cmd: Command) -> Command:
+        send(host, c.set_rpm(23, cmd.speed_mps * cfg.erpm_per_mps))
+        send(host, c.set_servo(23, cfg.servo_gain * cmd.steering_rad + cfg.servo_offset))
+        dev.poll(0.0)
+        return dev.output(0.0)
+
+    for _ in range(200):
+        sent = Command(rng.uniform(-0.3, 0.3), rng.uniform(0.1, 2.0))
+        out = hold(sent)
+        q = dev.command_quantum()
+        assert command_reached(out, sent, q), (sent, out, q)
+        steps = rng.integers(1, 20, size=2) * rng.choice([-1, 1], size=2)
+        which = rng.integers(0, 2)  # the previous command differs in speed or in steering
+        prev = Command(sent.steering_rad + (steps[0] * q.steering_rad if which else 0.0),
+                       sent.speed_mps + (0.0 if which else steps[1] * q.speed_mps))
+        held = hold(prev)
+        assert held != out and not command_reached(held, sent, q), (sent, prev, held, q)
