@@ -74,6 +74,7 @@ class LearnerConfig:
     # export, parity and checkpoint writes in a spawned process (``onboard.learn.worker``);
     # False: in this thread, each piece in the slack (tests that call ``_swap`` directly)
     worker: bool = True
+    worker_nice: int = 10  # the worker's niceness, for the same reason as ``nice``
     # how long a piece of work waits for room in the loop's slack before it is put off
     slack_wait_s: float = 0.25
 
@@ -317,7 +318,7 @@ class Learner(threading.Thread):
         checkpoint folder's state."""
         from onboard.learn.worker import Init, SnapshotWorker
 
-        self.worker = spawned or SnapshotWorker()
+        self.worker = spawned or SnapshotWorker(nice=self.cfg.worker_nice)
         self.ready.clear()
         # sent with the first job (``_flush``), by the learner thread: a worker still booting
         # reads it only once booted, and the send waits for that

@@ -39,7 +39,10 @@ def feed(learner, n, rng):
 def test_the_learner_trains_swaps_checkpoints_and_resumes(tmp_path):
     swaps = []
     model = make_crossq(WIDTH, 0, LearnerConfig(learning_starts=64))
-    cfg = LearnerConfig(learning_starts=64, swap_every=40, checkpoint_s=0.5)
+    # not niced (the niceness has its own test): beside busy processes a niced learner and
+    # worker get a few per cent of a core
+    cfg = LearnerConfig(learning_starts=64, swap_every=40, checkpoint_s=0.5, nice=0,
+                        worker_nice=0)
     learner = Learner(model, WIDTH, tmp_path / "learner", lambda m, n: swaps.append(m), cfg)
     learner.start()
     rng = np.random.default_rng(0)
@@ -90,7 +93,7 @@ def test_a_stopped_learner_keeps_what_was_queued_before_the_stop(tmp_path):
     import json
 
     learner = Learner(make_crossq(WIDTH), WIDTH, tmp_path, lambda m, n: None,
-                      LearnerConfig(final_checkpoint_s=300))  # a bound for a loaded machine
+                      LearnerConfig(final_checkpoint_s=300, worker_nice=0))  # a loaded machine
     feed(learner, 7, np.random.default_rng(2))  # queued, nothing drained yet
     learner._halt.set()  # stopped before its loop runs once: only the final drain is left
     learner.start()

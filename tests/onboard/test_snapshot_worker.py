@@ -22,7 +22,9 @@ WIDTH = 6
 
 def learner_with_worker(tmp_path, rows: int = 80):
     swaps = []
-    cfg = LearnerConfig(learning_starts=16)
+    # not niced: these tests are about the jobs, and a niced worker beside busy processes gets
+    # a few per cent of a core (the loop-first niceness has its own test, test_learner.py)
+    cfg = LearnerConfig(learning_starts=16, worker_nice=0)
     learner = Learner(make_crossq(WIDTH, 0, cfg), WIDTH, tmp_path / "learner",
                       lambda s, f: swaps.append((s, f)), cfg)
     rng = np.random.default_rng(0)
