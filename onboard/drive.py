@@ -102,8 +102,10 @@ def cmd_drive(args: argparse.Namespace) -> int:
             teleop = loop.teleop = make_source(args.teleop, parts.vehicle,
                                                profile.vehicle.bridge_config().limits)
             loop.shadow = args.router is not None
-        budget = DrivingBudget(stop, loop, 60.0 * args.minutes if args.minutes else None)
-        if profile.is_twin and ports.lockstep:
+        lockstep = profile.is_twin and ports.lockstep
+        budget = DrivingBudget(stop, loop, 60.0 * args.minutes if args.minutes else None,
+                               ports.link.welcome.period_s if lockstep else None)
+        if lockstep:
             result = drive_episodes(loop, ports, profile.control.route, args, budget, out_dir)
         else:
             seconds = budget.seconds if budget.seconds is not None else args.seconds
@@ -136,14 +138,15 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
 class DrivingBudget:
     """``stop`` for the drive loops: Ctrl-C / SIGTERM, a teleop source's quit, or ``--minutes``
-    of driving: in a lockstep twin simulated time (one period per tick, as many episodes as it
-    takes, the last one cut where the budget ends), else the wall clock."""
+    of driving: in a lockstep twin (``lockstep_period_s``: its period) simulated time (one
+    period per tick, as many episodes as it takes, the last one cut where the budget ends),
+    else the wall clock."""
 
     def __init__(self, stop: threading.Event, loop, seconds: float | None,
-                 clock=time.monotonic) -> None:
+                 lockstep_period_s: float | None = None, clock=time.monotonic) -> None:
         self.stop, self.loop, self.seconds, self.clock = stop, loop, seconds, clock
-        self.lockstep = bool(getattr(loop.ports, "lockstep", False))
-        self.period_s = loop.ports.link.welcome.period_s if self.lockstep else 0.0
+        self.lockstep = lockstep_period_s is not None
+        self.period_s = lockstep_period_s or 0.0
         self.t0 = clock()
 
     @property

@@ -305,7 +305,7 @@ def test_the_driving_budget_ends_a_drive_on_minutes_quit_or_stop():
     rng = np.random.default_rng(2)
     for seconds in rng.uniform(0.05, 30.0, 50):
         loop, stop = Loop(LockstepPorts()), threading.Event()
-        budget = DrivingBudget(stop, loop, float(seconds))
+        budget = DrivingBudget(stop, loop, float(seconds), Welcome.period_s)
         while not budget.is_set():
             loop.counts["ticks"] += 1
         assert loop.counts["ticks"] == int(np.ceil(round(seconds / 0.05, 9)))
