@@ -39,24 +39,62 @@ def checkpoints(run: Path) -> list[tuple[int, Path, Path]]:
 
 def bundle_with(models: Path, model_zip: Path, norm_pkl: Path, folder: Path) -> Path:
     """A copy of ``models`` whose router is this checkpoint, at the bundle router's margin."""
+    target = folder / "bundle"
+    shutil.copytree(models, target, ignore=shutil.ignore_patterns("checkpoints"))
+    put_router(target, model_zip, norm_pkl, folder / "run", {"checkpoint": str(model_zip)})
+    return target
+
+
+def put_router(bundle: Path, model_zip: Path, norm_pkl: Path, work: Path,
+               training: dict) -> None:
+    """Install this checkpoint as ``bundle``'s router, with ``training`` as its record, at the
+    margin the bundle's router had (its input layout too: a checkpoint of a fine-tune)."""
     import pickle
 
     from offboard.ppo_finetune import finetune_ppo_class
-    from offboard.router_export import export_router, install_router
+    from offboard.router_export import ROUTER_MODEL, ROUTER_NORM, export_router, install_router
     from offboard.tune_router import write_margin
     from onboard.loop.routers import ObservationLayout, read_sidecar
 
-    target = folder / "bundle"
-    shutil.copytree(models, target, ignore=shutil.ignore_patterns("checkpoints"))
-    side = read_sidecar(models / "router.onnx")
+    side = read_sidecar(bundle / "router.onnx")
     layout = ObservationLayout.from_json(side["observation"])
     model = finetune_ppo_class().load(str(model_zip), device="cpu")
     vecnorm = pickle.loads(norm_pkl.read_bytes())
-    meta = {"training": {"checkpoint": str(model_zip)}}
-    onnx = export_router(model, vecnorm, layout, folder / "run" / "router.onnx", meta)
-    install_router(target, onnx, layout, meta)
-    write_margin(target, METHOD, side.get("decision") or {"cloud_logit_margin": 0.0})
-    return target
+    meta = {"training": training}
+    work.mkdir(parents=True, exist_ok=True)
+    onnx = export_router(model, vecnorm, layout, work / "router.onnx", meta)
+    shutil.copyfile(model_zip, work / ROUTER_MODEL)  # what verify-models' parity check loads
+    shutil.copyfile(norm_pkl, work / ROUTER_NORM)
+    install_router(bundle, onnx, layout, meta)
+    write_margin(bundle, METHOD, side.get("decision") or {"cloud_logit_margin": 0.0})
+
+
+def ship(doc: dict, steps: int, models: Path, run: Path) -> dict:
+    """Install the checkpoint at ``steps`` into ``models`` if, and only if, it beat the warm
+    start on this report's validation episodes: the paired 95 % interval of the ENS difference
+    above 0. Its training record: the run's recipe, the steps, and that comparison."""
+    found = {c["steps"]: c for c in doc.get("checkpoints", [])}
+    c = found.get(steps)
+    if c is None or "vs_warm_start" not in c:
+        raise ValueError(f"--install {steps}: no checkpoint at {steps} steps compared with the "
+                         f"warm start in this report (compared: "
+                         f"{sorted(k for k, v in found.items() if 'vs_warm_start' in v)})")
+    vs = c["vs_warm_start"]
+    if not vs["diff_ci95"][0] > 0:
+        raise ValueError(f"--install {steps}: not shipped: its paired ENS difference with the "
+                         f"warm start is {vs['diff']:+.2f}, 95 % interval [{vs['diff_ci95'][0]:+.2f}"
+                         f", {vs['diff_ci95'][1]:+.2f}] (it must lie above 0)")
+    recipe = json.loads((run / "train.json").read_text()) if (run / "train.json").is_file() \
+        else {}
+    before = json.loads((models / "router.json").read_text()).get("training")
+    training = {**recipe, "timesteps": steps, "checkpoint": c["checkpoint"],
+                "validation": {"split": doc["split"], "density": doc["density"],
+                               "episodes": vs["episodes"], "vs_warm_start": vs},
+                "warm_start_training": before}
+    zip_path = Path(c["checkpoint"])
+    norm = zip_path.parent / f"router_vecnormalize_{steps}_steps.pkl"
+    put_router(models, zip_path, norm, run / f"installed-{steps}", training)
+    return training
 
 
 def evaluate_router(models: Path, density: str, pairs, workers: int, progress: bool) -> dict:
@@ -215,6 +253,9 @@ def register(sub) -> None:
                         "run (when --before's evaluation has finished)")
     p.add_argument("--out", required=True, help="JSON kept as results come (rerun: resumes)")
     p.add_argument("--plot", default=None, metavar="FILE.png")
+    p.add_argument("--install", type=int, default=None, metavar="STEPS",
+                   help="install that checkpoint into --models, only if its paired ENS interval "
+                        "against the warm start lies above 0")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--no-progress", dest="progress", action="store_false")
     p.set_defaults(func=cmd_progress)
@@ -226,6 +267,10 @@ def cmd_progress(args: argparse.Namespace) -> int:
     if not (Path(args.run) / "checkpoints").is_dir():
         raise ValueError(f"--run {args.run}: no checkpoints/ folder (a train-router run)")
     doc = progress_report(args)
+    if args.install is not None:
+        ship(doc, args.install, Path(args.models), Path(args.run))
+        print(f"router-progress: installed the {args.install}-step checkpoint into "
+              f"{args.models} (router.onnx, router.json's training record)", file=sys.stderr)
     for c in doc["checkpoints"]:
         if "vs_warm_start" not in c:  # --later: compared on the next run
             print(f"{c['steps']:>7} steps  ENS {c['ENS']:6.2f}  SR {c['SR']:5.1f}  cloud "

@@ -45,3 +45,25 @@ def test_restrict_keeps_the_plans_episodes_and_refuses_a_row_missing_some():
     assert sorted((e["route"], e["seed"]) for e in kept["per_episode"]) == [("a", 1), ("c", 3)]
     with pytest.raises(ValueError, match="holds 1 of the 2"):
         restrict(row, [("a", 1), ("q", 7)])
+
+
+def test_install_ships_only_a_checkpoint_whose_interval_lies_above_zero(tmp_path):
+    """The ship rule: a checkpoint not compared, or whose paired ENS interval reaches 0, is
+    refused by name, and the bundle is left untouched."""
+    from offboard.router_progress import ship
+
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "router.json").write_text('{"training": {"algo": "imitation"}}')
+    before = _rows({("a", 1): (50.0, 0.0), ("b", 2): (60.0, 0.0), ("c", 3): (40.0, 0.0)})
+    mixed = _rows({("a", 1): (49.0, 0.0), ("b", 2): (64.0, 0.0), ("c", 3): (41.0, 0.0)})
+    doc = {"split": "validation", "density": "crowd", "checkpoints": [
+        {"steps": 100000, "checkpoint": str(tmp_path / "c.zip"),
+         "vs_warm_start": compare(mixed, before)},
+        {"steps": 80000, "checkpoint": str(tmp_path / "d.zip")}]}
+    with pytest.raises(ValueError, match=r"not shipped: .*interval \[-1\.00, \+4\.00\]"):
+        ship(doc, 100000, models, tmp_path)
+    with pytest.raises(ValueError, match=r"no checkpoint at 80000 steps compared .*\[100000\]"):
+        ship(doc, 80000, models, tmp_path)
+    assert (models / "router.json").read_text() == '{"training": {"algo": "imitation"}}'
+    assert sorted(p.name for p in models.iterdir()) == ["router.json"]
