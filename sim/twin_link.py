@@ -202,14 +202,16 @@ class TwinLinkServer:
 
     def _answer(self, msg) -> Welcome | Sensors | Error:
         try:
+            # a reset (a crowd's bodies: seconds on a busy machine) holds the world's own lock,
+            # not the device's: the idle pump keeps the device's heartbeats going meanwhile (a
+            # silent device was a lost link to the bridge, which then wanted a re-arm)
             if isinstance(msg, Hello):
                 if self.lockstep:  # a new agent finds the car at rest, whatever the last left
-                    with self._lock:
-                        self.world.start_over()
+                    self.world.start_over()
                 return self.world.welcome(self.lockstep)
             if isinstance(msg, Reset):
+                self.world.reset(msg.seed, msg.route, msg.pedestrians, msg.scenario)
                 with self._lock:
-                    self.world.reset(msg.seed, msg.route, msg.pedestrians, msg.scenario)
                     self._last_step = time.monotonic()
             elif isinstance(msg, Step):
                 if not self.lockstep:

@@ -251,3 +251,33 @@ def test_a_new_lockstep_session_finds_the_car_at_rest(rig):
     rig.ports = TwinPorts(TwinLink(rig.link_server.address))  # the next one says Hello
     assert rig.world.state.speed_mps == 0.0
     assert rig.ports.link.latest().k == 0
+
+
+def test_the_device_keeps_talking_while_the_world_resets(rig):
+    """A reset that takes long (a crowd on a busy machine took over the bridge's 3 s heartbeat
+    timeout) must not silence the device: the bridge would call the link lost."""
+    resetting, release = threading.Event(), threading.Event()
+    reset = rig.world.reset
+
+    def slow_reset(*args, **kwargs):
+        resetting.set()
+        release.wait(EVENT_WAIT_S)
+        return reset(*args, **kwargs)
+
+    rig.world.reset = slow_reset
+    published = []
+    publish = rig.rover.publish
+    rig.rover.publish = lambda now_s, state: (published.append(now_s), publish(now_s, state))[1]
+    done = threading.Thread(target=rig.ports.reset, args=(0, "test_straight"), daemon=True)
+    done.start()
+    try:
+        assert resetting.wait(EVENT_WAIT_S)
+        n = len(published)
+        deadline = time.monotonic() + EVENT_WAIT_S
+        while len(published) < n + 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(published) >= n + 3, "the device fell silent during the reset"
+    finally:
+        release.set()
+        done.join(EVENT_WAIT_S)
+    assert rig.vehicle.telemetry().link_ok
