@@ -58,8 +58,11 @@ def test_route_segment_telemetry_matches_twin_truth(vesc, bridge):
         v.command(math.atan(2 * 0.325 * math.sin(alpha)), 1.0)
         tel = v.telemetry()
         assert tel.link_ok and tel.pose is None and tel.t - tel.speed_t < 0.25  # fresh enough
-        recent = [s for _, _, s in list(rig.log)[-10:]]
-        assert min(abs(s.speed_mps - tel.speed_mps) for s in recent) < 1e-3  # ERPM resolution
+        # one of the twin's states, to the ERPM's resolution (the twin publishes a state before
+        # its log holds it: the newest may be logged a moment later)
+        assert wait_for(lambda speed=tel.speed_mps: min(abs(s.speed_mps - speed)
+                                                        for _, _, s in list(rig.log)[-10:])
+                        < 1e-3, 5.0)
         assert tel.battery_V == pytest.approx(8.0)
         checked += 1
         time.sleep(0.05)

@@ -33,6 +33,15 @@ def _pursuit(pose, line, lookahead=1.0, wheelbase=0.325):
     return math.atan(2 * wheelbase * math.sin(alpha) / lookahead), proj.distance
 
 
+def _gap(state, pose) -> float:
+    return math.hypot(state.pose.x - pose.x, state.pose.y - pose.y)
+
+
+def _nearest(rig, pose):
+    """The twin state among the newest 40 nearest to ``pose``."""
+    return min((s for _, _, s in list(rig.log)[-40:]), key=lambda s: _gap(s, pose))
+
+
 def test_route_segment_telemetry_matches_twin_truth(rover, bridge):
     route = load_routes("train")[0]
     twin = WorldTwin(route, seed=0, pedestrians=0)
@@ -50,10 +59,10 @@ def test_route_segment_telemetry_matches_twin_truth(rover, bridge):
         steer, dev = _pursuit(tel.pose, route.line)
         max_dev = max(max_dev, dev)
         v.command(steer, 1.0)
-        # the telemetry is one of the states the twin produced (float32 on the wire)
-        truths = [s for _, _, s in list(rig.log)[-40:]]
-        best = min(truths, key=lambda s: math.hypot(s.pose.x - tel.pose.x, s.pose.y - tel.pose.y))
-        assert math.hypot(best.pose.x - tel.pose.x, best.pose.y - tel.pose.y) < 1e-3
+        # the telemetry is one of the states the twin produced (float32 on the wire); the twin
+        # publishes a state before its log holds it, so the newest may be logged a moment later
+        assert wait_for(lambda pose=tel.pose: _gap(_nearest(rig, pose), pose) < 1e-3, 5.0)
+        best = _nearest(rig, tel.pose)
         # yaw comes from ATTITUDE, which may be one publish apart from LOCAL_POSITION_NED
         assert abs(math.remainder(best.pose.yaw - tel.pose.yaw, math.tau)) < 0.02
         assert tel.speed_mps == pytest.approx(best.speed_mps, abs=2e-3)
