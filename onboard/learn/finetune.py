@@ -20,8 +20,9 @@ On the twin (lockstep), ``ens_before`` and ``ens_after`` are measured by this co
 same held-out episodes (seeds 90000 + i, exploration and learning off); between them it
 fine-tunes for ``--minutes`` of wall-clock time on other episodes, paced at ``--rate`` Hz (the
 car's rate, so the loop's jitter is measured as on the car). The minutes count from when the
-learner can swap routers (``TrainingClock``: its snapshot worker has booted). On a car there are no episodes to
-replay: it fine-tunes for ``--minutes`` at the profile's rate and reports the running reward.
+learner can swap routers (``TrainingClock``: its snapshot worker has booted). On a car there
+are no episodes to replay: it fine-tunes for ``--minutes`` at the profile's rate and reports
+the running reward.
 
 ``--json`` prints ``{"ens_before", "ens_after", "steps", "updates", "swaps", "reverts",
 "wall_s"}`` and more: updates/s, the learner's last losses, and the training loop's schedule

@@ -46,6 +46,7 @@ import numpy as np
 
 from onboard.learn.actor import SessionModel, _SpacesEnv
 from onboard.learn.checkpoint import CheckpointError
+from onboard.learn.worker import WORKER_NICE
 
 NET_ARCH = {"pi": [64, 64], "qf": [256, 256]}
 MODEL_FILE, BUFFER_FILE, MARK_FILE = "crossq.zip", "replay.pkl", "checkpoint.json"
@@ -74,7 +75,7 @@ class LearnerConfig:
     # export, parity and checkpoint writes in a spawned process (``onboard.learn.worker``);
     # False: in this thread, each piece in the slack (tests that call ``_swap`` directly)
     worker: bool = True
-    worker_nice: int = 10  # the worker's niceness, for the same reason as ``nice``
+    worker_nice: int = WORKER_NICE  # the snapshot worker's, for the same reason as ``nice``
     # how long a piece of work waits for room in the loop's slack before it is put off
     slack_wait_s: float = 0.25
 

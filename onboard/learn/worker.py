@@ -31,6 +31,8 @@ import numpy as np
 
 from onboard.learn.checkpoint import Rows
 
+WORKER_NICE = 10  # the worker's niceness: a core it shares serves the loop first
+
 
 class WorkerDied(RuntimeError):
     """The snapshot worker process is gone: no more exports or checkpoints this run."""
@@ -189,7 +191,7 @@ class SnapshotWorker:
     before the car is armed and hands it its ``Init`` later (``send_init``: the worker is then
     waiting for it, and a send returns at once)."""
 
-    def __init__(self, init: Init | None = None, nice: int = 10) -> None:
+    def __init__(self, init: Init | None = None, nice: int = WORKER_NICE) -> None:
         ctx = multiprocessing.get_context("spawn")
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=serve, args=(child, os.getpid(), nice),

@@ -33,9 +33,10 @@ class Device(Protocol):
         """Send whatever telemetry is due, computed from the twin's ground truth."""
 
     def command_quantum(self) -> Command:
-        """The resolution of the command the device holds now, as its wire carries it (the
-        steering and speed one step of the encoded value is worth; 0 where the speed output
-        is the car's own dynamics, not the command): the lockstep barrier's exactness."""
+        """The resolution of the command the device holds now, as its wire carries it (what
+        one step of the encoded steering and speed is worth): the lockstep barrier's exactness.
+        ``inf`` where the output is not the command (the car's own dynamics: not compared);
+        0 where only the exact value will do."""
 
     def close(self) -> None:
         """Release the socket or bus."""

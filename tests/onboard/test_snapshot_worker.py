@@ -173,3 +173,38 @@ def test_the_last_checkpoint_is_not_held_up_by_an_export_in_flight(tmp_path):
         assert Learner.resume(tmp_path / "learner", WIDTH).replay_buffer.size() == 80
     finally:
         learner.worker.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-process niceness")
+@pytest.mark.parametrize("nice", [0, 6])
+def test_the_worker_runs_at_the_configured_niceness(tmp_path, nice):
+    """``LearnerConfig.worker_nice`` reaches the spawned worker (it renices itself on boot)."""
+    cfg = LearnerConfig(worker_nice=nice)
+    learner = Learner(make_crossq(WIDTH, 0, cfg), WIDTH, tmp_path, lambda s, f: None, cfg)
+    learner.start_worker()
+    try:
+        mine, pid = os.getpriority(os.PRIO_PROCESS, 0), learner.worker.proc.pid
+        want = min(mine + nice, 19)
+        deadline = time.monotonic() + 60
+        while os.getpriority(os.PRIO_PROCESS, pid) != want and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert os.getpriority(os.PRIO_PROCESS, pid) == want
+    finally:
+        learner.worker.close()
+
+
+def test_the_last_checkpoints_wait_is_the_configured_one(tmp_path):
+    """``LearnerConfig.final_checkpoint_s`` bounds the run end's wait, and says so when hit."""
+    cfg = LearnerConfig(learning_starts=16, worker_nice=0, final_checkpoint_s=0.0)
+    learner = Learner(make_crossq(WIDTH, 0, cfg), WIDTH, tmp_path / "learner",
+                      lambda s, f: None, cfg)
+    x = np.zeros(WIDTH, np.float32)
+    learner.offer(x, 0.1, 0.0, x, False, False)
+    learner._drain()
+    learner.start_worker()
+    try:
+        learner._flush()
+        learner.final_checkpoint()
+        assert learner.stats.error == "the last checkpoint did not finish within 0 s"
+    finally:
+        learner.worker.close()
