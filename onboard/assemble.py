@@ -77,7 +77,8 @@ def assemble(profile: Profile) -> Assembly:
 
 def agent_from_profile(profile: Profile) -> Agent:
     """Local head, router, cloud client and supervisor, as [models], [router], [cloud] and
-    [safety] say. Decision and wait times are measured on the wall clock: real processes run."""
+    [safety] say. Decision times are measured on the wall clock: real processes run. The cloud's
+    waits are too, except on the lockstep twin, where they are simulated time (LockstepCloud)."""
     m, r, cl = profile.models, profile.router, profile.cloud
     bundle = load_bundle(m.bundle)
     router = make_router(r.kind, period=r.period, lidar_threshold_m=r.lidar_threshold_m,
@@ -85,21 +86,29 @@ def agent_from_profile(profile: Profile) -> Agent:
                          onnx_file=r.onnx)
     cloud = cloud_from_profile(profile, bundle) if r.kind != "local" else None
     config = AgentConfig(mode=cl.mode, deadline_s=cl.deadline_s, history=r.history,
-                         measure_time=True)
+                         measure_time=True, modelled_waits=lockstep_twin(profile))
     return Agent(bundle, router, cloud, supervisor_from_profile(profile), config, m.providers,
                  m.threads)
 
 
+def lockstep_twin(profile: Profile) -> bool:
+    """The car drives the twin one period per tick: its world stands still between ticks."""
+    return profile.is_twin and profile.twin.lockstep
+
+
 def cloud_from_profile(profile: Profile, bundle: Bundle, seed: int = 0):
-    """The v2 gRPC client of [cloud]; one warning if the server is not answering yet."""
+    """The v2 gRPC client of [cloud]; one warning if the server is not answering yet. On the
+    lockstep twin the client's replies are timed in simulated time (``LockstepCloud``), with
+    [cloud] latency emulated there; otherwise the latency is emulated on the wall clock."""
     import math
 
     from onboard.cloud.client import CloudClient
-    from onboard.cloud.link import GOAL_BYTES
+    from onboard.cloud.link import GOAL_BYTES, LockstepCloud
     from onboard.cloud.netem import NetworkEmulator
 
     cl = profile.cloud
-    emulate = None if cl.latency == "none" else NetworkEmulator(cl.latency, seed)
+    lockstep = lockstep_twin(profile)
+    emulate = None if cl.latency == "none" or lockstep else NetworkEmulator(cl.latency, seed)
     itemsize = 2 if cl.payload == "fp16" else 4
     client = CloudClient(cl.address, fp16=cl.payload == "fp16", token_file=cl.token_file,
                          tls=cl.tls, tls_ca=cl.tls_ca, default_deadline_s=cl.deadline_s,
@@ -110,7 +119,7 @@ def cloud_from_profile(profile: Profile, bundle: Bundle, seed: int = 0):
         print(f"warning: cloud server {cl.address} is not answering; driving on the local "
               "policy until it does (start it with `python -m offboard serve`)",
               file=sys.stderr, flush=True)
-    return client
+    return LockstepCloud(client, cl.latency, seed) if lockstep else client
 
 
 def supervisor_from_profile(profile: Profile) -> SafetySupervisor | None:

@@ -224,7 +224,7 @@ def drive_episodes(loop, ports, route: str | None, args, stop: DrivingBudget, ou
         if stop.is_set():
             break
     write_trajectories(out_dir / "trajectories.json", outcomes, welcome.route_set, pedestrians)
-    result = summarize_outcomes(outcomes, "wall clock")
+    result = summarize_outcomes(outcomes, "lockstep")
     result["loop"] = loop_figures(loop)
     result["config"] = {"routes": welcome.route_set, "pedestrians": pedestrians,
                         "seed": args.seed, "episodes": len(outcomes)}
@@ -265,7 +265,7 @@ def print_result(result: dict, router: str, out_dir: Path) -> None:
     from onboard.score.report import format_table
 
     if "summary" in result:
-        print(format_table({f"agent {router}": result["summary"]}, "wall clock"))
+        print(format_table({f"agent {router}": result["summary"]}, "lockstep"))
         print(f"barrier timeouts: {result['summary']['barrier_timeouts']}")
     else:
         run, loop = result["run"], result["loop"]

@@ -4,7 +4,9 @@ Three kinds of process, as on a real deployment: the offboard cloud server (``of
 the twin as an ArduPilot Rover on MAVLink or a VESC on CAN (``sim serve``, lockstep, with its
 sensor link), and the car's own agent (``onboard drive --profile twin.toml``), run once per
 router. The twin profile is written into the run folder, so any run can be repeated by hand.
-It prints a paper-style table (FPS measured on the wall clock: real processes ran) and writes
+It prints a paper-style table (FPS measured on the wall clock: real processes ran; energy and the
+cloud's delay in the lockstep twin's simulated time, so the same models give the same table on
+any machine at any load) and writes
 runs/<stamp>/ with each router's MCAP, summary and trajectories, a combined summary.json (each
 router's entry has its lockstep ``barrier_timeouts``) and a PNG of the trajectories coloured by
 local/cloud decisions. Ctrl-C stops everything cleanly.
@@ -196,7 +198,7 @@ def write_results(out: Path, results: dict[str, dict], args: argparse.Namespace)
                     "supervisor": not args.no_supervisor}},
         indent=1))
     print(format_table({f"UniLCD agent, {r} router": v["summary"] for r, v in results.items()},
-                       "wall clock"))
+                       "lockstep"))
     timeouts = {r: v["summary"]["barrier_timeouts"] for r, v in results.items()}
     print(f"lockstep barrier timeouts: {timeouts}")
     plot_routers(out, list(results))

@@ -211,6 +211,7 @@ class CloudClient:
         self._got: Reply | None = None  # the last reply handed to the agent
         self._seq = 0
         self._newest = 0
+        self._lost = 0  # the newest request whose reply the emulation dropped
         self._in_flight: dict[int, _InFlight] = {}
         self._replies: deque[Reply] = deque()
         self._channel = self._make_channel(max_backoff_s, self.tls, tls_ca, tls_server_name)
@@ -266,7 +267,10 @@ class CloudClient:
 
     def wait_reply(self, seq: int, timeout_s: float) -> Reply | None:
         """The reply to request ``seq`` if it arrives within ``timeout_s``; sleeps until it
-        does (woken by its arrival or by the emulation's release time), never spins."""
+        does (woken by its arrival or by the emulation's release time), never spins. Returns
+        None at once when no reply can come: the request was never sent (throttled, refused,
+        circuit open) or its RPC failed. A reply the emulation loses is waited for, as a car
+        waits for a packet it cannot know is lost."""
         deadline = self._clock() + max(timeout_s, 0.0)
         with self._arrival:
             while True:
@@ -274,7 +278,7 @@ class CloudClient:
                 if reply is not None and reply.seq == seq:
                     return reply
                 now = self._clock()
-                if now >= deadline or seq != self._newest:
+                if now >= deadline or seq != self._newest or not self._awaiting(seq):
                     return None
                 wake = min([deadline] + [h.ready_t for h in self._held[:1]])
                 self._arrival.wait(max(wake - now, 0.0))
@@ -436,8 +440,14 @@ class CloudClient:
         self.last_request_bytes = nbytes
         return nbytes
 
+    def _awaiting(self, seq: int) -> bool:
+        """Whether a reply to ``seq`` may still arrive (called under the lock)."""
+        return (seq in self._in_flight or seq == self._lost
+                or any(h.reply.seq == seq for h in self._held))
+
     def _on_done(self, seq: int, call) -> None:
         with self._lock:
+            self._arrival.notify_all()  # a waiter rechecks whether its reply can still come
             entry = self._in_flight.pop(seq, None)
             if entry is None:
                 return
@@ -470,6 +480,7 @@ class CloudClient:
             delay = self.emulate.delay(reply.bytes_sent)
             if delay is None:
                 self.stats.emulated_lost += 1
+                self._lost = reply.seq
                 return
             ready = reply.recv_t + delay
             heapq.heappush(self._held, _Held(ready, replace(reply, recv_t=ready)))

@@ -49,6 +49,10 @@ class AgentConfig:
     blocking_timeout_s: float = 2.0
     history: int = 4
     measure_time: bool = False  # decision and wait times from the wall clock, not the model
+    # the cloud's waits as the link times them (its latency, or the deadline on a miss) even
+    # when measure_time: the lockstep twin, whose world stands still while the car waits, books
+    # energy in simulated time and keeps only FPS on the wall clock
+    modelled_waits: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -231,19 +235,22 @@ class Agent:
         action = self.cloud.reply(seq, 0.0, wait_for)
         timings["cloud"] = time.perf_counter() - t3
         measured = timings["cloud"] if self.cfg.measure_time else None
+        booked = None if self.cfg.modelled_waits else measured
         if action is None and self.cfg.mode == "blocking":  # the wait is booked on arrival
             self._waiting = (seq, t, a_local)
             return self._hold(scan, speed_mps, timings, local_s, 0.0, request=True)
         if action is None:
             self.counters.fallbacks += 1
-            wait = wait_for if measured is None else measured
+            wait = wait_for if booked is None else booked
             self.network.missed(wait)
             return self._finish(a_local, "fallback", a_local, scan, speed_mps, timings,
-                                local_s + wait, request=True, wait_s=wait)
+                                local_s + (wait if measured is None else measured),
+                                request=True, wait_s=wait)
         rtt = self.cloud.latency(seq) or 0.0
         self.network.replied(rtt)
-        wait = rtt if measured is None else measured
-        return self._finish(action, "cloud", a_local, scan, speed_mps, timings, local_s + wait,
+        wait = rtt if booked is None else booked
+        return self._finish(action, "cloud", a_local, scan, speed_mps, timings,
+                            local_s + (wait if measured is None else measured),
                             request=True, wait_s=wait)
 
     def _poll_blocking(self, t, scan, speed_mps, timings) -> TickOutput | None:

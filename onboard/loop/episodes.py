@@ -241,8 +241,8 @@ def run_episode(ports: EpisodePorts, driver: Driver, route: str, seed: int,
 
 
 def summarize_outcomes(outcomes: Sequence[EpisodeOutcome], timing: str) -> dict:
-    """summary.json's content; ``timing`` says how FPS was obtained ("wall clock" or
-    "modelled")."""
+    """summary.json's content; ``timing`` says how FPS and energy were obtained (a key of
+    onboard.score.report.TIMING)."""
     summary = {k: round(v, 6) if isinstance(v, float) else v
                for k, v in summarize([o.stats for o in outcomes]).items()}
     summary["barrier_timeouts"] = sum(o.barrier_timeouts for o in outcomes)

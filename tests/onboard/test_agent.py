@@ -125,3 +125,32 @@ def test_the_router_sees_the_stall_clock_the_agent_keeps(bundle):
     np.testing.assert_allclose(agent.observe(3.0, FRAME, GOAL, None).stall, [0.3, 0.875])
     agent.reset()
     np.testing.assert_array_equal(agent.observe(4.0, FRAME, GOAL, None).stall, [0.0, 0.0])
+
+
+class SlowLink(EmulatedCloud):
+    """An in-process cloud whose answer takes ``real_s`` of wall clock to come back, whatever
+    the network model says (a loaded machine, a slow real server)."""
+
+    real_s = 0.06
+
+    def reply(self, seq, elapsed_s, wait_s):
+        import time
+
+        time.sleep(self.real_s)
+        return super().reply(seq, elapsed_s, wait_s)
+
+
+@pytest.mark.parametrize("latency,source", [("const:0.01", "cloud"), ("const:0.1", "fallback")])
+def test_modelled_waits_book_the_links_time_and_fps_the_wall_clock(bundle, latency, source):
+    cloud = SlowLink(OnnxModel.load(bundle.model("cloud_head")), network=latency)
+    booked = {}
+    for modelled in (False, True):
+        agent = Agent(bundle, CloudRouter(), cloud, None,
+                      AgentConfig(deadline_s=0.03, history=3, measure_time=True,
+                                  modelled_waits=modelled))
+        out = agent.tick(0.0, FRAME, GOAL, None, 0.0)
+        assert out.source == source
+        assert out.decision_s >= SlowLink.real_s  # FPS stays on the wall clock either way
+        booked[modelled] = out.wait_s
+    assert booked[False] >= SlowLink.real_s  # the car's own: what it waited
+    assert booked[True] == pytest.approx(0.01 if source == "cloud" else 0.03)  # the link's

@@ -223,3 +223,29 @@ def test_twin_link_is_where_the_ports_connect(exported_bundle):
     parts = assemble(profile_from_dict(data))
     with pytest.raises(LinkError, match="127.0.0.1:9"):
         parts.open_ports()
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_the_lockstep_twin_times_the_cloud_in_simulated_time(exported_bundle, plain_server,
+                                                             lockstep):
+    from onboard.assemble import agent_from_profile
+    from onboard.cloud.client import CloudClient
+    from onboard.cloud.link import LockstepCloud
+    from onboard.profile import twin_profile_data
+
+    data = twin_profile_data(link="127.0.0.1:9", lockstep=lockstep)
+    data["models"] = {"bundle": str(exported_bundle)}
+    data["router"] = {"kind": "cloud"}
+    data["cloud"] = {"address": plain_server.address, "deadline_ms": 100,
+                     "latency": "const:0.02"}
+    agent = agent_from_profile(profile_from_dict(data))
+    assert isinstance(agent.cloud, LockstepCloud if lockstep else CloudClient)
+    assert agent.cfg.measure_time and agent.cfg.modelled_waits == lockstep
+    waits = [agent.tick(0.05 * k, FRAME, np.array([2.0, 0.0], np.float32), None, 1.0)
+             for k in range(3)]
+    assert [w.source for w in waits] == ["cloud"] * 3
+    if lockstep:  # the emulated 20 ms exactly; FPS still counts the real wait
+        assert [w.wait_s for w in waits] == [0.02] * 3
+        assert all(w.decision_s > 0.0 for w in waits)
+    else:  # the wall clock: the held-back reply plus the real round trip
+        assert all(w.wait_s > 0.02 for w in waits)

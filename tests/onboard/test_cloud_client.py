@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import socket
+import threading
 import time
 
 import numpy as np
@@ -11,6 +13,7 @@ from offboard.serving.server import load_models
 from offboard.serving.synthetic import make_synthetic_bundle
 from offboard.serving.tls import make_self_signed
 from onboard.cloud.client import CircuitBreaker, CloudClient
+from onboard.cloud.link import LockstepCloud
 from onboard.cloud.netem import NetworkEmulator
 from onboard.cloud.tokens import read_tokens
 from tests.offboard.serving.helpers import start_server
@@ -268,3 +271,98 @@ def test_a_token_is_never_sent_in_the_clear_to_another_host(tmp_path):
         CloudClient("10.1.2.3:8001", token_file=tmp_path / "token")
     CloudClient("127.0.0.1:8001", token_file=tmp_path / "token").close()  # loopback is fine
     CloudClient("10.1.2.3:8001", token_file=tmp_path / "token", tls=True).close()
+
+
+def waiter(client, seq, timeout_s=600.0):
+    """wait_reply on a thread: (done event, result list), so a wrong wait fails, not hangs."""
+    done, got = threading.Event(), []
+
+    def wait():
+        got.append(client.wait_reply(seq, timeout_s))
+        done.set()
+
+    threading.Thread(target=wait, daemon=True).start()
+    return done, got
+
+
+def test_wait_reply_gives_up_at_once_when_no_reply_can_come(clients):
+    with socket.socket() as s:  # a port nothing listens on: the RPC fails, and says so
+        s.bind(("127.0.0.1", 0))
+        dead = f"127.0.0.1:{s.getsockname()[1]}"
+    c = clients(dead)
+    done, got = waiter(c, c.submit(EMB, GOAL, deadline_s=600.0))
+    assert done.wait(120) and got == [None]  # not the 600 s asked
+    assert c.stats.failed + c.stats.timeouts >= 1
+    throttled = clients(dead, max_in_flight=0)  # never sent at all
+    done, got = waiter(throttled, throttled.submit(EMB, GOAL, deadline_s=600.0))
+    assert done.wait(120) and got == [None] and throttled.stats.throttled == 1
+
+
+def test_a_reply_the_emulation_loses_is_waited_for(servers, clients):
+    server = servers()
+    c = clients(server.address, emulate=NetworkEmulator("const:0.0,loss=0.999", 0))
+    done, _ = waiter(c, c.submit(EMB, GOAL, deadline_s=60.0))
+    assert wait_for(lambda: c.stats.emulated_lost == 1, 60.0)
+    assert not done.wait(0.3)  # a car cannot know its packet is lost: it waits
+    c.submit(EMB, GOAL, deadline_s=60.0)  # a newer request ends the wait
+    assert done.wait(60)
+
+
+class ScriptedClient:
+    """A real client's side as LockstepCloud sees it: each request's real answer (or None),
+    and the wall-clock waits it was asked for."""
+
+    payload, bytes_per_request = "embedding", 1160
+
+    def __init__(self, answers):
+        self.answers, self.seq, self.waits, self.resets = list(answers), 0, [], 0
+
+    def request(self, t, x, goal, deadline_s):
+        self.seq += 1
+        return self.seq
+
+    def reply(self, seq, elapsed_s, wait_s):
+        self.waits.append(wait_s)
+        return self.answers[seq - 1]
+
+    def reset(self, seed=None):
+        self.resets += 1
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_lockstep_replies_follow_the_modelled_delay_whatever_the_wall_clock(seed):
+    rng = np.random.default_rng(seed)
+    n = 60
+    answers = [None if rng.random() < 0.2 else rng.uniform(-1, 1, 2) for _ in range(n)]
+    spec = "gaussian:0.04,0.0004,loss=0.1"
+    link = LockstepCloud(ScriptedClient(answers), spec, seed=0, answer_timeout_s=7.0)
+    link.reset(seed)
+    model = NetworkEmulator(spec, seed)  # the same draws, one per request
+    carried = 0
+    for k in range(n):
+        delay = model.delay(1160)
+        carried += delay is not None
+        seq = link.request(0.05 * k, EMB, GOAL, 0.05)
+        elapsed, wait = rng.choice([0.0, 0.05, 0.1]), rng.uniform(0.0, 0.08)
+        got = link.reply(seq, elapsed, wait)
+        in_time = delay is not None and answers[k] is not None and delay <= elapsed + wait
+        assert (got is not None) == in_time
+        if in_time:
+            np.testing.assert_array_equal(got, answers[k])
+        assert link.latency(seq) == delay
+        assert link.reply(seq, 10.0, 0.0) is (answers[k] if delay is not None else None)
+    # each real answer the model does not lose is fetched once, on its own wall-clock bound
+    assert link.client.waits == [7.0] * carried
+
+
+def test_a_slow_real_server_changes_nothing_in_lockstep(servers, clients, models):
+    server = servers(slow_s=0.3, max_batch=1)  # 6x the car's 50 ms period, every answer
+    wall = clients(server.address)
+    assert wall.reply(wall.request(0.0, EMB, GOAL, 0.05), 0.0, 0.05) is None  # late
+    link = LockstepCloud(clients(server.address), "none", 0)
+    for _ in range(3):
+        seq = link.request(0.0, EMB, GOAL, 0.05)
+        np.testing.assert_allclose(link.reply(seq, 0.0, 0.05), expected(models), atol=1e-5)
+        assert link.latency(seq) == 0.0  # what the wait costs, in simulated time
+    late = LockstepCloud(clients(server.address), "const:0.08", 0)
+    assert late.reply(late.request(0.0, EMB, GOAL, 0.05), 0.0, 0.05) is None  # the model's

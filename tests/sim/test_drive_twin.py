@@ -58,7 +58,7 @@ def test_the_cars_loop_through_the_buses_matches_sim_run(twin, exported_bundle, 
         assert ep["NS"] == pytest.approx(ref["NS"], abs=0.5), (ep, ref)
         assert abs(ep["steps"] - ref["steps"]) <= max(2, 0.01 * ref["steps"]), (ep, ref)
     assert got["summary"]["barrier_timeouts"] == 0
-    assert got["summary"]["timing"] == "wall clock" and got["config"]["vehicle"] == (
+    assert got["summary"]["timing"] == "lockstep" and got["config"]["vehicle"] == (
         "mavlink" if vehicle == "mavlink" else "can")
     run = tmp_path / vehicle
     assert (run / "summary.json").is_file() and (run / "trajectories.json").is_file()
