@@ -160,7 +160,7 @@ class RouterEnv(gym.Env):
             self.cfg.reward, s.progress.deviation_m, s.truth.speed_mps,
             self.loop.energy_J, self.max_step_J,
             out.command.steering_rad / self.bundle.steering_max_rad, out.command.speed_mps,
-            s.reason == "collision")
+            s.reason == "collision", reached_goal=s.reason == "goal")
         terminated = s.done and s.reason != "timeout"
         truncated = s.reason == "timeout"
         info = {"source": out.source, "reward_terms": terms.as_dict(), **self._episode}

@@ -31,6 +31,13 @@ Decisions, documented (the paper leaves them open; notes/unilcd.md has the offic
   m_e with a long idle wait, would otherwise make the fourth root undefined).
 - The additive "standard reward" ablation: r = a_g r_geo + a_s r_speed + a_e r_energy
   - a_c r_collision with (a_g, a_s, a_e, a_c) = (0.4, 0.3, 0.3, 10): equal scale to the paper's.
+- The "paper-goal" variant (docs/router.md): the paper's reward plus ``GOAL_BONUS`` on the step
+  that reaches the goal. The paper's reward pays only while driving: reaching the goal ends the
+  payments (terminated, no value after it), while a car still short of the goal at the time limit
+  is truncated and its critic counts on more reward to come. Arriving is then worth less than
+  lingering on the route. The bonus is the discounted value of the best reward (1 per step)
+  forever, 1 / (1 - gamma) with the router's gamma 0.99, so no way of staying on the road pays
+  more than arriving.
 
 Both the twin (privileged terms) and the car (terms from its own LiDAR and odometry) call these
 functions, so twin training and on-car fine-tuning optimise the same thing.
@@ -46,7 +53,8 @@ EPS = 0.97  # the paper's saturation threshold
 ALPHA = 0.25
 COLLISION_PENALTY = 10.0
 ADDITIVE_WEIGHTS = (0.4, 0.3, 0.3, 10.0)  # geo, speed, energy, collision
-REWARDS = ("paper", "additive")
+GOAL_BONUS = 100.0  # 1 / (1 - 0.99): offboard.train_router's gamma (a test ties them)
+REWARDS = ("paper", "additive", "paper-goal")
 
 
 ENERGY_CAPS = ("period", "step")  # readings of m_e a router can be trained with (period: default)
@@ -92,12 +100,15 @@ def terms(d_geo_m: float, speed_mps: float, energy_J: float, max_energy_J: float
 
 def step_reward(kind: str, d_geo_m: float, speed_mps: float, energy_J: float,
                 max_energy_J: float, steering_norm: float, command_speed_mps: float,
-                collided: bool) -> RewardTerms:
-    """The reward ``kind`` ("paper" or "additive") of one step, with its terms."""
+                collided: bool, *, reached_goal: bool = False) -> RewardTerms:
+    """The reward ``kind`` (one of REWARDS) of one step, with its terms; ``reached_goal`` is
+    read by "paper-goal" alone."""
     geo, speed, energy, action, collision = terms(d_geo_m, speed_mps, energy_J, max_energy_J,
                                                   steering_norm, command_speed_mps, collided)
-    if kind == "paper":
+    if kind in ("paper", "paper-goal"):
         r = (geo * speed * energy * action) ** ALPHA - collision
+        if kind == "paper-goal" and reached_goal:
+            r += GOAL_BONUS
     elif kind == "additive":
         a_g, a_s, a_e, a_c = ADDITIVE_WEIGHTS
         r = a_g * geo + a_s * speed + a_e * energy - (a_c if collided else 0.0)

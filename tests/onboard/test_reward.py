@@ -2,6 +2,8 @@
 
 import math
 
+import numpy as np
+
 import pytest
 
 from onboard.learn.reward import COLLISION_PENALTY, step_reward, terms
@@ -67,3 +69,34 @@ def test_the_reward_energy_cap_is_a_cloud_step_waiting_out_its_period():
     late = step_reward("paper", 0.0, 1.0, e.step_J(True, EMBEDDING_BYTES_FP16) + e.wait_J(0.05),
                        cap, 0.0, 0.5, False)
     assert late.energy == pytest.approx(0.0, abs=1e-12)  # waiting the whole period earns nothing
+
+
+def test_paper_goal_is_the_paper_reward_plus_the_bonus_on_arrival():
+    from onboard.learn.reward import GOAL_BONUS
+
+    args = (0.3, 1.2, 0.15, 1.65, 0.1, 1.2, False)
+    paper, goal = step_reward("paper", *args), step_reward("paper-goal", *args)
+    assert goal == paper  # no bonus on the way
+    assert step_reward("paper", *args, reached_goal=True) == paper  # the paper's ignores it
+    arrived = step_reward("paper-goal", *args, reached_goal=True)
+    assert arrived.reward == pytest.approx(paper.reward + GOAL_BONUS)
+
+
+def test_the_goal_bonus_makes_arriving_worth_more_than_lingering():
+    """With the paper's reward, a car that arrives after n steps earns less (discounted, as PPO
+    counts it) than one that keeps driving on at the best reward and is truncated: the
+    critic bootstraps the truncated one. The bonus is what continuing forever at 1 is worth."""
+    from offboard.train_router import PPO_PARAMS
+    from onboard.learn.reward import GOAL_BONUS
+
+    gamma = PPO_PARAMS["gamma"]
+    assert GOAL_BONUS == pytest.approx(1.0 / (1.0 - gamma))
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        n = int(rng.integers(1, 800))
+        way = rng.uniform(0, 1, n)  # the same road to the goal for both
+        shared = float(np.sum(way * gamma ** np.arange(n)))
+        linger_best = shared + gamma ** n / (1 - gamma)  # reward 1 every step from then on
+        paper_arrival = shared + gamma ** n * rng.uniform(0, 1)
+        goal_arrival = paper_arrival + gamma ** n * GOAL_BONUS
+        assert paper_arrival < linger_best <= goal_arrival + 1e-9

@@ -236,3 +236,33 @@ def test_the_energy_cap_is_a_cloud_step_with_or_without_a_period_of_idle_power(e
         step.close()
     with pytest.raises(ValueError, match="energy_cap"):
         replace(cfg, energy_cap="official")
+
+
+class Arrived:
+    """A twin reading as on the goal step (the rest as the twin said)."""
+
+    done, reason = True, "goal"
+
+    def __init__(self, reading):
+        self._reading = reading
+
+    def __getattr__(self, name):
+        return getattr(self._reading, name)
+
+
+@pytest.mark.parametrize("reward,bonus", [("paper", 0.0), ("paper-goal", 100.0)])
+def test_the_goal_step_pays_the_variants_bonus(exported_bundle, reward, bonus):
+    e = RouterEnv(RouterEnvConfig(models=str(exported_bundle), densities=("low",),
+                                  routes="eval", max_steps=60, reward=reward), seed=0)
+    try:
+        e.reset(seed=0, options={"route": 0, "seed": 1})
+        _, before, *_ = e.step(0)
+        step = e.episode.step
+        e.episode.step = lambda: Arrived(step())
+        _, r, term, trunc, info = e.step(0)
+        assert term and not trunc and info["reason"] == "goal"
+        assert r == pytest.approx(info["reward_terms"]["reward"])
+        assert r - bonus == pytest.approx(before, abs=0.5)  # a driving step's reward besides
+        assert (r > 50.0) == (bonus > 0)
+    finally:
+        e.close()
