@@ -3,7 +3,6 @@
 import math
 
 import numpy as np
-
 import pytest
 
 from onboard.learn.reward import COLLISION_PENALTY, step_reward, terms
@@ -90,7 +89,7 @@ def test_the_goal_bonus_makes_arriving_worth_more_than_lingering():
     from onboard.learn.reward import GOAL_BONUS
 
     gamma = PPO_PARAMS["gamma"]
-    assert GOAL_BONUS == pytest.approx(1.0 / (1.0 - gamma))
+    assert pytest.approx(1.0 / (1.0 - gamma)) == GOAL_BONUS
     rng = np.random.default_rng(0)
     for _ in range(200):
         n = int(rng.integers(1, 800))
