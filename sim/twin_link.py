@@ -42,7 +42,10 @@ from sim.types import Command, VehicleState
 from sim.world import StepResult, TwinWorld
 from sim.world_ports import world_sensors
 
-BARRIER_S = 0.25  # how long a lockstep step waits for the agent's command to reach the device
+# how long a lockstep step waits for the agent's command to reach the device: it ends as soon as
+# the command is there, so the bound only has to outlast a starved sender on a loaded machine
+# (at 0.25 s, demos beside training runs at load 9 timed out about once an episode)
+BARRIER_S = 1.0
 
 
 class LinkedWorld:

@@ -32,6 +32,7 @@ from onboard.score.metrics import (
 from onboard.types import Command
 
 R = TypeVar("R")
+SEND_WAIT_S = 0.5  # for the bridge's sender to put the frame out (ends when it has: load only)
 REFUSED_TICKS_MAX = 20  # a second of lockstep ticks the vehicle would not take: give up
 
 
@@ -164,7 +165,7 @@ class LoopDriver:
         if self.refused >= REFUSED_TICKS_MAX:  # every step would wait out the barrier for nothing
             raise VehicleRefusedError(f"the vehicle refused {self.refused} commands in a row: "
                                       f"{loop.last_error}")
-        loop.vehicle.wait_sent(0.1)  # the frame is on the bus before the twin is told to step
+        loop.vehicle.wait_sent(SEND_WAIT_S)  # on the bus before the twin is told to step
         if out is None:  # stale inputs or a failed stage: the car stopped for this tick
             return Decision(loop.sent, new_decision=False, source="stale", decision_s=0.0)
         return replace(out.decision(), command=loop.sent)

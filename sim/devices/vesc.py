@@ -19,6 +19,7 @@ steering = (servo position - servo_offset) / servo_gain, clamped to steering_max
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import can
@@ -123,13 +124,16 @@ class MockVesc:
 
     def command_quantum(self) -> Command:
         """A servo position is sent in thousandths; SET_RPM in whole ERPM, SET_DUTY in units
-        of 1e-5 (``firmware_bridge.vesc_codec.SCALES``); SET_CURRENT drives an acceleration."""
+        of 1e-5 (``firmware_bridge.vesc_codec.SCALES``). SET_CURRENT drives an acceleration:
+        the speed is the car's dynamics, not comparable (inf), so only the servo is waited for."""
         cfg, m = self.cfg, self._motor
         steer = 1e-3 / abs(cfg.servo_gain)
         if m is not None and m.packet == P.SET_RPM:
             return Command(steer, 1.0 / (codec.SCALES[P.SET_RPM] * cfg.erpm_per_mps))
         if m is not None and m.packet == P.SET_DUTY:
             return Command(steer, cfg.speed_at_full_duty_mps / codec.SCALES[P.SET_DUTY])
+        if m is not None and m.packet in (P.SET_CURRENT, P.SET_CURRENT_BRAKE):
+            return Command(steer, math.inf)
         return Command(steer, 0.0)
 
     def publish(self, now_s: float, state: VehicleState) -> None:

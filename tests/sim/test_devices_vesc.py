@@ -136,3 +136,22 @@ def test_the_lockstep_barrier_tells_the_new_command_from_the_one_before(buses):
                        sent.speed_mps + (0.0 if which else steps[1] * q.speed_mps))
         held = hold(prev)
         assert held != out and not command_reached(held, sent, q), (sent, prev, held, q)
+
+
+def test_current_control_is_waited_for_on_the_servo_alone(buses):
+    """SET_CURRENT drives an acceleration, not a speed: the barrier cannot compare the speed
+    (inf) and waits for the servo alone, instead of timing out every step."""
+    from sim.twin_link import command_reached
+    from sim.types import Command
+
+    dev, host = buses
+    cfg = dev.cfg
+    for packet in (c.set_current(23, 10.0), c.set_current_brake(23, 10.0)):
+        send(host, packet)
+        send(host, c.set_servo(23, cfg.servo_gain * 0.2 + cfg.servo_offset))
+        dev.poll(0.0)
+        q = dev.command_quantum()
+        assert q.speed_mps == float("inf")
+        out = dev.output(0.0)
+        assert command_reached(out, Command(0.2, 1.0), q)  # moving: the servo is compared
+        assert not command_reached(out, Command(0.25, 1.0), q)
