@@ -1,6 +1,8 @@
 """A learner that checkpoints as fast as it can, forever, resuming its folder's checkpoint
 first (tests/onboard/test_checkpoint.py SIGKILLs it at random moments). Row k's observation is
-k; round r sets the first policy tensor to r and the update counter to r."""
+k; round r sets the first policy tensor to r and the update counter to r. ``--worker``: each
+checkpoint is written by the snapshot worker process, as in a run (the kill then lands on the
+loop's process while its worker writes, and the kernel kills the worker with it)."""
 
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ from onboard.learn.learner import CheckpointError, Learner, LearnerConfig, make_
 WIDTH, SIZE, ROWS = 5, 40, 7
 
 
-def main(folder: Path) -> None:
+def main(folder: Path, worker: bool = False) -> None:
     try:
         model = Learner.resume(folder, WIDTH)
         done = int(Learner.read_mark(folder)["round"])
@@ -24,6 +26,10 @@ def main(folder: Path) -> None:
     state = {"round": done}
     learner = Learner(model, WIDTH, folder, lambda s, f: None,
                       counters=lambda: {"round": state["round"]})
+    if worker:  # ready once the worker has booted and taken its Init
+        learner.start_worker()
+        while not learner.ready.is_set():
+            learner._collect(0.05)
     print("ready", flush=True)
     while True:
         state["round"] += 1
@@ -34,8 +40,15 @@ def main(folder: Path) -> None:
         with torch.no_grad():
             next(learner.model.policy.parameters()).fill_(state["round"])
         learner.stats.updates = state["round"]
-        learner.checkpoint()
+        if not worker:
+            learner.checkpoint()
+            continue
+        learner._send_checkpoint()  # the job now, written by the worker while this goes on
+        while learner._outbox or "checkpoint" in learner.worker.busy:
+            learner._collect(0.05)
+            if learner.stats.worker_dead:
+                raise SystemExit("the snapshot worker died")
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    main(Path(sys.argv[1]), "--worker" in sys.argv[2:])

@@ -151,10 +151,12 @@ KILLS = int(__import__("os").environ.get("UNILCD_KILLS", "0"))  # `make test-kil
 @pytest.mark.optin
 @pytest.mark.skipif(KILLS == 0, reason="opt-in (each kill restarts a torch process): "
                     "make test-kills, or UNILCD_KILLS=N")
-def test_sigkill_at_random_moments_always_resumes_one_whole_checkpoint(tmp_path):
+@pytest.mark.parametrize("writer", ["in-process", "worker"])
+def test_sigkill_at_random_moments_always_resumes_one_whole_checkpoint(tmp_path, writer):
     """A process checkpointing back to back, SIGKILLed at random moments ``KILLS`` times and
     restarted on its folder each time: every resume holds the rows, weights and counters of
-    one round, and the rounds only go forward."""
+    one round, and the rounds only go forward. ``worker``: the checkpoints are written by the
+    snapshot worker process, as in a run."""
     import signal
     import subprocess
     import sys
@@ -168,7 +170,8 @@ def test_sigkill_at_random_moments_always_resumes_one_whole_checkpoint(tmp_path)
     folder, rounds = tmp_path / "learner", [0]
     for _ in range(KILLS):
         child = subprocess.Popen([sys.executable, "-m", "tests.onboard.checkpoint_child",
-                                  str(folder)], stdout=subprocess.PIPE, text=True)
+                                  str(folder)] + (["--worker"] if writer == "worker" else []),
+                                 stdout=subprocess.PIPE, text=True)
         assert child.stdout.readline().strip() == "ready"
         time.sleep(float(rng.uniform(0.0, 0.6)))
         child.send_signal(signal.SIGKILL)
