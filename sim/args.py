@@ -28,6 +28,13 @@ def non_negative_int(text: str) -> int:
     return v
 
 
+def positive_int(text: str) -> int:
+    v = non_negative_int(text)
+    if v == 0:
+        raise argparse.ArgumentTypeError("must be >= 1, got 0")
+    return v
+
+
 def add_density_args(p: argparse.ArgumentParser) -> None:
     """How many pedestrians: --density or --pedestrians (``pedestrians_of``)."""
     p.add_argument("--density", choices=list(DENSITIES), default="high",

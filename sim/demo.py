@@ -3,7 +3,8 @@
 Three kinds of process, as on a real deployment: the offboard cloud server (``offboard serve``),
 the twin as an ArduPilot Rover on MAVLink or a VESC on CAN (``sim serve``, lockstep, with its
 sensor link), and the car's own agent (``onboard drive --profile twin.toml``), run once per
-router. The twin profile is written into the run folder, so any run can be repeated by hand.
+router; ``--parallel N`` routers at once, each lane with a twin and a cloud server of its own.
+The twin profiles are written into the run folder, so any run can be repeated by hand.
 It prints a paper-style table (FPS measured on the wall clock: real processes ran; energy and the
 cloud's delay in the lockstep twin's simulated time, so the same models give the same table on
 any machine at any load) and writes
@@ -20,11 +21,12 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 from onboard.loop.routers import ROUTERS
-from sim.args import non_negative_int
+from sim.args import non_negative_int, positive_int
 from sim.conditions import CAR_PERIOD_S
 
 DEMO_ROUTERS = ROUTERS
@@ -132,6 +134,34 @@ def write_twin_profile(path: Path, vehicle: str, bus: str, link: str, models: st
     return path
 
 
+def start_lane(procs: Processes, args: argparse.Namespace, out: Path, i: int) -> Path:
+    """A cloud server and a twin of their own, and the profile that points at them: routers
+    driven at once share nothing, so batching or a busy twin cannot make runs differ."""
+    cloud = start_cloud(procs, args.models)
+    bus, link = start_twin(procs, args.vehicle, args.routes, args.density)
+    profile = write_twin_profile(out / ("twin.toml" if i == 0 else f"twin-{i + 1}.toml"),
+                                 args.vehicle, bus, link, args.models, cloud,
+                                 supervisor=not args.no_supervisor)
+    print(f"demo: cloud server {cloud}, twin {bus}, sensor link {link}, profile {profile}",
+          flush=True)
+    return profile
+
+
+def drive_router(procs: Processes, profile: Path, router: str, args: argparse.Namespace,
+                 out: Path) -> tuple[int, dict | None, float]:
+    """``onboard drive`` with one router on a lane's twin: (exit code, its JSON, seconds)."""
+    t0 = time.monotonic()
+    agent = procs.start(
+        [sys.executable, "-m", "onboard", "drive", "--profile", str(profile), "--router",
+         router, "--episodes", str(args.episodes), "--seed", str(args.seed), "--out",
+         str(out / router), "--json"], capture=False)
+    stdout, _ = agent.communicate()
+    procs.forget(agent)
+    if agent.returncode != 0:
+        return agent.returncode, None, time.monotonic() - t0
+    return 0, json.loads(stdout.strip().splitlines()[-1]), time.monotonic() - t0
+
+
 def run_demo(args: argparse.Namespace) -> int:
     from onboard.bundle import load_bundle
 
@@ -155,27 +185,38 @@ def run_demo(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     results: dict[str, dict] = {}
+    failed: list[int] = []
     try:
-        cloud = start_cloud(procs, args.models)
-        bus, link = start_twin(procs, args.vehicle, args.routes, args.density)
-        profile = write_twin_profile(out / "twin.toml", args.vehicle, bus, link, args.models,
-                                     cloud, supervisor=not args.no_supervisor)
-        print(f"demo: cloud server {cloud}, twin {bus}, sensor link {link}, profile {profile}",
-              flush=True)
-        for router in args.routers:
-            t0 = time.monotonic()
-            agent = procs.start(
-                [sys.executable, "-m", "onboard", "drive", "--profile", str(profile), "--router",
-                 router, "--episodes", str(args.episodes), "--seed", str(args.seed), "--out",
-                 str(out / router), "--json"], capture=False)
-            stdout, _ = agent.communicate()
-            procs.forget(agent)
-            if agent.returncode != 0:
-                print(f"demo: the agent failed with router {router} (exit {agent.returncode})",
-                      file=sys.stderr)
-                return agent.returncode
-            results[router] = json.loads(stdout.strip().splitlines()[-1])
-            print(f"demo: router {router} done in {time.monotonic() - t0:.0f} s", flush=True)
+        profiles = [start_lane(procs, args, out, i)
+                    for i in range(min(args.parallel, len(args.routers)))]
+        todo = list(args.routers)
+        lock = threading.Lock()
+
+        def lane(profile: Path) -> None:
+            while True:
+                with lock:
+                    if not todo or failed:
+                        return
+                    router = todo.pop(0)
+                code, result, seconds = drive_router(procs, profile, router, args, out)
+                with lock:
+                    if code != 0:
+                        print(f"demo: the agent failed with router {router} (exit {code})",
+                              file=sys.stderr)
+                        failed.append(code)
+                        return
+                    results[router] = result
+                print(f"demo: router {router} done in {seconds:.0f} s", flush=True)
+
+        threads = [threading.Thread(target=lane, args=(p,), daemon=True) for p in profiles]
+        for t in threads:
+            t.start()
+        for t in threads:
+            while t.is_alive():  # a timed join: Ctrl-C reaches this thread
+                t.join(0.2)
+        if failed:
+            return failed[0]
+        results = {r: results[r] for r in args.routers}  # the table in the order asked
     except KeyboardInterrupt:
         print("demo: interrupted, shutting down", file=sys.stderr)
     finally:
@@ -242,7 +283,11 @@ def register(sub) -> None:
     p.add_argument("--models", default="models/default", help="model bundle (default %(default)s)")
     p.add_argument("--routers", default=",".join(DEFAULT_ROUTERS),
                    type=lambda s: [r for r in s.split(",") if r],
-                   help="comma-separated routers to run, one after another (default %(default)s)")
+                   help="comma-separated routers to run (default %(default)s)")
+    p.add_argument("--parallel", type=positive_int, default=2, metavar="N",
+                   help="routers driven at once, each on its own twin and cloud server "
+                        "(default 2, one per core here; the table does not depend on it: the "
+                        "twin is lockstep and the cloud timed in its simulated time)")
     p.add_argument("--vehicle", choices=("mavlink", "can"), default="mavlink",
                    help="the bus: an ArduPilot Rover on MAVLink or a VESC on CAN")
     p.add_argument("--routes", default="eval", help="route set (train, eval) or a route JSON file")
