@@ -1,0 +1,34 @@
+"""`sim demo`: routers driven at once on lanes of their own give the table one lane gives."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+PY = sys.executable
+
+
+def demo(bundle, out, parallel: int) -> dict:
+    r = subprocess.run([PY, "-m", "sim", "demo", "--models", str(bundle), "--density", "low",
+                        "--episodes", "1", "--routers", "local,periodic", "--parallel",
+                        str(parallel), "--out", str(out)], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    table = r.stdout[r.stdout.index("method"):]
+    return {"table": table.splitlines()[2:4],
+            "runs": {k: (json.loads((out / k / "summary.json").read_text()),
+                         (out / k / "trajectories.json").read_bytes())
+                     for k in ("local", "periodic")}}
+
+
+def test_two_lanes_drive_as_one(exported_bundle, tmp_path):
+    one, two = demo(exported_bundle, tmp_path / "one", 1), demo(exported_bundle, tmp_path / "two", 2)
+    assert (tmp_path / "two" / "twin-2.toml").is_file()  # two lanes did run
+    for router in ("local", "periodic"):
+        (a, ta), (b, tb) = one["runs"][router], two["runs"][router]
+        strip = [{k: v for k, v in e.items() if k != "fps"} for e in a["episodes"]]
+        assert strip == [{k: v for k, v in e.items() if k != "fps"} for e in b["episodes"]]
+        assert ta == tb  # every tick where it was, byte for byte
+    # the rows in the order asked, whatever lane finished first
+    assert [row.split()[2] for row in two["table"]] == ["local", "periodic"]
