@@ -151,6 +151,7 @@ KILLS = int(__import__("os").environ.get("UNILCD_KILLS", "0"))  # `make test-kil
 @pytest.mark.optin
 @pytest.mark.skipif(KILLS == 0, reason="opt-in (each kill restarts a torch process): "
                     "make test-kills, or UNILCD_KILLS=N")
+@pytest.mark.timeout(max(300, 30 * KILLS))  # a torch process restarted per kill (~3-6 s)
 @pytest.mark.parametrize("writer", ["in-process", "worker"])
 def test_sigkill_at_random_moments_always_resumes_one_whole_checkpoint(tmp_path, writer):
     """A process checkpointing back to back, SIGKILLed at random moments ``KILLS`` times and
