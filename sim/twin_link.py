@@ -232,7 +232,8 @@ class TwinLinkServer:
         with self._lock:
             dev, srv = self.server.device, self.server
             while True:
-                dev.poll(srv.device_t)
+                srv.idle()  # the device keeps talking while it waits (heartbeats: a starved
+                # agent's late command must not also cost the bridge its link)
                 if command_reached(dev.output(srv.device_t), sent, dev.command_quantum()):
                     break
                 if time.monotonic() > deadline:

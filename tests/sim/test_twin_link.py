@@ -281,3 +281,19 @@ def test_the_device_keeps_talking_while_the_world_resets(rig):
         release.set()
         done.join(EVENT_WAIT_S)
     assert rig.vehicle.telemetry().link_ok
+
+
+def test_the_device_keeps_talking_while_a_step_waits_for_its_command(short_barrier_rig):
+    """A step waiting for a command that does not come (a starved agent) must not silence the
+    device either: the bridge would call the link lost on top of the late command."""
+    rig = short_barrier_rig
+    rig.ports.reset(0, "test_straight")
+    published = []
+    publish = rig.rover.publish
+    rig.rover.publish = lambda now_s, state: (published.append(now_s), publish(now_s, state))[1]
+    before = len(published)
+    after = rig.ports.advance(Command(0.0, 1.2))  # nothing was sent: the barrier runs out
+    assert after.barrier_timeouts == 1
+    # the step's own publish is one; the idle pump can slip in one or two before the step
+    # takes the device: the rest came while the step waited (without them, none)
+    assert len(published) - before >= 10, len(published) - before
