@@ -79,12 +79,23 @@ def test_gaussian_delay_is_measured_and_written(proxy, rover_profile, tmp_path, 
     applied = np.array(proxy.applied[WARMUP:])
     assert len(applied) == n and within(float(np.std(applied, ddof=1)), std, 0.01)
     g = out["gaussian"]
-    # the round trip is the emulated delay plus the link's own (base) round trip, whose
-    # typical value and spread are taken robustly (an odd scheduling hiccup is not the link)
-    base, spread = float(np.median(link)), robust_std(link)
-    assert within(g["mean_s"], mean + base, 0.10), (g, base)
-    assert within(g["std_s"], math.hypot(std, spread), 0.10), (g, spread)
-    assert within(g["mean_s"] - base, mean, 0.10), (g, base)
+    # the fit is the samples' moments (the estimator, exact) ...
+    samples = parse_latency(f"trace:{trace}").base.samples
+    assert len(samples) == n
+    assert g["mean_s"] == pytest.approx(float(np.mean(samples)), rel=1e-4)
+    assert g["std_s"] == pytest.approx(float(np.std(samples, ddof=1)), rel=1e-4)
+    # ... and each sample is its request's emulated delay plus the link's own round trip
+    # (requests go one at a time, so they pair in order). A loaded machine adds a scheduling
+    # hiccup now and then, which is not the link: most samples, not all, sit on the delay.
+    base = float(np.median(link))
+    residual = np.asarray(samples) - applied
+    assert abs(float(np.median(residual)) - base) < 0.1 * mean, (base, residual)
+    steady = np.abs(residual - np.median(residual)) < max(5 * robust_std(link), 0.005)
+    assert steady.mean() >= 0.8, residual
+    kept = np.asarray(samples)[steady]
+    assert within(float(np.mean(kept)) - base, mean, 0.10), (g, base)
+    expected = math.hypot(float(np.std(applied[steady], ddof=1)), robust_std(link))
+    assert within(float(np.std(kept, ddof=1)), expected, 0.10), (g, residual)
     assert g["p_value"] > out["pareto"]["p_value"]
     assert out["p50_ms"] <= out["p99_ms"]
     # the profile's cloud latency is that Gaussian, the trace replays the samples
@@ -93,8 +104,6 @@ def test_gaussian_delay_is_measured_and_written(proxy, rover_profile, tmp_path, 
     assert isinstance(base, Gaussian)
     assert base.mu == pytest.approx(g["mean_s"], rel=1e-4)
     assert base.std == pytest.approx(g["std_s"], rel=1e-4)
-    samples = parse_latency(f"trace:{trace}").base.samples
-    assert len(samples) == n and np.mean(samples) == pytest.approx(g["mean_s"], rel=1e-3)
     lines = rover_profile.read_text().splitlines()
     at = next(i for i, line in enumerate(lines) if line.startswith("latency = "))
     assert lines[at - 1].startswith("# ")  # its help comment stays above it
