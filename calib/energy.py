@@ -69,16 +69,18 @@ class Phase:
 
 
 def run_phase(name: str, work: Callable[[], float | None] | None, seconds: float,
-              integrator: Integrator, show: bool = False) -> Phase:
+              integrator: Integrator, show: bool = False,
+              sleep: Callable[[float], None] = time.sleep) -> Phase:
     """Call ``work()`` back to back for ``seconds`` (None: idle); it returns the bytes it sent
-    (0 for a local inference) or None when it failed, which does not count."""
+    (0 for a local inference) or None when it failed, which does not count. Time is the
+    integrator's clock."""
     bar = progress(total=seconds, desc=f"energy: {name}", enabled=show, unit="s")
     count, nbytes = 0, 0.0
     cpu0, t0 = time.process_time(), integrator.clock()
     end, shown = t0 + seconds, t0
     while (now := integrator.clock()) < end:
         if work is None:
-            time.sleep(min(0.05, end - now))
+            sleep(min(0.05, end - now))
         else:
             sent = work()
             if sent is not None:

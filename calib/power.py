@@ -214,15 +214,20 @@ class Integrator:
         self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                w = self.meter.watts()
-            except Exception as e:  # reported by mean_W, in the caller's thread
-                self._error = e
-                return
-            with self._lock:
-                self._samples.append((self.clock(), w))
+        while not self._stop.is_set() and self.sample():
             self._stop.wait(self.period)
+
+    def sample(self) -> bool:
+        """Read the meter once, stamped by ``clock``; False (and the error kept for
+        ``mean_W``) when it failed. The thread calls it; a test on a fake clock can."""
+        try:
+            w = self.meter.watts()
+        except Exception as e:  # reported by mean_W, in the caller's thread
+            self._error = e
+            return False
+        with self._lock:
+            self._samples.append((self.clock(), w))
+        return True
 
     def mean_W(self, t0: float, t1: float) -> float:
         """Time-weighted mean power over [t0, t1] (samples held until the next one)."""

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import stat
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -91,24 +90,46 @@ def test_tegrastats_lines_and_program(tmp_path):
                                             str(tmp_path / "none")).value)
 
 
+class SampledTime:
+    """A fake clock whose sleeps advance it in steps of the integrator's period, sampling the
+    meter at each: a sampler that never falls behind, whatever the machine's load."""
+
+    def __init__(self, period: float) -> None:
+        self.t, self.period = 0.0, period
+        self.integrator: Integrator | None = None
+
+    def clock(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        end = self.t + seconds
+        while self.t < end:
+            self.t = min(self.t + self.period, end)
+            self.integrator.sample()
+
+
 def test_phases_of_known_power_give_the_expected_joules(tmp_path):
     """idle 5 W; local inferences at 8 W; FP16 requests at 7 W, FP32 at 7.5 W (the radio
     sending twice the bytes): each workload switches the fake rail when it starts."""
     d = fake_hwmon(tmp_path, {"VDD_IN": (5000, 1000)})
+    time_ = SampledTime(period=0.002)
+    integ = time_.integrator = Integrator(Ina3221Meter(tmp_path), clock=time_.clock)
+    integ.sample()
 
     def workload(ma: int, seconds: float, nbytes: float):
         def work():
             set_current(d, 1, ma)
-            time.sleep(seconds)
+            time_.sleep(seconds)
             return nbytes
         return work
 
-    seconds = 0.3
-    with Integrator(Ina3221Meter(tmp_path), rate_hz=500) as integ:
-        idle = run_phase("idle", None, seconds, integ)
-        local = run_phase("local", workload(1600, 0.004, 0.0), seconds, integ)
-        c16 = run_phase("cloud_fp16", workload(1400, 0.010, 1200.0), seconds, integ)
-        c32 = run_phase("cloud_fp32", workload(1500, 0.010, 2400.0), seconds, integ)
+    def phase(name, work):
+        return run_phase(name, work, 0.3, integ, sleep=time_.sleep)
+
+    idle = phase("idle", None)
+    local = phase("local", workload(1600, 0.004, 0.0))
+    c16 = phase("cloud_fp16", workload(1400, 0.010, 1200.0))
+    c32 = phase("cloud_fp32", workload(1500, 0.010, 2400.0))
     assert idle.mean_W == pytest.approx(5.0, rel=1e-6)
     assert within(local.mean_W, 8.0, 0.02) and within(c16.mean_W, 7.0, 0.02)
     values, notes = constants(idle, local, c16, c32, per_byte_measurable=True)
