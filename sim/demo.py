@@ -60,36 +60,42 @@ def wait_for_line(proc: subprocess.Popen, prefix: str, timeout_s: float = 90.0) 
 
 
 class Processes:
-    """Child processes started for a run, stopped newest first (the agent before the twin)."""
+    """Child processes started for a run, stopped newest first (the agent before the twin).
+    Lanes start and forget theirs from their own threads while Ctrl-C may stop them all."""
 
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen] = []
+        self._lock = threading.Lock()
 
     def start(self, cmd: list[str], capture: bool = True) -> subprocess.Popen:
-        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True,
-                             stderr=subprocess.STDOUT if capture else None)
-        self.procs.insert(0, p)
+        with self._lock:  # a stop_all under way must see it, or it outlives the run
+            p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True,
+                                 start_new_session=True,
+                                 stderr=subprocess.STDOUT if capture else None)
+            self.procs.insert(0, p)
         return p
 
     @staticmethod
     def drain(p: subprocess.Popen) -> None:
         """Keep reading a child's output so that a full pipe never blocks it."""
-        import threading
-
         threading.Thread(target=lambda: [None for _ in p.stdout], daemon=True).start()
 
     def forget(self, p: subprocess.Popen) -> None:
-        self.procs.remove(p)
+        """A finished child is not stopped again (a Ctrl-C's stop_all may have taken it)."""
+        with self._lock:
+            if p in self.procs:
+                self.procs.remove(p)
 
     def stop_all(self) -> None:
-        for p in self.procs:
+        with self._lock:
+            procs, self.procs = self.procs, []
+        for p in procs:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
             try:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 p.kill()
-        self.procs.clear()
 
 
 def start_cloud(procs: Processes, models: str) -> str:

@@ -32,3 +32,35 @@ def test_two_lanes_drive_as_one(exported_bundle, tmp_path):
         assert ta == tb  # every tick where it was, byte for byte
     # the rows in the order asked, whatever lane finished first
     assert [row.split()[2] for row in two["table"]] == ["local", "periodic"]
+
+
+def test_processes_stop_every_child_while_lanes_start_and_forget_theirs():
+    """Lanes start and forget children from their own threads while stop_all runs: every
+    child started is stopped or forgotten, and a forget after stop_all is not an error."""
+    import threading
+
+    from sim.demo import Processes
+
+    procs = Processes()
+    sleeper = [sys.executable, "-c", "import time; time.sleep(60)"]
+    started: list[subprocess.Popen] = []
+    go = threading.Event()
+
+    def lane() -> None:
+        go.wait()
+        for _ in range(3):
+            p = procs.start(sleeper)
+            started.append(p)
+    lanes = [threading.Thread(target=lane) for _ in range(2)]
+    for t in lanes:
+        t.start()
+    go.set()
+    for t in lanes:
+        t.join()
+    procs.forget(started[0])  # the lane's agent finished first
+    started[0].kill()
+    started[0].wait()
+    procs.stop_all()
+    procs.forget(started[1])  # a lane forgetting its agent after a Ctrl-C's stop
+    assert all(p.poll() is not None for p in started)
+    assert procs.procs == []
