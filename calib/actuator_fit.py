@@ -27,8 +27,8 @@ Fits (``fit_vesc``, ``fit_rc``, ``fit_guided``):
   is reported (``saturated``) and limited to the largest angle seen.
 - VESC speed: ERPM against ground speed on nearly straight windows, least squares through 0
   (``erpm_per_mps``); in duty mode also ``speed_at_full_duty_mps``.
-- ArduPilot RC: Rover normalises a pulse around RCn_TRIM to -1..1 with the MIN and MAX of each
-  side and scales it to full steering; the fit searches the trim (1 us steps) and takes the
+- ArduPilot RC: Rover normalises a pulse around RCn_TRIM to -1..1 past RCn_DZ, with the MIN and
+  MAX of each side, and scales it to full steering; the fit searches the trim (1 us steps) and takes the
   full-stick angle by least squares (``rc_steering.trim``, ``rc_full_steering_rad``); the
   throttle likewise gives ``rc_full_throttle_mps``. GUIDED: speed against thrust gives
   ``wp_speed_mps``.
@@ -389,13 +389,6 @@ def fit_vesc(tl: Timeline, settle_s: float, wheelbase_m: float) -> Result:
 
 # -- ArduPilot Rover ------------------------------------------------------------------------
 
-def rc_norm(pwm: float, ch: RcChannel, trim: float | None = None) -> float:
-    """Rover's normalisation of a pulse to -1..1 around ``trim`` (RC_Channel)."""
-    trim = ch.trim if trim is None else trim
-    n = (pwm - trim) / (ch.max - trim) if pwm >= trim else (pwm - trim) / (trim - ch.min)
-    return max(-1.0, min(1.0, n))
-
-
 def steering_pulse(cfg: BridgeConfig, steering_cmd: float) -> int:
     lim, m = cfg.limits, cfg.mavlink
     steer = min(max(steering_cmd, -lim.steering_max_rad), lim.steering_max_rad)
@@ -405,14 +398,14 @@ def steering_pulse(cfg: BridgeConfig, steering_cmd: float) -> int:
 def throttle_norm(cfg: BridgeConfig, speed_cmd: float) -> float:
     m = cfg.mavlink
     stick = m.throttle_stick(clamped_speed(cfg, speed_cmd), cfg.limits.speed_max_mps)
-    return rc_norm(m.rc_throttle.pulse(stick), m.rc_throttle)
+    return m.rc_throttle.norm(m.rc_throttle.pulse(stick))
 
 
 def fit_trim(pwm: np.ndarray, delta: np.ndarray, ch: RcChannel) -> tuple[int, float, float]:
     """(trim, full-stick angle, rms) minimising the error of delta = -full * norm(pwm, trim)."""
     best = None
-    for trim in range(ch.min + 25, ch.max - 24):
-        n = np.array([rc_norm(p, ch, trim) for p in pwm])
+    for trim in range(ch.min + ch.dead_zone + 25, ch.max - ch.dead_zone - 24):
+        n = np.array([ch.norm(p, trim) for p in pwm])
         if not n.any():
             continue
         full = float(-(n @ delta) / (n @ n))

@@ -122,10 +122,14 @@ def vesc_plan(cfg: BridgeConfig, servo_range: tuple[float, float], s: PlanSettin
 
 
 def rc_plan(cfg: BridgeConfig, s: PlanSettings, start: Pose = START) -> Phase:
-    """Steering pulses across RCn_MIN..MAX (1 rad = full stick) and throttle steps."""
+    """Steering pulses across RCn_MIN..MAX (1 rad = full stick) and throttle steps. An
+    uncalibrated throttle keeps the profile's map (its speed limit at the uncalibrated cap):
+    ``--max-speed`` below that limit then means a smaller stick, not the whole cap."""
+    m = cfg.mavlink
+    cap = m.uncalibrated_throttle_max * min(1.0, s.max_speed / cfg.limits.speed_max_mps)
     cal = _with(cfg, limits=_open_limits(cfg, s.max_speed),
                 mavlink={"command_style": "rc_override", "rc_full_steering_rad": 1.0,
-                         "telemetry_hz": TELEMETRY_HZ})
+                         "telemetry_hz": TELEMETRY_HZ, "uncalibrated_throttle_max": cap})
     full = cfg.mavlink.rc_full_steering_rad
     return _phase("rc", cal, list(np.linspace(-1.0, 1.0, s.points)), lambda st: st * full, s,
                   start)

@@ -54,28 +54,50 @@ class Limits(_Model):
 
 
 class RcChannel(_Model):
-    """An ArduPilot RCn_MIN/TRIM/MAX triple in microseconds; must match the autopilot's values."""
+    """An ArduPilot RCn_MIN/TRIM/MAX triple and RCn_DZ in microseconds; must match the
+    autopilot's values (the bridge checks the dead zone at connect)."""
 
     min: int = Field(1100, ge=800, le=2200, description="RCn_MIN, microseconds")
     trim: int = Field(1500, ge=800, le=2200, description="RCn_TRIM, microseconds")
     max: int = Field(1900, ge=800, le=2200, description="RCn_MAX, microseconds")
+    dead_zone: int = Field(
+        30, ge=0, le=200,
+        description="RCn_DZ, microseconds: the autopilot reads a pulse this close to trim as "
+                    "centre, so the bridge sends past it (Rover's default is 30 on steering "
+                    "and throttle)")
 
     @model_validator(mode="after")
     def _ordered(self) -> RcChannel:
         if not self.min < self.trim < self.max:
             raise ValueError(f"need min < trim < max, got {self.min}/{self.trim}/{self.max}")
+        if self.dead_zone >= min(self.max - self.trim, self.trim - self.min):
+            raise ValueError(f"dead_zone {self.dead_zone} leaves no travel around trim "
+                             f"{self.min}/{self.trim}/{self.max}")
         return self
 
     def pulse(self, norm: float) -> int:
-        """-1..1 to PWM around trim (ArduPilot's RC_Channel normalisation, inverted)."""
+        """-1..1 to PWM around trim, past the dead zone: the inverse of ArduPilot's
+        RC_Channel::pwm_to_range_dz, so that a small command is not read as centre."""
         n = min(max(norm, -1.0), 1.0)
-        return int(round(self.trim + n * ((self.max - self.trim) if n >= 0
-                                          else (self.trim - self.min))))
+        if n == 0.0:
+            return self.trim
+        dz = self.dead_zone
+        if n > 0:
+            return int(round(self.trim + dz + n * (self.max - self.trim - dz)))
+        return int(round(self.trim - dz + n * (self.trim - self.min - dz)))
 
-    def norm(self, pwm: int) -> float:
-        """PWM to -1..1 around trim: the inverse of ``pulse`` (a transmitter's stick)."""
-        span = (self.max - self.trim) if pwm >= self.trim else (self.trim - self.min)
-        return min(max((pwm - self.trim) / span, -1.0), 1.0)
+    def norm(self, pwm: float, trim: float | None = None) -> float:
+        """PWM to -1..1 as the autopilot reads it (pwm_to_range_dz; a transmitter's stick):
+        the inverse of ``pulse``. ``trim`` replaces RCn_TRIM (a calibration's search)."""
+        trim = self.trim if trim is None else trim
+        dz = self.dead_zone
+        if abs(pwm - trim) <= dz:
+            return 0.0
+        if pwm > trim:
+            n = (pwm - trim - dz) / (self.max - trim - dz)
+        else:
+            n = (pwm - trim + dz) / (trim - self.min - dz)
+        return min(max(n, -1.0), 1.0)
 
 
 class Failsafes(_Model):
@@ -128,10 +150,10 @@ class MavlinkConfig(_Model):
         description="RC channel of the throttle (RCMAP_THROTTLE)")
     rc_steering: RcChannel = Field(
         RcChannel(),
-        description="steering channel's RCn_MIN/TRIM/MAX, microseconds")
+        description="steering channel's RCn_MIN/TRIM/MAX/DZ, microseconds")
     rc_throttle: RcChannel = Field(
         RcChannel(),
-        description="throttle channel's RCn_MIN/TRIM/MAX, microseconds")
+        description="throttle channel's RCn_MIN/TRIM/MAX/DZ, microseconds")
     rc_full_steering_rad: float = Field(
         0.45, gt=0,
         description="wheel angle at full steering stick, rad")
@@ -140,10 +162,10 @@ class MavlinkConfig(_Model):
         description="speed at full throttle stick, m/s, as measured by `calib actuators`; "
                     "none = uncalibrated: throttle is capped at uncalibrated_throttle_max")
     uncalibrated_throttle_max: float = Field(
-        0.15, gt=0, le=0.5,
-        description="open-loop styles before calibration: the throttle stick fraction that the "
-                    "speed limit maps to (MANUAL is open loop: on SITL 15 % held 1.8 m/s, 30 % "
-                    "4.9 m/s, 67 % 9.7 m/s)")
+        0.08, gt=0, le=0.5,
+        description="open-loop styles before calibration: the throttle stick fraction (past "
+                    "RCn_DZ) that the speed limit maps to (MANUAL is open loop: on Rover SITL "
+                    "4.7, 6 % held 0.95 m/s, 8 % 1.55 m/s, 10 % 1.95 m/s, 15 % 2.75 m/s)")
     connect_timeout_s: float = Field(
         5.0, gt=0,
         description="wait this long for the first HEARTBEAT, s")

@@ -293,6 +293,28 @@ class MavlinkLink:
                 f"the {style} style is open-loop throttle and uncalibrated: throttle capped at "
                 f"{cfg.uncalibrated_throttle_max:.0%}; run `calib actuators` to measure it")
 
+    def _check_dead_zones(self) -> None:
+        """Open-loop styles: refuse to arm when the profile's dead zone is not the autopilot's
+        RCn_DZ (with a smaller one, small steering and throttle commands fall inside it and
+        are lost; with a larger one, they jump). Checked at arm, not connect: Rover sets its
+        30 us defaults about 1.5 s after boot (SITL reads 0 before)."""
+        cfg = self.cfg
+        if cfg.closed_loop:
+            return
+        fields = {f"RC{cfg.steering_channel}_DZ": ("rc_steering", cfg.rc_steering.dead_zone),
+                  f"RC{cfg.throttle_channel}_DZ": ("rc_throttle", cfg.rc_throttle.dead_zone)}
+        have = self.read_params(list(fields))
+        for name, (field, ours) in fields.items():
+            theirs = have[name]
+            if theirs is None:
+                self.warnings.append(f"{name} not read: assuming the profile's {field}."
+                                     f"dead_zone = {ours}")
+            elif int(round(theirs)) != ours:
+                raise ArmRefusedError(
+                    f"{name} is {int(round(theirs))} us on the autopilot but the profile's "
+                    f"vehicle.mavlink.{field}.dead_zone is {ours}: small commands would be "
+                    f"lost or jump; set {field}.dead_zone = {int(round(theirs))}")
+
     def close(self) -> None:
         self._stop.set()
         for t in self._threads:
@@ -515,6 +537,7 @@ class MavlinkLink:
     # --- Link interface ------------------------------------------------------------------------
 
     def arm(self) -> None:
+        self._check_dead_zones()
         mode = STYLE_MODE[self.cfg.command_style]
         try:
             self.set_mode(mode)

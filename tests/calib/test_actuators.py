@@ -164,16 +164,15 @@ def test_logs_without_poses_or_commands_are_refused(can_profile, tmp_path, capsy
 def test_rover_step_tests_recover_trim_full_stick_throttle_and_wp_speed(rover_profile,
                                                                         tmp_path, capsys):
     device = MavlinkRover(("127.0.0.1", 0), params={"RC1_TRIM": TRUE_ROVER["trim"],
-                                                     "WP_SPEED": TRUE_ROVER["wp_speed"],
-                                                     "RC1_DZ": 0, "RC3_DZ": 0},  # no dead zone
+                                                     "WP_SPEED": TRUE_ROVER["wp_speed"]},
                           config=RoverConfig(steering_max_rad=TRUE_ROVER["steering"],
                                              full_throttle_mps=TRUE_ROVER["throttle"],
                                              throttle_tau_s=0.0))
     # a slow car (1.8 m/s at full stick): its owner lets the uncalibrated limit reach half stick;
     # the attitude style, whose thrust is a fraction of WP_SPEED, has WP_SPEED measured too
     text = rover_profile.read_text()
-    assert "uncalibrated_throttle_max = 0.15" in text and 'command_style = "velocity"' in text
-    rover_profile.write_text(text.replace("uncalibrated_throttle_max = 0.15",
+    assert "uncalibrated_throttle_max = 0.08" in text and 'command_style = "velocity"' in text
+    rover_profile.write_text(text.replace("uncalibrated_throttle_max = 0.08",
                                           "uncalibrated_throttle_max = 0.5")
                              .replace('command_style = "velocity"', 'command_style = "attitude"'))
     rig = Rig(device, twin=KinematicTwin(period_s=0.01, **TRUE_TWIN), period_s=0.01).start()
@@ -318,11 +317,17 @@ def test_steering_fit_finds_the_line_and_both_stops():
 def test_trim_fit_is_exact_for_rovers_normalisation():
     from firmware_bridge.config import RcChannel
 
-    ch = RcChannel()
+    ch = RcChannel()  # RCn_DZ 30, as Rover has it
     pwm = np.linspace(1100, 1900, 9)
-    true_trim, full = 1542, 0.41
-    n = np.array([(p - true_trim) / (1900 - true_trim) if p >= true_trim else
-                  (p - true_trim) / (true_trim - 1100) for p in pwm])
+    true_trim, full, dz = 1542, 0.41, 30
+
+    def rover(p: float) -> float:  # RC_Channel::pwm_to_angle_dz_trim, in floats
+        if p > true_trim + dz:
+            return (p - true_trim - dz) / (1900 - true_trim - dz)
+        if p < true_trim - dz:
+            return (p - true_trim + dz) / (true_trim - dz - 1100)
+        return 0.0
+    n = np.array([rover(p) for p in pwm])
     trim, got, rms = fit_trim(pwm, -full * n, ch)
     assert trim == true_trim and got == pytest.approx(full) and rms < 1e-9
 

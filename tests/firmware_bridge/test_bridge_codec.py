@@ -132,3 +132,34 @@ def test_dbc_relocates_to_other_ids():
     assert db7.get_message_by_name("STATUS_5").frame_id == 0x1B07
     f = c.set_rpm(7, 100)
     assert db7.decode_message(f.arbitration_id, f.data, force_extended_id=True) == {"erpm": 100}
+
+
+def test_rc_pulses_are_read_back_by_rovers_dead_zone_normalisation():
+    """Over random channels and commands: the pulse the bridge sends, read the way ArduPilot
+    reads it (RC_Channel::pwm_to_angle_dz_trim, integer maths), is the command to within one
+    microsecond; a non-zero command is never read as centre."""
+    import numpy as np
+
+    from firmware_bridge.config import RcChannel
+
+    def ardupilot(pwm: int, ch: RcChannel) -> float:
+        hi, lo = ch.trim + ch.dead_zone, ch.trim - ch.dead_zone
+        r = min(max(pwm, ch.min), ch.max)
+        if r > hi:
+            return (4500 * (r - hi) // (ch.max - hi)) / 4500
+        if r < lo:
+            return -((4500 * (lo - r)) // (lo - ch.min)) / 4500
+        return 0.0
+
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        trim = int(rng.integers(1400, 1600))
+        ch = RcChannel(min=int(rng.integers(900, 1200)), trim=trim,
+                       max=int(rng.integers(1800, 2100)), dead_zone=int(rng.integers(0, 80)))
+        for cmd in (*rng.uniform(-1, 1, 8), -1.0, 1.0, 0.0, 0.004, -0.004):
+            pwm = ch.pulse(cmd)
+            span = (ch.max if cmd >= 0 else ch.min) - trim
+            got = ardupilot(pwm, ch)
+            assert abs(got - cmd) <= 1.0 / (abs(span) - ch.dead_zone) + 1 / 4500, (ch, cmd)
+            assert (got == 0.0) == (cmd == 0.0) or abs(cmd) < 1.0 / abs(span), (ch, cmd)
+            assert ch.norm(pwm) == pytest.approx(cmd, abs=1.0 / (abs(span) - ch.dead_zone))

@@ -83,7 +83,7 @@ RC_PARAMS = {"FS_GCS_ENABLE": 1.0, "FS_GCS_TIMEOUT": 3.0, "FS_TIMEOUT": 1.0, "FS
 
 @pytest.mark.parametrize("style", ["velocity", "attitude", "rc_override", "manual_control"])
 def test_command_styles_reach_the_firmware(rover, bridge, style):
-    rig = rover(params={"FS_GCS_ENABLE": 0, "RC1_DZ": 0, "RC3_DZ": 0})
+    rig = rover(params={"FS_GCS_ENABLE": 0})  # Rover's dead zones: 30 us, sent past
     v = bridge("mavlink", rover_url(rig), mavlink={"command_style": style})
     closed = style in ("velocity", "attitude")
     want = GUIDED_PARAMS if closed else RC_PARAMS
@@ -94,7 +94,7 @@ def test_command_styles_reach_the_firmware(rover, bridge, style):
     v.arm()
     assert rig.device.mode_name == ("GUIDED" if closed else "MANUAL")
     end = time.monotonic() + 1.5
-    stick = v.link.cfg.throttle_stick(1.0, v.link.limits.speed_max_mps)  # open loop: 0.1
+    stick = v.link.cfg.throttle_stick(1.0, v.link.limits.speed_max_mps)  # open loop: 8 % / 1.5
     while time.monotonic() < end and not (
             rig.output and (rig.output.speed_mps > 0.999 if closed else
                             abs(rig.device.throttle - stick) < 1e-3)):
@@ -106,7 +106,8 @@ def test_command_styles_reach_the_firmware(rover, bridge, style):
     if closed:  # the firmware's speed loop: the speed asked for
         assert out.speed_mps == pytest.approx(1.0, abs=tol)
     else:  # open loop: the throttle stick the uncalibrated cap allows
-        assert stick == pytest.approx(0.1) and rig.device.throttle == pytest.approx(stick, abs=tol)
+        assert stick == pytest.approx(0.08 / 1.5)
+        assert rig.device.throttle == pytest.approx(stick, abs=tol)
 
 
 def test_a_parameter_the_firmware_lacks_refuses_the_drive_by_name(rover, bridge):
@@ -118,6 +119,36 @@ def test_a_parameter_the_firmware_lacks_refuses_the_drive_by_name(rover, bridge)
     assert "ATC_DECEL_MAX" not in v.link.failsafes  # asked for nothing it lacks
 
 
+def test_small_commands_pass_the_firmwares_dead_zone(rover, bridge):
+    """A pulse within RCn_DZ of trim is centre to ArduPilot: a 5 % stick sent as a plain
+    pulse (20 us) would not move the car. The bridge sends past the dead zone the autopilot
+    has, and refuses a profile whose dead zone is not the autopilot's."""
+    rig = rover(params={"RC3_DZ": 40})
+    wrong = bridge("mavlink", rover_url(rig), mavlink={"command_style": "rc_override"})
+    with pytest.raises(ArmRefusedError, match=r"RC3_DZ is 40 us .*rc_throttle.dead_zone "
+                                              r"is 30.*set rc_throttle.dead_zone = 40"):
+        wrong.arm()
+    assert not rig.device.armed
+    wrong.close()
+    v = bridge("mavlink", rover_url(rig),
+               mavlink={"command_style": "rc_override", "rc_throttle": {"dead_zone": 40}})
+    v.arm()
+    # a 5 % stick, uncalibrated (the limit at 8 %): 20 us past trim
+    speed = 0.05 / 0.08 * v.link.limits.speed_max_mps
+    stick = v.link.cfg.throttle_stick(speed, v.link.limits.speed_max_mps)
+    assert stick == pytest.approx(0.05)
+    end = time.monotonic() + 1.5
+    while time.monotonic() < end and abs(rig.device.throttle - stick) > 5e-3:
+        v.command(-0.03, speed)  # and a steering 7 % of full stick: 28 us, inside RC1_DZ
+        time.sleep(0.02)
+    assert rig.device.throttle == pytest.approx(stick, abs=5e-3)
+    assert rig.output.steering_rad == pytest.approx(-0.03, abs=5e-3)
+    # a closed-loop style sends no pulses: the dead zone is not its business
+    v2 = bridge("mavlink", rover_url(rover(params={"RC3_DZ": 40})))
+    v2.arm()
+    assert not any("DZ" in w for w in v2.link.warnings)
+
+
 def test_a_foreign_gcs_sysid_refuses_the_drive(rover, bridge):
     rig = rover(params={"MAV_GCS_SYSID": 200})
     with pytest.raises(CommandRefusedError, match="MAV_GCS_SYSID is 200 but the bridge is sysid 255"):
@@ -127,7 +158,7 @@ def test_a_foreign_gcs_sysid_refuses_the_drive(rover, bridge):
 def test_the_overspeed_guard_stops_a_runaway_on_the_twin(rover, bridge):
     """The twin side of tests/sitl's runaway: open-loop throttle with a wrong calibration (the
     car is far faster than the bridge thinks), under a limit the twin's car can exceed."""
-    rig = rover(params={"RC3_DZ": 0})
+    rig = rover()
     v = bridge("mavlink", rover_url(rig), limits={"speed_max_mps": 0.6},
                mavlink={"command_style": "rc_override", "rc_full_throttle_mps": 1.0})
     v.arm()

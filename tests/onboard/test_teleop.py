@@ -59,13 +59,15 @@ def test_rc_sticks_decode_through_the_profiles_calibration():
                         rc_full_throttle_mps=3.0)
     link, rc = rc_source(cfg, clock)
     assert rc.read(clock(), None).lost  # nothing received yet
-    link._handle(rc_channels_message({1: 2000, 3: 1700}))  # full right, half throttle
+    # half throttle past RC3_DZ (30 us): 1530 + 0.5 * 370, as MANUAL reads it
+    link._handle(rc_channels_message({1: 2000, 3: 1715}))  # full right, half throttle
     got = rc.read(clock(), None)
     assert not got.lost and got.source == "rc" and got.t_input == clock()
     assert got.command.steering_rad == pytest.approx(-cfg.rc_full_steering_rad)
     assert got.command.speed_mps == pytest.approx(1.5)
-    assert got.sticks["steering_pwm"] == 2000 and got.sticks["throttle_pwm"] == 1700
-    link._handle(rc_channels_message({1: 1260, 3: 1500}))  # half left (trim-min = 520), idle
+    assert got.sticks["steering_pwm"] == 2000 and got.sticks["throttle_pwm"] == 1715
+    link._handle(rc_channels_message({1: 1245, 3: 1520}))  # half left (1490 - 0.5 * 490), idle
+    # (20 us of throttle is inside the dead zone: the autopilot reads centre)
     got = rc.read(clock(), None)
     assert got.command.steering_rad == pytest.approx(0.5 * cfg.rc_full_steering_rad)
     assert got.command.speed_mps == pytest.approx(0.0)

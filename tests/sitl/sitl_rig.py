@@ -65,18 +65,21 @@ class Sample:
 
 @dataclass
 class Listener:
-    """Records groundspeed, mode and arming from SITL's second port at 20 Hz."""
+    """Records groundspeed, mode and arming from SITL's second port at 20 Hz, and the
+    steering and throttle servo outputs (SERVO1/SERVO3 pulses)."""
 
     url: str
     samples: list[Sample] = field(default_factory=list)
     texts: list[tuple[float, str]] = field(default_factory=list)
+    servos: list[tuple[float, int, int]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self._stop = threading.Event()
         self._conn = mavutil.mavlink_connection(self.url, source_system=250, source_component=1,
                                                 dialect="ardupilotmega")
         self._conn.wait_heartbeat(timeout=10)
-        for mid in (mavlink.MAVLINK_MSG_ID_VFR_HUD, mavlink.MAVLINK_MSG_ID_HEARTBEAT):
+        for mid in (mavlink.MAVLINK_MSG_ID_VFR_HUD, mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+                    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW):
             self._conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                              mid, 50_000, 0, 0, 0, 0, 0)
         self._mode, self._armed = "UNKNOWN", False
@@ -96,6 +99,8 @@ class Listener:
                 self.samples.append(Sample(now, None, self._mode, self._armed))
             elif kind == "VFR_HUD":
                 self.samples.append(Sample(now, float(m.groundspeed), self._mode, self._armed))
+            elif kind == "SERVO_OUTPUT_RAW":
+                self.servos.append((now, int(m.servo1_raw), int(m.servo3_raw)))
             elif kind == "STATUSTEXT":
                 self.texts.append((now, str(m.text).rstrip("\x00")))
 

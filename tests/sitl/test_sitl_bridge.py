@@ -118,8 +118,9 @@ def test_every_style_drives_and_stays_under_the_limit_uncalibrated(sitl, style, 
 
 @pytest.mark.parametrize("style", ["rc_override", "manual_control"])
 def test_the_overspeed_guard_stops_a_runaway(sitl, style, tmp_path):
-    # the uncalibrated cap raised by hand: the speed limit maps to 30 % throttle (~4.9 m/s)
-    cfg = sitl_config(tmp_path, "[mavlink]\nuncalibrated_throttle_max = 0.3\n")
+    # the uncalibrated cap raised by hand: the speed limit maps to 25 % throttle past the dead
+    # zone (~4.9 m/s; the 30 % pulse that held 4.9 m/s before the bridge passed RC3_DZ)
+    cfg = sitl_config(tmp_path, "[mavlink]\nuncalibrated_throttle_max = 0.25\n")
     t0 = time.monotonic()
     p = bridge("drive", "--url", sitl.url, "--style", style, "--config", cfg,
                "--speed", str(LIMIT), "--seconds", "20", "--quiet")
@@ -141,7 +142,7 @@ def test_the_overspeed_guard_stops_a_runaway(sitl, style, tmp_path):
                                                   ("manual_control", LIMIT, 6.0)])
 def test_sigkill_mid_drive_stops_the_car(sitl, style, speed, stop_s, tmp_path):
     """GUIDED brakes on its 3 s target timeout; MANUAL only coasts once RC_OVERRIDE_TIME (0.5 s)
-    has lapsed (uncalibrated at the limit: ~1.8 m/s). Either way HOLD comes with the GCS
+    has lapsed (uncalibrated at the limit: ~1.55 m/s). Either way HOLD comes with the GCS
     failsafe the bridge configured, FS_GCS_TIMEOUT 3 + FS_TIMEOUT 1 s (+ one heartbeat)."""
     hold_s = 4.0 + 0.5
     t0 = time.monotonic()
@@ -163,6 +164,37 @@ def test_sigkill_mid_drive_stops_the_car(sitl, style, speed, stop_s, tmp_path):
     before = [v for t, v in lst.speeds(killed - 1.0, killed)]
     print(f"{style}: SIGKILL at {max(before):.2f} m/s: < 0.2 m/s at {stopped - killed:.2f} s, "
           f"HOLD at {held - killed:.2f} s")
+
+
+def test_small_commands_pass_the_real_dead_zone(sitl, tmp_path):
+    """Rover reads an override within RCn_DZ (30 us) of trim as centre. A steering of 4 % of
+    full stick and a throttle of 3 % (sent plain: 20 and 15 us) reach the servos, as the
+    bridge sends them past the dead zone; a profile with another dead zone cannot arm."""
+    def config(steering_dead_zone: int) -> BridgeConfig:
+        return BridgeConfig.model_validate({"mavlink": {
+            "command_style": "rc_override", "rc_full_throttle_mps": 20.0,
+            "rc_steering": {"min": 1000, "max": 2000, "dead_zone": steering_dead_zone},
+            "rc_throttle": {"min": 1000, "max": 2000}}}).with_url("mavlink", sitl.url)
+    with open_vehicle(config=config(0)) as v, pytest.raises(ArmRefusedError,
+                                                           match="RC1_DZ is 30"):
+        v.arm()
+    cfg = config(30)
+    steer = -0.04 * cfg.mavlink.rc_full_steering_rad
+    with open_vehicle(config=cfg) as v:
+        v.arm()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:
+            v.command(steer, 0.6)  # 3 % of the 20 m/s stick
+            time.sleep(0.05)
+        late = [(s1, s3) for t, s1, s3 in sitl.listener.servos if t > t0 + 1.0]
+    assert late, "no SERVO_OUTPUT_RAW from SITL"
+    s1, s3 = late[-1]
+    # past the dead zone a servo moves by the command's share of its half range (500 us), in
+    # Rover's integer units: steering centidegrees of 4500, throttle whole percent (truncated)
+    pwm = cfg.mavlink.rc_throttle.pulse(0.6 / 20.0)
+    percent = 100 * (pwm - 1530) // 470
+    assert percent == 2  # 3 % asked: Rover's throttle has 1 % steps, rounded toward 0
+    assert abs(s1 - (1500 + 0.04 * 500)) <= 2 and s3 == 1500 + 5 * percent, late[-3:]
 
 
 def test_estop_disarms_and_latches(sitl):
