@@ -200,6 +200,41 @@ def test_rover_step_tests_recover_trim_full_stick_throttle_and_wp_speed(rover_pr
     assert code == 0 and again["vehicle"] == out["vehicle"]
 
 
+def test_an_uncalibrated_rover_at_the_profiles_defaults(rover_profile, tmp_path, capsys):
+    """A new profile (velocity style: the RC phase only; the throttle uncalibrated, capped at
+    8 %) against Rover's defaults (RCn_DZ 30 us; open-loop MANUAL, 20 m/s at full stick):
+    the steps and the sweep must move the car, past the dead zone and under --max-speed."""
+    device = MavlinkRover(("127.0.0.1", 0), params={"RC1_TRIM": 1512},
+                          config=RoverConfig(throttle_tau_s=0.0))
+    rig = Rig(device, twin=KinematicTwin(period_s=0.01, **TRUE_TWIN), period_s=0.01).start()
+    host, port = device.address
+    try:
+        code, out, err = run_cli(capsys, "actuators", "--profile", rover_profile, "--link",
+                                 f"udpout:{host}:{port}", *FAST, "--json")
+    finally:
+        rig.close()
+    assert code == 0, err
+    mav = out["vehicle"]["mavlink"]
+    assert abs(mav["rc_steering"]["trim"] - 1512) <= 8, mav
+    assert within(mav["rc_full_steering_rad"], RoverConfig().steering_max_rad, 0.05), mav
+    assert within(mav["rc_full_throttle_mps"], RoverConfig().full_throttle_mps, 0.05), mav
+
+
+def test_an_uncalibrated_rc_plan_sends_the_stick_the_profile_would():
+    """--max-speed below the profile's limit is a smaller stick, not the whole uncalibrated cap
+    (which the limit maps to): the cap at 0.8 m/s would have been 1.9x too fast."""
+    from calib.stepdrive import PlanSettings, rc_plan
+
+    cfg = BridgeConfig.model_validate({"mavlink": {"command_style": "rc_override"}})
+    for max_speed in (0.5, 0.8, 1.5, 3.0):
+        phase = rc_plan(cfg, PlanSettings(max_speed=max_speed))
+        m, top = phase.config.mavlink, phase.config.limits.speed_max_mps
+        sent = max(m.throttle_stick(min(seg.speed, top), top) for seg in phase.segments)
+        want = cfg.mavlink.throttle_stick(min(max_speed, cfg.limits.speed_max_mps),
+                                          cfg.limits.speed_max_mps)
+        assert sent == pytest.approx(want), max_speed
+
+
 # -- the guards and the fits ----------------------------------------------------------------
 
 @dataclass
