@@ -8,9 +8,9 @@ reward is the car's own (``--reward onboard``: LiDAR, odometry, its route and bo
 ``onboard.learn.self_reward``) or, on the twin, the twin's truth (``--reward privileged``), the same
 formula either way. The loop never waits for the learner.
 
-A guard (``onboard.learn.swap_guard``) puts each new router on trial for ``--guard-window`` ticks and
-keeps it only if its mean reward is no more than ``--guard-margin`` below the best router kept
-so far; a rejected one (or one with NaN or Inf in its weights, outputs, losses or rewards) hands
+A guard (``onboard.learn.swap_guard``) puts each new router on trial for ``--guard-window`` ticks,
+taking turns of ``--guard-block`` ticks with the best router kept so far, and keeps it only if
+its mean reward is no more than ``--guard-margin`` below that router's beside it; a rejected one (or one with NaN or Inf in its weights, outputs, losses or rewards) hands
 the car back to the best router, rolls the learner back to its weights, and is explained in
 ``/events/revert``. The learner checkpoints the model and the replay buffer every
 ``--checkpoint-s`` seconds; after a crash or SIGKILL, ``--resume DIR`` continues from the last
@@ -134,9 +134,11 @@ class Finetune:
         self.router.swap(start_router.model)
         self.start_parity = worst
         agent.swap_router(self.router)
-        self.guard = SwapGuard(start_router, args.guard_margin, args.guard_window)
+        self.guard = SwapGuard(start_router, args.guard_margin, args.guard_window,
+                               args.guard_block)
         self.driving = 0  # the snapshot the car drives
         self.trials = 0  # snapshots the car has driven on trial
+        self._on_trial: int | None = None  # the snapshot whose trial was last begun
         self.dropped_transitions: dict[str, int] = {}  # not stored, by why (NaN, Inf)
         self.recorder = parts.open_recorder(out / "run.mcap")
         self.loop = parts.loop(ports, self.recorder)
@@ -184,7 +186,8 @@ class Finetune:
         if step.drive is not None and step.drive.id != self.driving:
             self.router.swap(step.drive.model)
             self.driving = step.drive.id
-            if step.drive is self.guard.trial:  # else back to a kept one (revert, run end)
+            if step.drive is self.guard.trial and step.drive.id != self._on_trial:
+                self._on_trial = step.drive.id  # its first turn (then it takes turns)
                 self.trials += 1
                 self.recorder.scalars("/events/swap", t, {
                     "swap": step.drive.id, "updates": self.learner.stats.updates})
@@ -541,7 +544,11 @@ def register(sub) -> None:
     p.add_argument("--swap-every", type=int, default=500, metavar="UPDATES")
     p.add_argument("--checkpoint-s", type=float, default=30.0)
     p.add_argument("--guard-margin", type=float, default=0.1)
-    p.add_argument("--guard-window", type=int, default=200, metavar="TICKS")
+    p.add_argument("--guard-window", type=int, default=100, metavar="TICKS",
+                   help="ticks a snapshot drives on trial, and the best kept router beside it")
+    p.add_argument("--guard-block", type=int, default=20, metavar="TICKS",
+                   help="their turns during a trial: the comparison is paired over the same "
+                        "stretch of road")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_finetune)

@@ -1,22 +1,28 @@
 """The fine-tuning guard: a new router drives only on trial, and is kept only if it earns, over a
-full window of ticks, no less than the best router kept so far minus a margin.
+full window of ticks, no less than the best router kept so far, driving beside it, minus a margin.
 
 What it promises (docs/finetune.md):
 
 - every snapshot is judged over exactly ``window`` ticks of its own driving before it is kept;
   one that arrives while another is on trial waits (the newest waiting one replaces an older
   one, which is then ``superseded``); none is ever adopted unjudged;
-- the reference is the best mean reward of any router kept so far (the warm start's is
-  measured first, over a window of its own), never the last router's, so a router that gets
+- the comparison is paired: during a trial the snapshot and the best router kept so far take
+  turns, ``block`` ticks each, until each has driven ``window`` ticks, and the snapshot's mean
+  reward is compared with the best's over the same stretch of road and crowd. A window's mean
+  on its own moves with the route and the crowd far more than with the router (on the twin,
+  0.44 over the warm start's first window, 0.16-0.23 over later ones), so a reference measured
+  once, elsewhere, would hold off every later router, however good;
+- the reference is the best router kept so far, never the last one, so a router that gets
   slowly worse is reverted once it is ``margin`` below the best, however small each step;
 - a rejected snapshot hands the car back to the best router and asks the learner to roll back
   to its weights; snapshots the learner made from the rejected weights (an older
   ``generation``) are dropped when they arrive;
-- a snapshot with non-finite weights or outputs (``fault``), or one whose trial sees a
+- a snapshot with non-finite weights or outputs (``fault``), or one whose own turns see a
   non-finite reward or router output, is rejected at once and the verdict says why.
 
-The class is pure: it counts ticks (one ``observe`` per tick), reads no clock and touches no
-model, so property tests drive it with sequences (tests/onboard/test_swap_guard.py).
+The class is pure: it counts ticks (one ``observe`` per tick of the router it last said to
+drive), reads no clock and touches no model, so property tests drive it with sequences
+(tests/onboard/test_swap_guard.py).
 """
 
 from __future__ import annotations
@@ -43,8 +49,8 @@ class Verdict:
     kind: str  # "kept" | "rejected" | "abandoned" | "superseded" | "dropped"
     snapshot: int
     reason: str
-    mean: float | None = None  # its mean reward over its trial
-    best_mean: float | None = None  # the best kept router's, at the time
+    mean: float | None = None  # its mean reward over its turns
+    best_mean: float | None = None  # the best kept router's over its turns beside it
     ticks: int = 0  # ticks it was on trial
     back_to: int | None = None  # rejected: the snapshot the car drives again
 
@@ -63,23 +69,30 @@ class GuardStep:
 
 class SwapGuard:
     """See the module docstring. ``start`` is the router the car drives first (the warm
-    start); its mean reward over the first ``window`` ticks is the first reference."""
+    start): the first best, and the first reference."""
 
-    def __init__(self, start: RouterSnapshot, margin: float = 0.1, window: int = 200) -> None:
-        if window < 1 or not math.isfinite(margin) or margin < 0:
-            raise ValueError(f"guard window must be >= 1 tick and margin finite and >= 0, got "
-                             f"{window}, {margin}")
-        self.margin, self.window = margin, window
+    def __init__(self, start: RouterSnapshot, margin: float = 0.1, window: int = 200,
+                 block: int = 20) -> None:
+        if window < 1 or block < 1 or not math.isfinite(margin) or margin < 0:
+            raise ValueError(f"guard window and block must be >= 1 tick and margin finite and "
+                             f">= 0, got {window}, {block}, {margin}")
+        self.margin, self.window, self.block = margin, window, min(block, window)
         self.best: RouterSnapshot = start
-        self.best_mean: float | None = None  # None until the start has driven a window
         self.kept_router: RouterSnapshot = start  # what drives between trials
         self.trial: RouterSnapshot | None = None
         self.waiting: RouterSnapshot | None = None
         self.generation = start.generation
-        self._rewards: list[float] = []
+        self._turn: RouterSnapshot | None = None  # who drives now, during a trial
+        self._rewards: dict[str, list[float]] = {"trial": [], "best": []}
+        self._in_turn = 0
         self.reverts = 0
         self.kept = 0
-        self.nonfinite_rewards = 0  # outside trials: not the router's fault, not counted
+        self.nonfinite_rewards = 0  # not the trial's: not its fault, not counted
+
+    @property
+    def trial_driving(self) -> bool:
+        """Whether the snapshot on trial (not the best, on its turn) drives now."""
+        return self.trial is not None and self._turn is self.trial
 
     # -- the learner's side --------------------------------------------------------------------
 
@@ -101,71 +114,87 @@ class SwapGuard:
 
     def output(self, finite: bool) -> GuardStep:
         """This tick's router output, as soon as it is made (its reward comes a tick later):
-        a non-finite one on trial rejects the snapshot at once."""
-        if finite or self.trial is None:
+        a non-finite one from the snapshot on trial rejects it at once."""
+        if finite or not self.trial_driving:
             return GuardStep()
         return self._reject(self.trial, "non-finite router output on trial",
-                            ticks=len(self._rewards) + 1)
+                            ticks=len(self._rewards["trial"]) + 1)
 
     def observe(self, reward: float, output_finite: bool = True) -> GuardStep:
         """This tick's reward of the router now driving, and whether its output was finite."""
-        if self.trial is not None and not (output_finite and math.isfinite(reward)):
+        if self.trial_driving and not (output_finite and math.isfinite(reward)):
             what = "reward" if output_finite else "router output"
             return self._reject(self.trial, f"non-finite {what} on trial",
-                                ticks=len(self._rewards) + 1)
+                                ticks=len(self._rewards["trial"]) + 1)
         if not math.isfinite(reward):
             self.nonfinite_rewards += 1
             return GuardStep()
-        self._rewards.append(float(reward))
-        if len(self._rewards) < self.window:
+        if self.trial is None:
             return GuardStep()
-        n = len(self._rewards)
-        mean = sum(self._rewards) / n
-        self._rewards = []
-        if self.trial is None:  # the start router's reference, or a re-measure between trials
-            if self.best_mean is None:
-                self.best_mean = mean
-            return self._start_waiting(GuardStep())
-        return self._judge(self.trial, mean, n)
+        who = "trial" if self.trial_driving else "best"
+        self._rewards[who].append(float(reward))
+        self._in_turn += 1
+        done = {k: len(v) >= self.window for k, v in self._rewards.items()}
+        if all(done.values()):
+            return self._judge()
+        if self._in_turn >= self.block or done[who]:
+            return self._next_turn(GuardStep())
+        return GuardStep()
 
     # -- inside --------------------------------------------------------------------------------
 
+    def _next_turn(self, step: GuardStep) -> GuardStep:
+        """The other router's turn (the one whose window is not yet full)."""
+        full = {k: len(v) >= self.window for k, v in self._rewards.items()}
+        other = self.best if self._turn is self.trial else self.trial
+        if full["trial" if other is self.trial else "best"]:
+            other = self._turn
+        self._turn, self._in_turn = other, 0
+        step.drive = other
+        return step
+
     def _start_waiting(self, step: GuardStep) -> GuardStep:
-        if self.trial is None and self.best_mean is not None and self.waiting is not None:
+        if self.trial is None and self.waiting is not None:
             self.trial, self.waiting = self.waiting, None
-            self._rewards = []
+            self._rewards = {"trial": [], "best": []}
+            self._turn, self._in_turn = self.trial, 0
             step.drive = self.trial
         return step
 
-    def _judge(self, snap: RouterSnapshot, mean: float, ticks: int) -> GuardStep:
-        if mean < self.best_mean - self.margin:
+    def _judge(self) -> GuardStep:
+        snap = self.trial
+        mean = sum(self._rewards["trial"]) / self.window
+        best_mean = sum(self._rewards["best"]) / self.window
+        if mean < best_mean - self.margin:
             return self._reject(snap, f"mean reward {mean:.4f} is below the best kept "
-                                f"router's {self.best_mean:.4f} minus the margin "
-                                f"{self.margin:g}", ticks=ticks, mean=mean)
-        verdict = Verdict("kept", snap.id, "within the margin of the best kept router",
-                          mean, self.best_mean, ticks)
+                                f"router's {best_mean:.4f} beside it minus the margin "
+                                f"{self.margin:g}", ticks=self.window, mean=mean,
+                                best_mean=best_mean)
+        verdict = Verdict("kept", snap.id, "within the margin of the best kept router beside "
+                          "it", mean, best_mean, self.window)
         self.kept += 1
-        self.trial, self.kept_router = None, snap
-        if mean > self.best_mean:  # else it drives; the best stays reference and fallback
-            self.best, self.best_mean = snap, mean
-        return self._start_waiting(GuardStep(verdicts=[verdict]))
+        self.trial, self._turn, self.kept_router = None, None, snap
+        if mean > best_mean:  # else it drives; the best stays reference and fallback
+            self.best = snap
+        step = GuardStep(drive=snap, verdicts=[verdict])
+        return self._start_waiting(step)
 
     def _reject(self, snap: RouterSnapshot, reason: str, ticks: int,
-                mean: float | None = None) -> GuardStep:
+                mean: float | None = None, best_mean: float | None = None) -> GuardStep:
         """Back to the best router; the learner rolls back to its weights, so whatever was on
         trial or waiting (made from the weights now voided) goes too."""
         self.reverts += 1
         self.generation += 1
-        verdicts = [Verdict("rejected", snap.id, reason, mean, self.best_mean, ticks,
+        verdicts = [Verdict("rejected", snap.id, reason, mean, best_mean, ticks,
                             back_to=self.best.id)]
         for other, kind in ((self.trial, "abandoned"), (self.waiting, "dropped")):
             if other is not None and other.id != snap.id:
                 verdicts.append(Verdict(kind, other.id, f"the learner rolls back to snapshot "
                                         f"{self.best.id} (snapshot {snap.id}: {reason})",
-                                        best_mean=self.best_mean, back_to=self.best.id))
-        self.trial = self.waiting = None
+                                        back_to=self.best.id))
+        self.trial = self.waiting = self._turn = None
         self.kept_router = self.best
-        self._rewards = []
+        self._rewards = {"trial": [], "best": []}
         return GuardStep(drive=self.best, verdicts=verdicts)
 
     def end(self) -> GuardStep:
@@ -174,7 +203,7 @@ class SwapGuard:
         if self.trial is None:
             return GuardStep()
         v = Verdict("abandoned", self.trial.id, "the run ended during its trial",
-                    best_mean=self.best_mean, ticks=len(self._rewards),
-                    back_to=self.kept_router.id)
-        self.trial, self._rewards = None, []
+                    ticks=len(self._rewards["trial"]), back_to=self.kept_router.id)
+        self.trial, self._turn = None, None
+        self._rewards = {"trial": [], "best": []}
         return GuardStep(drive=self.kept_router, verdicts=[v])

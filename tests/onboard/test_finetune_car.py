@@ -121,7 +121,8 @@ def finetune_args(tmp_path, width: int, **kw) -> argparse.Namespace:
     warm = tmp_path / "warm.zip"
     make_crossq(width).save(str(warm))
     base = dict(resume=None, warm_start=str(warm), network=False, band=0.1, seed=0,
-                checkpoint_s=30.0, swap_every=500, guard_margin=0.1, guard_window=200,
+                checkpoint_s=30.0, swap_every=500, guard_margin=0.1, guard_window=100,
+                guard_block=20,
                 rate=20.0, minutes=1.0)
     return argparse.Namespace(**{**base, **kw})
 
