@@ -85,6 +85,22 @@ def baseline(profile: Path, router: str, shift: Shift, episodes: int, out: Path)
         "episodes": len(eps)}
 
 
+def earlier_baselines(path: Path, args) -> dict:
+    """local-only and cloud-only from an earlier run's JSON, if it drove the same plan."""
+    try:
+        doc = json.loads(path.read_text().strip().splitlines()[-1])
+        same = doc["shift"] == args.shift and doc["eval_episodes"] == args.eval_episodes
+        base = {"local": doc["local_only"], "cloud": doc["cloud_only"]}
+    except (OSError, ValueError, KeyError, IndexError) as e:
+        raise SystemExit(f"--baselines {path}: not a bench_finetune --json result ({e})") \
+            from None
+    if not same:
+        raise SystemExit(f"--baselines {path}: shift {doc['shift']} with {doc['eval_episodes']} "
+                         f"episodes, not {args.shift} with {args.eval_episodes}")
+    log(f"local-only and cloud-only from {path}")
+    return base
+
+
 def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out: Path) -> dict:
     doc = run_json([sys.executable, "-m", "onboard", "finetune", "--profile", str(profile),
                     "--minutes", str(args.minutes), "--reward", reward, "--seed", str(seed),
@@ -112,11 +128,15 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=10, help="paired held-out episodes")
     ap.add_argument("--rewards", default="onboard",
                     help="comma-separated: onboard, privileged (each a run per seed)")
+    ap.add_argument("--baselines", default=None, metavar="JSON",
+                    help="reuse local-only and cloud-only from an earlier run's --json output "
+                         "(same shift and episodes; lockstep evaluation is deterministic)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
     args = ap.parse_args()
     shift = SHIFTS[args.shift]
     out = Path(args.out or tempfile.mkdtemp(prefix="bench-finetune-"))
+    earlier = earlier_baselines(Path(args.baselines), args) if args.baselines else None
     procs = Processes()
     runs = []
     try:
@@ -125,8 +145,8 @@ def main() -> None:
         profile = write_twin_profile(out / "twin.toml", "mavlink", bus, link, args.models, cloud,
                                      deadline_ms=shift.deadline_ms, latency=shift.latency)
         log(f"shift {args.shift}: {shift.about}; {args.eval_episodes} held-out episodes")
-        base = {r: baseline(profile, r, shift, args.eval_episodes, out / f"only-{r}")
-                for r in ("local", "cloud")}
+        base = earlier or {r: baseline(profile, r, shift, args.eval_episodes, out / f"only-{r}")
+                           for r in ("local", "cloud")}
         log(f"local-only {base['local']}, cloud-only {base['cloud']}")
         for seed in range(args.seeds):
             for reward in args.rewards.split(","):
