@@ -398,7 +398,8 @@ def steering_pulse(cfg: BridgeConfig, steering_cmd: float) -> int:
 def throttle_norm(cfg: BridgeConfig, speed_cmd: float) -> float:
     m = cfg.mavlink
     stick = m.throttle_stick(clamped_speed(cfg, speed_cmd), cfg.limits.speed_max_mps)
-    return m.rc_throttle.norm(m.rc_throttle.pulse(stick))
+    return m.rc_throttle.norm(m.rc_throttle.pulse(stick, m.throttle_steps),
+                              steps=m.throttle_steps)
 
 
 def fit_trim(pwm: np.ndarray, delta: np.ndarray, ch: RcChannel) -> tuple[int, float, float]:

@@ -6,6 +6,7 @@ hardware needs. A value that cannot work is rejected at load time with the field
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Any, Literal
@@ -75,10 +76,16 @@ class RcChannel(_Model):
                              f"{self.min}/{self.trim}/{self.max}")
         return self
 
-    def pulse(self, norm: float) -> int:
+    def pulse(self, norm: float, steps: int = 0) -> int:
         """-1..1 to PWM around trim, past the dead zone: the inverse of ArduPilot's
-        RC_Channel::pwm_to_range_dz, so that a small command is not read as centre."""
+        RC_Channel::pwm_to_angle_dz, so that a small command is not read as centre. With
+        ``steps`` (the autopilot reads the channel in whole 1/steps, truncated toward 0: Rover's
+        throttle in percent), the command is rounded to a step and sent at that step's middle,
+        so the autopilot reads exactly that step."""
         n = min(max(norm, -1.0), 1.0)
+        if steps:
+            k = round(abs(n) * steps)
+            n = 0.0 if k == 0 else math.copysign(min((k + 0.5) / steps, 1.0), n)
         if n == 0.0:
             return self.trim
         dz = self.dead_zone
@@ -86,17 +93,21 @@ class RcChannel(_Model):
             return int(round(self.trim + dz + n * (self.max - self.trim - dz)))
         return int(round(self.trim - dz + n * (self.trim - self.min - dz)))
 
-    def norm(self, pwm: float, trim: float | None = None) -> float:
-        """PWM to -1..1 as the autopilot reads it (pwm_to_range_dz; a transmitter's stick):
-        the inverse of ``pulse``. ``trim`` replaces RCn_TRIM (a calibration's search)."""
+    def norm(self, pwm: float, trim: float | None = None, steps: int = 0) -> float:
+        """PWM to -1..1 as the autopilot reads it (pwm_to_angle_dz; a transmitter's stick):
+        the inverse of ``pulse``. ``trim`` replaces RCn_TRIM (a calibration's search);
+        ``steps``: read in whole 1/steps, truncated toward 0, in the autopilot's integers."""
         trim = self.trim if trim is None else trim
         dz = self.dead_zone
         if abs(pwm - trim) <= dz:
             return 0.0
-        if pwm > trim:
-            n = (pwm - trim - dz) / (self.max - trim - dz)
-        else:
-            n = (pwm - trim + dz) / (trim - self.min - dz)
+        hi, lo = trim + dz, trim - dz
+        p = min(max(pwm, self.min), self.max)
+        if steps:
+            if p > hi:
+                return (steps * int(round(p - hi)) // int(round(self.max - hi))) / steps
+            return -(steps * int(round(lo - p)) // int(round(lo - self.min))) / steps
+        n = (p - hi) / (self.max - hi) if p > hi else (p - lo) / (lo - self.min)
         return min(max(n, -1.0), 1.0)
 
 
@@ -161,6 +172,11 @@ class MavlinkConfig(_Model):
         None, gt=0,
         description="speed at full throttle stick, m/s, as measured by `calib actuators`; "
                     "none = uncalibrated: throttle is capped at uncalibrated_throttle_max")
+    throttle_steps: int = Field(
+        100, ge=0,
+        description="the autopilot reads the throttle in whole 1/throttle_steps of the stick, "
+                    "truncated toward 0 (Rover: percent; measured on SITL 4.7): the bridge "
+                    "rounds to a step and sends its middle; 0 = continuous")
     uncalibrated_throttle_max: float = Field(
         0.08, gt=0, le=0.5,
         description="open-loop styles before calibration: the throttle stick fraction (past "
@@ -224,7 +240,8 @@ class MavlinkConfig(_Model):
         calibration: the inverse of what the rc_override style sends (right stick = right turn,
         a negative ``steering_rad``)."""
         steering = -self.rc_steering.norm(steer_pwm) * self.rc_full_steering_rad
-        return steering, self.stick_speed(self.rc_throttle.norm(throttle_pwm), speed_max_mps)
+        stick = self.rc_throttle.norm(throttle_pwm, steps=self.throttle_steps)
+        return steering, self.stick_speed(stick, speed_max_mps)
 
 
 class VescConfig(_Model):

@@ -590,7 +590,8 @@ class MavlinkLink:
             return
         c = self.cfg
         steer_pwm = c.rc_steering.pulse(-sp.steering_rad / c.rc_full_steering_rad)
-        thr_pwm = c.rc_throttle.pulse(c.throttle_stick(sp.speed_mps, self.limits.speed_max_mps))
+        thr_pwm = c.rc_throttle.pulse(c.throttle_stick(sp.speed_mps, self.limits.speed_max_mps),
+                                      c.throttle_steps)
         if style == "rc_override":
             chans = [UINT16_MAX] * 8
             chans[c.steering_channel - 1] = steer_pwm

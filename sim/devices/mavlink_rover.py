@@ -542,28 +542,29 @@ class MavlinkRover:
         return (p.get(f"RC{ch}_MIN", 1100.0), p.get(f"RC{ch}_TRIM", 1500.0),
                 p.get(f"RC{ch}_MAX", 1900.0))
 
-    def channel_norm(self, ch: int, now: float) -> float:
-        """-1..1 of a channel from its live override (else trim: the twin has no radio), with
-        RCn_DZ's dead zone around trim (RC_Channel::pwm_to_range_dz / pwm_to_angle_dz)."""
+    def channel_norm(self, ch: int, now: float, steps: int = 4500) -> float:
+        """-1..1 of a channel from its live override (else trim: the twin has no radio), as
+        RC_Channel::pwm_to_angle_dz_trim reads it: RCn_DZ's dead zone around trim, the pulse
+        clamped to RCn_MIN..MAX, in whole 1/``steps`` truncated toward 0 (integer maths; Rover
+        reads steering in centidegrees of 4500 and throttle in percent: SITL 4.7 turned 1545
+        into a throttle of 3 %, 1600 into 14 %)."""
         ov = self._overrides.get(ch)
         timeout = self.params["RC_OVERRIDE_TIME"]
         if ov is None or (timeout >= 0 and now - ov[1] >= timeout):
             return 0.0
-        lo, trim, hi = self._rc(ch)
-        dz = self.params.get(f"RC{ch}_DZ", 0.0)
-        pwm = ov[0]
-        if abs(pwm - trim) <= dz:
-            return 0.0
-        if pwm > trim:
-            n = (pwm - trim - dz) / (hi - trim - dz)
-        else:
-            n = (pwm - trim + dz) / (trim - lo - dz)
-        return max(-1.0, min(1.0, n))
+        lo, trim, hi = (int(v) for v in self._rc(ch))
+        dz = int(self.params.get(f"RC{ch}_DZ", 0.0))
+        pwm = min(max(int(ov[0]), lo), hi)
+        if pwm > trim + dz and hi != trim + dz:
+            return (steps * (pwm - trim - dz) // (hi - trim - dz)) / steps
+        if pwm < trim - dz and lo != trim - dz:
+            return -(steps * (trim - dz - pwm) // (trim - dz - lo)) / steps
+        return 0.0
 
     def _output(self, now: float) -> Command:
         v, dt = self._motion()
         if self.armed and self.mode in MANUAL_MODES:
-            stick = self.channel_norm(int(self.params["RCMAP_THROTTLE"]), now)
+            stick = self.channel_norm(int(self.params["RCMAP_THROTTLE"]), now, steps=100)
             steer = -self.channel_norm(int(self.params["RCMAP_ROLL"]), now) * \
                 self.cfg.steering_max_rad
             if self.mode in SPEED_STICK_MODES:  # closed loop: the stick asks for a speed

@@ -136,30 +136,36 @@ def test_dbc_relocates_to_other_ids():
 
 def test_rc_pulses_are_read_back_by_rovers_dead_zone_normalisation():
     """Over random channels and commands: the pulse the bridge sends, read the way ArduPilot
-    reads it (RC_Channel::pwm_to_angle_dz_trim, integer maths), is the command to within one
-    microsecond; a non-zero command is never read as centre."""
+    reads it (RC_Channel::pwm_to_angle_dz_trim, integer maths, here and not through the
+    bridge's own ``norm``), is the command: to within a centidegree of steering, and exactly
+    the nearest whole percent of throttle (Rover truncates, the bridge aims at the middle of
+    the step); a non-zero command is read as centre only when under a microsecond."""
     import numpy as np
 
     from firmware_bridge.config import RcChannel
 
-    def ardupilot(pwm: int, ch: RcChannel) -> float:
+    def ardupilot(pwm: int, ch: RcChannel, high_in: int) -> int:
         hi, lo = ch.trim + ch.dead_zone, ch.trim - ch.dead_zone
         r = min(max(pwm, ch.min), ch.max)
         if r > hi:
-            return (4500 * (r - hi) // (ch.max - hi)) / 4500
+            return high_in * (r - hi) // (ch.max - hi)
         if r < lo:
-            return -((4500 * (lo - r)) // (lo - ch.min)) / 4500
-        return 0.0
+            return -(high_in * (lo - r) // (lo - ch.min))
+        return 0
 
     rng = np.random.default_rng(7)
     for _ in range(300):
-        trim = int(rng.integers(1400, 1600))
-        ch = RcChannel(min=int(rng.integers(900, 1200)), trim=trim,
+        ch = RcChannel(min=int(rng.integers(900, 1200)), trim=int(rng.integers(1400, 1600)),
                        max=int(rng.integers(1800, 2100)), dead_zone=int(rng.integers(0, 80)))
-        for cmd in (*rng.uniform(-1, 1, 8), -1.0, 1.0, 0.0, 0.004, -0.004):
-            pwm = ch.pulse(cmd)
-            span = (ch.max if cmd >= 0 else ch.min) - trim
-            got = ardupilot(pwm, ch)
-            assert abs(got - cmd) <= 1.0 / (abs(span) - ch.dead_zone) + 1 / 4500, (ch, cmd)
-            assert (got == 0.0) == (cmd == 0.0) or abs(cmd) < 1.0 / abs(span), (ch, cmd)
-            assert ch.norm(pwm) == pytest.approx(cmd, abs=1.0 / (abs(span) - ch.dead_zone))
+        for cmd in (*rng.uniform(-1, 1, 8), -1.0, 1.0, 0.0, 0.004, -0.004, 0.006, -0.03):
+            span = (ch.max if cmd >= 0 else ch.min) - ch.trim
+            steer = ardupilot(ch.pulse(cmd), ch, 4500) / 4500
+            assert abs(steer - cmd) <= 1.0 / (abs(span) - ch.dead_zone) + 1 / 4500, (ch, cmd)
+            # zero only for zero, or for less than a microsecond past the dead zone
+            assert (steer == 0.0) == (cmd == 0.0) or abs(cmd) * (abs(span) - ch.dead_zone) < 1, \
+                (ch, cmd)
+            percent = ardupilot(ch.pulse(cmd, steps=100), ch, 100)
+            assert percent == round(cmd * 100), (ch, cmd, percent)
+            assert ch.norm(ch.pulse(cmd, steps=100), steps=100) == percent / 100
+            assert ch.norm(ch.pulse(cmd)) == pytest.approx(cmd, abs=1.0 / (abs(span) -
+                                                                           ch.dead_zone))

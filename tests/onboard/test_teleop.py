@@ -74,18 +74,19 @@ def test_rc_sticks_decode_through_the_profiles_calibration():
 
 
 def test_rc_decoding_inverts_what_the_rc_override_style_sends():
-    """Property: sticks_command(pulse(x)) == x within one microsecond of PWM, over the range."""
+    """Property: sticks_command(pulse(x)) == x over the range: the steering within one
+    microsecond of PWM, the throttle to the whole percent the autopilot reads (half a step)."""
     rng = np.random.default_rng(0)
     for calibrated in (None, 2.5):
         cfg = MavlinkConfig(rc_full_throttle_mps=calibrated,
                             rc_steering=RcChannel(min=1050, trim=1480, max=1950))
         for steer, speed in rng.uniform([-0.45, 0.0], [0.45, 1.5], (200, 2)):
             sp = cfg.rc_steering.pulse(-steer / cfg.rc_full_steering_rad)
-            tp = cfg.rc_throttle.pulse(cfg.throttle_stick(speed, 1.5))
+            tp = cfg.rc_throttle.pulse(cfg.throttle_stick(speed, 1.5), cfg.throttle_steps)
             s2, v2 = cfg.sticks_command(sp, tp, 1.5)
             assert abs(s2 - steer) <= cfg.rc_full_steering_rad / 400 + 1e-9
             full = calibrated or 1.5 / cfg.uncalibrated_throttle_max
-            assert abs(v2 - speed) <= full / 400 + 1e-9
+            assert abs(v2 - speed) <= 0.5 * full / cfg.throttle_steps + 1e-9
 
 
 def test_rc_signal_lost_stale_or_missing_channel_holds_neutral():

@@ -148,17 +148,23 @@ def test_garbage_bytes_are_ignored_and_counted(dev, gcs):
         raw.close()
 
 
-def dz_norm(pwm: float, trim: float = 1500, lo: float = 1100, hi: float = 1900,
-            dz: float = 30) -> float:
-    """RC_Channel's normalisation with a dead zone, written out independently of the device."""
-    if abs(pwm - trim) <= dz:
-        return 0.0
-    return (pwm - trim - dz) / (hi - trim - dz) if pwm > trim else (pwm - trim + dz) / (
-        trim - lo - dz)
+def dz_norm(pwm: float, trim: int = 1500, lo: int = 1100, hi: int = 1900, dz: int = 30,
+            high_in: int = 100) -> float:
+    """RC_Channel::pwm_to_angle_dz_trim, written out independently of the device: the dead
+    zone around trim, the pulse clamped to MIN..MAX, in whole 1/high_in truncated toward 0
+    (Rover: throttle in percent, 100; steering in centidegrees, 4500)."""
+    r = min(max(int(pwm), lo), hi)
+    if r > trim + dz:
+        return (high_in * (r - trim - dz) // (hi - trim - dz)) / high_in
+    if r < trim - dz:
+        return -(high_in * (trim - dz - r) // (trim - dz - lo)) / high_in
+    return 0.0
 
 
 def pwm_for(throttle: float, trim: float = 1500, hi: float = 1900, dz: float = 30) -> int:
-    return round(trim + dz + throttle * (hi - trim - dz))
+    """The pulse for a throttle in whole percent: the middle of its step (Rover truncates)."""
+    step = round(throttle * 100)
+    return round(trim + dz + min((step + 0.5) / 100, 1.0) * (hi - trim - dz))
 
 
 def test_rc_override_only_from_gcs_and_expires(dev, gcs):
@@ -197,14 +203,14 @@ def test_rc_dead_zone_around_trim(dev, gcs):
     d = dev(RC3_TRIM=1520)
     g = gcs(d)
     g.command(0.0, m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    for pwm in (1490, 1520, 1550, 1551, 1560, 1489, 1480, 1800, 1900, 1100, 2100):
+    for pwm in (1490, 1520, 1550, 1551, 1553, 1554, 1560, 1489, 1480, 1800, 1900, 1100, 2100):
         g.c.mav.rc_channels_override_send(1, 1, 65535, 65535, pwm, 65535, 65535, 65535, 65535,
                                           65535)
         d.poll(0.1)
         d.output(0.1)
         want = max(-1.0, min(1.0, dz_norm(pwm, trim=1520)))
         assert d.throttle == pytest.approx(want), pwm
-    assert dz_norm(1551, trim=1520) > 0 and dz_norm(1550, trim=1520) == 0.0
+    assert dz_norm(1554, trim=1520) == 0.01 and dz_norm(1553, trim=1520) == 0.0
 
 
 def test_manual_control_maps_the_rc_range(dev, gcs):

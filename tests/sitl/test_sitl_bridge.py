@@ -190,11 +190,9 @@ def test_small_commands_pass_the_real_dead_zone(sitl, tmp_path):
     assert late, "no SERVO_OUTPUT_RAW from SITL"
     s1, s3 = late[-1]
     # past the dead zone a servo moves by the command's share of its half range (500 us), in
-    # Rover's integer units: steering centidegrees of 4500, throttle whole percent (truncated)
-    pwm = cfg.mavlink.rc_throttle.pulse(0.6 / 20.0)
-    percent = 100 * (pwm - 1530) // 470
-    assert percent == 2  # 3 % asked: Rover's throttle has 1 % steps, rounded toward 0
-    assert abs(s1 - (1500 + 0.04 * 500)) <= 2 and s3 == 1500 + 5 * percent, late[-3:]
+    # Rover's integer units: steering centidegrees of 4500, throttle whole percent (truncated:
+    # the bridge sends the middle of the 3 % step; a plain 3 % pulse read 2 %)
+    assert abs(s1 - (1500 + 0.04 * 500)) <= 2 and s3 == 1500 + 5 * 3, late[-3:]
 
 
 def test_estop_disarms_and_latches(sitl):
