@@ -28,9 +28,9 @@ Fits (``fit_vesc``, ``fit_rc``, ``fit_guided``):
 - VESC speed: ERPM against ground speed on nearly straight windows, least squares through 0
   (``erpm_per_mps``); in duty mode also ``speed_at_full_duty_mps``.
 - ArduPilot RC: Rover normalises a pulse around RCn_TRIM to -1..1 past RCn_DZ, with the MIN and
-  MAX of each side, and scales it to full steering; the fit searches the trim (1 us steps) and takes the
-  full-stick angle by least squares (``rc_steering.trim``, ``rc_full_steering_rad``); the
-  throttle likewise gives ``rc_full_throttle_mps``. GUIDED: speed against thrust gives
+  MAX of each side, and scales it to full steering; the fit searches the trim (1 us steps) and
+  takes the full-stick angle by least squares (``rc_steering.trim``, ``rc_full_steering_rad``);
+  the throttle likewise gives ``rc_full_throttle_mps``. GUIDED: speed against thrust gives
   ``wp_speed_mps``.
 """
 

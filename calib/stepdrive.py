@@ -130,7 +130,7 @@ def rc_plan(cfg: BridgeConfig, s: PlanSettings, start: Pose = START) -> Phase:
     cal = _with(cfg, limits=_open_limits(cfg, s.max_speed),
                 mavlink={"command_style": "rc_override", "rc_full_steering_rad": 1.0,
                          "telemetry_hz": TELEMETRY_HZ, "uncalibrated_throttle_max": cap})
-    full = cfg.mavlink.rc_full_steering_rad
+    full = m.rc_full_steering_rad
     return _phase("rc", cal, list(np.linspace(-1.0, 1.0, s.points)), lambda st: st * full, s,
                   start)
 

@@ -56,7 +56,7 @@ class Limits(_Model):
 
 class RcChannel(_Model):
     """An ArduPilot RCn_MIN/TRIM/MAX triple and RCn_DZ in microseconds; must match the
-    autopilot's values (the bridge checks the dead zone at connect)."""
+    autopilot's values (the bridge checks the dead zone at arm)."""
 
     min: int = Field(1100, ge=800, le=2200, description="RCn_MIN, microseconds")
     trim: int = Field(1500, ge=800, le=2200, description="RCn_TRIM, microseconds")

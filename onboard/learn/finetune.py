@@ -8,10 +8,11 @@ reward is the car's own (``--reward onboard``: LiDAR, odometry, its route and bo
 ``onboard.learn.self_reward``) or, on the twin, the twin's truth (``--reward privileged``), the same
 formula either way. The loop never waits for the learner.
 
-A guard (``onboard.learn.swap_guard``) puts each new router on trial for ``--guard-window`` ticks,
-taking turns of ``--guard-block`` ticks with the best router kept so far, and keeps it only if
-its mean reward is no more than ``--guard-margin`` below that router's beside it; a rejected one (or one with NaN or Inf in its weights, outputs, losses or rewards) hands
-the car back to the best router, rolls the learner back to its weights, and is explained in
+A guard (``onboard.learn.swap_guard``) puts each new router on trial for ``--guard-window``
+ticks, taking turns of ``--guard-block`` ticks with the best router kept so far, and keeps it
+only if its mean reward is no more than ``--guard-margin`` below that router's beside it; a
+rejected one (or one with NaN or Inf in its weights, outputs, losses or rewards) hands the car
+back to the best router, rolls the learner back to its weights, and is explained in
 ``/events/revert``. The learner checkpoints the model and the replay buffer every
 ``--checkpoint-s`` seconds; after a crash or SIGKILL, ``--resume DIR`` continues from the last
 checkpoint, with its step counters and episode index.
@@ -138,7 +139,6 @@ class Finetune:
                                args.guard_block)
         self.driving = 0  # the snapshot the car drives
         self.trials = 0  # snapshots the car has driven on trial
-        self._on_trial: int | None = None  # the snapshot whose trial was last begun
         self.dropped_transitions: dict[str, int] = {}  # not stored, by why (NaN, Inf)
         self.recorder = parts.open_recorder(out / "run.mcap")
         self.loop = parts.loop(ports, self.recorder)
@@ -186,8 +186,7 @@ class Finetune:
         if step.drive is not None and step.drive.id != self.driving:
             self.router.swap(step.drive.model)
             self.driving = step.drive.id
-            if step.drive is self.guard.trial and step.drive.id != self._on_trial:
-                self._on_trial = step.drive.id  # its first turn (then it takes turns)
+            if step.trial_begins:  # not its later turns, nor a return to a kept router
                 self.trials += 1
                 self.recorder.scalars("/events/swap", t, {
                     "swap": step.drive.id, "updates": self.learner.stats.updates})

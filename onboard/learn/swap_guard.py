@@ -61,10 +61,17 @@ class Verdict:
 @dataclass
 class GuardStep:
     """What the loop does now: drive ``drive`` (None: keep the router it has), and record the
-    ``verdicts`` (a rejection also means: roll the learner back to ``drive.weights``)."""
+    ``verdicts`` (a rejection also means: roll the learner back to ``drive.weights``).
+    ``trial_begins``: ``drive`` is a snapshot's first turn (later turns change hands only)."""
 
     drive: RouterSnapshot | None = None
     verdicts: list[Verdict] = field(default_factory=list)
+    trial_begins: bool = False
+
+
+def _no_rewards() -> dict[str, list[float]]:
+    """A trial's rewards so far, by who earned them: the snapshot or the best beside it."""
+    return {"trial": [], "best": []}
 
 
 class SwapGuard:
@@ -83,7 +90,7 @@ class SwapGuard:
         self.waiting: RouterSnapshot | None = None
         self.generation = start.generation
         self._turn: RouterSnapshot | None = None  # who drives now, during a trial
-        self._rewards: dict[str, list[float]] = {"trial": [], "best": []}
+        self._rewards = _no_rewards()
         self._in_turn = 0
         self.reverts = 0
         self.kept = 0
@@ -131,34 +138,27 @@ class SwapGuard:
             return GuardStep()
         if self.trial is None:
             return GuardStep()
-        who = "trial" if self.trial_driving else "best"
+        who, other = ("trial", "best") if self.trial_driving else ("best", "trial")
         self._rewards[who].append(float(reward))
         self._in_turn += 1
-        done = {k: len(v) >= self.window for k, v in self._rewards.items()}
-        if all(done.values()):
+        full = {k: len(v) >= self.window for k, v in self._rewards.items()}
+        if full[who] and full[other]:
             return self._judge()
-        if self._in_turn >= self.block or done[who]:
-            return self._next_turn(GuardStep())
+        if self._in_turn >= self.block or full[who]:  # the other's turn, unless it is done
+            turn = who if full[other] else other
+            self._turn = self.trial if turn == "trial" else self.best
+            self._in_turn = 0
+            return GuardStep(drive=self._turn)
         return GuardStep()
 
     # -- inside --------------------------------------------------------------------------------
 
-    def _next_turn(self, step: GuardStep) -> GuardStep:
-        """The other router's turn (the one whose window is not yet full)."""
-        full = {k: len(v) >= self.window for k, v in self._rewards.items()}
-        other = self.best if self._turn is self.trial else self.trial
-        if full["trial" if other is self.trial else "best"]:
-            other = self._turn
-        self._turn, self._in_turn = other, 0
-        step.drive = other
-        return step
-
     def _start_waiting(self, step: GuardStep) -> GuardStep:
         if self.trial is None and self.waiting is not None:
             self.trial, self.waiting = self.waiting, None
-            self._rewards = {"trial": [], "best": []}
+            self._rewards = _no_rewards()
             self._turn, self._in_turn = self.trial, 0
-            step.drive = self.trial
+            step.drive, step.trial_begins = self.trial, True
         return step
 
     def _judge(self) -> GuardStep:
@@ -194,7 +194,7 @@ class SwapGuard:
                                         back_to=self.best.id))
         self.trial = self.waiting = self._turn = None
         self.kept_router = self.best
-        self._rewards = {"trial": [], "best": []}
+        self._rewards = _no_rewards()
         return GuardStep(drive=self.best, verdicts=verdicts)
 
     def end(self) -> GuardStep:
@@ -205,5 +205,5 @@ class SwapGuard:
         v = Verdict("abandoned", self.trial.id, "the run ended during its trial",
                     ticks=len(self._rewards["trial"]), back_to=self.kept_router.id)
         self.trial, self._turn = None, None
-        self._rewards = {"trial": [], "best": []}
+        self._rewards = _no_rewards()
         return GuardStep(drive=self.kept_router, verdicts=[v])

@@ -197,7 +197,8 @@ def test_guard_property_over_random_sequences(prop):
 def test_a_snapshot_made_from_rejected_weights_is_dropped_and_the_newest_waiting_one_wins():
     g = SwapGuard(RouterSnapshot(0, "start"), MARGIN, 4, 2)
     assert g.observe(0.0).drive is None  # no trial: nothing to judge
-    assert g.offer(RouterSnapshot(1, "one")).drive.id == 1
+    first = g.offer(RouterSnapshot(1, "one"))
+    assert first.drive.id == 1 and first.trial_begins
     step = g.offer(RouterSnapshot(2, "two"))  # while 1 is on trial: waits
     assert step.drive is None
     step = g.offer(RouterSnapshot(3, "three"))
@@ -206,7 +207,7 @@ def test_a_snapshot_made_from_rejected_weights_is_dropped_and_the_newest_waiting
     for r in (-1.0, -1.0, 0.0, 0.0, -1.0, -1.0, 0.0):  # turns of 2: one, start, one, start
         step = g.observe(r)
         turns.append(None if step.drive is None else step.drive.id)
-        assert not step.verdicts
+        assert not step.verdicts and not step.trial_begins  # turns, not a new trial
     assert turns == [None, 0, None, 1, None, 0, None]
     step = g.observe(0.0)  # each has driven 4 ticks: 1 judged beside 0, rejected; 3 goes too
     assert [(v.kind, v.snapshot) for v in step.verdicts] == [("rejected", 1), ("dropped", 3)]
