@@ -22,6 +22,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from offboard.train_router import folded_margin
+
 METHOD = "unilcd-history"  # the bundle's router, as the suite names it
 SPLIT = "validation"
 
@@ -37,18 +39,22 @@ def checkpoints(run: Path) -> list[tuple[int, Path, Path]]:
     return sorted(found)
 
 
-def bundle_with(models: Path, model_zip: Path, norm_pkl: Path, folder: Path) -> Path:
-    """A copy of ``models`` whose router is this checkpoint, at the bundle router's margin."""
+def bundle_with(models: Path, model_zip: Path, norm_pkl: Path, folder: Path,
+                folded: float = 0.0) -> Path:
+    """A copy of ``models`` whose router is this checkpoint, at the bundle router's margin
+    less what the run folded into its policy."""
     target = folder / "bundle"
     shutil.copytree(models, target, ignore=shutil.ignore_patterns("checkpoints"))
-    put_router(target, model_zip, norm_pkl, folder / "run", {"checkpoint": str(model_zip)})
+    put_router(target, model_zip, norm_pkl, folder / "run", {"checkpoint": str(model_zip)},
+               folded)
     return target
 
 
 def put_router(bundle: Path, model_zip: Path, norm_pkl: Path, work: Path,
-               training: dict) -> None:
+               training: dict, folded: float = 0.0) -> None:
     """Install this checkpoint as ``bundle``'s router, with ``training`` as its record, at the
-    margin the bundle's router had (its input layout too: a checkpoint of a fine-tune)."""
+    margin the bundle's router had less ``folded`` (the margin the fine-tune subtracted from its
+    cloud logit: ``train-router --fold-margin``), with the bundle router's input layout."""
     import pickle
 
     from offboard.ppo_finetune import finetune_ppo_class
@@ -66,7 +72,11 @@ def put_router(bundle: Path, model_zip: Path, norm_pkl: Path, work: Path,
     shutil.copyfile(model_zip, work / ROUTER_MODEL)  # what verify-models' parity check loads
     shutil.copyfile(norm_pkl, work / ROUTER_NORM)
     install_router(bundle, onnx, layout, meta)
-    write_margin(bundle, METHOD, side.get("decision") or {"cloud_logit_margin": 0.0})
+    decision = dict(side.get("decision") or {"cloud_logit_margin": 0.0})
+    if folded:
+        decision = {"cloud_logit_margin": decision["cloud_logit_margin"] - folded,
+                    "folded_into_policy": folded, "before_folding": decision}
+    write_margin(bundle, METHOD, decision)
 
 
 def ship(doc: dict, steps: int, models: Path, run: Path) -> dict:
@@ -93,7 +103,7 @@ def ship(doc: dict, steps: int, models: Path, run: Path) -> dict:
                 "warm_start_training": before}
     zip_path = Path(c["checkpoint"])
     norm = zip_path.parent / f"router_vecnormalize_{steps}_steps.pkl"
-    put_router(models, zip_path, norm, run / f"installed-{steps}", training)
+    put_router(models, zip_path, norm, run / f"installed-{steps}", training, folded_margin(run))
     return training
 
 
@@ -200,7 +210,7 @@ def progress_report(args: argparse.Namespace) -> dict:
         if steps in done or (args.steps and steps not in args.steps):
             continue
         with tempfile.TemporaryDirectory(prefix="router-progress-") as tmp:
-            bundle = bundle_with(models, zip_path, norm, Path(tmp))
+            bundle = bundle_with(models, zip_path, norm, Path(tmp), folded_margin(run))
             row = restrict(evaluate_router(bundle, args.density, pairs, args.workers,
                                            args.progress), pairs)
         c = {"steps": steps, "checkpoint": str(zip_path), **summary_row(row),

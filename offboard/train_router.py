@@ -208,9 +208,40 @@ def finetune_schedule(args: argparse.Namespace):
                             args.anchor_decay_steps)
 
 
-def load_init(folder: Path, vecnorm_env, params: dict, seed: int, tb: str):
+FOLD_FILE = "fold.json"  # a run's folded decision margin (router-progress reads it)
+
+
+def fold_margin(args: argparse.Namespace) -> float:
+    """``--fold-margin``: a number, or ``bundle`` for the decision margin of --models' router."""
+    if args.fold_margin == "bundle":
+        from onboard.loop.routers import decision_margin, read_sidecar
+
+        return decision_margin(read_sidecar(Path(args.models) / "router.onnx"))
+    try:
+        value = float(args.fold_margin)
+    except ValueError:
+        raise ValueError(f"--fold-margin must be a number or 'bundle', got "
+                         f"{args.fold_margin!r}") from None
+    if not np.isfinite(value):
+        raise ValueError(f"--fold-margin must be finite, got {value}")
+    return value
+
+
+def fold_into_policy(policy, margin: float) -> None:
+    """Subtract ``margin`` from the cloud logit's bias, so that the policy PPO samples is
+    centred on what the car runs (cloud when logit_cloud - logit_local > margin) and its argmax
+    is that decision: without it PPO improves a stochastic policy far from the deployed one
+    (a warm start at margin 1.5 samples the cloud with p 0.5-0.82 where the car stays local)."""
+    import torch
+
+    with torch.no_grad():
+        policy.action_net.bias[1] -= margin
+
+
+def load_init(folder: Path, vecnorm_env, params: dict, seed: int, tb: str, fold: float = 0.0):
     """A FinetunePPO with the weights of a saved router (``--init-from``: a bundle's
-    checkpoints/ or a run folder) and its VecNormalize over ``vecnorm_env``."""
+    checkpoints/ or a run folder) and its VecNormalize over ``vecnorm_env``; ``fold`` a
+    decision margin folded into the policy (``fold_into_policy``)."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -231,7 +262,14 @@ def load_init(folder: Path, vecnorm_env, params: dict, seed: int, tb: str):
     model = finetune_ppo_class()("MlpPolicy", vecnorm, seed=seed, verbose=0, tensorboard_log=tb,
                                  policy_kwargs={"net_arch": NET_ARCH}, **params)
     model.policy.load_state_dict(old.policy.state_dict())
+    fold_into_policy(model.policy, fold)
     return model, vecnorm
+
+
+def folded_margin(run: Path) -> float:
+    """The decision margin a run folded into its policy (0 for a run that folded none)."""
+    f = run / FOLD_FILE
+    return float(json.loads(f.read_text())["folded_margin"]) if f.is_file() else 0.0
 
 
 class Progress:
@@ -297,7 +335,9 @@ def train(args: argparse.Namespace) -> dict:
         vecnorm = VecNormalize.load(str(resumed[1]), venv)
         model = ppo_class.load(str(resumed[0]), env=vecnorm, tensorboard_log=tb)
     elif args.init_from:
-        model, vecnorm = load_init(Path(args.init_from), venv, params, args.seed, tb)
+        fold = fold_margin(args)
+        model, vecnorm = load_init(Path(args.init_from), venv, params, args.seed, tb, fold)
+        (out / FOLD_FILE).write_text(json.dumps({"folded_margin": fold}))
     else:
         vecnorm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0,
                                gamma=PPO_PARAMS["gamma"])
@@ -341,7 +381,8 @@ def train(args: argparse.Namespace) -> dict:
                "seed": args.seed, "env": {**asdict(cfg), "energy": asdict(cfg.energy)},
                "ppo": params, "net_arch": NET_ARCH, "train_s": round(train_s, 1),
                "finetune": {**schedule.to_json(), "frozen_normalization": finetuning,
-                            "init_from": args.init_from} if finetuning else None,
+                            "init_from": args.init_from, "folded_margin": folded_margin(out)}
+               if finetuning else None,
                "steps_per_s": round(max(left, 0) / train_s, 1) if train_s > 0 else None,
                "parity_max_abs": worst, "resumed_from": str(resumed[0]) if resumed else None,
                "warm_start": warm or _previous_warm_start(out)}
@@ -412,6 +453,11 @@ def register(sub) -> None:
                         "router_vecnormalize.pkl: e.g. models/default/checkpoints, the shipped "
                         "imitation) instead of a new one; its normalisation stays frozen")
     ft = p.add_argument_group("fine-tuning a warm start (offboard/ppo_finetune.py)")
+    ft.add_argument("--fold-margin", default="0", metavar="M",
+                    help="with --init-from: subtract M (a number, or 'bundle': the decision "
+                         "margin of --models' router) from the cloud logit, so PPO samples "
+                         "around the decision the car runs; checkpoints then run at the "
+                         "bundle's margin minus M")
     ft.add_argument("--critic-steps", type=int, default=0, metavar="STEPS",
                     help="the first STEPS PPO steps train the value head only (policy frozen)")
     ft.add_argument("--lr-warmup-steps", type=int, default=0, metavar="STEPS",

@@ -67,3 +67,44 @@ def test_install_ships_only_a_checkpoint_whose_interval_lies_above_zero(tmp_path
         ship(doc, 80000, models, tmp_path)
     assert (models / "router.json").read_text() == '{"training": {"algo": "imitation"}}'
     assert sorted(p.name for p in models.iterdir()) == ["router.json"]
+
+
+def test_a_folded_fine_tune_runs_the_warm_starts_decisions_at_the_margin_less_the_fold(tmp_path):
+    """``--fold-margin``: the margin subtracted from the cloud logit, and router-progress
+    exporting the checkpoint at the bundle's margin less that fold, make the same decisions as
+    the bundle's router on every input."""
+    import shutil
+    from pathlib import Path
+
+    import numpy as np
+    import onnxruntime as ort
+    from stable_baselines3 import PPO
+
+    from offboard.router_progress import put_router
+    from offboard.train_router import fold_into_policy
+    from onboard.loop.routers import decision_margin, read_sidecar
+
+    src = Path("models/default")
+    bundle = tmp_path / "bundle"
+    shutil.copytree(src, bundle, ignore=shutil.ignore_patterns("checkpoints"))
+    margin = decision_margin(read_sidecar(src / "router.onnx"))
+    assert margin > 0  # else this test proves nothing
+    model = PPO.load(str(src / "checkpoints/router_model.zip"), device="cpu")
+    fold_into_policy(model.policy, margin)
+    folded = tmp_path / "folded.zip"
+    model.save(str(folded))
+    put_router(bundle, folded, src / "checkpoints/router_vecnormalize.pkl", tmp_path / "w",
+               {"checkpoint": "folded"}, margin)
+    side = read_sidecar(bundle / "router.onnx")
+    assert decision_margin(side) == 0.0 and side["decision"]["folded_into_policy"] == margin
+
+    width = ort.InferenceSession(str(src / "router.onnx")).get_inputs()[0].shape[-1]
+    x = np.random.default_rng(0).normal(0, 3, (4000, width)).astype(np.float32)
+
+    def cloud(onnx: Path, m: float) -> np.ndarray:
+        logits = ort.InferenceSession(str(onnx)).run(["logits"], {"features": x})[0]
+        return logits[:, 1] - logits[:, 0] > m
+
+    before, after = cloud(src / "router.onnx", margin), cloud(bundle / "router.onnx", 0.0)
+    assert 0.01 < before.mean() < 0.99  # both decisions occur
+    assert (before == after).mean() > 0.999  # float rounding at the boundary aside
