@@ -97,10 +97,11 @@ def ship(doc: dict, steps: int, models: Path, run: Path) -> dict:
     recipe = json.loads((run / "train.json").read_text()) if (run / "train.json").is_file() \
         else {}
     before = json.loads((models / "router.json").read_text()).get("training")
-    training = {**recipe, "timesteps": steps, "checkpoint": c["checkpoint"],
-                "validation": {"split": doc["split"], "density": doc["density"],
-                               "episodes": vs["episodes"], "vs_warm_start": vs},
-                "warm_start_training": before}
+    training = {**recipe, "algo": "ppo", "ppo_steps": steps, "timesteps": steps,
+                "checkpoint": c["checkpoint"],
+                "reward": (recipe.get("env") or {}).get("reward", "paper"),
+                "warm_start": {"from": str(models / "checkpoints"), "training": before},
+                "validation": {"split": doc["split"], "density": doc["density"], **vs}}
     zip_path = Path(c["checkpoint"])
     norm = zip_path.parent / f"router_vecnormalize_{steps}_steps.pkl"
     put_router(models, zip_path, norm, run / f"installed-{steps}", training, folded_margin(run))

@@ -108,3 +108,38 @@ def test_a_folded_fine_tune_runs_the_warm_starts_decisions_at_the_margin_less_th
     before, after = cloud(src / "router.onnx", margin), cloud(bundle / "router.onnx", 0.0)
     assert 0.01 < before.mean() < 0.99  # both decisions occur
     assert (before == after).mean() > 0.999  # float rounding at the boundary aside
+
+
+def test_install_records_how_the_shipped_router_was_trained(tmp_path):
+    """A checkpoint whose interval lies above 0 is installed with the record the issue names:
+    algo ppo, its PPO steps, the warm start, the reward and the validation comparison."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from offboard.router_progress import ship
+    from onboard.loop.routers import read_sidecar
+
+    src = Path("models/default")
+    models = tmp_path / "models"
+    shutil.copytree(src, models, ignore=shutil.ignore_patterns("checkpoints"))
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    zip_path = run / "checkpoints/router_100000_steps.zip"
+    shutil.copyfile(src / "checkpoints/router_model.zip", zip_path)
+    shutil.copyfile(src / "checkpoints/router_vecnormalize.pkl",
+                    run / "checkpoints/router_vecnormalize_100000_steps.pkl")
+    (run / "train.json").write_text(json.dumps({"algo": "ppo", "env": {"reward": "paper"}}))
+    before = _rows({("a", 1): (50.0, 0.0), ("b", 2): (60.0, 0.0), ("c", 3): (40.0, 0.0)})
+    better = _rows({("a", 1): (52.0, 0.0), ("b", 2): (64.0, 100.0), ("c", 3): (41.0, 0.0)})
+    doc = {"split": "validation", "density": "crowd", "checkpoints": [
+        {"steps": 100000, "checkpoint": str(zip_path), "vs_warm_start": compare(better, before)}]}
+    ship(doc, 100000, models, run)
+    t = read_sidecar(models / "router.onnx")["training"]
+    assert t["algo"] == "ppo" and t["ppo_steps"] == 100000 and t["reward"] == "paper"
+    assert t["warm_start"]["training"]["algo"] == "imitation"
+    v = t["validation"]
+    assert v["split"] == "validation" and v["before"]["ENS"] == 50.0
+    assert v["after"]["SR"] > v["before"]["SR"] and v["diff_ci95"][0] > 0
+    manifest = json.loads((models / "manifest.json").read_text())
+    assert manifest["models"]["router"]["training"]["ppo_steps"] == 100000
