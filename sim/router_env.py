@@ -16,7 +16,8 @@ the observation vector is ``onboard.loop.routers.ObservationLayout.vector``, whi
 - Action: Discrete(2); with ``continuous`` a Box(-1, 1, (1,)) through the car's hysteresis
   (cloud above +band, local below -band: CrossQ needs a Box). In blocking mode, ticks spent
   waiting for a reply ignore the action.
-- Reward: the paper's (or the additive ablation), from the twin's truth: distance to the route,
+- Reward: the paper's (or the additive ablation, or the "ens" variant: the step's change of the
+  episode's ENS), from the twin's truth: distance to the route,
   the car's speed, the tick's energy (the car profile's figures; idle power while waiting), the
   executed steering, collision. Every term is in ``info["reward_terms"]``.
 - Episodes end as in the paper: collision, goal, > 3 m off the route (terminated), 1500 steps
@@ -145,6 +146,7 @@ class RouterEnv(gym.Env):
         self.hysteresis.reset()
         self.episode = Episode(self.ports, self.driver, route.name, episode_seed, peds)
         self._episode = {"route": route.name, "seed": episode_seed, "pedestrians": peds}
+        self._ens = 0.0  # the episode's ENS so far (the "ens" reward's previous value)
         return self._vector(), dict(self._episode)
 
     def step(self, action):
@@ -160,7 +162,8 @@ class RouterEnv(gym.Env):
             self.cfg.reward, s.progress.deviation_m, s.truth.speed_mps,
             self.loop.energy_J, self.max_step_J,
             out.command.steering_rad / self.bundle.steering_max_rad, out.command.speed_mps,
-            s.reason == "collision", reached_goal=s.reason == "goal")
+            s.reason == "collision", reached_goal=s.reason == "goal",
+            ens_delta=self._ens_delta() if self.cfg.reward == "ens" else None)
         terminated = s.done and s.reason != "timeout"
         truncated = s.reason == "timeout"
         info = {"source": out.source, "reward_terms": terms.as_dict(), **self._episode}
@@ -180,6 +183,12 @@ class RouterEnv(gym.Env):
         return self.agent.cloud.answer(x.embedding, x.goal)
 
     # -- helpers -----------------------------------------------------------------------------
+
+    def _ens_delta(self) -> float:
+        """How much this step changed the episode's ENS, scored as if it ended now."""
+        ens = episode_metrics(self.episode.stats()).ENS
+        delta, self._ens = ens - self._ens, ens
+        return delta
 
     def _vector(self) -> np.ndarray:
         o = self.ports.obs

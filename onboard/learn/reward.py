@@ -38,6 +38,12 @@ Decisions, documented (the paper leaves them open; notes/unilcd.md has the offic
   lingering on the route. The bonus is the discounted value of the best reward (1 per step)
   forever, 1 / (1 - gamma) with the router's gamma 0.99, so no way of staying on the road pays
   more than arriving.
+- The "ens" variant (docs/router.md; beyond the paper): ``ENS_SCALE`` x the change this step
+  made to the episode's ENS had it ended here (P_E x NS of the counts so far), minus the
+  collision penalty. Undiscounted, the return is the episode's ENS: every cloud step is charged
+  as the metric charges it. The paper's product cannot charge a cloud step while the car stands
+  (r_speed = 0 zeroes it, local or cloud), so to it a blind probe of a stalled car is free; to
+  ENS it costs about 0.9 NS / N points. The environment supplies the change (``ens_delta``).
 
 Both the twin (privileged terms) and the car (terms from its own LiDAR and odometry) call these
 functions, so twin training and on-car fine-tuning optimise the same thing.
@@ -54,7 +60,8 @@ ALPHA = 0.25
 COLLISION_PENALTY = 10.0
 ADDITIVE_WEIGHTS = (0.4, 0.3, 0.3, 10.0)  # geo, speed, energy, collision
 GOAL_BONUS = 100.0  # 1 / (1 - 0.99): offboard.train_router's gamma (a test ties them)
-REWARDS = ("paper", "additive", "paper-goal")
+ENS_SCALE = 5.0  # "ens": reward per ENS point (a moving step ~0.1 point -> ~0.5, the paper's scale)
+REWARDS = ("paper", "additive", "paper-goal", "ens")
 
 
 ENERGY_CAPS = ("period", "step")  # readings of m_e a router can be trained with (period: default)
@@ -100,12 +107,19 @@ def terms(d_geo_m: float, speed_mps: float, energy_J: float, max_energy_J: float
 
 def step_reward(kind: str, d_geo_m: float, speed_mps: float, energy_J: float,
                 max_energy_J: float, steering_norm: float, command_speed_mps: float,
-                collided: bool, *, reached_goal: bool = False) -> RewardTerms:
+                collided: bool, *, reached_goal: bool = False,
+                ens_delta: float | None = None) -> RewardTerms:
     """The reward ``kind`` (one of REWARDS) of one step, with its terms; ``reached_goal`` is
-    read by "paper-goal" alone."""
+    read by "paper-goal" alone, ``ens_delta`` (this step's change of the episode's ENS) by
+    "ens" alone, which needs it."""
     geo, speed, energy, action, collision = terms(d_geo_m, speed_mps, energy_J, max_energy_J,
                                                   steering_norm, command_speed_mps, collided)
-    if kind in ("paper", "paper-goal"):
+    if kind == "ens":
+        if ens_delta is None or not math.isfinite(ens_delta):
+            raise ValueError(f"the ens reward needs this step's finite ENS change, got "
+                             f"{ens_delta!r}")
+        r = ENS_SCALE * ens_delta - collision
+    elif kind in ("paper", "paper-goal"):
         r = (geo * speed * energy * action) ** ALPHA - collision
         if kind == "paper-goal" and reached_goal:
             r += GOAL_BONUS

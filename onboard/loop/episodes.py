@@ -216,12 +216,16 @@ class Episode:
         self.send()
         return self.settle()
 
-    def outcome(self) -> EpisodeOutcome:
+    def stats(self) -> EpisodeStats:
+        """The episode's counts so far (what ``outcome`` scores, without the trajectory)."""
         s, pr = self.sensors, self.sensors.progress
-        stats = self.driver.book.stats(
+        return self.driver.book.stats(
             route_length_m=pr.route_length_m, progress_m=pr.progress_m, distance_m=pr.distance_m,
             collisions=pr.collisions, max_deviation_m=pr.max_deviation_m,
             success=s.reason == "goal", payload_bytes=self.driver.payload_bytes)
+
+    def outcome(self) -> EpisodeOutcome:
+        s, stats = self.sensors, self.stats()
         return EpisodeOutcome(self.route, self.seed, s.reason or "stopped", s.k, stats,
                               np.asarray(self.trajectory), s.barrier_timeouts,
                               self.pedestrians, s.t)

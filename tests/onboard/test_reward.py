@@ -99,3 +99,17 @@ def test_the_goal_bonus_makes_arriving_worth_more_than_lingering():
         paper_arrival = shared + gamma ** n * rng.uniform(0, 1)
         goal_arrival = paper_arrival + gamma ** n * GOAL_BONUS
         assert paper_arrival < linger_best <= goal_arrival + 1e-9
+
+
+def test_the_ens_reward_is_the_scaled_change_of_ens_less_the_collision_penalty():
+    from onboard.learn.reward import COLLISION_PENALTY, ENS_SCALE
+
+    args = (0.3, 0.0, 1.65, 1.65, 0.1, 0.0, False)  # a cloud step of a car standing still
+    assert step_reward("paper", *args).reward == 0.0  # the paper's product: free
+    r = step_reward("ens", *args, ens_delta=-0.04)  # the metric: it costs
+    assert r.reward == pytest.approx(-0.04 * ENS_SCALE)
+    crash = step_reward("ens", 0.3, 0.0, 0.15, 1.65, 0.1, 0.0, True, ens_delta=0.01)
+    assert crash.reward == pytest.approx(0.01 * ENS_SCALE - COLLISION_PENALTY)
+    for bad in (None, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="ENS change"):
+            step_reward("ens", *args, ens_delta=bad)

@@ -266,3 +266,24 @@ def test_the_goal_step_pays_the_variants_bonus(exported_bundle, reward, bonus):
         assert (r > 50.0) == (bonus > 0)
     finally:
         e.close()
+
+
+def test_the_ens_rewards_add_up_to_the_episodes_ens(exported_bundle):
+    """Undiscounted, the "ens" reward's return is the episode's ENS (a telescoping sum of its
+    changes), whatever the router does: here a mix of local and cloud ticks."""
+    from onboard.learn.reward import ENS_SCALE
+
+    e = RouterEnv(RouterEnvConfig(models=str(exported_bundle), densities=("low",),
+                                  routes="eval", max_steps=60, reward="ens"), seed=0)
+    try:
+        e.reset(seed=0, options={"route": 0, "seed": 1})
+        total, done, k, info = 0.0, False, 0, {}
+        while not done:
+            _, r, term, trunc, info = e.step(int(k % 3 == 0))
+            total += r + info["reward_terms"]["r_collision"]
+            done, k = term or trunc, k + 1
+        ens = info["episode_metrics"]["ENS"]
+        assert ens > 1.0 and info["episode_metrics"]["cloud_fraction"] > 0.2
+        assert total / ENS_SCALE == pytest.approx(ens, rel=1e-9, abs=1e-9)
+    finally:
+        e.close()
