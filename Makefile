@@ -99,7 +99,7 @@ router-ppo: $(STAMP)
 # What `make paper-tables` compares against (docs/results.md): the ablation routers, the
 # selective-query baseline, and the CrossQ warm start of on-car fine-tuning.
 routers: $(STAMP)
-	$(PY) -m offboard train-router --models models/default --warm-start stall-probe --warm-start-steps 30000 --timesteps $(ROUTER_PPO_STEPS) --envs 2 --density high,crowd --history 0 --out runs/router-k0 --install --install-as unilcd
+	$(PY) -m offboard train-router --models models/default --warm-start patient-go --stall-clock --warm-start-steps 40000 --dagger-rounds 2 --timesteps $(ROUTER_PPO_STEPS) --envs 2 --density high,crowd --history 0 --out runs/router-k0 --install --install-as unilcd
 	$(PY) -m offboard train-router --models models/default --timesteps 150000 --envs 2 --density high,crowd --reward additive --out runs/router-additive --install --install-as unilcd-additive
 	$(PY) -m offboard train-router --models models/default --timesteps 150000 --envs 2 --density high,crowd --condition wifi --network --out runs/router-network --install --install-as unilcd-network
 
