@@ -160,7 +160,40 @@ def run_one(job: tuple[str, Setting, str, int]) -> dict:
     policy.seed_episodes(seed)
     rec = run_policy_episode(_WORLDS[lidar], policy, route, seed, setting.pedestrians)
     return {"method": method, "route": route_name, "seed": seed, "reason": rec.reason,
-            "steps": rec.steps, "sim_time_s": rec.sim_time_s, **asdict(rec.stats)}
+            "steps": rec.steps, "sim_time_s": rec.sim_time_s,
+            "moved_last_m": moved_last_m(rec.trajectory, STUCK_WINDOW_S), **asdict(rec.stats)}
+
+
+# why an episode that missed the goal missed it: a time-out whose car moved less than STUCK_M in
+# its last STUCK_WINDOW_S was stuck (a deadlock); any other time-out was too slow
+STUCK_WINDOW_S = 10.0
+STUCK_M = 0.5
+ENDINGS = {"goal": "goal", "collision": "collision", "deviation": "off route"}
+
+
+def moved_last_m(trajectory, window_s: float) -> float:
+    """How far the car got (straight line) over the episode's last ``window_s`` of its
+    (t, x, y, cloud) trajectory."""
+    import numpy as np
+
+    tr = np.asarray(trajectory, dtype=float)
+    if len(tr) < 2:
+        return 0.0
+    start = tr[np.searchsorted(tr[:, 0], tr[-1, 0] - window_s)]
+    return float(np.hypot(*(tr[-1, 1:3] - start[1:3])))
+
+
+def ending(e: dict) -> str:
+    """How an episode ended, for the tables: goal, collision, off route, stuck or slow (a
+    time-out; "time-out" for an episode recorded before the last stretch was kept)."""
+    if e["reason"] in ENDINGS:
+        return ENDINGS[e["reason"]]
+    if e["reason"] != "timeout":
+        return e["reason"]
+    moved = e.get("moved_last_m")
+    if moved is None:
+        return "time-out"
+    return "stuck" if moved < STUCK_M else "slow"
 
 
 # -- rows -------------------------------------------------------------------------------------
@@ -172,7 +205,8 @@ def episode_row(e: dict) -> dict:
     s = EpisodeStats(**{k: e[k] for k in EpisodeStats.__dataclass_fields__})
     m = episode_metrics(s)
     goal = e["reason"] == "goal"
-    out = {"route": e["route"], "seed": e["seed"], "reason": e["reason"], "steps": e["steps"],
+    out = {"route": e["route"], "seed": e["seed"], "reason": e["reason"], "ending": ending(e),
+           "moved_last_m": e.get("moved_last_m"), "steps": e["steps"],
            "ENS": m.ENS, "NS": m.NS, "SR": m.SR, "RC": m.RC,
            "time_to_goal_s": e["sim_time_s"] if goal else None,
            "infractions": s.collisions, "infractions_per_m": m.infractions_per_m,
@@ -202,6 +236,8 @@ def row(method: str, episodes: list[dict], routes: str) -> dict:
     out["ci95"] = {k: round(mean_ci95([p[k] for p in per]), 6) for k in COLUMNS}
     out["ends"] = {r: sum(e["reason"] == r for e in episodes)
                    for r in sorted({e["reason"] for e in episodes})}
+    endings = [ending(e) for e in episodes]
+    out["endings"] = {r: endings.count(r) for r in sorted(set(endings))}
     out["per_episode"] = [episode_row(e) for e in sorted(episodes,
                                                          key=lambda e: (e["seed"], e["route"]))]
     return out

@@ -109,7 +109,7 @@ def checks(results: dict[tuple[str, str], list[dict]]) -> list[dict]:
                     c.ratio is not None and c.ratio >= RATIO_TARGET and lo is not None
                     and lo >= RATIO_LOWER, f"best {best}: {describe(c)}", c))
             out.append(_check(f"{where}: SR >= {SR_TARGET:g} %", u["SR"] >= SR_TARGET,
-                              f"SR {u['SR']:.1f} % ({u.get('ends', {})})"))
+                              f"SR {u['SR']:.1f} % ({u.get('endings') or u.get('ends', {})})"))
             if "random" in by:
                 c = compare(u, by["random"], "NS")
                 out.append(_check(f"{where}: NS >= random's NS + {NS_OVER_RANDOM:g} at its cloud "
@@ -143,6 +143,18 @@ def paired_table(rows: list[dict]) -> str:
             f"{c.ratio:.3f} {_interval(*c.ratio_ci95, '.3f')}"
         lines.append(f"| {m} | {c.diff:+.2f} {_interval(*c.diff_ci95, '+.2f')} | {ratio} |")
     return "\n".join(lines)
+
+
+def endings_line(rows: list[dict]) -> str:
+    """How each method's episodes ended (sim/eval_suite.py ``ending``): why the ones that missed
+    the goal missed it."""
+    from sim.eval_suite import STUCK_M, STUCK_WINDOW_S
+
+    parts = [f"`{r['method']}` " + ", ".join(f"{k} {v}" for k, v in
+                                              (r.get("endings") or r.get("ends", {})).items())
+             for r in rows]
+    return (f"How episodes ended (stuck: a time-out whose car moved under {STUCK_M:g} m in its "
+            f"last {STUCK_WINDOW_S:g} s; slow: any other time-out): " + "; ".join(parts) + ".")
 
 
 def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dict) -> None:
@@ -179,6 +191,7 @@ def write_results(path: Path, plots: Path, results: dict, conds: dict, meta: dic
         paired = paired_table(rows)
         if paired:
             lines += [paired, ""]
+        lines += [endings_line(rows), ""]
         lines += [f"Every episode's row: [{plots.name}/{cond}-{dens}.json]"
                   f"({plots.name}/{cond}-{dens}.json) (`rows[].per_episode`).", "",
                   f"![NS against cloud fraction and J/m]({plots.name}/{cond}-{dens}.png)"]

@@ -12,8 +12,8 @@ import pytest
 from sim.eval_suite import family, plan, row
 
 ROW_KEYS = {"method", "split", "ENS", "NS", "SR", "RC", "infractions_per_m", "energy_J_per_m",
-            "fps", "cloud_fraction", "episodes", "ci95", "ends", "per_episode"}
-EPISODE_KEYS = {"route", "seed", "reason", "steps", "ENS", "NS", "SR", "RC", "time_to_goal_s",
+            "fps", "cloud_fraction", "episodes", "ci95", "ends", "endings", "per_episode"}
+EPISODE_KEYS = {"route", "seed", "reason", "ending", "moved_last_m", "steps", "ENS", "NS", "SR", "RC", "time_to_goal_s",
                 "infractions", "infractions_per_m", "J", "J_per_m", "cloud_fraction"}
 
 
@@ -45,6 +45,25 @@ def test_rows_pool_per_metre_rates_and_carry_intervals():
     assert fast["cloud_fraction"] == pytest.approx(0.1)
     assert row("x", eps, "eval")["split"] == "evaluation"
     assert row("x", eps, "my_routes.json")["split"] == "custom"
+    assert r["endings"] == {"goal": 1, "time-out": 1}  # no last stretch recorded: unclassified
+
+
+def test_a_time_out_is_stuck_when_the_last_ten_seconds_went_nowhere():
+    from sim.eval_suite import STUCK_M, STUCK_WINDOW_S, ending, moved_last_m
+
+    t = np.arange(0.0, 75.0, 0.05)
+    creep = np.stack([t, np.where(t < 60, t * 0.5, 30.0 + (t - 60) * 0.01), 0 * t, 0 * t], 1)
+    drive = np.stack([t, t * 0.5, 0 * t, 0 * t], 1)
+    assert STUCK_WINDOW_S == 10.0
+    assert moved_last_m(creep, 10.0) == pytest.approx(0.1, abs=0.01)  # 15 s creeping at 1 cm/s
+    assert moved_last_m(drive, 10.0) == pytest.approx(5.0, abs=0.05)
+    assert moved_last_m(drive[:1], 10.0) == 0.0
+    stuck = {"reason": "timeout", "moved_last_m": moved_last_m(creep, STUCK_WINDOW_S)}
+    slow = {"reason": "timeout", "moved_last_m": moved_last_m(drive, STUCK_WINDOW_S)}
+    assert (ending(stuck), ending(slow)) == ("stuck", "slow")
+    assert ending({"reason": "timeout", "moved_last_m": STUCK_M}) == "slow"
+    assert [ending({"reason": r}) for r in ("goal", "collision", "deviation", "timeout")] == \
+        ["goal", "collision", "off route", "time-out"]
 
 
 def test_candidate_names_belong_to_their_kind_and_others_are_refused():
