@@ -19,7 +19,9 @@ finetune --seed S` (ens_before: the warm start; ens_after: the fine-tuned router
 lateness and overrun causes are read from finetune's JSON where it reports them (else null).
 With ``--json`` prints ``{"shift", "mean_gain", "runs": [{"seed", "ens_before", "ens_after",
 "ens_local_only", "ens_cloud_only", "gain", "lateness_ms": {"p99", "max"},
-"overruns_by_cause"}]}`` plus the baselines' NS and SR and the gains' spread; progress goes to
+"overruns_by_cause"}]}`` plus the baselines' NS and SR and the gains' spread; each run also
+carries its held-out episodes paired (``held_out``: before and after per episode) and the
+paired ENS difference with its 95 % bootstrap interval (``ens_diff_ci95``); progress goes to
 stderr.
 """
 
@@ -101,6 +103,20 @@ def earlier_baselines(path: Path, args) -> dict:
     return base
 
 
+def paired_gain(rows: list[dict]) -> dict:
+    """The fine-tune against its warm start on the held-out episodes, paired by episode: the
+    ENS difference and ratio with 95 % bootstrap intervals (sim/stats.py), and every episode."""
+    from sim.stats import paired_bootstrap
+
+    if len(rows) < 2:
+        return {"held_out": rows}
+    c = paired_bootstrap([r["after"]["ENS"] for r in rows], [r["before"]["ENS"] for r in rows])
+    return {"ens_diff": round(c.diff, 4), "ens_diff_ci95": [round(v, 4) for v in c.diff_ci95],
+            "ens_ratio_ci95": ([None if v is None else round(v, 4) for v in c.ratio_ci95]
+                               if c.ratio_ci95 else None),
+            "held_out": rows}
+
+
 def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out: Path) -> dict:
     doc = run_json([sys.executable, "-m", "onboard", "finetune", "--profile", str(profile),
                     "--minutes", str(args.minutes), "--reward", reward, "--seed", str(seed),
@@ -110,6 +126,8 @@ def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out:
     lateness = doc.get("lateness_ms")
     return {"ens_before": before, "ens_after": after,
             "gain": round(after / before - 1.0, 4) if before else None,
+            **paired_gain(doc.get("held_out") or []),
+            **{k: doc.get(k) for k in ("ns_before", "ns_after", "sr_before", "sr_after")},
             "lateness_ms": ({"p99": lateness.get("p99"), "max": lateness.get("max")}
                             if isinstance(lateness, dict) else None),
             "overruns_by_cause": doc.get("overruns_by_cause"),

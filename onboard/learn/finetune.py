@@ -26,7 +26,8 @@ are no episodes to replay: it fine-tunes for ``--minutes`` at the profile's rate
 the running reward.
 
 ``--json`` prints ``{"ens_before", "ens_after", "steps", "updates", "swaps", "reverts",
-"wall_s"}`` and more: updates/s, the learner's last losses, and the training loop's schedule
+"wall_s"}`` and more: ``ns_before``/``ns_after``/``sr_before``/``sr_after``, ``held_out`` (each
+held-out episode's before and after, paired), updates/s, the learner's last losses, and the training loop's schedule
 (``lateness_ms``: each tick's start against its deadline, p50 / p99 / max; ``overruns_by_cause``:
 learner, twin, reset, cloud, other; ``jitter_ms``: the spread of the achieved period).
 
@@ -219,19 +220,22 @@ class Finetune:
 
     # -- the twin ------------------------------------------------------------------------------
 
-    def evaluate(self, plan) -> float:
-        """Mean ENS of the deterministic router on ``plan`` (no learning)."""
+    def evaluate(self, plan) -> list[dict]:
+        """Each episode of ``plan`` driven by the deterministic router (no learning): route,
+        seed, ENS, NS, SR (``held_out_mean`` averages them)."""
         from onboard.loop.episodes import LoopDriver, run_episode
         from onboard.score.metrics import episode_metrics
 
         self.router.explore = False
-        scores = []
+        rows = []
         driver = LoopDriver(self.loop)
         for route, seed in plan:
             o = run_episode(self.ports, driver, route, seed, self.args.pedestrians)
-            scores.append(episode_metrics(o.stats).ENS)
+            m = episode_metrics(o.stats)
+            rows.append({"route": route, "seed": seed, "reason": o.reason,
+                         "ENS": round(m.ENS, 4), "NS": round(m.NS, 4), "SR": m.SR})
         self.router.explore = True
-        return float(np.mean(scores)) if scores else float("nan")
+        return rows
 
     def train_on_twin(self, minutes: float) -> dict:
         """Fine-tune on training episodes for ``minutes`` of wall-clock time, paced at
@@ -460,7 +464,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         if profile.is_twin:
             held_out = list(episode_plan(list(ports.link.welcome.routes), args.eval_episodes,
                                          HELD_OUT_SEED))
-            before = run.evaluate(held_out)
+            rows_before = run.evaluate(held_out)
+            before = held_out_mean(rows_before, "ENS")
             print(f"finetune: ENS before {before:.2f} on {len(held_out)} held-out episodes",
                   file=sys.stderr, flush=True)
             run.learner.start()
@@ -470,11 +475,13 @@ def cmd_finetune(args: argparse.Namespace) -> int:
             # without commands long enough for its watchdog and overspeed guard to trip
             run.learner.halt()
             run.end_training(ports.now)
-            after = run.evaluate(held_out)
+            rows_after = run.evaluate(held_out)
+            after = held_out_mean(rows_after, "ENS")
             run.learner.stop()
             print(f"finetune: ENS after {after:.2f}", file=sys.stderr, flush=True)
         else:  # a car: no episodes to replay, the running reward tells
             before = after = float("nan")
+            rows_before = rows_after = []
             run.learner.start()
             trained = run.train_on_car(args.minutes)
             run.learner.stop()
@@ -491,6 +498,10 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     learn_s = 60.0 * args.minutes
     result = {"ens_before": None if np.isnan(before) else round(before, 4),
               "ens_after": None if np.isnan(after) else round(after, 4),
+              **{f"{k.lower()}_{when}": (round(held_out_mean(rows, k), 4) if rows else None)
+                 for k in ("NS", "SR") for when, rows in (("before", rows_before),
+                                                          ("after", rows_after))},
+              "held_out": paired_rows(rows_before, rows_after),
               "steps": trained["steps"], "updates": st.updates, "swaps": run.trials,
               "reverts": run.guard.reverts, "wall_s": round(time.monotonic() - t0, 1),
               "snapshots": st.swaps, "kept": run.guard.kept, "rollbacks": st.rollbacks,
@@ -514,6 +525,20 @@ def cmd_finetune(args: argparse.Namespace) -> int:
           f"ENS {result['ens_before']} -> {result['ens_after']}; {st.updates} updates, "
           f"{run.trials} swaps, {run.guard.reverts} reverts in {result['wall_s']} s; wrote {out}")
     return 0
+
+
+def held_out_mean(rows: list[dict], key: str) -> float:
+    return float(np.mean([r[key] for r in rows])) if rows else float("nan")
+
+
+def paired_rows(before: list[dict], after: list[dict]) -> list[dict]:
+    """The held-out episodes, each with the warm start's and the fine-tuned router's scores
+    (the same plan, so a paired comparison reads them side by side)."""
+    if [(r["route"], r["seed"]) for r in before] != [(r["route"], r["seed"]) for r in after]:
+        raise ValueError("before and after drove different held-out episodes")
+    keep = ("reason", "ENS", "NS", "SR")
+    return [{"route": b["route"], "seed": b["seed"], "before": {k: b[k] for k in keep},
+             "after": {k: a[k] for k in keep}} for b, a in zip(before, after, strict=True)]
 
 
 def register(sub) -> None:

@@ -323,3 +323,17 @@ def test_training_time_counts_from_the_learners_readiness_or_the_wait_bound():
             t += rng.uniform(0.001, 0.5)
         assert started is not None and t >= started + 60 * minutes
         assert started <= min(t0 + ready_at, t0 + wait_s) + 0.5
+
+
+def test_held_out_rows_pair_before_and_after_by_episode_or_refuse():
+    from onboard.learn.finetune import held_out_mean, paired_rows
+
+    before = [{"route": "a", "seed": 1, "reason": "timeout", "ENS": 40.0, "NS": 50.0, "SR": 0.0},
+              {"route": "b", "seed": 2, "reason": "goal", "ENS": 60.0, "NS": 90.0, "SR": 100.0}]
+    after = [dict(r, ENS=r["ENS"] + 5.0) for r in before]
+    rows = paired_rows(before, after)
+    assert [(r["route"], r["before"]["ENS"], r["after"]["ENS"]) for r in rows] == \
+        [("a", 40.0, 45.0), ("b", 60.0, 65.0)]
+    assert held_out_mean(after, "ENS") == 55.0 and held_out_mean(before, "SR") == 50.0
+    with pytest.raises(ValueError, match="different held-out episodes"):
+        paired_rows(before, after[::-1])

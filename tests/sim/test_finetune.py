@@ -58,6 +58,9 @@ def test_finetune_learns_in_the_loop_and_reports(twin_profile, tmp_path):
     assert got["learner_error"] is None and got["dropped"] == 0
     assert got["transitions"] == got["steps"]  # every tick's transition, the last one too
     assert 0 <= got["ens_before"] <= 100 and 0 <= got["ens_after"] <= 100
+    (ep,) = got["held_out"]  # the paired rows the benchmark compares
+    assert ep["seed"] == 90000 and ep["before"]["ENS"] == pytest.approx(got["ens_before"])
+    assert ep["after"]["NS"] == pytest.approx(got["ns_after"]) and "sr_before" in got
     from mcap.reader import make_reader
 
     with open(tmp_path / "ft" / "run.mcap", "rb") as f:
