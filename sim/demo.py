@@ -108,15 +108,17 @@ def start_cloud(procs: Processes, models: str) -> str:
 
 
 def start_twin(procs: Processes, vehicle: str, routes: str, density: str,
-               realtime: bool = False) -> tuple[str, str]:
-    """``sim serve`` on free ports; returns (bus URL, sensor link address)."""
+               realtime: bool = False, barrier_s: float | None = None) -> tuple[str, str]:
+    """``sim serve`` on free ports (``barrier_s``: its lockstep barrier, None the default);
+    returns (bus URL, sensor link address)."""
     if vehicle == "mavlink":
         device, address = "mavlink", "127.0.0.1:0"
     else:  # a CAN bus that crosses processes on loopback, on a port of its own
         device, address = "vesc", f"udp_multicast:239.74.163.2?port={free_udp_port()}"
     cmd = [sys.executable, "-m", "sim", "serve", "--vehicle", device, "--address", address,
            "--link", "127.0.0.1:0", "--routes", routes, "--density", density]
-    twin = procs.start(cmd + (["--realtime"] if realtime else []))
+    twin = procs.start(cmd + (["--realtime"] if realtime else [])
+                       + ([] if barrier_s is None else ["--barrier-s", str(barrier_s)]))
     bus = wait_for_line(twin, "connect with ").rsplit("connect with ", 1)[1].strip()
     link = wait_for_line(twin, "twin-link: ").split()[1]
     procs.drain(twin)
@@ -144,7 +146,8 @@ def start_lane(procs: Processes, args: argparse.Namespace, out: Path, i: int) ->
     """A cloud server and a twin of their own, and the profile that points at them: routers
     driven at once share nothing, so batching or a busy twin cannot make runs differ."""
     cloud = start_cloud(procs, args.models)
-    bus, link = start_twin(procs, args.vehicle, args.routes, args.density)
+    bus, link = start_twin(procs, args.vehicle, args.routes, args.density,
+                           barrier_s=args.barrier_s)
     profile = write_twin_profile(out / ("twin.toml" if i == 0 else f"twin-{i + 1}.toml"),
                                  args.vehicle, bus, link, args.models, cloud,
                                  supervisor=not args.no_supervisor)
@@ -302,6 +305,9 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=non_negative_int, default=6,
                    help="episodes per router (default 6)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--barrier-s", type=float, default=None, metavar="S",
+                   help="the twins' lockstep barrier (sim serve --barrier-s): a longer one keeps "
+                        "a starved agent's ticks in lockstep on a loaded machine")
     p.add_argument("--no-supervisor", action="store_true",
                    help="drive without the LiDAR safety supervisor (the paper's setting)")
     p.add_argument("--out", default=None,

@@ -219,6 +219,16 @@ def _param(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"--param needs NAME=NUMBER, got {text!r}") from None
 
 
+def _positive_s(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be positive and finite, got {text}")
+    return v
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The serve flags; the scenario flags come from ``sim.args.add_world_args``."""
     p.add_argument("--vehicle", choices=("mavlink", "vesc"), default="mavlink",
@@ -236,6 +246,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "without --realtime")
     p.add_argument("--twin", choices=("world", "kinematic"), default="world",
                    help="the PyBullet TwinWorld (default) or a light kinematic bicycle model")
+    p.add_argument("--barrier-s", type=_positive_s, default=None, metavar="S",
+                   help="lockstep: how long (wall clock) a step waits for the agent's command "
+                        "before it advances without it and counts a barrier timeout (default "
+                        "sim.twin_link.BARRIER_S)")
     p.add_argument("--route-index", type=int, default=0, help="which route of --routes")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                    help="ArduPilot parameter of the mock Rover, e.g. FS_GCS_ENABLE=0 (repeat)")
@@ -288,7 +302,8 @@ def run(args: argparse.Namespace) -> int:
     if args.link:
         from sim.twin_link import TwinLinkServer
 
-        link = TwinLinkServer(twin, server, args.link, lockstep=not args.realtime)
+        link = TwinLinkServer(twin, server, args.link, lockstep=not args.realtime,
+                              barrier_s=args.barrier_s)
 
     def _stop(*_):
         stop.set()

@@ -139,10 +139,10 @@ class TwinLinkServer:
     real-time serve loop."""
 
     def __init__(self, world: LinkedWorld, server, address: str = "127.0.0.1:0",
-                 lockstep: bool = True, barrier_s: float = BARRIER_S) -> None:
+                 lockstep: bool = True, barrier_s: float | None = BARRIER_S) -> None:
         host, _, port = address.rpartition(":")
         self.world, self.server, self.lockstep = world, server, lockstep
-        self.barrier_s = barrier_s
+        self.barrier_s = BARRIER_S if barrier_s is None else barrier_s
         self.sock = socket.create_server((host or "127.0.0.1", int(port)))
         bound_host, bound_port = self.sock.getsockname()[:2]
         self.address = f"{bound_host}:{bound_port}"

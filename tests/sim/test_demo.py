@@ -12,7 +12,10 @@ PY = sys.executable
 def demo(bundle, out, parallel: int) -> dict:
     r = subprocess.run([PY, "-m", "sim", "demo", "--models", str(bundle), "--density", "low",
                         "--episodes", "1", "--routers", "local,periodic", "--parallel",
-                        str(parallel), "--out", str(out)], capture_output=True, text=True,
+                        str(parallel), "--out", str(out),
+                        # a starved agent (the suite beside, two lanes) must not lose lockstep:
+                        # its late command would be a barrier timeout and another trajectory
+                        "--barrier-s", "60"], capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     table = r.stdout[r.stdout.index("method"):]
@@ -30,6 +33,7 @@ def test_two_lanes_drive_as_one(exported_bundle, tmp_path):
         strip = [{k: v for k, v in e.items() if k != "fps"} for e in a["episodes"]]
         assert strip == [{k: v for k, v in e.items() if k != "fps"} for e in b["episodes"]]
         assert ta == tb  # every tick where it was, byte for byte
+        assert a["summary"]["barrier_timeouts"] == b["summary"]["barrier_timeouts"] == 0
     # the rows in the order asked, whatever lane finished first
     assert [row.split()[2] for row in two["table"]] == ["local", "periodic"]
 
