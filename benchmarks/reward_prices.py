@@ -30,7 +30,7 @@ def drive(models: str, density: str, episodes: int) -> np.ndarray:
     """(cloud, standing, paper reward, ens reward) per tick."""
     import onnxruntime as ort
 
-    from onboard.learn.reward import ALPHA, M_V
+    from onboard.learn.reward import M_V, paper_product
     from onboard.loop.routers import decision_margin, read_sidecar
     from sim.eval_suite import split_plan
     from sim.router_env import RouterEnv, RouterEnvConfig
@@ -54,7 +54,7 @@ def drive(models: str, density: str, episodes: int) -> np.ndarray:
                 cloud = bool(logits[1] - logits[0] > margin)
                 obs, r, term, trunc, info = env.step(int(cloud))
                 t = info["reward_terms"]
-                paper = (t["r_geo"] * t["r_speed"] * t["r_energy"] * t["r_action"]) ** ALPHA
+                paper = paper_product(t["r_geo"], t["r_speed"], t["r_energy"], t["r_action"])
                 rows.append((cloud, t["r_speed"] * M_V < STANDING_MPS,
                              paper - t["r_collision"], r))
                 done = term or trunc

@@ -4,6 +4,7 @@ the twin's settings, and their parsing into a ``TwinConfig``."""
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import replace
 
 from sim.config import APPEARANCES, DENSITIES, TwinConfig, appearance_named
@@ -32,6 +33,17 @@ def positive_int(text: str) -> int:
     v = non_negative_int(text)
     if v == 0:
         raise argparse.ArgumentTypeError("must be >= 1, got 0")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0 or not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be positive and finite, got {text}")
     return v
 
 

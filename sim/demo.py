@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 from onboard.loop.routers import ROUTERS
-from sim.args import non_negative_int, positive_int
+from sim.args import non_negative_int, positive_float, positive_int
 from sim.conditions import CAR_PERIOD_S
 
 DEMO_ROUTERS = ROUTERS
@@ -305,7 +305,7 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=non_negative_int, default=6,
                    help="episodes per router (default 6)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
-    p.add_argument("--barrier-s", type=float, default=None, metavar="S",
+    p.add_argument("--barrier-s", type=positive_float, default=None, metavar="S",
                    help="the twins' lockstep barrier (sim serve --barrier-s): a longer one keeps "
                         "a starved agent's ticks in lockstep on a loaded machine")
     p.add_argument("--no-supervisor", action="store_true",

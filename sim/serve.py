@@ -219,18 +219,10 @@ def _param(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"--param needs NAME=NUMBER, got {text!r}") from None
 
 
-def _positive_s(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be positive and finite, got {text}")
-    return v
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The serve flags; the scenario flags come from ``sim.args.add_world_args``."""
+    from sim.args import positive_float
+
     p.add_argument("--vehicle", choices=("mavlink", "vesc"), default="mavlink",
                    help="which low-level controller to play (default mavlink)")
     p.add_argument("--address", default=None,
@@ -246,7 +238,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "without --realtime")
     p.add_argument("--twin", choices=("world", "kinematic"), default="world",
                    help="the PyBullet TwinWorld (default) or a light kinematic bicycle model")
-    p.add_argument("--barrier-s", type=_positive_s, default=None, metavar="S",
+    p.add_argument("--barrier-s", type=positive_float, default=None, metavar="S",
                    help="lockstep: how long (wall clock) a step waits for the agent's command "
                         "before it advances without it and counts a barrier timeout (default "
                         "sim.twin_link.BARRIER_S)")

@@ -232,8 +232,8 @@ class Finetune:
         for route, seed in plan:
             o = run_episode(self.ports, driver, route, seed, self.args.pedestrians)
             m = episode_metrics(o.stats)
-            rows.append({"route": route, "seed": seed, "reason": o.reason,
-                         "ENS": round(m.ENS, 4), "NS": round(m.NS, 4), "SR": m.SR})
+            rows.append({"route": route, "seed": seed, "reason": o.reason, "ENS": m.ENS,
+                         "NS": m.NS, "SR": m.SR})
         self.router.explore = True
         return rows
 
@@ -536,9 +536,11 @@ def paired_rows(before: list[dict], after: list[dict]) -> list[dict]:
     (the same plan, so a paired comparison reads them side by side)."""
     if [(r["route"], r["seed"]) for r in before] != [(r["route"], r["seed"]) for r in after]:
         raise ValueError("before and after drove different held-out episodes")
-    keep = ("reason", "ENS", "NS", "SR")
-    return [{"route": b["route"], "seed": b["seed"], "before": {k: b[k] for k in keep},
-             "after": {k: a[k] for k in keep}} for b, a in zip(before, after, strict=True)]
+    def scores(r: dict) -> dict:
+        return {"reason": r["reason"], **{k: round(r[k], 4) for k in ("ENS", "NS", "SR")}}
+
+    return [{"route": b["route"], "seed": b["seed"], "before": scores(b), "after": scores(a)}
+            for b, a in zip(before, after, strict=True)]
 
 
 def register(sub) -> None:

@@ -105,6 +105,11 @@ def terms(d_geo_m: float, speed_mps: float, energy_J: float, max_energy_J: float
     return r_geo, _unit(r_speed), r_energy, r_action, COLLISION_PENALTY if collided else 0.0
 
 
+def paper_product(geo: float, speed: float, energy: float, action: float) -> float:
+    """The paper's multiplicative reward of a step's terms, before the collision penalty."""
+    return (geo * speed * energy * action) ** ALPHA
+
+
 def step_reward(kind: str, d_geo_m: float, speed_mps: float, energy_J: float,
                 max_energy_J: float, steering_norm: float, command_speed_mps: float,
                 collided: bool, *, reached_goal: bool = False,
@@ -120,7 +125,7 @@ def step_reward(kind: str, d_geo_m: float, speed_mps: float, energy_J: float,
                              f"{ens_delta!r}")
         r = ENS_SCALE * ens_delta - collision
     elif kind in ("paper", "paper-goal"):
-        r = (geo * speed * energy * action) ** ALPHA - collision
+        r = paper_product(geo, speed, energy, action) - collision
         if kind == "paper-goal" and reached_goal:
             r += GOAL_BONUS
     elif kind == "additive":
