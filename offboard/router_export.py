@@ -52,17 +52,25 @@ class RouterLogits(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         x = torch.clamp((features - self.mean) * self.scale, -self.clip, self.clip)
-        latent = self.policy.mlp_extractor.forward_actor(self.policy.extract_features(
-            x, self.policy.pi_features_extractor))
+        # the actor's extractor alone (a Box observation needs no other preprocessing): SB3's
+        # extract_features returns both branches' features when they are not shared
+        latent = self.policy.mlp_extractor.forward_actor(self.policy.pi_features_extractor(x))
         return self.policy.action_net(latent)
+
+
+def actor_width(model) -> int:
+    """The inputs the exported router reads: the actor's (an asymmetric critic's privileged
+    values are left out: offboard/asymmetric_policy.py)."""
+    return int(getattr(model.policy, "actor_width", model.observation_space.shape[0]))
 
 
 def router_module(model, vecnorm) -> RouterLogits:
     """The exportable module of a PPO model and its VecNormalize (or None: no normalisation)."""
-    width = model.observation_space.shape[0]
+    width = actor_width(model)
     if vecnorm is not None and vecnorm.norm_obs:
         rms = vecnorm.obs_rms
-        mean, var, clip, eps = rms.mean, rms.var, vecnorm.clip_obs, vecnorm.epsilon
+        mean, var = rms.mean[:width], rms.var[:width]
+        clip, eps = vecnorm.clip_obs, vecnorm.epsilon
     else:
         mean, var, clip, eps = np.zeros(width), np.ones(width), np.inf, 0.0
     return RouterLogits(model.policy, mean, var, clip, eps).eval()
@@ -85,9 +93,11 @@ def export_router(model, vecnorm, layout: ObservationLayout, out: str | Path,
 
 
 def parity(model, vecnorm, onnx_path: str | Path, features: np.ndarray) -> float:
-    """max |torch - onnxruntime| of the logits on ``features`` (N, W)."""
+    """max |torch - onnxruntime| of the logits on ``features`` (N, W; wider rows, as an
+    asymmetric critic's environment gives, are cut to the actor's W)."""
     import onnxruntime as ort
 
+    features = np.asarray(features)[:, :actor_width(model)]
     module = router_module(model, vecnorm)
     with torch.no_grad():
         want = module(torch.as_tensor(features, dtype=torch.float32)).numpy()

@@ -51,6 +51,7 @@ def env_config(args: argparse.Namespace):
                           "routes": args.routes, "condition": args.condition,
                           "history": args.history, "network": args.network,
                           "stall": args.stall_clock,
+                          "privileged": getattr(args, "privileged_critic", False),
                           "reward": args.reward, "energy_cap": args.energy_cap}
     if args.latency is not None:
         kw["latency"] = args.latency
@@ -67,8 +68,10 @@ def observation_layout(width: int, cfg):
     """The router input layout of an environment config whose observations are ``width`` wide
     (the envs run in other processes: the features count is what the width leaves)."""
     from onboard.loop.routers import ObservationLayout
+    from sim.router_env import PRIVILEGED_WIDTH
 
-    features = width - 2 - 3 * cfg.history - 2 * cfg.stall - 2 * cfg.network
+    features = (width - PRIVILEGED_WIDTH * cfg.privileged - 2 - 3 * cfg.history - 2 * cfg.stall
+                - 2 * cfg.network)
     return ObservationLayout(features, cfg.history, True, cfg.network, cfg.stall)
 
 
@@ -238,13 +241,39 @@ def fold_into_policy(policy, margin: float) -> None:
         policy.action_net.bias[1] -= margin
 
 
-def load_init(folder: Path, vecnorm_env, params: dict, seed: int, tb: str, fold: float = 0.0):
+def policy_spec(privileged: int, width: int) -> tuple[Any, dict]:
+    """(policy, policy_kwargs) for observations ``width`` wide whose last ``privileged``
+    values only the critic reads (offboard/asymmetric_policy.py; 0: SB3's MlpPolicy)."""
+    if not privileged:
+        return "MlpPolicy", {"net_arch": NET_ARCH}
+    from offboard.asymmetric_policy import AsymmetricPolicy
+
+    return AsymmetricPolicy, {"net_arch": NET_ARCH, "actor_width": width - privileged}
+
+
+def widen_vecnormalize(vecnorm, extra: int) -> None:
+    """Append ``extra`` inputs normalised by mean 0, variance 1 (the privileged values are of
+    order 1 by construction, and a fine-tune keeps the warm start's statistics still)."""
+    import gymnasium as gym
+
+    rms = vecnorm.obs_rms
+    rms.mean = np.r_[rms.mean, np.zeros(extra)]
+    rms.var = np.r_[rms.var, np.ones(extra)]
+    width = rms.mean.shape[0]
+    vecnorm.observation_space = gym.spaces.Box(-np.inf, np.inf, (width,), np.float32)
+
+
+def load_init(folder: Path, vecnorm_env, params: dict, seed: int, tb: str, fold: float = 0.0,
+              privileged: int = 0):
     """A FinetunePPO with the weights of a saved router (``--init-from``: a bundle's
     checkpoints/ or a run folder) and its VecNormalize over ``vecnorm_env``; ``fold`` a
-    decision margin folded into the policy (``fold_into_policy``)."""
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import VecNormalize
+    decision margin folded into the policy (``fold_into_policy``); ``privileged`` values the
+    environment appends for the critic alone (its first layer widened with zero weights)."""
+    import pickle
 
+    from stable_baselines3 import PPO
+
+    from offboard.asymmetric_policy import widen_critic
     from offboard.ppo_finetune import finetune_ppo_class
     from offboard.router_export import ROUTER_MODEL, ROUTER_NORM
 
@@ -252,16 +281,24 @@ def load_init(folder: Path, vecnorm_env, params: dict, seed: int, tb: str, fold:
     if not zips.is_file() or not norm.is_file():
         raise ValueError(f"--init-from {folder}: needs {ROUTER_MODEL} and {ROUTER_NORM} "
                          "(a bundle's checkpoints/ or a train-router run folder)")
-    vecnorm = VecNormalize.load(str(norm), vecnorm_env)
     old = PPO.load(str(zips), device="cpu")
     width = vecnorm_env.observation_space.shape[0]
-    if old.observation_space.shape != (width,):
+    if old.observation_space.shape != (width - privileged,):
         raise ValueError(f"--init-from {folder}: its router reads {old.observation_space.shape}"
-                         f" inputs, this environment gives ({width},): match --history, "
-                         "--stall-clock and --network to the saved router's layout")
-    model = finetune_ppo_class()("MlpPolicy", vecnorm, seed=seed, verbose=0, tensorboard_log=tb,
-                                 policy_kwargs={"net_arch": NET_ARCH}, **params)
-    model.policy.load_state_dict(old.policy.state_dict())
+                         f" inputs, this environment gives ({width - privileged},): match "
+                         "--history, --stall-clock and --network to the saved router's layout")
+    if getattr(old.policy, "actor_width", None) is not None:
+        raise ValueError(f"--init-from {folder}: an asymmetric router; fine-tune from the "
+                         "plain router it started from")
+    vecnorm = pickle.loads(norm.read_bytes())
+    if privileged:
+        widen_vecnormalize(vecnorm, privileged)
+    vecnorm.set_venv(vecnorm_env)
+    policy, kwargs = policy_spec(privileged, width)
+    model = finetune_ppo_class()(policy, vecnorm, seed=seed, verbose=0, tensorboard_log=tb,
+                                 policy_kwargs=kwargs, **params)
+    state = old.policy.state_dict()
+    model.policy.load_state_dict(widen_critic(state, privileged) if privileged else state)
     fold_into_policy(model.policy, fold)
     return model, vecnorm
 
@@ -317,6 +354,7 @@ def train(args: argparse.Namespace) -> dict:
         install_router,
         parity,
     )
+    from sim.router_env import PRIVILEGED_WIDTH
 
     torch.set_num_threads(1)  # a 2-thread pool costs 11x per rollout forward while the twins run
     cfg = env_config(args)
@@ -331,18 +369,21 @@ def train(args: argparse.Namespace) -> dict:
     warm = None
     params, schedule = ppo_params(args), finetune_schedule(args)
     ppo_class, tb = finetune_ppo_class(), str(out / "tb")
+    privileged = PRIVILEGED_WIDTH * cfg.privileged
     if resumed:
         vecnorm = VecNormalize.load(str(resumed[1]), venv)
         model = ppo_class.load(str(resumed[0]), env=vecnorm, tensorboard_log=tb)
     elif args.init_from:
         fold = fold_margin(args)
-        model, vecnorm = load_init(Path(args.init_from), venv, params, args.seed, tb, fold)
+        model, vecnorm = load_init(Path(args.init_from), venv, params, args.seed, tb, fold,
+                                   privileged)
         (out / FOLD_FILE).write_text(json.dumps({"folded_margin": fold}))
     else:
         vecnorm = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0,
                                gamma=PPO_PARAMS["gamma"])
-        model = ppo_class("MlpPolicy", vecnorm, seed=args.seed, verbose=0, tensorboard_log=tb,
-                          policy_kwargs={"net_arch": NET_ARCH}, **params)
+        policy, kwargs = policy_spec(privileged, venv.observation_space.shape[0])
+        model = ppo_class(policy, vecnorm, seed=args.seed, verbose=0, tensorboard_log=tb,
+                          policy_kwargs=kwargs, **params)
         if args.warm_start:
             warm = warm_start(model, vecnorm, cfg, args)
             (out / "warm_start.json").write_text(json.dumps(warm, indent=1))
@@ -432,6 +473,11 @@ def register(sub) -> None:
     p.add_argument("--stall-clock", action="store_true",
                    help="also observe how long and how often the local head has said stop "
                         "(onboard.loop.routers.StallClock; the patient-probe teacher needs it)")
+    p.add_argument("--privileged-critic", action="store_true",
+                   help="PPO's value head also reads the twin's truth (the episode's ENS so far, "
+                        "time used, the crowd, the cloud's answer: sim.router_env."
+                        "privileged_vector); the actor, and the exported router, read the car's "
+                        "layout only (offboard/asymmetric_policy.py)")
     p.add_argument("--reward", default="paper", choices=REWARDS)
     p.add_argument("--energy-cap", default="period", choices=ENERGY_CAPS,
                    help="the reward's m_e: a cloud step + one period of idle power (period), "
@@ -511,6 +557,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                          "--timesteps >= 1 and no --warm-start teacher")
     if args.init_from and args.resume:
         raise ValueError("--init-from starts a run; --resume continues one: pick one")
+    if args.privileged_critic and (args.algo != "ppo" or args.warm_start):
+        raise ValueError("--privileged-critic is PPO's (--algo ppo) and has no imitation phase: "
+                         "fine-tune a saved router with --init-from, not --warm-start")
     if args.warm_start in STALL_CLOCK_TEACHERS and not args.stall_clock:
         raise ValueError(f"--warm-start {args.warm_start} decides on the stall clock: add "
                          "--stall-clock")

@@ -191,7 +191,7 @@ def verify_router(bundle: Bundle, problems: list[str], seed: int) -> dict[str, A
     width = router.layout.width
     if vecnorm is not None:
         rms = vecnorm.obs_rms
-        obs = rng.normal(rms.mean, np.sqrt(rms.var), (256, width))
+        obs = rng.normal(rms.mean[:width], np.sqrt(rms.var[:width]), (256, width))
     else:
         obs = rng.normal(0.0, 1.0, (256, width))
     out["parity_max_abs"] = parity(model, vecnorm, router.model.spec.path, obs)

@@ -20,6 +20,11 @@ the observation vector is ``onboard.loop.routers.ObservationLayout.vector``, whi
   episode's ENS), from the twin's truth: distance to the route,
   the car's speed, the tick's energy (the car profile's figures; idle power while waiting), the
   executed steering, collision. Every term is in ``info["reward_terms"]``.
+- ``privileged=True`` appends ``PRIVILEGED_WIDTH`` values of the twin's truth for an asymmetric
+  critic (``offboard/asymmetric_policy.py``): the actor reads the car's layout, the first
+  ``layout.width`` values, and only the value head sees the rest (``privileged_vector``). The
+  "ens" reward's value depends on the ENS the episode has already earned, its time left and the
+  crowd around the car, none of which the car's layout holds.
 - Episodes end as in the paper: collision, goal, > 3 m off the route (terminated), 1500 steps
   (truncated). The car's LiDAR supervisor is off by default (``supervisor``), as in the paper and
   the evaluation suite: the router learns to buy safety with the cloud. Each reset draws a route
@@ -53,6 +58,32 @@ from sim.routes import load_routes
 from sim.world import TwinWorld
 from sim.world_ports import CommandSink, WorldPorts
 
+PRIVILEGED_WIDTH = 12
+NEAR_M, AHEAD_M, AHEAD_HALF_ANGLE, FAR_M = 3.0, 6.0, np.pi / 4, 10.0
+
+
+def privileged_vector(time_frac: float, progress_frac: float, ens: float, ns: float,
+                      speed_mps: float, deviation_m: float, car: tuple[float, float, float],
+                      people: np.ndarray, local_action: np.ndarray, cloud_action: np.ndarray
+                      ) -> np.ndarray:
+    """What the critic alone sees, each value of order 1: the episode's time used and route
+    done, its ENS and NS so far (/100), the car's true speed and deviation (/3 m), the nearest
+    person and the nearest ahead (within 45 degrees of the heading; /10 m, 1 if none), the people
+    within 3 m and within 6 m ahead (/10), and the cloud's answer minus the local head's
+    (steering, speed; normalised actions)."""
+    x, y, yaw = car
+    rel = np.asarray(people, np.float64).reshape(-1, 2) - (x, y)
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    bearing = np.arctan2(rel[:, 1], rel[:, 0]) - yaw
+    ahead = np.abs(np.arctan2(np.sin(bearing), np.cos(bearing))) <= AHEAD_HALF_ANGLE
+    nearest = min(float(dist.min()) if dist.size else FAR_M, FAR_M)
+    nearest_ahead = min(float(dist[ahead].min()) if ahead.any() else FAR_M, FAR_M)
+    gap = np.asarray(cloud_action, np.float64).ravel()[:2] - \
+        np.asarray(local_action, np.float64).ravel()[:2]
+    return np.array([time_frac, progress_frac, ens / 100, ns / 100, speed_mps, deviation_m / 3,
+                     nearest / FAR_M, nearest_ahead / FAR_M, np.sum(dist <= NEAR_M) / 10,
+                     np.sum(ahead & (dist <= AHEAD_M)) / 10, gap[0], gap[1]], np.float32)
+
 
 @dataclass(frozen=True)
 class RouterEnvConfig:
@@ -66,6 +97,7 @@ class RouterEnvConfig:
     history: int = 4
     network: bool = False
     stall: bool = False  # also observe the StallClock (onboard/loop/routers.py)
+    privileged: bool = False  # append privileged_vector for an asymmetric critic
     reward: str = "paper"
     supervisor: bool = False  # as in the paper (and the eval suite): the router's own safety
     continuous: bool = False  # Box(-1, 1, (1,)) actions through a hysteresis (CrossQ)
@@ -115,8 +147,8 @@ class RouterEnv(gym.Env):
         self.driver = LoopDriver(self.loop, fail_on_error=True)
         features = self.bundle.model("local_head").output("router_features").shape[-1]
         self.layout = ObservationLayout(features, cfg.history, True, cfg.network, cfg.stall)
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.layout.width,),
-                                                np.float32)
+        width = self.layout.width + PRIVILEGED_WIDTH * cfg.privileged
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (width,), np.float32)
         self.action_space = (gym.spaces.Box(-1.0, 1.0, (1,), np.float32) if cfg.continuous
                              else gym.spaces.Discrete(2))
         self.hysteresis = Hysteresis(cfg.band)
@@ -146,7 +178,7 @@ class RouterEnv(gym.Env):
         self.hysteresis.reset()
         self.episode = Episode(self.ports, self.driver, route.name, episode_seed, peds)
         self._episode = {"route": route.name, "seed": episode_seed, "pedestrians": peds}
-        self._ens = 0.0  # the episode's ENS so far (the "ens" reward's previous value)
+        self._ens = self._ns = 0.0  # the episode's ENS and NS so far (the "ens" reward's last)
         return self._vector(), dict(self._episode)
 
     def step(self, action):
@@ -158,12 +190,13 @@ class RouterEnv(gym.Env):
         out = self.driver.output
         if out is None:
             raise RuntimeError(f"the agent could not tick: {self.loop.last_error}")
+        ens_delta = self._score() if self.cfg.reward == "ens" or self.cfg.privileged else None
         terms = step_reward(
             self.cfg.reward, s.progress.deviation_m, s.truth.speed_mps,
             self.loop.energy_J, self.max_step_J,
             out.command.steering_rad / self.bundle.steering_max_rad, out.command.speed_mps,
             s.reason == "collision", reached_goal=s.reason == "goal",
-            ens_delta=self._ens_delta() if self.cfg.reward == "ens" else None)
+            ens_delta=ens_delta if self.cfg.reward == "ens" else None)
         terminated = s.done and s.reason != "timeout"
         truncated = s.reason == "timeout"
         info = {"source": out.source, "reward_terms": terms.as_dict(), **self._episode}
@@ -184,12 +217,23 @@ class RouterEnv(gym.Env):
 
     # -- helpers -----------------------------------------------------------------------------
 
-    def _ens_delta(self) -> float:
-        """How much this step changed the episode's ENS, scored as if it ended now."""
-        ens = episode_metrics(self.episode.stats()).ENS
-        delta, self._ens = ens - self._ens, ens
+    def _score(self) -> float:
+        """Score the episode as if it ended now; how much this step changed its ENS."""
+        m = episode_metrics(self.episode.stats())
+        delta, self._ens, self._ns = m.ENS - self._ens, m.ENS, m.NS
         return delta
 
     def _vector(self) -> np.ndarray:
         o = self.ports.obs
-        return self.layout.vector(self.agent.observe(o.t, o.image.rgb, o.goal, o.scan))
+        x = self.agent.observe(o.t, o.image.rgb, o.goal, o.scan)
+        v = self.layout.vector(x)
+        if not self.cfg.privileged:
+            return v
+        s, pr = self.episode.sensors, self.episode.sensors.progress
+        truth = s.truth
+        people = self.world.crowd.pose()[0] if self.world.crowd.n else np.zeros((0, 2))
+        extra = privileged_vector(
+            self.episode.k / self.cfg.max_steps, pr.progress_m / max(pr.route_length_m, 1e-9),
+            self._ens, self._ns, truth.speed_mps, pr.deviation_m, (truth.x, truth.y, truth.yaw),
+            people, x.local_action, self.agent.cloud.answer(x.embedding, x.goal))
+        return np.concatenate([v, extra])

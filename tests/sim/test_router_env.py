@@ -287,3 +287,48 @@ def test_the_ens_rewards_add_up_to_the_episodes_ens(exported_bundle):
         assert total / ENS_SCALE == pytest.approx(ens, rel=1e-9, abs=1e-9)
     finally:
         e.close()
+
+
+def test_privileged_vector_reads_the_crowd_around_the_car_by_its_heading():
+    from sim.router_env import PRIVILEGED_WIDTH, privileged_vector
+
+    people = np.array([[2.0, 0.0], [-1.0, 0.0], [0.0, 5.0], [20.0, 0.0]])
+    local, cloud = np.array([0.1, 0.5]), np.array([-0.2, 0.9])
+    v = privileged_vector(0.25, 0.5, 40.0, 60.0, 1.2, 1.5, (0.0, 0.0, 0.0), people, local, cloud)
+    assert v.shape == (PRIVILEGED_WIDTH,) and v.dtype == np.float32
+    np.testing.assert_allclose(v, [0.25, 0.5, 0.4, 0.6, 1.2, 0.5, 0.1, 0.2, 0.2, 0.1, -0.3, 0.4],
+                               atol=1e-6)
+    # turned around, the person behind is the one ahead; an angle past pi wraps
+    for yaw in (np.pi, -np.pi, 3 * np.pi):
+        back = privileged_vector(0, 0, 0, 0, 0, 0, (0.0, 0.0, yaw), people, local, cloud)
+        assert back[7] == pytest.approx(0.1) and back[9] == pytest.approx(0.1)
+    alone = privileged_vector(0, 0, 0, 0, 0, 0, (3.0, 4.0, 1.0), np.zeros((0, 2)), local, cloud)
+    np.testing.assert_allclose(alone[6:10], [1.0, 1.0, 0.0, 0.0])
+
+
+def test_the_privileged_observation_appends_the_truth_to_the_cars_layout(exported_bundle):
+    """What the actor reads is the car's layout, value for value; the critic's extra values
+    follow it and count the episode's time."""
+    from sim.router_env import PRIVILEGED_WIDTH
+
+    cfg = RouterEnvConfig(models=str(exported_bundle), densities=("low",), routes="eval",
+                          max_steps=60, reward="ens")
+    plain, wide = RouterEnv(cfg), RouterEnv(replace(cfg, privileged=True))
+    try:
+        assert wide.observation_space.shape == (plain.layout.width + PRIVILEGED_WIDTH,)
+        opts = {"route": 0, "seed": 7}
+        a, _ = plain.reset(seed=0, options=opts)
+        b, _ = wide.reset(seed=0, options=opts)
+        np.testing.assert_array_equal(b[:plain.layout.width], a)
+        assert b[plain.layout.width] == 0.0  # no time used yet
+        for k in range(1, 4):
+            a, ra, *_ = plain.step(k % 2)
+            b, rb, _, _, info = wide.step(k % 2)
+            np.testing.assert_array_equal(b[:plain.layout.width], a)
+            assert ra == rb  # the reward is the same problem's
+            extra = b[plain.layout.width:]
+            assert extra[0] == pytest.approx(k / 60)
+            assert extra[2] == pytest.approx(wide._ens / 100) and extra[4] > 0  # moving
+    finally:
+        plain.close()
+        wide.close()
