@@ -86,15 +86,19 @@ router: $(STAMP)
 	$(PY) -m offboard train-router --models models/default --warm-start patient-go --stall-clock --warm-start-steps 40000 --dagger-rounds 2 --timesteps $(ROUTER_PPO_STEPS) --envs 2 --density high,crowd --history 4 --out runs/router --install
 	$(PY) -m offboard verify-models models/default --json
 
-# PPO fine-tuning of the shipped router from its own weights (docs/router.md, "PPO from the
-# shipped warm start"): critic-only for 10k steps, then the actor's learning rate warmed over 10k,
-# clip 0.1, target KL 0.02, a KL anchor to the warm start decaying to 0 at the end, 4 twins at
-# Crowd; then every checkpoint against the warm start on the validation split (paired, 12
-# episodes) and the plot. Not shipped: it has not beaten its warm start there (docs/router.md).
-ROUTER_FT_STEPS ?= 100000
+# PPO fine-tuning of the shipped router from its own weights, by the best recipe measured
+# (docs/router.md, "Sampling around the car's decision..."): the decision margin folded into the
+# cloud logit, the ens reward, critic-only for 10k steps, then the actor's learning rate warmed
+# over 10k, clip 0.1, target KL 0.02, a KL anchor to the warm start at 1.0 decaying to 0 at 400k
+# (0.4 at the end), 4 twins at Crowd; then its last checkpoint, chosen before it is scored,
+# against the warm start on 48 paired validation episodes, and the plot (runs/router-ppo/).
+# `router-progress --install STEPS` ships it only if that interval lies above 0; no run has yet
+# (docs/router.md). ROUTER_FT_FLAGS=--privileged-critic adds the asymmetric critic.
+ROUTER_FT_STEPS ?= 240000
+ROUTER_FT_FLAGS ?=
 router-ppo: $(STAMP)
-	$(PY) -m offboard train-router --models models/default --init-from models/default/checkpoints --stall-clock --history 4 --density crowd --timesteps $(ROUTER_FT_STEPS) --envs 4 --n-steps 512 --critic-steps 10000 --lr-warmup-steps 10000 --learning-rate 1e-4 --clip-range 0.1 --target-kl 0.02 --ent-coef 0 --anchor-coef 1.0 --anchor-decay-steps $(ROUTER_FT_STEPS) --checkpoint-every 20000 --out runs/router-ppo --no-progress
-	$(PY) -m offboard router-progress --run runs/router-ppo --models models/default --density crowd --episodes 6 --workers 2 --out docs/results/router-ppo-validation.json --plot docs/router_ppo_validation.png
+	$(PY) -m offboard train-router --models models/default --init-from models/default/checkpoints --fold-margin bundle --reward ens --stall-clock --history 4 --density crowd --timesteps $(ROUTER_FT_STEPS) --envs 4 --n-steps 512 --critic-steps 10000 --lr-warmup-steps 10000 --learning-rate 1e-4 --clip-range 0.1 --target-kl 0.02 --ent-coef 0 --anchor-coef 1.0 --anchor-decay-steps 400000 --checkpoint-every 40000 --out runs/router-ppo --no-progress $(ROUTER_FT_FLAGS)
+	$(PY) -m offboard router-progress --run runs/router-ppo --models models/default --density crowd --episodes 24 --steps $(ROUTER_FT_STEPS) --workers 2 --out runs/router-ppo/progress.json --plot runs/router-ppo/progress.png
 
 # What `make paper-tables` compares against (docs/results.md): the ablation routers, the
 # selective-query baseline, and the CrossQ warm start of on-car fine-tuning.
