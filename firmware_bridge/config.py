@@ -326,6 +326,10 @@ class BridgeConfig(_Model):
     rate_hz: float = Field(
         50.0, ge=5, le=200,
         description="command send rate to the vehicle, Hz (a VESC wants ~50)")
+    stop_before_disarm_s: float = Field(
+        3.0, ge=0, le=10,
+        description="disarm and close first stream neutral until the car is measured at rest, "
+                    "for at most this long: disarmed, a moving car coasts (0: disarm at once), s")
     overspeed: OverspeedGuard = Field(
         OverspeedGuard(),
         description="e-stop on a measured speed above the limit or the commands")

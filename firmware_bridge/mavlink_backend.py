@@ -52,6 +52,7 @@ from firmware_bridge.errors import (  # noqa: E402
     UrlError,
 )
 from firmware_bridge.geometry import DEFAULT_GEOMETRY, CarGeometry  # noqa: E402
+from firmware_bridge.schedule import RemoteClock  # noqa: E402
 from firmware_bridge.vehicle import Pose, Setpoint  # noqa: E402
 
 mavlink = mavutil.mavlink
@@ -193,6 +194,7 @@ class MavlinkLink:
         self._texts: deque[tuple[float, str]] = deque(maxlen=64)
         self._deadman: tuple[float, float] | None = None  # (received, state) from the script
         self._rc: RcSticks | None = None  # the transmitter's newest RC_CHANNELS
+        self._boot_clock = RemoteClock()  # the autopilot's time_boot_ms on the link's clock
 
     # --- connection ----------------------------------------------------------------------------
 
@@ -398,10 +400,11 @@ class MavlinkLink:
         elif kind == "LOCAL_POSITION_NED":
             with self._lock:  # a pose needs a heading: wait for the first ATTITUDE
                 yaw = self._yaw_ned
+                taken = self._boot_clock.stamp(msg.time_boot_ms / 1e3, now)
                 if yaw is not None:
-                    self._pose = Pose(now, msg.y, msg.x, enu_yaw_from_ned(yaw))
+                    self._pose = Pose(taken, msg.y, msg.x, enu_yaw_from_ned(yaw))
                     self._speed = msg.vx * math.cos(yaw) + msg.vy * math.sin(yaw)
-                    self._speed_t = self._lpn_speed_t = now
+                    self._speed_t = self._lpn_speed_t = taken
         elif kind == "VFR_HUD":
             with self._lock:  # groundspeed has no sign: used only without LOCAL_POSITION_NED
                 if self._lpn_speed_t is None or now - self._lpn_speed_t > 0.5:

@@ -30,6 +30,8 @@ from firmware_bridge.schedule import Deadlines
 from firmware_bridge.vehicle import NEUTRAL, Setpoint, Telemetry
 
 log = logging.getLogger(__name__)
+STOPPED_MPS = 0.05  # a car measured this slow is at rest: it may be disarmed
+STOP_POLL_S = 0.02
 
 
 def _toward(value: float, target: float, max_step: float) -> float:
@@ -241,8 +243,31 @@ class SafeVehicle:
             self._needs_arm = True
             self._target = self._target_t = None
             self._limiter.reset()
+        self._brake_to_rest()
         self.link.send(NEUTRAL)
         self.link.disarm(wait=True)
+
+    def _brake_to_rest(self) -> None:
+        """Let the sender stream neutral until a fresh speed reading is at rest, for at most
+        ``stop_before_disarm_s``: Rover disarmed sends its motors nothing and the car coasts,
+        while a zero-speed target brakes it at ATC_DECEL_MAX. Without a live sender, a link
+        up and an armed car (or with no speed measured) there is nothing to wait for."""
+        limit = self.cfg.stop_before_disarm_s
+        if limit <= 0 or self._thread is None or not self._thread.is_alive() or self._estop:
+            return
+        with self._lock:
+            self._target = self._target_t = None
+            self._limiter.reset()
+        self._wake.set()
+        start = self._clock()
+        for _ in range(int(limit / STOP_POLL_S) + 1):  # bounded even if the clock stands still
+            st, now = self.link.state(), self._clock()
+            if not (st.link_ok and st.armed) or st.speed_mps is None or now - start >= limit:
+                return
+            if st.speed_t is not None and st.speed_t >= start and \
+                    abs(st.speed_mps) <= STOPPED_MPS:
+                return
+            time.sleep(STOP_POLL_S)
 
     def command(self, steering_rad: float, speed_mps: float) -> None:
         if not (math.isfinite(steering_rad) and math.isfinite(speed_mps)):
@@ -306,6 +331,8 @@ class SafeVehicle:
             self._needs_arm = True
             self._target = self._target_t = None
             self._limiter.reset()
+        if self._connected:
+            self._best_effort(self._brake_to_rest, "close brake")
         self._stop.set()
         self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():

@@ -283,3 +283,36 @@ class RateLoop:
                 "overruns_by_cause": dict(self.lateness.overruns_by_cause),
                 # the learner's overruns by the piece of its work that overlapped each
                 "learner_overruns_by_piece": dict(self.lateness.learner_pieces)}
+
+
+class RemoteClock:
+    """Puts a peer's timestamps (an autopilot's ``time_boot_ms``) on this host's clock.
+
+    A message stamped on arrival carries the link's queueing: a burst read after a stall gets
+    one instant for samples taken 20 ms apart, and a rate fitted to them comes out steep. The
+    peer's own stamp keeps the spacing. The offset ``arrival - remote`` of the fastest message
+    seen in the last ``window_s`` is the link's best latency; each stamp is the remote time
+    plus that offset, so it is never later than its arrival, and the window follows a peer
+    clock that drifts or runs slow (SITL under load). A remote time more than ``reboot_s``
+    behind the last (the peer rebooted, or its 32-bit milliseconds wrapped) starts afresh."""
+
+    def __init__(self, window_s: float = 2.0, reboot_s: float = 1.0) -> None:
+        self.window_s, self.reboot_s = window_s, reboot_s
+        self._fastest: deque[tuple[float, float]] = deque()  # (arrival, offset), offset rising
+        self._last_remote: float | None = None
+        self.resyncs = 0
+
+    def stamp(self, remote_s: float, arrival: float) -> float:
+        """The host time at which the peer took a sample it stamped ``remote_s``."""
+        if self._last_remote is not None and remote_s < self._last_remote - self.reboot_s:
+            self._fastest.clear()
+            self.resyncs += 1
+        self._last_remote = remote_s
+        offset = arrival - remote_s
+        q = self._fastest
+        while q and q[-1][1] >= offset:
+            q.pop()
+        q.append((arrival, offset))
+        while q[0][0] < arrival - self.window_s:
+            q.popleft()
+        return remote_s + q[0][1]

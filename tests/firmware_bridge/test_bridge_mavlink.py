@@ -95,13 +95,13 @@ def test_command_styles_reach_the_firmware(rover, bridge, style):
     assert rig.device.mode_name == ("GUIDED" if closed else "MANUAL")
     end = time.monotonic() + 1.5
     stick = v.link.cfg.throttle_stick(1.0, v.link.limits.speed_max_mps)  # open loop: 8 % / 1.5
-    while time.monotonic() < end and not (
-            rig.output and (rig.output.speed_mps > 0.999 if closed else
+    tol = 1e-4 if closed else 5e-3  # integer PWM steps
+    while time.monotonic() < end and not (  # the bridge ramps the speed: wait for the end
+            rig.output and (abs(rig.output.speed_mps - 1.0) <= tol if closed else
                             abs(rig.device.throttle - stick) < 1e-3)):
         v.command(0.2, 1.0)
         time.sleep(0.02)
     out = rig.output
-    tol = 1e-4 if closed else 5e-3  # integer PWM steps
     assert out.steering_rad == pytest.approx(0.2, abs=tol)
     if closed:  # the firmware's speed loop: the speed asked for
         assert out.speed_mps == pytest.approx(1.0, abs=tol)

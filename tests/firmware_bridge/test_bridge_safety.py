@@ -1,9 +1,11 @@
 """The shared safety layer: clamp/slew maths, config validation, and SafeVehicle's state machine
 over an in-memory Link (the protocol backends are tested end to end in the other files)."""
 
+import math
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from firmware_bridge.backend import LinkState
@@ -240,3 +242,92 @@ def test_non_finite_command_rejected(fake):
     _, v = fake
     with pytest.raises(ValueError):
         v.command(float("nan"), 0.0)
+
+
+class RollingLink(FakeLink):
+    """A car still rolling: each neutral it receives while armed takes ``step`` off its speed
+    (a zero-speed target braking it), and it reports the speed with the time it measured it;
+    with ``stale`` > 0 some reports are old ones."""
+
+    def __init__(self, clock, speed: float, step: float, stale: float = 0.0, seed: int = 0):
+        super().__init__()
+        self.clock, self.speed, self.step = clock, speed, step
+        self.reported: tuple[float | None, float | None] = (speed, clock())
+        self.rng = np.random.default_rng(seed)
+        self.stale = stale
+        self.at_disarm: tuple[float, float | None] | None = None  # (speed, reading's time)
+
+    def send(self, sp):
+        super().send(sp)
+        if not self.armed or self.speed is None:
+            return
+        if sp != NEUTRAL:  # driving: the car holds what it is sent
+            self.speed = sp.speed_mps
+        else:
+            self.speed = max(0.0, self.speed - self.step)
+        if self.rng.random() >= self.stale:  # else the report stays the last one
+            self.reported = (self.speed, self.clock())
+
+    def disarm(self, *, force=False, wait=True):
+        if self.at_disarm is None:
+            self.at_disarm = self.reported
+        super().disarm(force=force, wait=wait)
+
+    def state(self):
+        return LinkState("fake", self.link_ok, 0.0, self.armed, "FAKE", *self.reported,
+                         outages=self.outages)
+
+
+def rolling(seed: int, speed: float, limit_s: float = 5.0, **link):
+    """A car driven up to ``speed`` through the bridge, about to be stopped."""
+    car = RollingLink(time.monotonic, speed=0.0, **link, seed=seed)
+    cfg = BridgeConfig(rate_hz=100, stop_before_disarm_s=limit_s,
+                       limits=Limits(speed_max_mps=3.0, accel_mps2=50.0, decel_mps2=50.0))
+    v = SafeVehicle(car, cfg)
+    v.connect()
+    v.arm()
+    assert _wait(lambda: v.command(0.0, speed) or car.reported[0] == speed)
+    return car, v
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("end", ["close", "disarm"])
+def test_ending_a_drive_brakes_to_rest_before_disarming(seed, end):
+    """Disarmed, a moving Rover coasts: close() and disarm() stream neutral until a reading
+    taken since they began says the car is at rest, whatever the speed and braking."""
+    rng = np.random.default_rng(seed)
+    car, v = rolling(seed, speed=rng.uniform(0.3, 3.0), step=rng.uniform(0.05, 0.2),
+                     stale=rng.uniform(0.0, 0.5))
+    v0 = car.speed
+    began = time.monotonic()
+    getattr(v, end)()
+    speed, read_t = car.at_disarm
+    assert speed <= 0.05 and read_t > began  # disarmed at rest, on a fresh reading
+    assert car.events.count("neutral") >= math.ceil((v0 - 0.05) / car.step)
+    v.close()
+
+
+def test_a_car_that_never_stops_is_disarmed_after_the_limit():
+    car, v = rolling(0, speed=1.0, step=0.0, limit_s=0.3)
+    began = time.monotonic()
+    v.close()
+    assert car.at_disarm[0] == 1.0 and car.events[-2:] == ["disarm", "close"]
+    assert time.monotonic() - began >= 0.3
+    assert not v.telemetry().estop
+
+
+@pytest.mark.parametrize("why", ["estop", "link lost", "no speed", "limit 0"])
+def test_nothing_to_wait_for_disarms_at_once(why):
+    car, v = rolling(0, speed=1.0, step=0.0)
+    if why == "estop":
+        v.estop()
+    elif why == "link lost":
+        car.link_ok = False
+    elif why == "no speed":
+        car.speed, car.reported = None, (None, None)
+    else:
+        v.cfg = BridgeConfig(rate_hz=100, stop_before_disarm_s=0.0)
+    polls = car.events.count("neutral")
+    v.close()
+    assert car.at_disarm is not None
+    assert car.events.count("neutral") - polls <= 3  # no wait: a neutral or two, then disarm

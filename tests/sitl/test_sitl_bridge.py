@@ -100,6 +100,9 @@ def test_default_style_holds_the_speed_it_is_asked(sitl):
     worst = max(abs(v - 1.0) for _, v in held)
     assert worst <= 0.3, f"speed strayed {worst:.2f} m/s from 1.0 after the first 3 s"
     assert sitl.listener.wait(lambda x: not x.armed, 5.0)  # the bridge disarms on its way out
+    off = sitl.listener.first(lambda x: not x.armed, end)
+    armed = sitl.listener.speeds(end, off)
+    assert armed and abs(armed[-1][1]) <= 0.1, "disarmed while still moving: it coasts"
 
 
 @pytest.mark.parametrize("style", ["velocity", "attitude", "rc_override", "manual_control"])
