@@ -112,8 +112,9 @@ def _points(text: str) -> int:
 
 
 def register(sub) -> None:
-    from calib.args import add_progress_flags, positive_float
+    from calib.args import add_progress_flags
     from calib.common import summary
+    from onboard.argtypes import positive_float
 
     p = sub.add_parser("actuators", help="steering, speed map and acceleration limits from "
                        "step tests or a recorded drive",

@@ -4,18 +4,6 @@ the command modules, which import these from here, so no command module imports 
 from __future__ import annotations
 
 import argparse
-import math
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
 
 
 class OneLineParser(argparse.ArgumentParser):

@@ -388,8 +388,9 @@ def parse_board(text: str) -> tuple[int, int]:
 
 
 def register(sub) -> None:
-    from calib.args import add_progress_flags, positive_float
+    from calib.args import add_progress_flags
     from calib.common import summary
+    from onboard.argtypes import positive_float
 
     p = sub.add_parser("camera", help="intrinsics and distortion from views of a board",
                        description=summary(__doc__) + " Writes camera.intrinsics and "

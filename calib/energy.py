@@ -209,8 +209,9 @@ def schema_has_idle_W() -> bool:
 
 
 def register(sub) -> None:
-    from calib.args import add_progress_flags, positive_float
+    from calib.args import add_progress_flags
     from calib.common import summary
+    from onboard.argtypes import positive_float
 
     p = sub.add_parser("energy", help="joules per local inference, per cloud request and byte; "
                        "idle power", description=summary(__doc__) + " Writes [energy].")

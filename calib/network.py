@@ -244,8 +244,9 @@ def _count(text: str) -> int:
 
 
 def register(sub) -> None:
-    from calib.args import add_progress_flags, positive_float
+    from calib.args import add_progress_flags
     from calib.common import summary
+    from onboard.argtypes import positive_float
 
     p = sub.add_parser("network", help="round trips to the cloud; its latency profile",
                        description=summary(__doc__) + " Writes a trace file and, with "

@@ -4,9 +4,9 @@ the twin's settings, and their parsing into a ``TwinConfig``."""
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import replace
 
+from onboard.argtypes import non_negative_int
 from sim.config import APPEARANCES, DENSITIES, TwinConfig, appearance_named
 from sim.routes import ROUTE_SETS
 
@@ -17,34 +17,6 @@ def parse_resolution(text: str) -> tuple[int, int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"resolution must look like 96x96, got {text!r}") from None
     return w, h
-
-
-def non_negative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
-
-
-def positive_int(text: str) -> int:
-    v = non_negative_int(text)
-    if v == 0:
-        raise argparse.ArgumentTypeError("must be >= 1, got 0")
-    return v
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0 or not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be positive and finite, got {text}")
-    return v
 
 
 def add_density_args(p: argparse.ArgumentParser) -> None:

@@ -59,7 +59,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    from sim.args import add_world_args, non_negative_int
+    from onboard.argtypes import non_negative_int
+    from sim.args import add_world_args
 
     p = sub.add_parser("bench", help="measure simulator steps/s and per-stage times")
     p.add_argument("--steps", type=non_negative_int, default=500)

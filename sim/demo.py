@@ -25,8 +25,8 @@ import threading
 import time
 from pathlib import Path
 
+from onboard.argtypes import non_negative_int, positive_float, positive_int
 from onboard.loop.routers import ROUTERS
-from sim.args import non_negative_int, positive_float, positive_int
 from sim.conditions import CAR_PERIOD_S
 
 DEMO_ROUTERS = ROUTERS

@@ -46,8 +46,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from onboard.argtypes import non_negative_int
 from onboard.loop.routers import LEARNED, TUNED, make_router
-from sim.args import non_negative_int
 from sim.pool import map_jobs
 
 METHODS = ("local", "cloud", "cloud-raw", "periodic2", "periodic5", "periodic10",

@@ -24,7 +24,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from sim.args import non_negative_int
+from onboard.argtypes import non_negative_int
 
 PAPER_TABLE2_HIGH = (  # PAPER.md: ENS, NS, SR, RC, infractions/m, J/m, FPS
     ("Cloud-only (raw image)", 0.00, 96.47, 93.33, 98.50, 0.03, 36.49, 7.11),

@@ -11,14 +11,9 @@ import argparse
 import json
 import sys
 
+from onboard.argtypes import non_negative_int
 from onboard.loop.routers import ROUTERS
-from sim.args import (
-    add_appearance_arg,
-    add_world_args,
-    non_negative_int,
-    pedestrians_of,
-    world_config,
-)
+from sim.args import add_appearance_arg, add_world_args, pedestrians_of, world_config
 from sim.conditions import SIM_RUN_DEADLINE_MS
 
 POLICIES = ("expert", "local", "cloud", "cloud-raw", "agent")

@@ -221,7 +221,7 @@ def _param(text: str) -> tuple[str, float]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The serve flags; the scenario flags come from ``sim.args.add_world_args``."""
-    from sim.args import positive_float
+    from onboard.argtypes import positive_float
 
     p.add_argument("--vehicle", choices=("mavlink", "vesc"), default="mavlink",
                    help="which low-level controller to play (default mavlink)")

@@ -10,6 +10,7 @@ import sys
 import threading
 
 from offboard.errors import CommandError
+from onboard.argtypes import non_negative_float, positive_int
 
 DEFAULT_ADDRESS = "127.0.0.1:8001"
 
@@ -18,26 +19,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _register_serve(subparsers)
     _register_bench(subparsers)
     _register_metrics(subparsers)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
-    return value
-
-
-def _nonneg_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"{value} must be >= 0")
-    return value
 
 
 def _port(text: str) -> int:
@@ -82,29 +63,29 @@ def _register_serve(subparsers) -> None:
                    help="require 'authorization: Bearer <token>'; one accepted token per line")
     p.add_argument("--tls-cert", metavar="F", help="PEM certificate (enables TLS, with --tls-key)")
     p.add_argument("--tls-key", metavar="F", help="PEM private key")
-    p.add_argument("--max-batch", type=_positive_int, default=8,
+    p.add_argument("--max-batch", type=positive_int, default=8,
                    help="rows per model run (default 8; 1 disables batching)")
-    p.add_argument("--max-delay-ms", type=_nonneg_float, default=0.0,
+    p.add_argument("--max-delay-ms", type=non_negative_float, default=0.0,
                    help="wait up to this long to fill a batch (default 0: run at once with what "
                         "queued while the previous batch ran)")
-    p.add_argument("--max-queue", type=_positive_int, default=128,
+    p.add_argument("--max-queue", type=positive_int, default=128,
                    help="rows waiting per model before shedding with RESOURCE_EXHAUSTED "
                         "(default 128)")
-    p.add_argument("--instances", type=_positive_int, default=1,
+    p.add_argument("--instances", type=positive_int, default=1,
                    help="batches that may run at once per model (default 1)")
     p.add_argument("--providers", default="cpu",
                    help="ONNX Runtime providers in order of preference: tensorrt,cuda,cpu "
                         "(default cpu; unavailable ones are skipped)")
-    p.add_argument("--threads", type=_positive_int, default=1,
+    p.add_argument("--threads", type=positive_int, default=1,
                    help="ONNX Runtime intra-op threads per model (default 1)")
-    p.add_argument("--workers", type=_positive_int, default=None,
+    p.add_argument("--workers", type=positive_int, default=None,
                    help="RPC threads = max concurrent RPCs (default: max-queue + max-batch x "
                         "instances + 8, at most 512)")
-    p.add_argument("--max-message-bytes", type=_positive_int, default=None,
+    p.add_argument("--max-message-bytes", type=positive_int, default=None,
                    help="largest request accepted (default: the largest valid request + 64 KiB)")
-    p.add_argument("--log-every", type=_nonneg_float, default=60.0, metavar="S",
+    p.add_argument("--log-every", type=non_negative_float, default=60.0, metavar="S",
                    help="log a counters line every S seconds (default 60; 0: never)")
-    p.add_argument("--reject-log-every", type=_nonneg_float, default=5.0, metavar="S",
+    p.add_argument("--reject-log-every", type=non_negative_float, default=5.0, metavar="S",
                    help="log rejected requests at most once per cause every S seconds, with "
                         "counts (default 5)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
@@ -158,14 +139,14 @@ def _register_bench(subparsers) -> None:
                     "round-trip time at the client. Without --address it starts its own server "
                     "(models/default, or a synthetic bundle if there is none). --json prints "
                     '{"p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch"}.')
-    p.add_argument("--cars", "--clients", dest="cars", type=_positive_int, default=1,
+    p.add_argument("--cars", "--clients", dest="cars", type=positive_int, default=1,
                    help="concurrent cars, one connection each (default 1)")
-    p.add_argument("--rate", type=_nonneg_float, default=20.0, metavar="HZ",
+    p.add_argument("--rate", type=non_negative_float, default=20.0, metavar="HZ",
                    help="requests per second per car (default 20; 0: back-to-back)")
     p.add_argument("--closed-loop", action="store_true",
                    help="each car sends its next request when the reply comes (= --rate 0)")
-    p.add_argument("--seconds", type=_nonneg_float, default=10.0, help="measured seconds")
-    p.add_argument("--warmup", type=_nonneg_float, default=1.0, metavar="S",
+    p.add_argument("--seconds", type=non_negative_float, default=10.0, help="measured seconds")
+    p.add_argument("--warmup", type=non_negative_float, default=1.0, metavar="S",
                    help="unmeasured seconds first (default 1)")
     p.add_argument("--address", help="server to measure (default: start one)")
     p.add_argument("--server", default="offboard", metavar="KIND[:ADDRESS]",
@@ -175,17 +156,17 @@ def _register_bench(subparsers) -> None:
     _add_client_options(p)
     p.add_argument("--model", default="cloud_head", choices=["cloud_head", "cloud_raw"])
     p.add_argument("--fp32", action="store_true", help="send FP32 instead of FP16")
-    p.add_argument("--timeout-ms", type=_nonneg_float, default=1000.0,
+    p.add_argument("--timeout-ms", type=non_negative_float, default=1000.0,
                    help="per-request deadline (default 1000)")
     g = p.add_argument_group("the local server (without --address)")
     g.add_argument("--models", metavar="DIR", help="bundle to serve (default: models/default)")
     g.add_argument("--synthetic-head", default="small", choices=["small", "regnet"],
                    help="cloud head of the synthetic bundle used when there is no models/default")
-    g.add_argument("--max-batch", type=_positive_int, help="server --max-batch (default 8)")
-    g.add_argument("--max-delay-ms", type=_nonneg_float, help="server --max-delay-ms")
-    g.add_argument("--max-queue", type=_positive_int, help="server --max-queue")
-    g.add_argument("--threads", type=_positive_int, help="server --threads")
-    g.add_argument("--instances", type=_positive_int,
+    g.add_argument("--max-batch", type=positive_int, help="server --max-batch (default 8)")
+    g.add_argument("--max-delay-ms", type=non_negative_float, help="server --max-delay-ms")
+    g.add_argument("--max-queue", type=positive_int, help="server --max-queue")
+    g.add_argument("--threads", type=positive_int, help="server --threads")
+    g.add_argument("--instances", type=positive_int,
                    help="server --instances (Triton: instance_group count)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--progress", dest="progress", action="store_true", default=None,
@@ -280,7 +261,7 @@ def _register_metrics(subparsers) -> None:
                     "latency, rejects, errors) from its metrics service.")
     p.add_argument("--address", default=DEFAULT_ADDRESS, help=f"server (default {DEFAULT_ADDRESS})")
     _add_client_options(p)
-    p.add_argument("--timeout", type=_nonneg_float, default=5.0, metavar="S")
+    p.add_argument("--timeout", type=non_negative_float, default=5.0, metavar="S")
     p.add_argument("--json", action="store_true", help="one JSON object (default: readable)")
     p.set_defaults(func=_metrics)
 
