@@ -23,6 +23,7 @@ from firmware_bridge import vesc_codec as codec
 from firmware_bridge.backend import LinkState
 from firmware_bridge.config import VescConfig
 from firmware_bridge.errors import ArmRefusedError, SilentVehicleError, UrlError
+from firmware_bridge.schedule import RemoteClock
 from firmware_bridge.vehicle import Setpoint
 
 COMMAND_PACKETS = frozenset(codec.SCALES) | {codec.CanPacket.PROCESS_SHORT_BUFFER}
@@ -76,6 +77,7 @@ class VescCanLink:
         self._rx_t: float | None = None
         self._status1: codec.Status1 | None = None
         self._status1_t: float | None = None
+        self._rx_clock = RemoteClock()  # the frames' receive stamps (the kernel's, for SocketCAN)
         self._status4: codec.Status4 | None = None
         self._status5: codec.Status5 | None = None
         self._status5_t: float | None = None
@@ -126,8 +128,10 @@ class VescCanLink:
                 self.outages += 1
             self._rx_t = now
             self.counters["status"] += 1
+            # a backlog read at once after a stall keeps the spacing the bus stamped it with
+            taken = self._rx_clock.stamp(msg.timestamp, now) if msg.timestamp else now
             if isinstance(status, codec.Status1):
-                self._status1, self._status1_t = status, now
+                self._status1, self._status1_t = status, taken
             elif isinstance(status, codec.Status4):
                 self._status4 = status
             else:

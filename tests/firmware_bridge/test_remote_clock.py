@@ -101,3 +101,33 @@ def test_the_links_poses_carry_the_autopilots_sample_times():
     assert np.diff(stamps) == pytest.approx([PERIOD] * 4, abs=1e-9)
     assert stamps[-1] == pytest.approx(100.0 + 14 * PERIOD + LATENCY, abs=1e-9)
     assert link.state().speed_t == stamps[-1]
+
+
+def test_the_vescs_speed_carries_the_frames_receive_stamps():
+    """SocketCAN stamps each frame as the kernel received it (wall-clock seconds): five STATUS
+    frames 20 ms apart handled in one burst after a stall keep that spacing on the link's
+    clock."""
+    import can
+
+    from firmware_bridge import vesc_codec as codec
+    from firmware_bridge.can_backend import VescCanLink
+
+    clock = Clock()
+    link = VescCanLink(clock=clock)
+    wall0 = 1.7e9
+
+    def frame(k: int):
+        f = codec.encode_status1(link.cfg.vesc_id, erpm=1000.0 + k, current_a=0.0, duty=0.1)
+        return can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=True,
+                           timestamp=wall0 + k * PERIOD)
+
+    for k in range(10):
+        clock.t = 100.0 + k * PERIOD + LATENCY
+        link._on_frame(frame(k))
+    clock.t = 100.0 + 14 * PERIOD + LATENCY + 0.1
+    stamps = []
+    for k in range(10, 15):
+        link._on_frame(frame(k))
+        stamps.append(link.state().speed_t)
+    assert np.diff(stamps) == pytest.approx([PERIOD] * 4, abs=1e-6)
+    assert stamps[-1] == pytest.approx(100.0 + 14 * PERIOD + LATENCY, abs=1e-6)
