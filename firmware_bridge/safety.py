@@ -248,16 +248,14 @@ class SafeVehicle:
         self.link.disarm(wait=True)
 
     def _brake_to_rest(self) -> None:
-        """Let the sender stream neutral until a fresh speed reading is at rest, for at most
-        ``stop_before_disarm_s``: Rover disarmed sends its motors nothing and the car coasts,
-        while a zero-speed target brakes it at ATC_DECEL_MAX. Without a live sender, a link
-        up and an armed car (or with no speed measured) there is nothing to wait for."""
+        """With the target already cleared, let the sender stream neutral until a speed
+        reading taken since now is at rest, for at most ``stop_before_disarm_s``: Rover
+        disarmed drives its motors nothing and the car coasts, while a zero-speed target
+        brakes it at ATC_DECEL_MAX. No wait after an e-stop, without a running sender, or
+        once the link is down, the car disarmed or its speed unmeasured."""
         limit = self.cfg.stop_before_disarm_s
         if limit <= 0 or self._thread is None or not self._thread.is_alive() or self._estop:
             return
-        with self._lock:
-            self._target = self._target_t = None
-            self._limiter.reset()
         self._wake.set()
         start = self._clock()
         for _ in range(int(limit / STOP_POLL_S) + 1):  # bounded even if the clock stands still

@@ -4,7 +4,8 @@ skipped rather than burst. Donkey Car's vehicle loop sleeps the rest of each per
 minus its deadline) and, where the caller times a tick's phases (``TickPhases``) and a
 background worker marks its work (``LoopSlack.working``), puts every overrun down to a cause.
 It sits at the bottom of the stack so the bridge's sender, the drive command, the twin's
-real-time server, the camera's file playback and the onboard loop share it.
+real-time server, the camera's file playback and the onboard loop share it. ``RemoteClock``
+puts a peer's timestamps (an autopilot's, a CAN frame's) on the same clock.
 """
 
 from __future__ import annotations
