@@ -339,6 +339,15 @@ def fit_linear_with_stops(raw: np.ndarray, delta: np.ndarray) -> SteeringFit:
                        float(np.sqrt(np.mean(resid ** 2))), int(hi_i - lo_i + 1))
 
 
+def _turning_windows(ws: Sequence[Window]) -> list[Window]:
+    """The steering points: windows with a wheel angle whose speed had settled. The heading
+    often comes a little older than the position (a separate message, ATTITUDE on a Rover);
+    at a steady speed that lag cancels in heading per metre, but in a window still
+    accelerating the heading covers less of the arc than the distance does, and the angle read
+    3-8 % small on the twin's speed steps (the trim 3-5 us off)."""
+    return [w for w in ws if w.delta is not None and w.steady]
+
+
 def _speed_windows(ws: Sequence[Window]) -> list[Window]:
     out = [w for w in ws if w.delta is not None and abs(w.delta) < STRAIGHT_RAD
            and abs(w.speed) >= MIN_SPEED_MPS and w.steady]
@@ -351,7 +360,7 @@ def _speed_windows(ws: Sequence[Window]) -> list[Window]:
 def fit_vesc(tl: Timeline, settle_s: float, wheelbase_m: float) -> Result:
     cfg = tl.config
     ws = windows(tl.samples, settle_s, wheelbase_m)
-    turning = [w for w in ws if w.delta is not None]
+    turning = _turning_windows(ws)
     raw = np.array([servo_position(cfg, w.steering_cmd) for w in turning])
     st = fit_linear_with_stops(raw, np.array([w.delta for w in turning]))
     notes = []
@@ -421,9 +430,9 @@ def fit_trim(pwm: np.ndarray, delta: np.ndarray, ch: RcChannel) -> tuple[int, fl
 def fit_rc(tl: Timeline, settle_s: float, wheelbase_m: float) -> Result:
     cfg, m = tl.config, tl.config.mavlink
     ws = windows(tl.samples, settle_s, wheelbase_m)
-    turning = [w for w in ws if w.delta is not None]
+    turning = _turning_windows(ws)
     if len(turning) < 3:
-        raise CalibError(f"only {len(turning)} steering points with speed and a heading; "
+        raise CalibError(f"only {len(turning)} steady steering points with speed and a heading; "
                          "need at least 3")
     pwm = np.array([steering_pulse(cfg, w.steering_cmd) for w in turning], float)
     trim, full, rms = fit_trim(pwm, np.array([w.delta for w in turning]), m.rc_steering)

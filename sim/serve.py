@@ -8,7 +8,8 @@ with ``can:udp_multicast:239.74.163.2``; any python-can URL works, ``virtual:NAM
 Each control tick (20 Hz, the twin's period): ``device.poll(now)``, ``cmd = device.output(now)``,
 ``state = twin.step(cmd)``, ``device.publish(now, state)``. In ``--realtime`` the loop is paced
 on the wall clock with drift-free deadlines (a late tick is counted in ``overruns`` and the
-schedule skips ahead rather than bursting), and between ticks the device is polled and publishes
+schedule skips ahead rather than bursting, while the world moves through the skipped periods
+under the command the device held, so it keeps the wall clock's time), and between ticks the device is polled and publishes
 at ``io_rate_hz`` (100 Hz) so that its telemetry keeps its own rates (VESC STATUS at 50 Hz).
 Without ``--realtime`` the twin runs in lockstep: ``Server.tick()`` advances one period of
 simulated time per call, driven by the onboard agent over the sensor link (``--link``, see
@@ -43,6 +44,7 @@ class TwinPort(Protocol):
     def step(self, cmd: Command) -> VehicleState: ...
 
 
+MAX_HOLD_S = 0.5  # the longest stall the real-time world moves through under a held command
 BUS_TWIN_REVERSE_MPS = 1.5  # the bus twin can reverse, unlike the racecar: kept as it was
 
 
@@ -134,6 +136,8 @@ class Server:
         self._lockstep_t0 = clock()
         self.ticks = 0
         self.overruns = 0
+        self.held_periods = 0  # periods the world moved through a stall under the held command
+        self.frozen_s = 0.0  # world time lost to stalls longer than MAX_HOLD_S
 
     def _control(self, now: float) -> VehicleState:
         self.device.poll(now)
@@ -144,6 +148,21 @@ class Server:
         if self.on_tick is not None:
             self.on_tick(now, self.last_command, self.state)
         return self.state
+
+    def _hold_through(self, missed: int | None) -> None:
+        """After a stall the world moves through the periods the loop skipped, under the
+        command the device held: a car does not stop in time when its controller's CPU is
+        busy, and a world that froze would make every rate measured against the wall clock
+        (braking, acceleration) come out wrong by the stall. More than ``MAX_HOLD_S`` is a
+        hang, not a stall: that much is moved and the rest is counted in ``frozen_s``."""
+        if not missed:
+            return
+        period = self.twin.period_s
+        n = min(missed, max(1, int(MAX_HOLD_S / period)))
+        for _ in range(n):
+            self.state = self.twin.step(self.last_command)
+        self.held_periods += n
+        self.frozen_s += (missed - n) * period
 
     def tick(self) -> VehicleState:
         """Lockstep: one control period of simulated time for the world."""
@@ -177,13 +196,16 @@ class Server:
             self._t0 = start
         t0 = self._t0
         due = Deadlines(period, start)
+        missed: int | None = None
         while not stop.is_set():
             now = self._clock()
             if duration_s is not None and now - start >= duration_s:
                 return
             if now >= due.next_t:
+                self._hold_through(missed)
                 self._control(now - t0)
-                if due.advance(self._clock()) is not None:  # skip ahead, never burst
+                missed = due.advance(self._clock())  # skip ahead, never burst
+                if missed is not None:
                     self.overruns += 1
             else:
                 self.device.poll(now - t0)

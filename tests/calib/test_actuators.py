@@ -17,9 +17,11 @@ from calib.common import CalibError
 from calib.recording import pose_message
 from calib.stepdrive import Guards, PoseReading, Segment, drive
 from firmware_bridge.config import BridgeConfig
+from firmware_bridge.geometry import DEFAULT_GEOMETRY
 from onboard.profile import load_profile
 from sim.devices.mavlink_rover import MavlinkRover, RoverConfig
 from sim.serve import KinematicTwin
+from sim.types import Command
 from tests.calib.conftest import one_line_error, run_cli, within
 from tests.calib.twin_rigs import (
     TRUE_SERVO_RANGE,
@@ -38,7 +40,7 @@ from tests.firmware_bridge.bridge_rig import Rig
 # short holds keep the test quick (the defaults suit a real car: 2 s holds, 1 s settling)
 FAST = ["--hold", "0.5", "--settle", "0.2", "--brake", "0.4", "--max-speed", "0.8",
         "--points", "7", "--yes"]
-TRUE_ROVER = {"steering": 0.40, "throttle": 1.8, "trim": 1530, "wp_speed": 1.6}
+TRUE_ROVER = {"steering": 0.40, "throttle": 3.2, "trim": 1530, "wp_speed": 1.6}
 
 
 def check_vesc(vesc: dict, limits: dict, servo_limits: bool = True) -> None:
@@ -168,7 +170,9 @@ def test_rover_step_tests_recover_trim_full_stick_throttle_and_wp_speed(rover_pr
                           config=RoverConfig(steering_max_rad=TRUE_ROVER["steering"],
                                              full_throttle_mps=TRUE_ROVER["throttle"],
                                              throttle_tau_s=0.0))
-    # a slow car (1.8 m/s at full stick): its owner lets the uncalibrated limit reach half stick;
+    # its owner lets the uncalibrated limit reach half stick (1.6 m/s) and steps up to 1.5 m/s:
+    # a braking ramp then lasts 0.2-0.4 s, 10-20 poses at 50 Hz, so a loaded machine's few ms
+    # of jitter cost under 3 % (steps to 0.8 m/s, 5 poses, came out 10 % off under load);
     # the attitude style, whose thrust is a fraction of WP_SPEED, has WP_SPEED measured too
     text = rover_profile.read_text()
     assert "uncalibrated_throttle_max = 0.08" in text and 'command_style = "velocity"' in text
@@ -180,7 +184,8 @@ def test_rover_step_tests_recover_trim_full_stick_throttle_and_wp_speed(rover_pr
     record = tmp_path / "steps.mcap"
     try:
         code, out, err = run_cli(capsys, "actuators", "--profile", rover_profile, "--link",
-                                 f"udpout:{host}:{port}", "--record", record, *FAST, "--json")
+                                 f"udpout:{host}:{port}", "--record", record, *FAST,
+                                 "--max-speed", "1.5", "--json")
     finally:
         rig.close()
     assert code == 0, err
@@ -377,3 +382,43 @@ def test_actuator_user_errors(can_profile, rover_profile, capsys):
         capsys, "actuators", "--profile", rover_profile, "--poses", "udp:127.0.0.1:0")
     assert "LO < HI" in one_line_error(capsys, "actuators", "--profile", can_profile,
                                        "--servo-range", "0.9,0.1")
+
+
+def _twin_drive(cfg, segments, true_trim: int, full_rad: float, hz: float = 50.0):
+    """Samples of a kinematic car driven by RC pulses (Rover's normalisation around
+    ``true_trim``), poses and EKF speed at ``hz``: what a Rover recording holds, the heading
+    (ATTITUDE, a separate message) one sample older than the position."""
+    from calib.actuator_fit import steering_pulse
+    from calib.recording import Sample
+
+    ch = cfg.mavlink.rc_steering
+    twin = KinematicTwin(period_s=1.0 / hz, **TRUE_TWIN)
+    out, yaw = [], 0.0
+    for steer_cmd, speed_cmd, seconds in segments:
+        delta = -full_rad * ch.norm(steering_pulse(cfg, steer_cmd), true_trim)
+        for _ in range(int(round(seconds * hz))):
+            s = twin.step(Command(delta, speed_cmd))
+            out.append(Sample(s.t, steer_cmd, speed_cmd, s.pose.x, s.pose.y, yaw, s.speed_mps))
+            yaw = s.pose.yaw
+    return out
+
+
+def test_the_rc_steering_fit_leaves_out_windows_still_accelerating():
+    """The speed steps drive on a gentle circle while the car accelerates: with the heading a
+    sample older than the position, such a window's wheel angle reads small, which pulled the
+    trim 3-5 us off on the twin. The fit uses the settled windows only, so the trim comes out
+    exact beside those steps."""
+    from calib.actuator_fit import fit_rc, windows
+    from calib.recording import Timeline
+
+    cfg = BridgeConfig.model_validate({"mavlink": {"command_style": "rc_override",
+                                                   "rc_full_steering_rad": 1.0},
+                                       "limits": {"steering_max_rad": 1.0}})
+    steps = [(0.3, v, 0.5) for v in (0.75, 1.12, 1.5)] + [(0.3, 0.0, 0.5)]
+    sweep = [(st, 0.4, 0.5) for st in np.linspace(-1.0, 1.0, 7)]
+    tl = Timeline("rc", cfg, _twin_drive(cfg, steps + sweep, 1530, 0.40))
+    ws = [w for w in windows(tl.samples, 0.2, DEFAULT_GEOMETRY.wheelbase_m) if w.delta is not None]
+    assert sum(not w.steady for w in ws) >= 2  # the steps are in the recording
+    fit = fit_rc(tl, 0.2, DEFAULT_GEOMETRY.wheelbase_m).updates
+    assert abs(fit["vehicle.mavlink.rc_steering"]["trim"] - 1530) <= 1, fit
+    assert fit["vehicle.mavlink"]["rc_full_steering_rad"] == pytest.approx(0.40, rel=0.01)

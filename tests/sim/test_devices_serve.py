@@ -94,3 +94,66 @@ def test_cli_needs_realtime_and_reports_bad_params():
                        capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 1 and "unknown twin parameter 'NOPE'" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+class _StallingClock:
+    """A fake clock for ``Server.run``: ``wait`` advances it instead of sleeping, and the tick
+    numbers in ``stalls`` take that many seconds (the CPU was busy elsewhere)."""
+
+    def __init__(self, stalls: dict[int, float]) -> None:
+        self.t, self.stalls, self.ticks = 0.0, stalls, 0
+        self._set = False
+
+    def __call__(self) -> float:
+        return self.t
+
+    def on_tick(self, now, cmd, state) -> None:
+        self.ticks, self.last_tick = self.ticks + 1, now
+        self.t += self.stalls.get(self.ticks, 0.0)
+
+    def is_set(self) -> bool:
+        return self._set
+
+    def wait(self, timeout: float) -> bool:
+        self.t += max(timeout, 1e-4)
+        return self._set
+
+
+@pytest.mark.parametrize("stalls", [{}, {5: 0.047}, {3: 0.2, 40: 0.033, 41: 0.031},
+                                    {10: 0.013, 20: 0.26, 21: 0.12, 60: 0.09}])
+def test_realtime_world_keeps_the_wall_clock_through_stalls(stalls):
+    """However the loop is delayed (stalls of 1-26 periods, back to back), the world's time stays
+    within one period of the wall clock's, the skipped periods move the car under the command it
+    held, and no tick bursts."""
+    dev = MavlinkRover(("127.0.0.1", 0))
+    clock = _StallingClock(stalls)
+    try:
+        twin = KinematicTwin(period_s=0.01, accel_mps2=0.5)
+        server = Server(twin, dev, clock=clock, on_tick=clock.on_tick)
+        server.last_command = Command(0.0, 1.0)
+        dev.armed, dev.mode = True, 15  # GUIDED: the device drives 1 m/s throughout
+        dev._guided = _Guided(speed=1.0, t=0.0, yaw_rate=0.0)
+        server.run(clock, duration_s=1.0)
+        assert twin.t == pytest.approx(clock.last_tick + 0.01, abs=0.0101)
+        assert (server.held_periods > 0) == bool(stalls)
+        assert server.frozen_s == 0.0
+        # accelerating at 0.5 m/s/s from rest the whole second: the speed says 1 s of world time
+        assert server.state.speed_mps == pytest.approx(0.5 * twin.t, abs=1e-6)
+    finally:
+        dev.close()
+
+
+def test_a_hang_longer_than_the_hold_limit_freezes_the_world_and_says_so():
+    from sim.serve import MAX_HOLD_S
+
+    dev = MavlinkRover(("127.0.0.1", 0))
+    clock = _StallingClock({5: 2.0})
+    try:
+        twin = KinematicTwin(period_s=0.01)
+        server = Server(twin, dev, clock=clock, on_tick=clock.on_tick)
+        server.run(clock, duration_s=2.5)
+        assert server.held_periods == round(MAX_HOLD_S / 0.01)
+        assert server.frozen_s == pytest.approx(2.0 - MAX_HOLD_S, abs=0.021)
+        assert twin.t == pytest.approx(clock.last_tick + 0.01 - server.frozen_s, abs=0.0101)
+    finally:
+        dev.close()
