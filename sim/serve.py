@@ -136,6 +136,7 @@ class Server:
         self._lockstep_t0 = clock()
         self.ticks = 0
         self.overruns = 0
+        self._hold_limit = max(1, int(MAX_HOLD_S / twin.period_s))  # in periods
         self.held_periods = 0  # periods the world moved through a stall under the held command
         self.frozen_s = 0.0  # world time lost to stalls longer than MAX_HOLD_S
 
@@ -157,12 +158,11 @@ class Server:
         hang, not a stall: that much is moved and the rest is counted in ``frozen_s``."""
         if not missed:
             return
-        period = self.twin.period_s
-        n = min(missed, max(1, int(MAX_HOLD_S / period)))
+        n = min(missed, self._hold_limit)
         for _ in range(n):
             self.state = self.twin.step(self.last_command)
         self.held_periods += n
-        self.frozen_s += (missed - n) * period
+        self.frozen_s += (missed - n) * self.twin.period_s
 
     def tick(self) -> VehicleState:
         """Lockstep: one control period of simulated time for the world."""
