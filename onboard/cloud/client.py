@@ -345,10 +345,12 @@ class CloudClient:
 
     def wait_ready(self, timeout_s: float = 5.0) -> bool:
         """Block until the channel is connected (for start-up and tests, not the loop)."""
+        ready = grpc.channel_ready_future(self._channel)
         try:
-            grpc.channel_ready_future(self._channel).result(timeout=timeout_s)
+            ready.result(timeout=timeout_s)
             return True
         except grpc.FutureTimeoutError:
+            ready.cancel()  # unsubscribes it: a pending future would keep gRPC's poller alive
             return False
 
     def close(self) -> None:
@@ -356,6 +358,7 @@ class CloudClient:
             for entry in self._in_flight.values():
                 entry.call.cancel()
         self._channel.unsubscribe(self._on_connectivity)  # stops gRPC's connectivity poller
+        _await_poller_exit(self._channel)
         self._channel.close()
 
     def __enter__(self) -> CloudClient:
@@ -526,3 +529,14 @@ def _decode_action(response) -> np.ndarray | None:
         action = np.frombuffer(blob, dtype=wire).astype(np.float32)
         return action if np.isfinite(action).all() else None
     return None
+
+
+def _await_poller_exit(channel: grpc.Channel, timeout_s: float = 1.0) -> None:
+    """Wait (at most ``timeout_s``) for gRPC's connectivity poller to notice it has no
+    subscriber left; it looks every 0.2 s. Closing the channel under a running poller makes it
+    raise "Cannot monitor channel state: Channel closed!" in its thread, a traceback on the
+    car's console at every shutdown (grpc.Channel's own close has the same race)."""
+    state = getattr(channel, "_connectivity_state", None)  # grpc._channel internals
+    end = time.monotonic() + timeout_s
+    while state is not None and getattr(state, "polling", False) and time.monotonic() < end:
+        time.sleep(0.01)

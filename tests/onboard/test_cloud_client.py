@@ -366,3 +366,24 @@ def test_a_slow_real_server_changes_nothing_in_lockstep(servers, clients, models
         assert link.latency(seq) == 0.0  # what the wait costs, in simulated time
     late = LockstepCloud(clients(server.address), "const:0.08", 0)
     assert late.reply(late.request(0.0, EMB, GOAL, 0.05), 0.0, 0.05) is None  # the model's
+
+
+def test_closing_a_client_leaves_no_thread_raising(monkeypatch):
+    """gRPC's connectivity poller, closed under, raised "Cannot monitor channel state: Channel
+    closed!" in its own thread: a traceback on the car's console at shutdown. Clients to a port
+    nothing listens on (the poller busiest: the state keeps changing), closed at once or after
+    a wait_ready that timed out, leave no thread exception behind."""
+    raised = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: raised.append(args.exc_value))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        dead = f"127.0.0.1:{s.getsockname()[1]}"
+    for i in range(24):
+        c = CloudClient(dead)
+        if i % 2:
+            assert not c.wait_ready(timeout_s=0.05)
+        else:
+            time.sleep(0.05 * (i % 4))  # closed at different points of the poller's 0.2 s
+        c.close()
+    time.sleep(0.5)  # a poller left running would raise within its next 0.2 s watch
+    assert raised == []
