@@ -73,7 +73,7 @@ def pair_ratios(scenario, key):
             out.append(got["offboard"] / got["triton"])
     return out
 print(f"{'scenario':<10} {'server':<9} {'p50 ms':>8} {'p99 ms':>8} {'req/s':>8} {'errors':>6} "
-      f"{'mean batch':>10} {'CPU ms/reply':>12}")
+      f"{'mean batch':>10} {'CPU ms/reply':>12} {'client CPU':>10}")
 for scenario in dict.fromkeys(r["scenario"] for r in rows):
     for server in ("offboard", "triton"):
         errors = sum(r["result"]["errors"] for r in rows if r["scenario"] == scenario
@@ -82,7 +82,8 @@ for scenario in dict.fromkeys(r["scenario"] for r in rows):
               f"{median(scenario, server, 'p99_ms')!s:>8} "
               f"{median(scenario, server, 'throughput_rps')!s:>8} {errors:>6} "
               f"{median(scenario, server, 'mean_batch')!s:>10} "
-              f"{median(scenario, server, 'server_cpu_ms_per_reply')!s:>12}")
+              f"{median(scenario, server, 'server_cpu_ms_per_reply')!s:>12} "
+              f"{median(scenario, server, 'client_cpu_ms_per_reply')!s:>10}")
     parts = []
     for key, label in (("p50_ms", "p50"), ("p99_ms", "p99"), ("throughput_rps", "throughput"),
                        ("server_cpu_ms_per_reply", "CPU/reply")):

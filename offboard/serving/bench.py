@@ -33,7 +33,7 @@ from onboard.cloud.oip import serving_metrics_pb2 as mpb
 from onboard.cloud.oip import serving_metrics_pb2_grpc as mpb_grpc
 
 RESULT_KEYS = ("p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch",
-               "server_cpu_ms_per_reply")
+               "server_cpu_ms_per_reply", "client_cpu_ms_per_reply")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -326,6 +326,7 @@ def _run(cfg: BenchConfig, address: str, progress,
                 for k, t in (("start", t_measure), ("end", t_end))]
     if server_pid is not None:
         cpu_at["start"] = (time.monotonic(), process_tree_cpu_s(server_pid))
+    client_at = {"start": (time.monotonic(), time.process_time())}
     for t in threads:
         t.start()
     while any(t.is_alive() for t in threads):
@@ -335,6 +336,7 @@ def _run(cfg: BenchConfig, address: str, progress,
         time.sleep(0.25)
     if server_pid is not None:
         cpu_at["end"] = (time.monotonic(), process_tree_cpu_s(server_pid))
+    client_at["end"] = (time.monotonic(), time.process_time())
     for c in clients:
         c.close()
     probe.close()
@@ -351,6 +353,9 @@ def _run(cfg: BenchConfig, address: str, progress,
         "mean_batch": mean_batch,
         # CPU time of the server's process tree (a server bench started) per measured reply
         "server_cpu_ms_per_reply": _cpu_ms_per_reply(cpu_at, results),
+        # this process's CPU (the cars, every thread; a server it started is a child, not
+        # counted): near 1000 ms per second of run, the Python client is the bottleneck
+        "client_cpu_ms_per_reply": _cpu_ms_per_reply(client_at, results),
     }
     last = next((r.last_error for r in results if r.last_error), None)
     out["info"] = {"address": address, "cars": cfg.cars, "rate_hz": cfg.rate_hz,
@@ -363,9 +368,8 @@ def _run(cfg: BenchConfig, address: str, progress,
 
 def _cpu_ms_per_reply(cpu_at: dict[str, tuple[float, float | None]],
                       results: list[_CarResult]) -> float | None:
-    """Server CPU between the two samples over the replies that came back between them: the
-    whole run, warm-up included, so that both samples are taken while no car competes for the
-    GIL."""
+    """CPU between the two samples over the replies that came back between them: the whole
+    run, warm-up included, so that both samples are taken while no car competes for the GIL."""
     if "start" not in cpu_at or "end" not in cpu_at:
         return None
     (t0, cpu0), (t1, cpu1) = cpu_at["start"], cpu_at["end"]

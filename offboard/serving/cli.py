@@ -138,7 +138,9 @@ def _register_bench(subparsers) -> None:
         description="Drive a cloud server with N cars (one connection each) at a rate, measuring "
                     "round-trip time at the client. Without --address it starts its own server "
                     "(models/default, or a synthetic bundle if there is none). --json prints "
-                    '{"p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch"}.')
+                    '{"p50_ms", "p99_ms", "throughput_rps", "errors", "rejected", "mean_batch", '
+                    '"server_cpu_ms_per_reply", "client_cpu_ms_per_reply"}: CPU per reply of the '
+                    "server it started (its process tree) and of the cars (this process).")
     p.add_argument("--cars", "--clients", dest="cars", type=positive_int, default=1,
                    help="concurrent cars, one connection each (default 1)")
     p.add_argument("--rate", type=non_negative_float, default=20.0, metavar="HZ",

@@ -67,6 +67,7 @@ def test_metrics_and_bench_against_a_running_server(serve, capsys):
     assert result["errors"] == 0 and result["rejected"] == 0
     assert 60 <= result["throughput_rps"] <= 140  # 2 cars x 50 Hz
     assert result["p50_ms"] > 0 and result["p99_ms"] >= result["p50_ms"]
+    assert result["client_cpu_ms_per_reply"] > 0  # the cars cost CPU; no server was started
     assert result["mean_batch"] >= 1
     assert main(["metrics", "--address", server.address, "--json"]) == 0
     snap = json.loads(capsys.readouterr().out)
