@@ -1,38 +1,33 @@
 """How much NS each head loses on an unseen look (issue 26): from `sim run --json` files named
-SET-HEAD-LOOK.json, the loss NS(weather) - NS(look) over the same episodes, with a bootstrap 95 %
-interval. `python benchmarks/appearance_losses.py [DIR]` (default docs/results/appearance)."""
+SET-HEAD-LOOK.json, the loss NS(weather) - NS(look) over the same episodes, with the project's paired
+bootstrap (sim.stats). `python benchmarks/appearance_losses.py [DIR]` (default docs/results/appearance)."""
 
 import json
 import sys
 from pathlib import Path
 
-import numpy as np
+from sim.stats import paired_bootstrap, paired_values
 
 LOOKS = ("dusk", "overexposed")
 
 
-def ns(folder: str, set_: str, head: str, look: str) -> np.ndarray:
-    episodes = json.loads(Path(f"{folder}/{set_}-{head}-{look}.json").read_text())["episodes"]
-    return np.array([e["NS"] for e in episodes])
-
-
-def interval(x: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
-    means = x[rng.integers(0, len(x), (10000, len(x)))].mean(1)
-    return tuple(np.percentile(means, [2.5, 97.5]))
+def episodes(folder: str, set_: str, head: str, look: str) -> list[dict]:
+    return json.loads(Path(f"{folder}/{set_}-{head}-{look}.json").read_text())["episodes"]
 
 
 def main(folder: str) -> None:
-    rng = np.random.default_rng(0)
     print("| head | look | NS plain | NS randomized | loss plain [95 %] | loss randomized [95 %] |")
     print("|---|---|---|---|---|---|")
     for head in ("local", "cloud"):
         for look in LOOKS:
             cells, losses = [head, look], []
             for s in ("plain", "randomized"):
-                seen, unseen = ns(folder, s, head, "weather"), ns(folder, s, head, look)
-                cells.append(f"{unseen.mean():.2f} (weather {seen.mean():.2f})")
-                lo, hi = interval(seen - unseen, rng)
-                losses.append(f"{(seen - unseen).mean():+.2f} [{lo:+.2f}, {hi:+.2f}]")
+                seen, unseen = paired_values(episodes(folder, s, head, "weather"),
+                                             episodes(folder, s, head, look), "NS")
+                c = paired_bootstrap(seen, unseen)
+                cells.append(f"{c.mean_b:.2f} (weather {c.mean_a:.2f})")
+                lo, hi = c.diff_ci95
+                losses.append(f"{c.diff:+.2f} [{lo:+.2f}, {hi:+.2f}]")
             print("| " + " | ".join(cells + losses) + " |")
 
 
