@@ -9,8 +9,9 @@ Each control tick (20 Hz, the twin's period): ``device.poll(now)``, ``cmd = devi
 ``state = twin.step(cmd)``, ``device.publish(now, state)``. In ``--realtime`` the loop is paced
 on the wall clock with drift-free deadlines (a late tick is counted in ``overruns`` and the
 schedule skips ahead rather than bursting, while the world moves through the skipped periods
-under the command the device held, so it keeps the wall clock's time), and between ticks the device is polled and publishes
-at ``io_rate_hz`` (100 Hz) so that its telemetry keeps its own rates (VESC STATUS at 50 Hz).
+under the command the device held, so it keeps the wall clock's time), and between ticks the
+device is polled and publishes at ``io_rate_hz`` (100 Hz) so that its telemetry keeps its own
+rates (VESC STATUS at 50 Hz).
 Without ``--realtime`` the twin runs in lockstep: ``Server.tick()`` advances one period of
 simulated time per call, driven by the onboard agent over the sensor link (``--link``, see
 sim/twin_link.py); between the agent's steps the device keeps talking on the wall clock.

@@ -102,7 +102,6 @@ class _StallingClock:
 
     def __init__(self, stalls: dict[int, float]) -> None:
         self.t, self.stalls, self.ticks = 0.0, stalls, 0
-        self._set = False
 
     def __call__(self) -> float:
         return self.t
@@ -111,20 +110,20 @@ class _StallingClock:
         self.ticks, self.last_tick = self.ticks + 1, now
         self.t += self.stalls.get(self.ticks, 0.0)
 
-    def is_set(self) -> bool:
-        return self._set
+    def is_set(self) -> bool:  # also the stop event: never set, run() ends by duration_s
+        return False
 
     def wait(self, timeout: float) -> bool:
         self.t += max(timeout, 1e-4)
-        return self._set
+        return False
 
 
 @pytest.mark.parametrize("stalls", [{}, {5: 0.047}, {3: 0.2, 40: 0.033, 41: 0.031},
                                     {10: 0.013, 20: 0.26, 21: 0.12, 60: 0.09}])
 def test_realtime_world_keeps_the_wall_clock_through_stalls(stalls):
     """However the loop is delayed (stalls of 1-26 periods, back to back), the world's time stays
-    within one period of the wall clock's, the skipped periods move the car under the command it
-    held, and no tick bursts."""
+    within one period of the wall clock's and the skipped periods move the car under the
+    command it held (bursting is test_realtime_run_keeps_the_control_rate's)."""
     dev = MavlinkRover(("127.0.0.1", 0))
     clock = _StallingClock(stalls)
     try:
