@@ -10,7 +10,10 @@ Starts `offboard serve` and `sim serve` (lockstep) and writes a twin profile for
   emulated latency against the car's 30 ms), so a cloud decision changes what the car does;
 - ``slow-cloud``: 929bccb's condition, High with the cloud at 80 ms against 30 ms: every reply
   misses and the car drives its local action whatever the router decides (the only gain there
-  is fewer requests), kept for comparison.
+  is fewer requests), kept for comparison;
+- ``overexposed``, ``dusk``: High under a fixed look no model was trained on (``sim serve
+  --appearance``), the cloud as in ``dense``: the heads, and the router's reading of the
+  embedding, are what shifts.
 
 On the held-out episodes finetune evaluates (``onboard.learn.finetune.HELD_OUT_SEED`` + i, the
 same routes and crowd), it drives local-only and cloud-only once (`onboard drive --router
@@ -47,6 +50,7 @@ class Shift:
     latency: str  # the cloud's emulated latency
     deadline_ms: float
     about: str
+    appearance: str | None = None  # a fixed look the warm start never saw (sim.config)
 
 
 SHIFTS = {
@@ -54,6 +58,12 @@ SHIFTS = {
                    "100 pedestrians (the warm start saw 30 and 70); cloud 10 ms of a 30 ms deadline"),
     "slow-cloud": Shift("high", None, "const:0.08", 30.0,
                         "High; cloud 80 ms against a 30 ms deadline (every reply misses)"),
+    "overexposed": Shift("high", None, "const:0.01", 30.0,
+                         "High under the overexposed look (camera gain 1.6), which no model saw; "
+                         "cloud 10 ms of a 30 ms deadline", "overexposed"),
+    "dusk": Shift("high", None, "const:0.01", 30.0,
+                  "High at dusk (low orange light), which no model saw; cloud 10 ms of a 30 ms "
+                  "deadline", "dusk"),
 }
 
 
@@ -159,7 +169,8 @@ def main() -> None:
     runs = []
     try:
         cloud = start_cloud(procs, args.models)
-        bus, link = start_twin(procs, "mavlink", "eval", shift.density)
+        bus, link = start_twin(procs, "mavlink", "eval", shift.density,
+                               appearance=shift.appearance)
         profile = write_twin_profile(out / "twin.toml", "mavlink", bus, link, args.models, cloud,
                                      deadline_ms=shift.deadline_ms, latency=shift.latency)
         log(f"shift {args.shift}: {shift.about}; {args.eval_episodes} held-out episodes")

@@ -108,9 +108,11 @@ def start_cloud(procs: Processes, models: str) -> str:
 
 
 def start_twin(procs: Processes, vehicle: str, routes: str, density: str,
-               realtime: bool = False, barrier_s: float | None = None) -> tuple[str, str]:
-    """``sim serve`` on free ports (``barrier_s``: its lockstep barrier, None the default);
-    returns (bus URL, sensor link address)."""
+               realtime: bool = False, barrier_s: float | None = None,
+               appearance: str | None = None) -> tuple[str, str]:
+    """``sim serve`` on free ports (``barrier_s``: its lockstep barrier, None the default;
+    ``appearance``: a fixed look, ``sim.config.APPEARANCES``); returns (bus URL, sensor link
+    address)."""
     if vehicle == "mavlink":
         device, address = "mavlink", "127.0.0.1:0"
     else:  # a CAN bus that crosses processes on loopback, on a port of its own
@@ -118,7 +120,8 @@ def start_twin(procs: Processes, vehicle: str, routes: str, density: str,
     cmd = [sys.executable, "-m", "sim", "serve", "--vehicle", device, "--address", address,
            "--link", "127.0.0.1:0", "--routes", routes, "--density", density]
     twin = procs.start(cmd + (["--realtime"] if realtime else [])
-                       + ([] if barrier_s is None else ["--barrier-s", str(barrier_s)]))
+                       + ([] if barrier_s is None else ["--barrier-s", str(barrier_s)])
+                       + ([] if appearance is None else ["--appearance", appearance]))
     bus = wait_for_line(twin, "connect with ").rsplit("connect with ", 1)[1].strip()
     link = wait_for_line(twin, "twin-link: ").split()[1]
     procs.drain(twin)

@@ -245,6 +245,7 @@ def _param(text: str) -> tuple[str, float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The serve flags; the scenario flags come from ``sim.args.add_world_args``."""
     from onboard.argtypes import positive_float
+    from sim.args import add_appearance_arg
 
     p.add_argument("--vehicle", choices=("mavlink", "vesc"), default="mavlink",
                    help="which low-level controller to play (default mavlink)")
@@ -270,6 +271,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ArduPilot parameter of the mock Rover, e.g. FS_GCS_ENABLE=0 (repeat)")
     p.add_argument("--vesc-id", type=int, default=0, help="CAN id of the mock VESC (default 0)")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    add_appearance_arg(p)
 
 
 def register(sub) -> None:

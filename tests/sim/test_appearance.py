@@ -161,3 +161,19 @@ def test_the_twin_takes_fov_and_mounts_from_a_calibrated_profile(tmp_path: Path)
     assert cfg.camera.fov_deg == pytest.approx(np.degrees(2 * np.arctan(240 / 520)))
     assert cfg.camera.mount == Mount(**profile.car.camera_mount.model_dump())
     assert cfg.appearance == RANDOMIZED
+
+
+def test_sim_serve_drives_the_twin_under_a_named_look():
+    """The car's twin (``sim serve --appearance``) takes the same looks as ``sim run``, so
+    on-car fine-tuning can be measured under a look the warm start never saw."""
+    import argparse
+
+    from sim.args import add_world_args, world_config
+    from sim.serve import add_arguments
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    add_world_args(p)
+    cfg = world_config(p.parse_args(["--appearance", "dusk"]))
+    assert cfg.appearance == APPEARANCES["dusk"] and cfg.randomize
+    assert world_config(p.parse_args([])).appearance == TwinConfig().appearance
