@@ -1,6 +1,7 @@
 """How much NS each head loses on an unseen look (issue 26): from `sim run --json` files named
 SET-HEAD-LOOK.json, the loss NS(weather) - NS(look) over the same episodes, with the project's paired
-bootstrap (sim.stats). `python benchmarks/appearance_losses.py [DIR]` (default docs/results/appearance)."""
+bootstrap (sim.stats), and the issue's target: the randomized heads lose at most half what the plain
+ones lose. `python benchmarks/appearance_losses.py [DIR]` (default docs/results/appearance)."""
 
 import json
 import sys
@@ -16,11 +17,12 @@ def episodes(folder: str, set_: str, head: str, look: str) -> list[dict]:
 
 
 def main(folder: str) -> None:
-    print("| head | look | NS plain | NS randomized | loss plain [95 %] | loss randomized [95 %] |")
-    print("|---|---|---|---|---|---|")
+    print("| head | look | NS plain | NS randomized | loss plain [95 %] | loss randomized [95 %] "
+          "| randomized <= half of plain |")
+    print("|---|---|---|---|---|---|---|")
     for head in ("local", "cloud"):
         for look in LOOKS:
-            cells, losses = [head, look], []
+            cells, losses, means = [head, look], [], []
             for s in ("plain", "randomized"):
                 seen, unseen = paired_values(episodes(folder, s, head, "weather"),
                                              episodes(folder, s, head, look), "NS")
@@ -28,7 +30,10 @@ def main(folder: str) -> None:
                 cells.append(f"{c.mean_b:.2f} (weather {c.mean_a:.2f})")
                 lo, hi = c.diff_ci95
                 losses.append(f"{c.diff:+.2f} [{lo:+.2f}, {hi:+.2f}]")
-            print("| " + " | ".join(cells + losses) + " |")
+                means.append(c.diff)
+            plain, randomized = means
+            verdict = "yes" if randomized <= 0.5 * plain else "no"
+            print("| " + " | ".join(cells + losses + [verdict]) + " |")
 
 
 if __name__ == "__main__":
