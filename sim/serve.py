@@ -299,7 +299,32 @@ def _make_twin(args: argparse.Namespace) -> TwinPort:
                      world_config(args))
 
 
+#: The flags that shape a TwinWorld's scene, with their defaults: the kinematic stand-in has no
+#: scene, so any of them set otherwise is refused rather than ignored.
+_SCENE_DEFAULTS = {"density": "high", "pedestrians": None, "routes": "eval", "route_index": 0,
+                   "seed": 0, "camera": (96, 96), "appearance": None}
+
+
+def kinematic_refusal(args: argparse.Namespace) -> str | None:
+    """Why ``--twin kinematic`` cannot serve these flags, or None when it can."""
+    if args.twin != "kinematic":
+        return None
+    if args.link is not None:
+        return ("--twin kinematic renders no camera or LiDAR, so it cannot serve --link; "
+                "drop --link (and run --realtime) or use --twin world")
+    scene = [f"--{name.replace('_', '-')}" for name, default in _SCENE_DEFAULTS.items()
+             if getattr(args, name, default) != default]
+    if scene:
+        return (f"--twin kinematic has no scene: {', '.join(scene)} would be ignored; drop "
+                f"{'it' if len(scene) == 1 else 'them'} or use --twin world")
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
+    refusal = kinematic_refusal(args)
+    if refusal is not None:
+        print(f"error: {refusal}", file=sys.stderr)
+        return 2
     if not args.realtime and args.link is None:
         print("error: lockstep serving is driven by the agent over the sensor link: give "
               "--link HOST:PORT, or --realtime to pace the twin on the wall clock",

@@ -1,5 +1,6 @@
 """``sim.serve``: the device/twin loop in lockstep and real time, the kinematic stand-in, the CLI."""
 
+import argparse
 import math
 import subprocess
 import sys
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from sim.args import add_world_args
 from sim.devices.device import Every
 from sim.devices.mavlink_rover import MavlinkRover, _Guided
 from sim.serve import KinematicTwin, Server
@@ -94,6 +96,32 @@ def test_cli_needs_realtime_and_reports_bad_params():
                        capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 1 and "unknown twin parameter 'NOPE'" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--appearance", "dusk"], "--appearance"),
+    (["--density", "crowd", "--camera", "128x128"], "--density, --camera"),
+    (["--routes", "train", "--route-index", "2", "--seed", "5"], "--routes, --route-index, --seed"),
+    (["--pedestrians", "3"], "--pedestrians"),
+    (["--link", "127.0.0.1:0"], "--link"),
+])
+def test_cli_refuses_scene_flags_the_kinematic_twin_would_ignore(flags, named):
+    r = subprocess.run([sys.executable, "-m", "sim", "serve", "--realtime", "--twin", "kinematic",
+                        "--address", "127.0.0.1:0", "--seconds", "0.1", *flags],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert named in r.stderr and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+
+
+def test_kinematic_twin_accepts_its_own_flags():
+    from sim.serve import add_arguments, kinematic_refusal
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    add_world_args(p)
+    ok = p.parse_args(["--realtime", "--twin", "kinematic", "--max-speed", "2", "--density", "high"])
+    assert kinematic_refusal(ok) is None
+    assert kinematic_refusal(p.parse_args(["--link", "127.0.0.1:0", "--density", "crowd"])) is None
 
 
 class _StallingClock:
