@@ -60,8 +60,15 @@ class LidarConfig:
     # The beam's full width: a beam whose footprint straddles an object's edge returns a range
     # between the foreground and the background ("mixed pixels"); 0 turns that off.
     beam_width_rad: float = 0.0087
+    # How ranges are found (sim.sensors.Lidar): "analytic" intersects the scene's cylinders and
+    # boxes exactly in numpy; "bullet" casts PyBullet rays, whose iterative cast stops a few
+    # millimetres off on grazing pedestrian beams and costs ~a third of a Crowd episode. Both
+    # draw the episode's random numbers identically, so only what reads the ranges can differ.
+    caster: str = "analytic"
 
     def __post_init__(self) -> None:
+        if self.caster not in ("analytic", "bullet"):
+            raise ConfigError(f"lidar caster must be 'analytic' or 'bullet', got {self.caster!r}")
         if not isinstance(self.beams, int) or not 8 <= self.beams <= 4096:
             raise ConfigError(f"lidar beams must be an int in [8, 4096], got {self.beams!r}")
         if not 0 < self.range_min_m < self.range_max_m:
@@ -77,9 +84,10 @@ class LidarConfig:
                               f"{self.beam_width_rad}")
 
     def without_artefacts(self) -> LidarConfig:
-        """This scanner with neither body returns nor mixed pixels (the twin before issue 25:
-        the golden digests of tests/sim/test_twin_speed_equivalence.py were recorded so)."""
-        return replace(self, body_returns=(), beam_width_rad=0.0)
+        """This scanner with neither body returns nor mixed pixels, casting PyBullet rays (the
+        twin before issue 25: the golden digests of tests/sim/test_twin_speed_equivalence.py
+        were recorded so)."""
+        return replace(self, body_returns=(), beam_width_rad=0.0, caster="bullet")
 
 
 @dataclass(frozen=True)

@@ -222,6 +222,10 @@ def method_inputs(method: str, bundle) -> dict[str, str]:
     elif method in TUNED:  # the pick tune-baselines wrote
         extra["tuned"] = json.dumps(bundle.manifest.get("baselines", {}).get(TUNED[method]),
                                     sort_keys=True)
+    if method.startswith("lidar"):  # the one family whose decisions read the ranges
+        from sim.config import LidarConfig
+
+        extra["lidar_caster"] = LidarConfig().caster
     elif method == "oracle":
         extra["oracle_margin"] = str(ORACLE_MARGIN)
     elif method == "patient-probe":

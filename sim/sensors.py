@@ -263,15 +263,14 @@ class LidarScene:
 class Lidar:
     """A planar scanner: beams counter-clockwise from -pi in the mount frame.
 
-    ``caster`` picks how ranges are found: "bullet" (default) casts the rays in PyBullet, which
-    is what the twin has always produced; "analytic" intersects them in numpy with the exact
-    cylinders and boxes of a ``LidarScene`` (~10x cheaper at Crowd). The two differ: PyBullet's
-    ray test against a cylinder is an iterative convex cast that stops up to a few millimetres
-    short of (and for grazing rays, beyond) the true surface, so the analytic ranges are not
-    today's on most pedestrian beams (tests/sim/test_sensors_analytic.py measures by how much).
+    ``caster`` (default ``LidarConfig.caster``) picks how ranges are found: "analytic"
+    (the default since 2026-12-21) intersects the beams in numpy with the exact cylinders and
+    boxes of a ``LidarScene`` (~10x cheaper at Crowd); "bullet" casts them in PyBullet, as the
+    twin did before. The two differ: PyBullet's ray test against a cylinder is an iterative
+    convex cast that stops up to a few millimetres short of (and for grazing rays, beyond) the
+    true surface (tests/sim/test_sensors_analytic.py measures by how much).
     Only the scene's solids are seen: the car's own links, which the beams pass over (no ray
     cast from the mount has hit them), and bodies added to the PyBullet world directly are not.
-    A future ``LidarConfig.caster`` field would be picked up here.
 
     Besides noise, quantisation and dropouts, a scan has the X2's two artefacts
     (``measured_ranges``): the car's own parts in the scan plane (``LidarConfig.body_returns``)
@@ -282,7 +281,7 @@ class Lidar:
     def __init__(self, client, cfg: LidarConfig, caster: str | None = None) -> None:
         self._p = client
         self.cfg = cfg
-        self.caster = caster or getattr(cfg, "caster", "bullet")
+        self.caster = caster or cfg.caster
         if self.caster not in ("bullet", "analytic"):
             raise ValueError(f"lidar caster must be 'bullet' or 'analytic', got {self.caster!r}")
         self.angles = -np.pi + np.arange(cfg.beams) * (2 * np.pi / cfg.beams)

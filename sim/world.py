@@ -9,9 +9,9 @@ A tick is kept cheap without changing anything it produces (tests/sim/test_twin_
 holds digests recorded before these measures): PyBullet functions are bound once instead of going
 through ``BulletClient.__getattr__``; pedestrians that did not move are not teleported again; the
 camera does not draw the car's own meshes, which never reach its frame (sim/sensors.py); obstacles
-out of the car's reach skip the separating-axis test. The LiDAR still casts its rays in PyBullet,
-whose cost is the beams that first hit a pedestrian (~15 us each); ``lidar.caster = "analytic"``
-is ~10x cheaper at Crowd but does not reproduce those ranges exactly (sim/sensors.py).
+out of the car's reach skip the separating-axis test. The LiDAR intersects the scene's solids in numpy
+(``LidarConfig.caster = "analytic"``); PyBullet's ray casts (``"bullet"``), the twin's first
+caster, cost ~15 us for each beam that first hits a pedestrian and are kept for cross-checks.
 """
 
 from __future__ import annotations

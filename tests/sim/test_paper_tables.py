@@ -201,6 +201,8 @@ def test_reuse_keeps_a_row_only_when_its_inputs_condition_and_plan_match(exporte
     assert kept([elsewhere]) == {}  # other floating-point results: not the same episodes
     assert method_inputs("random", bundle)["random_p_from"] == "unilcd-history"
     assert "router.onnx" in method_inputs("unilcd-history", bundle)
+    assert method_inputs("lidar-tuned", bundle)["lidar_caster"] == "analytic"
+    assert "lidar_caster" not in method_inputs("stall-probe", bundle)  # it never reads a range
     fresh = {"method": "cloud", "run": {"date": "d2", "commit": "c2"}}
     assert provenance([row, fresh]) == (f"Rows from the run of d1 at commit c1 on {machine_kind()}: "
                                         "local; of d2 at commit c2: cloud (kept rows read the same "

@@ -1,10 +1,10 @@
-"""The opt-in analytic LiDAR caster (sim/sensors.py ``first_hits``) against geometry and against
-PyBullet's ray casts, which stay the default because they are what the twin has always produced."""
+"""The analytic LiDAR caster (sim/sensors.py ``first_hits``, the twin's default) against geometry
+and against PyBullet's ray casts, the twin's first caster, kept for cross-checks."""
 
 import numpy as np
 import pytest
 
-from sim.config import TwinConfig
+from sim.config import ConfigError, LidarConfig, TwinConfig
 from sim.routes import Obstacle, load_routes
 from sim.sensors import Lidar
 from sim.types import Command
@@ -76,7 +76,7 @@ def test_analytic_ranges_versus_the_ray_casts():
     """Boxes: the same ranges (flat faces, PyBullet's cast is exact there). Pedestrians: within
     millimetres, except rays grazing a cylinder, where PyBullet's iterative cast stops short or
     reports a hit up to ~1 mm outside the surface (measured: every difference over 1 cm is such
-    a ray). This is why the analytic caster is opt-in."""
+    a ray)."""
     w = TwinWorld(TwinConfig(render=False))
     try:
         w.reset(0, load_routes("eval")[1], 30)  # a wall and benches beside the start
@@ -120,3 +120,15 @@ def _box_beams(world: TwinWorld, pos, orn) -> np.ndarray:
 def test_unknown_caster_is_refused():
     with pytest.raises(ValueError, match="caster"):
         Lidar(None, TwinConfig().lidar, caster="magic")
+    with pytest.raises(ConfigError, match="caster"):
+        LidarConfig(caster="magic")
+
+
+def test_the_twin_casts_analytically_by_default():
+    w = TwinWorld(TwinConfig(render=False))
+    try:
+        assert w.lidar.caster == "analytic"
+        w.reset(0, load_routes("eval")[1], 30)
+        assert w._lidar_scene() is not None
+    finally:
+        w.close()
