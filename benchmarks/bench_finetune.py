@@ -1,7 +1,7 @@
 """On-car fine-tuning under a shift in which the router's choice changes the driving.
 
     .venv/bin/python benchmarks/bench_finetune.py [--shift dense] [--seeds 3] [--minutes 5]
-        [--eval-episodes 10] [--rewards onboard] [--json]
+        [--eval-episodes 10] [--rewards onboard] [--energy-cap period|step] [--json]
 
 Starts `offboard serve` and `sim serve` (lockstep) and writes a twin profile for the shift:
 
@@ -131,6 +131,7 @@ def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out:
     doc = run_json([sys.executable, "-m", "onboard", "finetune", "--profile", str(profile),
                     "--minutes", str(args.minutes), "--reward", reward, "--seed", str(seed),
                     "--eval-episodes", str(args.eval_episodes), *crowd_args(shift),
+                    "--energy-cap", args.energy_cap,
                     "--out", str(out), "--json"], f"finetune (seed {seed}, {reward})")
     before, after = doc["ens_before"], doc["ens_after"]
     lateness = doc.get("lateness_ms")
@@ -156,6 +157,8 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=10, help="paired held-out episodes")
     ap.add_argument("--rewards", default="onboard",
                     help="comma-separated: onboard, privileged (each a run per seed)")
+    ap.add_argument("--energy-cap", choices=("period", "step"), default="period",
+                    help="finetune's --energy-cap: the reward's m_e (onboard/learn/reward.py)")
     ap.add_argument("--baselines", default=None, metavar="JSON",
                     help="reuse local-only and cloud-only from an earlier run's --json output "
                          "(same shift and episodes; lockstep evaluation is deterministic)")
@@ -188,7 +191,7 @@ def main() -> None:
         procs.stop_all()
     main_runs = [r for r in runs if r["reward"] == "onboard"] or runs
     gains = [r["gain"] for r in main_runs if r["gain"] is not None]
-    result = {"shift": args.shift, "about": shift.about,
+    result = {"shift": args.shift, "about": shift.about, "energy_cap": args.energy_cap,
               "mean_gain": round(statistics.fmean(gains), 4) if gains else None,
               "gain_sd": round(statistics.stdev(gains), 4) if len(gains) > 1 else None,
               "min_gain": min(gains) if gains else None, "runs": runs,

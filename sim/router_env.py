@@ -159,8 +159,8 @@ class RouterEnv(gym.Env):
         self.routes = load_routes(cfg.routes)
         self.ports.attach(self.world, self.routes)
         # the reward's m_e (onboard/learn/reward.py)
-        self.max_step_J = energy_cap_J(cfg.energy, cloud.bytes_per_request,
-                                       self.world.cfg.dt if cfg.energy_cap == "period" else 0.0)
+        self.max_step_J = energy_cap_J(cfg.energy, cloud.bytes_per_request, self.world.cfg.dt,
+                                       cfg.energy_cap)
         self.episode: Episode | None = None
         if seed is not None:
             self.reset(seed=seed)

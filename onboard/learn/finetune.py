@@ -251,7 +251,7 @@ class Finetune:
         welcome = ports.link.welcome
         energy = self.parts.energy
         max_step_J = energy_cap_J(energy, self.parts.agent.cloud.bytes_per_request,
-                                  welcome.period_s)
+                                  welcome.period_s, a.energy_cap)
         steer_max = self.parts.agent.bundle.steering_max_rad
         clock = TrainingClock(minutes, self.learner.ready, time.monotonic())
         phases = TickPhases()
@@ -345,7 +345,7 @@ class Finetune:
 
         loop, agent, energy = self.loop, self.parts.agent, self.parts.energy
         max_step_J = energy_cap_J(energy, agent.cloud.bytes_per_request,
-                                  1.0 / self.parts.rate_hz)
+                                  1.0 / self.parts.rate_hz, self.args.energy_cap)
         sr = SelfReward(self.ports.tracker.line, max_step_J, self.parts.profile.car)
         steer_max = agent.bundle.steering_max_rad
         training = TrainingClock(minutes, self.learner.ready, clock())
@@ -545,6 +545,7 @@ def paired_rows(before: list[dict], after: list[dict]) -> list[dict]:
 
 def register(sub) -> None:
     from onboard.drive import add_twin_args
+    from onboard.learn.reward import ENERGY_CAPS
     from onboard.twin.protocol import DENSITIES
 
     p = sub.add_parser("finetune", help="fine-tune the router online with CrossQ in the loop",
@@ -553,6 +554,10 @@ def register(sub) -> None:
     p.add_argument("--minutes", type=float, default=5.0,
                    help="wall-clock fine-tuning time, from when the learner's worker is up")
     p.add_argument("--reward", choices=["onboard", "privileged"], default="onboard")
+    p.add_argument("--energy-cap", choices=list(ENERGY_CAPS), default="period",
+                   help="the reward's m_e: period (default: a cloud step plus a period's idle "
+                        "power) or step (the cloud step alone, so a cloud tick earns no energy "
+                        "reward, as ENS charges it); onboard/learn/reward.py")
     p.add_argument("--resume", default=None, metavar="DIR",
                    help="continue from the learner checkpoint in DIR (its learner/ folder)")
     p.add_argument("--warm-start", default=None, metavar="FILE",

@@ -67,10 +67,13 @@ REWARDS = ("paper", "additive", "paper-goal", "ens")
 ENERGY_CAPS = ("period", "step")  # readings of m_e a router can be trained with (period: default)
 
 
-def energy_cap_J(energy, payload_bytes: int, period_s: float) -> float:
-    """The reward's m_e: a cloud step with this payload plus idle power over one period
-    (``energy`` an ``onboard.score.energy.EnergyModel``)."""
-    return energy.max_step_J(payload_bytes) + energy.wait_J(period_s)
+def energy_cap_J(energy, payload_bytes: int, period_s: float, cap: str = "period") -> float:
+    """The reward's m_e (``energy`` an ``onboard.score.energy.EnergyModel``): with ``cap``
+    "period", a cloud step with this payload plus idle power over one period; with "step", the
+    cloud step alone (the metric's N_E per step: a cloud step then earns no energy reward)."""
+    if cap not in ENERGY_CAPS:
+        raise ValueError(f"energy cap must be one of {', '.join(ENERGY_CAPS)}, got {cap!r}")
+    return energy.max_step_J(payload_bytes) + (energy.wait_J(period_s) if cap == "period" else 0.0)
 
 
 @dataclass(frozen=True)

@@ -122,7 +122,7 @@ def finetune_args(tmp_path, width: int, **kw) -> argparse.Namespace:
     make_crossq(width).save(str(warm))
     base = dict(resume=None, warm_start=str(warm), network=False, band=0.1, seed=0,
                 checkpoint_s=30.0, swap_every=500, guard_margin=0.1, guard_window=100,
-                guard_block=20,
+                guard_block=20, energy_cap="period",
                 rate=20.0, minutes=1.0)
     return argparse.Namespace(**{**base, **kw})
 
@@ -134,13 +134,15 @@ def stored(learner) -> list[tuple]:
     return out
 
 
-def test_train_on_car_stores_what_the_router_saw_did_earned_and_saw_next(car, tmp_path):
+@pytest.mark.parametrize("cap", ["period", "step"])
+def test_train_on_car_stores_what_the_router_saw_did_earned_and_saw_next(car, tmp_path, cap):
     from onboard.learn.finetune import Finetune, router_layout
     from onboard.learn.reward import energy_cap_J
     from onboard.learn.self_reward import SelfReward
 
     layout = router_layout(car.parts, SimpleNamespace(network=False))
-    ft = Finetune(car.parts, car.ports, finetune_args(tmp_path, layout.width), tmp_path / "out")
+    ft = Finetune(car.parts, car.ports, finetune_args(tmp_path, layout.width, energy_cap=cap),
+                  tmp_path / "out")
     ft.router.model = RecordingSession(ft.router.model)
     actions, ticked = [], []
     decide, tick = ft.router.decide, ft.loop.tick
@@ -171,7 +173,7 @@ def test_train_on_car_stores_what_the_router_saw_did_earned_and_saw_next(car, tm
     # the reward of decision i: tick i's command and energy, judged on the next tick's reading
     agent = car.parts.agent
     sr = SelfReward(Polyline(np.array([[0.0, 0.0], [40.0, 0.0]])),
-                    energy_cap_J(car.parts.energy, agent.cloud.bytes_per_request, PERIOD),
+                    energy_cap_J(car.parts.energy, agent.cloud.bytes_per_request, PERIOD, cap),
                     car.profile.car)
     steer_max = car.bundle.steering_max_rad
     hist = slice(layout.features + 2, layout.features + 2 + 3 * layout.history)

@@ -68,6 +68,12 @@ def test_the_reward_energy_cap_is_a_cloud_step_waiting_out_its_period():
     late = step_reward("paper", 0.0, 1.0, e.step_J(True, EMBEDDING_BYTES_FP16) + e.wait_J(0.05),
                        cap, 0.0, 0.5, False)
     assert late.energy == pytest.approx(0.0, abs=1e-12)  # waiting the whole period earns nothing
+    step_cap = energy_cap_J(e, EMBEDDING_BYTES_FP16, 0.05, "step")
+    assert step_cap == pytest.approx(1.65)  # the cloud step alone: the metric's m_e
+    assert step_reward("paper", 0.0, 1.0, e.step_J(True, EMBEDDING_BYTES_FP16), step_cap, 0.0,
+                       0.5, False).reward == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="energy cap"):
+        energy_cap_J(e, EMBEDDING_BYTES_FP16, 0.05, "both")
 
 
 def test_paper_goal_is_the_paper_reward_plus_the_bonus_on_arrival():
