@@ -147,6 +147,7 @@ def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out:
 
 
 def main() -> None:
+    from onboard.learn.reward import ENERGY_CAPS
     from sim.demo import Processes, start_cloud, start_twin, write_twin_profile
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -157,7 +158,7 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=10, help="paired held-out episodes")
     ap.add_argument("--rewards", default="onboard",
                     help="comma-separated: onboard, privileged (each a run per seed)")
-    ap.add_argument("--energy-cap", choices=("period", "step"), default="period",
+    ap.add_argument("--energy-cap", choices=list(ENERGY_CAPS), default="period",
                     help="finetune's --energy-cap: the reward's m_e (onboard/learn/reward.py)")
     ap.add_argument("--baselines", default=None, metavar="JSON",
                     help="reuse local-only and cloud-only from an earlier run's --json output "

@@ -42,6 +42,9 @@ class CameraConfig:
             raise ConfigError(f"camera fov_deg must be in [10, 170], got {self.fov_deg}")
 
 
+LIDAR_CASTERS = ("analytic", "bullet")  # how sim.sensors.Lidar finds ranges (LidarConfig.caster)
+
+
 @dataclass(frozen=True)
 class LidarConfig:
     """A YDLIDAR X2-class 2-D scanner: 0.1-8 m, invalid returns reported as 0."""
@@ -67,8 +70,9 @@ class LidarConfig:
     caster: str = "analytic"
 
     def __post_init__(self) -> None:
-        if self.caster not in ("analytic", "bullet"):
-            raise ConfigError(f"lidar caster must be 'analytic' or 'bullet', got {self.caster!r}")
+        if self.caster not in LIDAR_CASTERS:
+            raise ConfigError(f"lidar caster must be one of {', '.join(LIDAR_CASTERS)}, got "
+                              f"{self.caster!r}")
         if not isinstance(self.beams, int) or not 8 <= self.beams <= 4096:
             raise ConfigError(f"lidar beams must be an int in [8, 4096], got {self.beams!r}")
         if not 0 < self.range_min_m < self.range_max_m:

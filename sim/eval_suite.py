@@ -114,10 +114,15 @@ _WORLDS: dict = {}  # per worker: a twin with and one without LiDAR ray casts
 _POLICIES: dict = {}
 
 
+def reads_ranges(method: str) -> bool:
+    """Whether the method's router decides on the LiDAR's ranges (the LiDAR family)."""
+    return family(method).startswith("lidar")
+
+
 def needs_lidar(method: str, setting: Setting) -> bool:
     """Only the supervisor and the LiDAR routers read the scan; without them the twin skips
     its ray casts (the driving is unchanged: tests/sim/test_router_env.py)."""
-    return setting.supervisor or family(method).startswith("lidar")
+    return setting.supervisor or reads_ranges(method)
 
 
 def _policy(method: str, setting: Setting):

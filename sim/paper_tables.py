@@ -208,6 +208,7 @@ def method_inputs(method: str, bundle) -> dict[str, str]:
     """What a method's episodes read beyond the code: bundle files by sha256, and the rule
     parameters a file does not hold. A row made from other inputs is not kept by --reuse."""
     from onboard.loop.routers import LEARNED, ORACLE_MARGIN, PATIENT_PROBE, TUNED
+    from sim.eval_suite import reads_ranges
 
     if method == "random":  # it runs at the learned router's cloud fraction
         return {"random_p_from": "unilcd-history", **method_inputs("unilcd-history", bundle)}
@@ -222,16 +223,16 @@ def method_inputs(method: str, bundle) -> dict[str, str]:
     elif method in TUNED:  # the pick tune-baselines wrote
         extra["tuned"] = json.dumps(bundle.manifest.get("baselines", {}).get(TUNED[method]),
                                     sort_keys=True)
-    if method.startswith("lidar"):  # the one family whose decisions read the ranges
-        from sim.config import LidarConfig
-
-        extra["lidar_caster"] = LidarConfig().caster
     elif method == "oracle":
         extra["oracle_margin"] = str(ORACLE_MARGIN)
     elif method == "patient-probe":
         extra["patient_probe"] = json.dumps(PATIENT_PROBE, sort_keys=True)
     elif method in LEARNED:
         files += [LEARNED[method], str(Path(LEARNED[method]).with_suffix(".json"))]
+    if reads_ranges(method):
+        from sim.config import LidarConfig
+
+        extra["lidar_caster"] = LidarConfig().caster
     out = {}
     for f in files:
         path = bundle.root / f

@@ -21,7 +21,14 @@ import numpy as np
 
 from sim.appearance import FrameLook, draw_camera
 from sim.bullet import bind, p
-from sim.config import WEATHER, AppearanceRanges, CameraConfig, LidarConfig, MountPose
+from sim.config import (
+    LIDAR_CASTERS,
+    WEATHER,
+    AppearanceRanges,
+    CameraConfig,
+    LidarConfig,
+    MountPose,
+)
 from sim.types import LaserScan
 
 X2_QUANTUM_M = 0.00025  # YDLIDAR X2 reports distance in quarter millimetres
@@ -282,8 +289,9 @@ class Lidar:
         self._p = client
         self.cfg = cfg
         self.caster = caster or cfg.caster
-        if self.caster not in ("bullet", "analytic"):
-            raise ValueError(f"lidar caster must be 'bullet' or 'analytic', got {self.caster!r}")
+        if self.caster not in LIDAR_CASTERS:
+            raise ValueError(f"lidar caster must be one of {', '.join(LIDAR_CASTERS)}, got "
+                             f"{self.caster!r}")
         self.angles = -np.pi + np.arange(cfg.beams) * (2 * np.pi / cfg.beams)
         self._dirs = np.stack([np.cos(self.angles), np.sin(self.angles),
                                np.zeros(cfg.beams)], 1)

@@ -299,10 +299,19 @@ def _make_twin(args: argparse.Namespace) -> TwinPort:
                      world_config(args))
 
 
-#: The flags that shape a TwinWorld's scene, with their defaults: the kinematic stand-in has no
-#: scene, so any of them set otherwise is refused rather than ignored.
-_SCENE_DEFAULTS = {"density": "high", "pedestrians": None, "routes": "eval", "route_index": 0,
-                   "seed": 0, "camera": (96, 96), "appearance": None}
+#: The flags that shape a TwinWorld's scene: the kinematic stand-in has none, so any of them
+#: set away from its default is refused rather than ignored.
+SCENE_FLAGS = ("density", "pedestrians", "routes", "route_index", "seed", "camera", "appearance")
+
+
+def _scene_defaults() -> dict:
+    """The scene flags' defaults, as ``serve``'s own parser has them."""
+    from sim.args import add_world_args
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    add_world_args(p)
+    return {name: p.get_default(name) for name in SCENE_FLAGS}
 
 
 def kinematic_refusal(args: argparse.Namespace) -> str | None:
@@ -312,7 +321,7 @@ def kinematic_refusal(args: argparse.Namespace) -> str | None:
     if args.link is not None:
         return ("--twin kinematic renders no camera or LiDAR, so it cannot serve --link; "
                 "drop --link (and run --realtime) or use --twin world")
-    scene = [f"--{name.replace('_', '-')}" for name, default in _SCENE_DEFAULTS.items()
+    scene = [f"--{name.replace('_', '-')}" for name, default in _scene_defaults().items()
              if getattr(args, name, default) != default]
     if scene:
         return (f"--twin kinematic has no scene: {', '.join(scene)} would be ignored; drop "

@@ -134,6 +134,16 @@ def stored(learner) -> list[tuple]:
     return out
 
 
+def test_the_energy_cap_flag_reaches_finetune_args():
+    from onboard.cli import build_parser
+
+    parser = build_parser("finetune")
+    assert parser.parse_args(["finetune", "--twin"]).energy_cap == "period"
+    assert parser.parse_args(["finetune", "--twin", "--energy-cap", "step"]).energy_cap == "step"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["finetune", "--twin", "--energy-cap", "both"])
+
+
 @pytest.mark.parametrize("cap", ["period", "step"])
 def test_train_on_car_stores_what_the_router_saw_did_earned_and_saw_next(car, tmp_path, cap):
     from onboard.learn.finetune import Finetune, router_layout
