@@ -1,7 +1,8 @@
 """On-car fine-tuning under a shift in which the router's choice changes the driving.
 
     .venv/bin/python benchmarks/bench_finetune.py [--shift dense] [--seeds 3] [--minutes 5]
-        [--eval-episodes 10] [--rewards onboard] [--energy-cap period|step] [--json]
+        [--eval-episodes 10] [--split evaluation|validation] [--rewards onboard]
+        [--energy-cap period|step] [--json]
 
 Starts `offboard serve` and `sim serve` (lockstep) and writes a twin profile for the shift:
 
@@ -15,8 +16,8 @@ Starts `offboard serve` and `sim serve` (lockstep) and writes a twin profile for
   --appearance``), the cloud as in ``dense``: the heads, and the router's reading of the
   embedding, are what shifts.
 
-On the held-out episodes finetune evaluates (``onboard.learn.finetune.HELD_OUT_SEED`` + i, the
-same routes and crowd), it drives local-only and cloud-only once (`onboard drive --router
+On the held-out episodes finetune evaluates (``onboard.learn.finetune.HELD_OUT_SEEDS[split]``
++ i, the same routes and crowd), it drives local-only and cloud-only once (`onboard drive --router
 local|cloud`: the same plan, so the four ENS figures are paired), then per seed runs `onboard
 finetune --seed S` (ens_before: the warm start; ens_after: the fine-tuned router). Each run's
 lateness and overrun causes are read from finetune's JSON where it reports them (else null).
@@ -83,14 +84,14 @@ def crowd_args(shift: Shift) -> list[str]:
     return [] if shift.pedestrians is None else ["--pedestrians", str(shift.pedestrians)]
 
 
-def baseline(profile: Path, router: str, shift: Shift, episodes: int, out: Path) -> dict:
+def baseline(profile: Path, router: str, shift: Shift, args, out: Path) -> dict:
     """ENS, NS and SR of a fixed router on the held-out plan, each the mean over episodes (as
     finetune's ``evaluate`` averages per-episode ENS)."""
-    from onboard.learn.finetune import HELD_OUT_SEED
+    from onboard.learn.finetune import HELD_OUT_SEEDS
 
     doc = run_json([sys.executable, "-m", "onboard", "drive", "--profile", str(profile),
-                    "--router", router, "--episodes", str(episodes), "--seed",
-                    str(HELD_OUT_SEED), *crowd_args(shift), "--out", str(out), "--json"],
+                    "--router", router, "--episodes", str(args.eval_episodes), "--seed",
+                    str(HELD_OUT_SEEDS[args.split]), *crowd_args(shift), "--out", str(out), "--json"],
                    f"drive --router {router}")
     eps = doc["episodes"]
     return {k: round(statistics.fmean(e[k] for e in eps), 4) for k in ("ENS", "NS", "SR")} | {
@@ -101,14 +102,14 @@ def earlier_baselines(path: Path, args) -> dict:
     """local-only and cloud-only from an earlier run's JSON, if it drove the same plan."""
     try:
         doc = json.loads(path.read_text().strip().splitlines()[-1])
-        same = doc["shift"] == args.shift and doc["eval_episodes"] == args.eval_episodes
+        plan = (doc["shift"], doc["eval_episodes"], doc.get("split", "evaluation"))
         base = {"local": doc["local_only"], "cloud": doc["cloud_only"]}
     except (OSError, ValueError, KeyError, IndexError) as e:
         raise SystemExit(f"--baselines {path}: not a bench_finetune --json result ({e})") \
             from None
-    if not same:
-        raise SystemExit(f"--baselines {path}: shift {doc['shift']} with {doc['eval_episodes']} "
-                         f"episodes, not {args.shift} with {args.eval_episodes}")
+    if plan != (args.shift, args.eval_episodes, args.split):
+        raise SystemExit(f"--baselines {path}: shift {plan[0]} with {plan[1]} {plan[2]} "
+                         f"episodes, not {args.shift} with {args.eval_episodes} {args.split}")
     log(f"local-only and cloud-only from {path}")
     return base
 
@@ -130,8 +131,8 @@ def paired_gain(rows: list[dict]) -> dict:
 def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out: Path) -> dict:
     doc = run_json([sys.executable, "-m", "onboard", "finetune", "--profile", str(profile),
                     "--minutes", str(args.minutes), "--reward", reward, "--seed", str(seed),
-                    "--eval-episodes", str(args.eval_episodes), *crowd_args(shift),
-                    "--energy-cap", args.energy_cap,
+                    "--eval-episodes", str(args.eval_episodes), "--split", args.split,
+                    *crowd_args(shift), "--energy-cap", args.energy_cap,
                     "--out", str(out), "--json"], f"finetune (seed {seed}, {reward})")
     before, after = doc["ens_before"], doc["ens_after"]
     lateness = doc.get("lateness_ms")
@@ -147,6 +148,7 @@ def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out:
 
 
 def main() -> None:
+    from onboard.learn.finetune import HELD_OUT_SEEDS
     from onboard.learn.reward import ENERGY_CAPS
     from sim.demo import Processes, start_cloud, start_twin, write_twin_profile
 
@@ -156,6 +158,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="finetune runs, seeds 0..N-1")
     ap.add_argument("--minutes", type=float, default=5.0, help="fine-tuning per run")
     ap.add_argument("--eval-episodes", type=int, default=10, help="paired held-out episodes")
+    ap.add_argument("--split", choices=list(HELD_OUT_SEEDS), default="evaluation",
+                    help="finetune's held-out plan: validation to choose settings, evaluation "
+                         "for the final figures")
     ap.add_argument("--rewards", default="onboard",
                     help="comma-separated: onboard, privileged (each a run per seed)")
     ap.add_argument("--energy-cap", choices=list(ENERGY_CAPS), default="period",
@@ -178,7 +183,7 @@ def main() -> None:
         profile = write_twin_profile(out / "twin.toml", "mavlink", bus, link, args.models, cloud,
                                      deadline_ms=shift.deadline_ms, latency=shift.latency)
         log(f"shift {args.shift}: {shift.about}; {args.eval_episodes} held-out episodes")
-        base = earlier or {r: baseline(profile, r, shift, args.eval_episodes, out / f"only-{r}")
+        base = earlier or {r: baseline(profile, r, shift, args, out / f"only-{r}")
                            for r in ("local", "cloud")}
         log(f"local-only {base['local']}, cloud-only {base['cloud']}")
         for seed in range(args.seeds):
@@ -197,7 +202,8 @@ def main() -> None:
               "gain_sd": round(statistics.stdev(gains), 4) if len(gains) > 1 else None,
               "min_gain": min(gains) if gains else None, "runs": runs,
               "local_only": base["local"], "cloud_only": base["cloud"],
-              "minutes": args.minutes, "eval_episodes": args.eval_episodes, "out": str(out)}
+              "minutes": args.minutes, "eval_episodes": args.eval_episodes, "split": args.split,
+              "out": str(out)}
     if args.json:
         print(json.dumps(result))
     else:

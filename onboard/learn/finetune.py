@@ -18,7 +18,8 @@ back to the best router, rolls the learner back to its weights, and is explained
 checkpoint, with its step counters and episode index.
 
 On the twin (lockstep), ``ens_before`` and ``ens_after`` are measured by this command on the
-same held-out episodes (seeds 90000 + i, exploration and learning off); between them it
+same held-out episodes (``--split evaluation``, the default: seeds 90000 + i; ``validation``:
+80000 + i, for choosing settings; exploration and learning off); between them it
 fine-tunes for ``--minutes`` of wall-clock time on other episodes, paced at ``--rate`` Hz (the
 car's rate, so the loop's jitter is measured as on the car). The minutes count from when the
 learner can swap routers (``TrainingClock``: its snapshot worker has booted). On a car there
@@ -50,7 +51,9 @@ import numpy as np
 from onboard.learn.swap_guard import GuardStep, RouterSnapshot, SwapGuard
 from onboard.learn.transitions import Decided, DecisionLog, transition
 
-HELD_OUT_SEED = 90000
+# the held-out plans, disjoint from training (TRAIN_SEED + i) and from each other: choose every
+# setting on validation, and read evaluation only for the final figures
+HELD_OUT_SEEDS = {"validation": 80000, "evaluation": 90000}
 TRAIN_SEED = 100
 
 
@@ -463,7 +466,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         run.learner.start_worker(spawned)
         if profile.is_twin:
             held_out = list(episode_plan(list(ports.link.welcome.routes), args.eval_episodes,
-                                         HELD_OUT_SEED))
+                                         HELD_OUT_SEEDS[args.split]))
             rows_before = run.evaluate(held_out)
             before = held_out_mean(rows_before, "ENS")
             print(f"finetune: ENS before {before:.2f} on {len(held_out)} held-out episodes",
@@ -517,7 +520,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
               "slack_timeouts": st.slack_timeouts, "worker_failures": st.worker_failures,
               "reward": args.reward, "transitions": st.transitions, "dropped": st.dropped,
               "learner_error": st.error,
-              "losses": st.losses, "eval_episodes": args.eval_episodes, "out": str(out),
+              "losses": st.losses, "eval_episodes": args.eval_episodes, "split": args.split,
+              "energy_cap": args.energy_cap, "out": str(out),
               "resumed_from": args.resume, "start_transitions": run.start_transitions,
               **{k: v for k, v in trained.items() if k.startswith("reward_")}}
     (out / "finetune.json").write_text(json.dumps(result, indent=1))
@@ -566,6 +570,9 @@ def register(sub) -> None:
     p.add_argument("--out", default=None, help="run folder (default telemetry.dir/finetune-*)")
     p.add_argument("--eval-episodes", type=int, default=6, help="held-out episodes, before "
                                                                 "and after")
+    p.add_argument("--split", choices=list(HELD_OUT_SEEDS), default="evaluation",
+                   help="the held-out plan: evaluation (seeds 90000 + i, for final figures) or "
+                        "validation (80000 + i, for choosing settings)")
     p.add_argument("--rate", type=float, default=20.0,
                    help="pace the lockstep loop at this rate, Hz (0: as fast as it goes)")
     p.add_argument("--density", choices=list(DENSITIES), default=None)

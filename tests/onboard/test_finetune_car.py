@@ -144,6 +144,22 @@ def test_the_energy_cap_flag_reaches_finetune_args():
         parser.parse_args(["finetune", "--twin", "--energy-cap", "both"])
 
 
+def test_the_held_out_splits_are_disjoint_from_training_and_from_each_other():
+    """Settings chosen on --split validation never see an evaluation or training episode."""
+    from onboard.cli import build_parser
+    from onboard.learn.finetune import HELD_OUT_SEEDS, TRAIN_SEED
+    from onboard.loop.episodes import episode_plan
+
+    parser = build_parser("finetune")
+    assert parser.parse_args(["finetune", "--twin"]).split == "evaluation"
+    assert parser.parse_args(["finetune", "--twin", "--split", "validation"]).split == "validation"
+    routes = ["a", "b", "c"]
+    seeds = {name: {s for _, s in episode_plan(routes, 5000, first)}
+             for name, first in [*HELD_OUT_SEEDS.items(), ("train", TRAIN_SEED)]}
+    assert not seeds["validation"] & seeds["evaluation"]
+    assert not (seeds["validation"] | seeds["evaluation"]) & seeds["train"]
+
+
 @pytest.mark.parametrize("cap", ["period", "step"])
 def test_train_on_car_stores_what_the_router_saw_did_earned_and_saw_next(car, tmp_path, cap):
     from onboard.learn.finetune import Finetune, router_layout
