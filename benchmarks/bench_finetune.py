@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_finetune.py [--shift dense] [--seeds 3] [--minutes 5]
         [--eval-episodes 10] [--split evaluation|validation] [--rewards onboard]
-        [--energy-cap period|step] [--json]
+        [--energy-cap period|step] [--guard-margin 0.1] [--json]
 
 Starts `offboard serve` and `sim serve` (lockstep) and writes a twin profile for the shift:
 
@@ -133,6 +133,7 @@ def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out:
                     "--minutes", str(args.minutes), "--reward", reward, "--seed", str(seed),
                     "--eval-episodes", str(args.eval_episodes), "--split", args.split,
                     *crowd_args(shift), "--energy-cap", args.energy_cap,
+                    "--guard-margin", str(args.guard_margin),
                     "--out", str(out), "--json"], f"finetune (seed {seed}, {reward})")
     before, after = doc["ens_before"], doc["ens_after"]
     lateness = doc.get("lateness_ms")
@@ -165,6 +166,9 @@ def main() -> None:
                     help="comma-separated: onboard, privileged (each a run per seed)")
     ap.add_argument("--energy-cap", choices=list(ENERGY_CAPS), default="period",
                     help="finetune's --energy-cap: the reward's m_e (onboard/learn/reward.py)")
+    ap.add_argument("--guard-margin", type=float, default=0.1,
+                    help="finetune's --guard-margin: how much worse than the best kept router "
+                         "a snapshot may be and still be kept (mean per-tick reward)")
     ap.add_argument("--baselines", default=None, metavar="JSON",
                     help="reuse local-only and cloud-only from an earlier run's --json output "
                          "(same shift and episodes; lockstep evaluation is deterministic)")
@@ -198,6 +202,7 @@ def main() -> None:
     main_runs = [r for r in runs if r["reward"] == "onboard"] or runs
     gains = [r["gain"] for r in main_runs if r["gain"] is not None]
     result = {"shift": args.shift, "about": shift.about, "energy_cap": args.energy_cap,
+              "guard_margin": args.guard_margin,
               "mean_gain": round(statistics.fmean(gains), 4) if gains else None,
               "gain_sd": round(statistics.stdev(gains), 4) if len(gains) > 1 else None,
               "min_gain": min(gains) if gains else None, "runs": runs,
