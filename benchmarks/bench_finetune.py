@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_finetune.py [--shift dense] [--seeds 3] [--minutes 5]
         [--eval-episodes 10] [--split evaluation|validation] [--rewards onboard]
-        [--energy-cap period|step] [--guard-margin 0.1] [--json]
+        [--energy-cap step|period] [--guard-margin 0] [--json]
 
 Starts `offboard serve` and `sim serve` (lockstep) and writes a twin profile for the shift:
 
@@ -149,8 +149,9 @@ def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out:
 
 
 def main() -> None:
-    from onboard.learn.finetune import HELD_OUT_SEEDS
+    from onboard.learn.finetune import ENERGY_CAP, HELD_OUT_SEEDS
     from onboard.learn.reward import ENERGY_CAPS
+    from onboard.learn.swap_guard import MARGIN
     from sim.demo import Processes, start_cloud, start_twin, write_twin_profile
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -164,9 +165,9 @@ def main() -> None:
                          "for the final figures")
     ap.add_argument("--rewards", default="onboard",
                     help="comma-separated: onboard, privileged (each a run per seed)")
-    ap.add_argument("--energy-cap", choices=list(ENERGY_CAPS), default="period",
+    ap.add_argument("--energy-cap", choices=list(ENERGY_CAPS), default=ENERGY_CAP,
                     help="finetune's --energy-cap: the reward's m_e (onboard/learn/reward.py)")
-    ap.add_argument("--guard-margin", type=float, default=0.1,
+    ap.add_argument("--guard-margin", type=float, default=MARGIN,
                     help="finetune's --guard-margin: how much worse than the best kept router "
                          "a snapshot may be and still be kept (mean per-tick reward)")
     ap.add_argument("--baselines", default=None, metavar="JSON",

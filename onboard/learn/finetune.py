@@ -48,13 +48,16 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.learn.swap_guard import GuardStep, RouterSnapshot, SwapGuard
+from onboard.learn.swap_guard import BLOCK, MARGIN, WINDOW, GuardStep, RouterSnapshot, SwapGuard
 from onboard.learn.transitions import Decided, DecisionLog, transition
 
 # the held-out plans, disjoint from training (TRAIN_SEED + i) and from each other: choose every
 # setting on validation, and read evaluation only for the final figures
 HELD_OUT_SEEDS = {"validation": 80000, "evaluation": 90000}
 TRAIN_SEED = 100
+# the reward's m_e while fine-tuning: the cloud step alone, chosen over "period" (the twin
+# training's) on validation episodes (BENCHMARKS.md, "bench_finetune with --energy-cap step")
+ENERGY_CAP = "step"
 
 
 READY_WAIT_S = 120.0  # the longest the training time waits for the snapshot worker to boot
@@ -558,10 +561,11 @@ def register(sub) -> None:
     p.add_argument("--minutes", type=float, default=5.0,
                    help="wall-clock fine-tuning time, from when the learner's worker is up")
     p.add_argument("--reward", choices=["onboard", "privileged"], default="onboard")
-    p.add_argument("--energy-cap", choices=list(ENERGY_CAPS), default="period",
-                   help="the reward's m_e: period (default: a cloud step plus a period's idle "
-                        "power) or step (the cloud step alone, so a cloud tick earns no energy "
-                        "reward, as ENS charges it); onboard/learn/reward.py")
+    p.add_argument("--energy-cap", choices=list(ENERGY_CAPS), default=ENERGY_CAP,
+                   help="the reward's m_e: step (default, chosen on validation episodes: the "
+                        "cloud step alone, so a cloud tick earns no energy reward, as ENS "
+                        "charges it) or period (a cloud step plus a period's idle power, the "
+                        "twin training's); onboard/learn/reward.py")
     p.add_argument("--resume", default=None, metavar="DIR",
                    help="continue from the learner checkpoint in DIR (its learner/ folder)")
     p.add_argument("--warm-start", default=None, metavar="FILE",
@@ -581,10 +585,12 @@ def register(sub) -> None:
     p.add_argument("--band", type=float, default=0.1, help="hysteresis band of the decision")
     p.add_argument("--swap-every", type=int, default=500, metavar="UPDATES")
     p.add_argument("--checkpoint-s", type=float, default=30.0)
-    p.add_argument("--guard-margin", type=float, default=0.1)
-    p.add_argument("--guard-window", type=int, default=100, metavar="TICKS",
+    p.add_argument("--guard-margin", type=float, default=MARGIN,
+                   help="how far below the best kept router's mean reward beside it a snapshot "
+                        "may be and still be kept (default 0, chosen on validation episodes)")
+    p.add_argument("--guard-window", type=int, default=WINDOW, metavar="TICKS",
                    help="ticks a snapshot drives on trial, and the best kept router beside it")
-    p.add_argument("--guard-block", type=int, default=20, metavar="TICKS",
+    p.add_argument("--guard-block", type=int, default=BLOCK, metavar="TICKS",
                    help="their turns during a trial: the comparison is paired over the same "
                         "stretch of road")
     p.add_argument("--seed", type=int, default=0)

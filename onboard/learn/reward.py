@@ -64,7 +64,9 @@ ENS_SCALE = 5.0  # "ens": reward per ENS point (a moving step ~0.1 point -> ~0.5
 REWARDS = ("paper", "additive", "paper-goal", "ens")
 
 
-ENERGY_CAPS = ("period", "step")  # readings of m_e a router can be trained with (period: default)
+# readings of m_e a router can be trained with: period is the twin training's default, step
+# on-car fine-tuning's (onboard.learn.finetune.ENERGY_CAP)
+ENERGY_CAPS = ("period", "step")
 
 
 def energy_cap_J(energy, payload_bytes: int, period_s: float, cap: str = "period") -> float:

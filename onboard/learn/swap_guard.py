@@ -74,12 +74,20 @@ def _no_rewards() -> dict[str, list[float]]:
     return {"trial": [], "best": []}
 
 
+# the defaults finetune runs with: the margin 0 (a snapshot no worse than the best beside it)
+# was chosen over 0.1 on validation episodes (BENCHMARKS.md, "bench_finetune with --energy-cap
+# step")
+MARGIN = 0.0
+WINDOW = 100  # ticks a snapshot drives on trial
+BLOCK = 20  # ticks per turn during a trial
+
+
 class SwapGuard:
     """See the module docstring. ``start`` is the router the car drives first (the warm
     start): the first best, and the first reference."""
 
-    def __init__(self, start: RouterSnapshot, margin: float = 0.1, window: int = 200,
-                 block: int = 20) -> None:
+    def __init__(self, start: RouterSnapshot, margin: float = MARGIN, window: int = WINDOW,
+                 block: int = BLOCK) -> None:
         if window < 1 or block < 1 or not math.isfinite(margin) or margin < 0:
             raise ValueError(f"guard window and block must be >= 1 tick and margin finite and "
                              f">= 0, got {window}, {block}, {margin}")

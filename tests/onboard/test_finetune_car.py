@@ -138,8 +138,9 @@ def test_the_energy_cap_flag_reaches_finetune_args():
     from onboard.cli import build_parser
 
     parser = build_parser("finetune")
-    assert parser.parse_args(["finetune", "--twin"]).energy_cap == "period"
-    assert parser.parse_args(["finetune", "--twin", "--energy-cap", "step"]).energy_cap == "step"
+    assert parser.parse_args(["finetune", "--twin"]).energy_cap == "step"  # chosen on validation
+    assert parser.parse_args(["finetune", "--twin", "--energy-cap", "period"]).energy_cap == \
+        "period"
     with pytest.raises(SystemExit):
         parser.parse_args(["finetune", "--twin", "--energy-cap", "both"])
 
