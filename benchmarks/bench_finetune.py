@@ -100,9 +100,11 @@ def baseline(profile: Path, router: str, shift: Shift, args, out: Path) -> dict:
 
 def earlier_baselines(path: Path, args) -> dict:
     """local-only and cloud-only from an earlier run's JSON, if it drove the same plan."""
+    from onboard.learn.finetune import SPLIT
+
     try:
         doc = json.loads(path.read_text().strip().splitlines()[-1])
-        plan = (doc["shift"], doc["eval_episodes"], doc.get("split", "evaluation"))
+        plan = (doc["shift"], doc["eval_episodes"], doc.get("split", SPLIT))  # older: no split
         base = {"local": doc["local_only"], "cloud": doc["cloud_only"]}
     except (OSError, ValueError, KeyError, IndexError) as e:
         raise SystemExit(f"--baselines {path}: not a bench_finetune --json result ({e})") \
@@ -149,7 +151,7 @@ def finetune_run(profile: Path, seed: int, reward: str, args, shift: Shift, out:
 
 
 def main() -> None:
-    from onboard.learn.finetune import ENERGY_CAP, HELD_OUT_SEEDS
+    from onboard.learn.finetune import ENERGY_CAP, HELD_OUT_SEEDS, SPLIT
     from onboard.learn.reward import ENERGY_CAPS
     from onboard.learn.swap_guard import MARGIN
     from sim.demo import Processes, start_cloud, start_twin, write_twin_profile
@@ -160,7 +162,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="finetune runs, seeds 0..N-1")
     ap.add_argument("--minutes", type=float, default=5.0, help="fine-tuning per run")
     ap.add_argument("--eval-episodes", type=int, default=10, help="paired held-out episodes")
-    ap.add_argument("--split", choices=list(HELD_OUT_SEEDS), default="evaluation",
+    ap.add_argument("--split", choices=list(HELD_OUT_SEEDS), default=SPLIT,
                     help="finetune's held-out plan: validation to choose settings, evaluation "
                          "for the final figures")
     ap.add_argument("--rewards", default="onboard",

@@ -54,6 +54,7 @@ from onboard.learn.transitions import Decided, DecisionLog, transition
 # the held-out plans, disjoint from training (TRAIN_SEED + i) and from each other: choose every
 # setting on validation, and read evaluation only for the final figures
 HELD_OUT_SEEDS = {"validation": 80000, "evaluation": 90000}
+SPLIT = "evaluation"  # the default plan: the one reported figures come from
 TRAIN_SEED = 100
 # the reward's m_e while fine-tuning: the cloud step alone, chosen over "period" (the twin
 # training's) on validation episodes (BENCHMARKS.md, "bench_finetune with --energy-cap step")
@@ -435,7 +436,6 @@ def schedule_report(sched) -> dict:
 def cmd_finetune(args: argparse.Namespace) -> int:
     from onboard.assemble import assemble
     from onboard.drive import STAMP_FORMAT, twin_run_profile
-    from onboard.loop.episodes import episode_plan
     from onboard.twin.protocol import DENSITIES
 
     if args.pedestrians is None and args.density is not None:
@@ -468,8 +468,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         run = Finetune(parts, ports, args, out, start)
         run.learner.start_worker(spawned)
         if profile.is_twin:
-            held_out = list(episode_plan(list(ports.link.welcome.routes), args.eval_episodes,
-                                         HELD_OUT_SEEDS[args.split]))
+            held_out = held_out_plan(list(ports.link.welcome.routes), args.eval_episodes,
+                                     args.split)
             rows_before = run.evaluate(held_out)
             before = held_out_mean(rows_before, "ENS")
             print(f"finetune: ENS before {before:.2f} on {len(held_out)} held-out episodes",
@@ -534,6 +534,13 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     return 0
 
 
+def held_out_plan(routes: list, episodes: int, split: str) -> list[tuple]:
+    """The (route, seed) episodes ``ens_before`` and ``ens_after`` are measured on."""
+    from onboard.loop.episodes import episode_plan
+
+    return list(episode_plan(routes, episodes, HELD_OUT_SEEDS[split]))
+
+
 def held_out_mean(rows: list[dict], key: str) -> float:
     return float(np.mean([r[key] for r in rows])) if rows else float("nan")
 
@@ -574,9 +581,10 @@ def register(sub) -> None:
     p.add_argument("--out", default=None, help="run folder (default telemetry.dir/finetune-*)")
     p.add_argument("--eval-episodes", type=int, default=6, help="held-out episodes, before "
                                                                 "and after")
-    p.add_argument("--split", choices=list(HELD_OUT_SEEDS), default="evaluation",
-                   help="the held-out plan: evaluation (seeds 90000 + i, for final figures) or "
-                        "validation (80000 + i, for choosing settings)")
+    p.add_argument("--split", choices=list(HELD_OUT_SEEDS), default=SPLIT,
+                   help=f"the held-out plan: evaluation (seeds {HELD_OUT_SEEDS['evaluation']} + "
+                        f"i, for final figures) or validation ({HELD_OUT_SEEDS['validation']} + i, "
+                        "for choosing settings)")
     p.add_argument("--rate", type=float, default=20.0,
                    help="pace the lockstep loop at this rate, Hz (0: as fast as it goes)")
     p.add_argument("--density", choices=list(DENSITIES), default=None)

@@ -148,17 +148,17 @@ def test_the_energy_cap_flag_reaches_finetune_args():
 def test_the_held_out_splits_are_disjoint_from_training_and_from_each_other():
     """Settings chosen on --split validation never see an evaluation or training episode."""
     from onboard.cli import build_parser
-    from onboard.learn.finetune import HELD_OUT_SEEDS, TRAIN_SEED
+    from onboard.learn.finetune import TRAIN_SEED, held_out_plan
     from onboard.loop.episodes import episode_plan
 
     parser = build_parser("finetune")
-    assert parser.parse_args(["finetune", "--twin"]).split == "evaluation"
-    assert parser.parse_args(["finetune", "--twin", "--split", "validation"]).split == "validation"
     routes = ["a", "b", "c"]
-    seeds = {name: {s for _, s in episode_plan(routes, 5000, first)}
-             for name, first in [*HELD_OUT_SEEDS.items(), ("train", TRAIN_SEED)]}
+    seeds = {split: {s for _, s in held_out_plan(routes, 5000, parser.parse_args(
+        ["finetune", "--twin", *flags]).split)}
+        for split, flags in (("evaluation", []), ("validation", ["--split", "validation"]))}
+    train = {s for _, s in episode_plan(routes, 5000, TRAIN_SEED)}
     assert not seeds["validation"] & seeds["evaluation"]
-    assert not (seeds["validation"] | seeds["evaluation"]) & seeds["train"]
+    assert not (seeds["validation"] | seeds["evaluation"]) & train
 
 
 @pytest.mark.parametrize("cap", ["period", "step"])
